@@ -1,0 +1,85 @@
+//! The service's one error type and its mapping to gRPC status codes.
+//!
+//! Every failure a request can meet is a variant here; `From<Error> for tonic::Status` is the
+//! only place that decides which status code a client sees.
+
+/// Errors a request can end with.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The request is malformed; `field` is the proto path of the offending field
+    /// (e.g. `bev.shape[2]`, `map_elements[3].points`).
+    #[error("invalid argument `{field}`: {reason}")]
+    InvalidArgument { field: String, reason: String },
+    /// Over a configured limit or the queue is full; retry later or elsewhere.
+    #[error("resource exhausted: {0}")]
+    ResourceExhausted(String),
+    /// Not ready yet or shutting down.
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+    /// The request's deadline passed or cannot be met.
+    #[error("deadline exceeded: {0}")]
+    DeadlineExceeded(String),
+    /// The planner or model failed for a reason that is not the request's fault.
+    #[error("planner failed: {0}")]
+    Planner(String),
+    /// Reading or writing a file failed (CLI, model and dataset loading).
+    #[error("{context}: {source}")]
+    Io {
+        context: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Anything else that is a bug or an environment problem.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+/// Result alias used across the crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Shorthand for [`Error::InvalidArgument`].
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::InvalidArgument {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// Wraps an I/O error with what was being done.
+    pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
+        Error::Io {
+            context: context.into(),
+            source,
+        }
+    }
+
+    /// The gRPC code this error is answered with.
+    pub fn code(&self) -> tonic::Code {
+        match self {
+            Error::InvalidArgument { .. } => tonic::Code::InvalidArgument,
+            Error::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
+            Error::Unavailable(_) => tonic::Code::Unavailable,
+            Error::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+            Error::Planner(_) | Error::Internal(_) | Error::Io { .. } => tonic::Code::Internal,
+        }
+    }
+}
+
+impl From<Error> for tonic::Status {
+    fn from(e: Error) -> Self {
+        tonic::Status::new(e.code(), e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invalid_argument_names_the_field() {
+        let s: tonic::Status = Error::invalid("bev.shape[1]", "must be > 0").into();
+        assert_eq!(s.code(), tonic::Code::InvalidArgument);
+        assert!(s.message().contains("bev.shape[1]"), "{}", s.message());
+    }
+}

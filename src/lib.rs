@@ -1,0 +1,24 @@
+//! BEV-VLM trajectory planning service.
+//!
+//! A vehicle stack sends a BEV feature tensor, vectorized HD-map polylines and the ego pose
+//! ([`proto::PlanRequest`]); the service compresses the tensor to RGB by PCA, renders the
+//! ego-centric BEV-HD map ([`scene`]), and a planner ([`planner`]) returns six waypoints.
+//!
+//! Module map:
+//! - [`proto`]: the gRPC API (generated).
+//! - [`api`]: proto <-> domain conversion and validation (every `INVALID_ARGUMENT` comes from here).
+//! - [`scene`]: the scene pipeline (tensor decode, PCA, ego frame, map render).
+//! - [`synth`]: deterministic synthetic driving scenes and the on-disk dataset format.
+//! - [`planner`]: the planner trait, the named baselines.
+//! - [`server`]: tonic service, health, reflection, metrics.
+//! - [`error`]: the error enum and its gRPC mapping.
+
+pub mod api;
+pub mod error;
+pub mod planner;
+pub mod proto;
+pub mod scene;
+pub mod server;
+pub mod synth;
+
+pub use error::{Error, Result};
