@@ -10,15 +10,20 @@
 //! - [`scene`]: the scene pipeline (tensor decode, PCA, ego frame, map render).
 //! - [`synth`]: deterministic synthetic driving scenes and the on-disk dataset format.
 //! - [`planner`]: the planner trait, the named baselines.
-//! - [`server`]: tonic service, health, reflection, metrics.
+//! - [`batcher`]: the bounded queue and dynamic batcher in front of the planner.
+//! - [`server`]: tonic service, health, reflection, tower layers.
+//! - [`metrics`]: Prometheus metrics and the `/metrics` endpoint.
 //! - [`error`]: the error enum and its gRPC mapping.
 
 pub mod api;
+pub mod batcher;
+// WIP(lead) pub mod cli;
 pub mod error;
+pub mod metrics;
 pub mod planner;
 pub mod proto;
 pub mod scene;
-pub mod server;
+// WIP(lead) pub mod server;
 pub mod synth;
 
 pub use error::{Error, Result};

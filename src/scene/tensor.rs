@@ -1,1 +1,359 @@
-//! (in progress)
+//! Raw tensor bytes -> validated `f32` grid, and back.
+//!
+//! The BEV tensor arrives as untrusted little-endian bytes with a shape, an element type and a
+//! layout. [`decode`] checks every size with checked arithmetic *before* allocating, so a hostile
+//! shape can neither panic nor make the service allocate more than [`TensorLimits`] allows, and
+//! rejects non-finite values (one NaN would poison the PCA of the whole frame). The result is
+//! always HWC (channels contiguous): PCA projection is a dot product per pixel, and contiguous
+//! channels make that loop vectorise.
+//!
+//! Errors name the proto field (`bev.shape[2]`, `bev.data`, ...) so a client can tell what to fix.
+
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+use half::{bf16, f16};
+
+use super::{BevGrid, DType, Extent, GridFrame, Layout};
+use crate::error::{Error, Result};
+
+/// Bounds on an untrusted tensor. They keep the decoded `f32` grid (and everything derived from
+/// it) to a known memory ceiling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TensorLimits {
+    /// Largest number of rows or columns.
+    pub max_dim: usize,
+    /// Largest number of channels.
+    pub max_channels: usize,
+    /// Largest `rows * cols * channels`.
+    pub max_values: usize,
+}
+
+impl Default for TensorLimits {
+    /// Up to 1024 rows / columns / channels and 200 x 200 x 1024 values (164 MB as `f32`): room for
+    /// BEVFusion's 200 x 200 x 512 segmentation features with a factor of two to spare.
+    fn default() -> Self {
+        TensorLimits {
+            max_dim: 1024,
+            max_channels: 1024,
+            max_values: 200 * 200 * 1024,
+        }
+    }
+}
+
+/// An undecoded tensor as it comes off the wire; `frame` has already been read from the request.
+#[derive(Debug, Clone, Copy)]
+pub struct RawTensor<'a> {
+    /// Little-endian values, `shape` order, no padding.
+    pub data: &'a [u8],
+    pub shape: &'a [u32],
+    pub dtype: DType,
+    pub layout: Layout,
+    pub frame: GridFrame,
+}
+
+fn dtype_name(d: DType) -> &'static str {
+    match d {
+        DType::F32 => "f32",
+        DType::F16 => "f16",
+        DType::BF16 => "bf16",
+    }
+}
+
+/// Which element of `shape` holds rows, columns and channels.
+fn dim_order(layout: Layout) -> (usize, usize, usize) {
+    match layout {
+        Layout::Hwc => (0, 1, 2),
+        Layout::Chw => (1, 2, 0),
+    }
+}
+
+/// Validates the extent and the axis directions of a grid frame.
+pub fn validate_frame(frame: &GridFrame) -> Result<()> {
+    validate_extent(&frame.extent, "bev.extent")?;
+    if frame.row_dir.is_x() == frame.col_dir.is_x() {
+        let axis = if frame.row_dir.is_x() { "x" } else { "y" };
+        return Err(Error::invalid(
+            "bev.col_direction",
+            format!(
+                "must be perpendicular to bev.row_direction (row {:?}, column {:?}: both along EGO \
+                 {axis})",
+                frame.row_dir, frame.col_dir
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// An extent must be finite with `min < max` on both axes; `field` names it in the error.
+pub fn validate_extent(e: &Extent, field: &str) -> Result<()> {
+    let vals = [e.x_min, e.x_max, e.y_min, e.y_max];
+    if vals.iter().any(|v| !v.is_finite()) {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "must be finite (x {}..{}, y {}..{})",
+                e.x_min, e.x_max, e.y_min, e.y_max
+            ),
+        ));
+    }
+    if e.x_min >= e.x_max || e.y_min >= e.y_max {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "needs min < max on both axes (x {}..{}, y {}..{})",
+                e.x_min, e.x_max, e.y_min, e.y_max
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Validates `raw` and converts it into an HWC `f32` grid in the grid's own orientation
+/// (`raw.frame` is copied, not applied: resampling into the ego frame happens at render time).
+///
+/// Checks, in order (cheap ones first, the value scan last):
+/// - `bev.shape`: exactly three dimensions; `bev.shape[i]`: non-zero and within
+///   [`TensorLimits::max_dim`] (rows, columns) or [`TensorLimits::max_channels`];
+///   `bev.shape`: the value count within [`TensorLimits::max_values`].
+/// - `bev.extent`, `bev.row_direction` / `bev.col_direction`: see [`validate_frame`].
+/// - `bev.data`: byte length equal to the value count times the element size; every value finite.
+pub fn decode(raw: &RawTensor, limits: &TensorLimits) -> Result<BevGrid> {
+    if raw.shape.len() != 3 {
+        return Err(Error::invalid(
+            "bev.shape",
+            format!(
+                "must have 3 dimensions ({}), got {} ({:?})",
+                match raw.layout {
+                    Layout::Hwc => "rows, cols, channels for HWC",
+                    Layout::Chw => "channels, rows, cols for CHW",
+                },
+                raw.shape.len(),
+                raw.shape
+            ),
+        ));
+    }
+    let (ri, ci, chi) = dim_order(raw.layout);
+    for (i, &d) in raw.shape.iter().enumerate() {
+        let (what, limit_name, limit) = if i == chi {
+            ("channels", "max_channels", limits.max_channels)
+        } else if i == ri {
+            ("rows", "max_dim", limits.max_dim)
+        } else {
+            ("cols", "max_dim", limits.max_dim)
+        };
+        let field = format!("bev.shape[{i}]");
+        if d == 0 {
+            return Err(Error::invalid(field, format!("{what} must be > 0")));
+        }
+        if d as usize > limit {
+            return Err(Error::invalid(
+                field,
+                format!("{what} = {d} exceeds the {limit_name} limit of {limit}"),
+            ));
+        }
+    }
+    let rows = raw.shape[ri] as usize;
+    let cols = raw.shape[ci] as usize;
+    let channels = raw.shape[chi] as usize;
+    let n = rows
+        .checked_mul(cols)
+        .and_then(|p| p.checked_mul(channels))
+        .filter(|&n| n <= limits.max_values)
+        .ok_or_else(|| {
+            Error::invalid(
+                "bev.shape",
+                format!(
+                    "{rows} x {cols} x {channels} values exceed the max_values limit of {}",
+                    limits.max_values
+                ),
+            )
+        })?;
+    validate_frame(&raw.frame)?;
+    let size = raw.dtype.size();
+    // n <= max_values, but max_values itself is caller-chosen: stay checked.
+    let expected = n.checked_mul(size).ok_or_else(|| {
+        Error::invalid("bev.shape", format!("{n} values overflow the byte count"))
+    })?;
+    if raw.data.len() != expected {
+        return Err(Error::invalid(
+            "bev.data",
+            format!(
+                "expected {expected} bytes ({rows} x {cols} x {channels} {} values of {size} \
+                 bytes), got {}",
+                dtype_name(raw.dtype),
+                raw.data.len()
+            ),
+        ));
+    }
+
+    let mut data = vec![0f32; n];
+    let finite = match raw.layout {
+        Layout::Hwc => convert_contiguous(raw.dtype, raw.data, &mut data),
+        Layout::Chw => transpose_chw(raw.dtype, raw.data, &mut data, channels),
+    };
+    if !finite {
+        return Err(non_finite_error(raw, rows, cols, channels));
+    }
+    Ok(BevGrid {
+        rows,
+        cols,
+        channels,
+        data,
+        frame: raw.frame,
+    })
+}
+
+#[inline(always)]
+fn f32_le(b: &[u8]) -> f32 {
+    f32::from_le_bytes([b[0], b[1], b[2], b[3]])
+}
+
+#[inline(always)]
+fn f16_le(b: &[u8]) -> f32 {
+    f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()
+}
+
+#[inline(always)]
+fn bf16_le(b: &[u8]) -> f32 {
+    // bf16 is the top half of an f32: widening is a shift, exact, and vectorises.
+    f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)
+}
+
+/// Converts one contiguous run of `dst.len()` values (`src` holds exactly their bytes) and
+/// returns whether all are finite. The check is a branch-free fold over the freshly written,
+/// L1-hot run so it vectorises; there is no early exit on the (rare) error path.
+fn convert_run(dtype: DType, src: &[u8], dst: &mut [f32]) -> bool {
+    match dtype {
+        DType::F32 => {
+            for (o, b) in dst.iter_mut().zip(src.chunks_exact(4)) {
+                *o = f32_le(b);
+            }
+        }
+        DType::BF16 => {
+            for (o, b) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                *o = bf16_le(b);
+            }
+        }
+        DType::F16 => {
+            // `half`'s slice conversion uses F16C when the CPU has it (checked once per call,
+            // not per value); the bytes may be unaligned, so go through an aligned `u16` buffer.
+            let mut bits = [0u16; 256];
+            for (d, s) in dst.chunks_mut(256).zip(src.chunks(512)) {
+                let bits = &mut bits[..d.len()];
+                for (o, b) in bits.iter_mut().zip(s.chunks_exact(2)) {
+                    *o = u16::from_le_bytes([b[0], b[1]]);
+                }
+                let halves: &[f16] = bits.reinterpret_cast();
+                halves.convert_to_f32_slice(d);
+            }
+        }
+    }
+    dst.iter().fold(true, |a, v| a & v.is_finite())
+}
+
+/// Values converted per run in the HWC path: small enough that the finiteness check reads the
+/// run back from L1.
+const BLOCK: usize = 4096;
+
+/// Element-wise conversion in source order; returns whether every value is finite.
+fn convert_contiguous(dtype: DType, src: &[u8], dst: &mut [f32]) -> bool {
+    let size = dtype.size();
+    let mut finite = true;
+    for (d, s) in dst.chunks_mut(BLOCK).zip(src.chunks(BLOCK * size)) {
+        finite &= convert_run(dtype, s, d);
+    }
+    finite
+}
+
+/// Side of the square tiles of the CHW -> HWC transpose: a 64 x 64 `f32` tile is 16 KiB, so it
+/// and the cache lines of its destination stay in L1 while the strided writes land.
+const TILE: usize = 64;
+
+/// CHW bytes -> HWC `f32`, tile by tile. The problem is a transpose of a `channels x pixels`
+/// matrix; a naive loop writes with a stride of `channels` floats and misses cache on every
+/// store for large grids. Each tile is converted with contiguous reads (one run per channel),
+/// then scattered with contiguous writes (one run per pixel). Returns whether every value is
+/// finite.
+fn transpose_chw(dtype: DType, src: &[u8], dst: &mut [f32], channels: usize) -> bool {
+    let size = dtype.size();
+    let pixels = dst.len() / channels;
+    let mut finite = true;
+    let mut tile = vec![0f32; TILE * TILE];
+    for p0 in (0..pixels).step_by(TILE) {
+        let pn = TILE.min(pixels - p0);
+        for c0 in (0..channels).step_by(TILE) {
+            let cn = TILE.min(channels - c0);
+            for dc in 0..cn {
+                let start = ((c0 + dc) * pixels + p0) * size;
+                finite &= convert_run(
+                    dtype,
+                    &src[start..start + pn * size],
+                    &mut tile[dc * TILE..dc * TILE + pn],
+                );
+            }
+            for dp in 0..pn {
+                let base = (p0 + dp) * channels + c0;
+                for (dc, o) in dst[base..base + cn].iter_mut().enumerate() {
+                    *o = tile[dc * TILE + dp];
+                }
+            }
+        }
+    }
+    finite
+}
+
+/// Builds the `bev.data` error for the first non-finite value in source order (only reached on
+/// the error path, so a plain scan is fine).
+fn non_finite_error(raw: &RawTensor, rows: usize, cols: usize, channels: usize) -> Error {
+    let size = raw.dtype.size();
+    let value = |i: usize| -> f32 {
+        let b = &raw.data[i * size..(i + 1) * size];
+        match raw.dtype {
+            DType::F32 => f32_le(b),
+            DType::F16 => f16_le(b),
+            DType::BF16 => bf16_le(b),
+        }
+    };
+    let n = raw.data.len() / size;
+    let Some(i) = (0..n).find(|&i| !value(i).is_finite()) else {
+        return Error::invalid("bev.data", "contains a non-finite value");
+    };
+    let (r, c, ch) = match raw.layout {
+        Layout::Hwc => (i / (cols * channels), (i / channels) % cols, i % channels),
+        Layout::Chw => (i % (rows * cols) / cols, i % cols, i / (rows * cols)),
+    };
+    Error::invalid(
+        "bev.data",
+        format!(
+            "value {} at index {i} (row {r}, col {c}, channel {ch}) is not finite",
+            value(i)
+        ),
+    )
+}
+
+/// The inverse of [`decode`]: `grid` as little-endian bytes of `dtype` in `layout`, and the shape
+/// to send with them. f16 / bf16 round to nearest even (out-of-range values become +-inf, which
+/// [`decode`] then rejects). The frame is not encoded: it travels in the request's own fields.
+pub fn encode(grid: &BevGrid, dtype: DType, layout: Layout) -> (Vec<u8>, [u32; 3]) {
+    let (r, c, ch) = (grid.rows, grid.cols, grid.channels);
+    let shape = match layout {
+        Layout::Hwc => [r as u32, c as u32, ch as u32],
+        Layout::Chw => [ch as u32, r as u32, c as u32],
+    };
+    let mut out = Vec::with_capacity(grid.data.len() * dtype.size());
+    let mut push = |v: f32| match dtype {
+        DType::F32 => out.extend_from_slice(&v.to_le_bytes()),
+        DType::F16 => out.extend_from_slice(&f16::from_f32(v).to_bits().to_le_bytes()),
+        DType::BF16 => out.extend_from_slice(&bf16::from_f32(v).to_bits().to_le_bytes()),
+    };
+    match layout {
+        Layout::Hwc => grid.data.iter().for_each(|&v| push(v)),
+        Layout::Chw => {
+            for k in 0..ch {
+                for p in 0..r * c {
+                    push(grid.data[p * ch + k]);
+                }
+            }
+        }
+    }
+    (out, shape)
+}

@@ -1,1 +1,268 @@
-//! Server (in progress).
+//! The gRPC server: `bevvlm.v1.Planner`, `grpc.health.v1.Health`, reflection (v1 and v1alpha),
+//! and Prometheus metrics over HTTP.
+//!
+//! Start-up: listeners bind first (so a port of 0 works and the address is known), health is
+//! NOT_SERVING while the planner warms up on a synthetic frame, then SERVING. Shutdown: health
+//! NOT_SERVING, new calls UNAVAILABLE, in-flight calls finish (bounded by the drain timeout),
+//! then the listeners close.
+
+pub mod layers;
+pub mod service;
+pub mod state;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::watch;
+use tonic_health::ServingStatus;
+
+use crate::api::Limits;
+use crate::error::{Error, Result};
+use crate::planner::{PlanInput, Planner};
+use crate::proto::planner_server::PlannerServer;
+use crate::scene::pca::PcaBasis;
+use crate::scene::render::RenderConfig;
+
+pub use crate::metrics::Metrics;
+pub use service::PlannerService;
+pub use state::AppState;
+
+/// The health-check service name clients probe (besides the whole-server name "").
+pub const HEALTH_SERVICE: &str = "bevvlm.v1.Planner";
+
+/// Everything the server needs besides the planner.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub grpc_addr: SocketAddr,
+    /// `None` disables the HTTP metrics endpoint.
+    pub metrics_addr: Option<SocketAddr>,
+    pub limits: Limits,
+    pub render: RenderConfig,
+    /// Frozen PCA basis (safetensors from `fit-pca`); `None` = per-frame PCA.
+    pub pca_basis: Option<PathBuf>,
+    /// Upper bound on finishing in-flight requests after a shutdown signal.
+    pub drain_timeout: Duration,
+    /// BEV channels of the synthetic warm-up frame when no basis fixes them.
+    pub warmup_channels: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            grpc_addr: ([0, 0, 0, 0], 50051).into(),
+            metrics_addr: Some(([0, 0, 0, 0], 9090).into()),
+            limits: Limits::default(),
+            render: RenderConfig::default(),
+            pca_basis: None,
+            drain_timeout: Duration::from_secs(20),
+            warmup_channels: 64,
+        }
+    }
+}
+
+/// A running server.
+pub struct ServerHandle {
+    pub grpc_addr: SocketAddr,
+    pub metrics_addr: Option<SocketAddr>,
+    pub state: Arc<AppState>,
+    shutdown: watch::Sender<bool>,
+    ready: watch::Receiver<bool>,
+    join: tokio::task::JoinHandle<Result<()>>,
+}
+
+impl ServerHandle {
+    /// Starts the drain (as SIGTERM does); returns at once.
+    pub fn trigger_shutdown(&self) {
+        let _ = self.shutdown.send(true);
+    }
+
+    /// Resolves once the planner is warmed up and health is SERVING.
+    pub async fn wait_ready(&self) -> Result<()> {
+        let mut rx = self.ready.clone();
+        rx.wait_for(|r| *r)
+            .await
+            .map(|_| ())
+            .map_err(|_| Error::Internal("server stopped before it was ready".into()))
+    }
+
+    /// Waits until the server has stopped (after a shutdown or a fatal error).
+    pub async fn wait(self) -> Result<()> {
+        self.join
+            .await
+            .map_err(|e| Error::Internal(format!("server task failed: {e}")))?
+    }
+
+    /// Triggers shutdown and waits for the drain to finish.
+    pub async fn shutdown(self) -> Result<()> {
+        self.trigger_shutdown();
+        self.wait().await
+    }
+}
+
+async fn bind(addr: SocketAddr) -> Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| Error::io(format!("binding {addr}"), e))
+}
+
+/// A representative frame used to warm the planner up before reporting SERVING.
+fn warmup_request(cfg: &ServerConfig, basis: Option<&PcaBasis>) -> crate::proto::PlanRequest {
+    let synth = crate::synth::SynthConfig {
+        channels: basis.map_or(cfg.warmup_channels, |b| b.channels()),
+        ..Default::default()
+    };
+    let mut rec = crate::synth::generate(crate::synth::ScenarioKind::Straight, 0, &synth);
+    rec.request.take().unwrap_or_default()
+}
+
+/// Binds, spawns the server, and warms the planner up in the background.
+pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<ServerHandle> {
+    cfg.render.validate()?;
+    let basis = cfg
+        .pca_basis
+        .as_deref()
+        .map(PcaBasis::load)
+        .transpose()?;
+    let metrics = Arc::new(Metrics::new());
+    let state = Arc::new(AppState::new(
+        planner,
+        basis,
+        cfg.render.clone(),
+        cfg.limits.clone(),
+        metrics.clone(),
+    ));
+    metrics
+        .model_info
+        .with_label_values(&[&state.info.model_id, &state.info.kind])
+        .set(1);
+
+    let grpc_listener = bind(cfg.grpc_addr).await?;
+    let grpc_addr = grpc_listener
+        .local_addr()
+        .map_err(|e| Error::io("reading the gRPC address", e))?;
+    let metrics_listener = match cfg.metrics_addr {
+        Some(a) => Some(bind(a).await?),
+        None => None,
+    };
+    let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
+
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health.set_service_status("", ServingStatus::NotServing).await;
+    health
+        .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
+        .await;
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
+
+    let planner_svc = PlannerServer::new(PlannerService::new(state.clone()))
+        .max_decoding_message_size(cfg.limits.max_message_bytes)
+        .max_encoding_message_size(cfg.limits.max_message_bytes);
+
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let (ready_tx, ready_rx) = watch::channel(false);
+
+    // Warm-up, then SERVING.
+    {
+        let state = state.clone();
+        let health = health.clone();
+        let req = warmup_request(&cfg, state.basis.as_ref());
+        let shutdown_rx = shutdown_rx.clone();
+        tokio::spawn(async move {
+            let st = state.clone();
+            let warm = tokio::task::spawn_blocking(move || -> Result<()> {
+                let p = st.prepare(&req)?;
+                st.planner.warm_up(&PlanInput {
+                    scene: &p.scene,
+                    image: &p.rendered.image,
+                })
+            })
+            .await;
+            match warm {
+                Ok(Ok(())) if !*shutdown_rx.borrow() => {
+                    state.set_accepting(true);
+                    state.metrics.ready.set(1);
+                    health.set_service_status("", ServingStatus::Serving).await;
+                    health
+                        .set_service_status(HEALTH_SERVICE, ServingStatus::Serving)
+                        .await;
+                    let _ = ready_tx.send(true);
+                    tracing::info!(model_id = %state.info.model_id, "planner warmed up: SERVING");
+                }
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => tracing::error!(error = %e, "warm-up failed: staying NOT_SERVING"),
+                Err(e) => tracing::error!(error = %e, "warm-up panicked: staying NOT_SERVING"),
+            }
+        });
+    }
+
+    let drain_timeout = cfg.drain_timeout;
+    let handle_state = state.clone();
+    let join = tokio::spawn(async move {
+        let mut sd = shutdown_rx.clone();
+        let grpc_shutdown = {
+            let state = state.clone();
+            let health = health.clone();
+            async move {
+                let _ = sd.wait_for(|s| *s).await;
+                tracing::info!("shutdown requested: NOT_SERVING, draining");
+                state.set_accepting(false);
+                state.metrics.ready.set(0);
+                health.set_service_status("", ServingStatus::NotServing).await;
+                health
+                    .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
+                    .await;
+            }
+        };
+        let metrics_task = metrics_listener.map(|l| {
+            let mut sd = shutdown_rx.clone();
+            tokio::spawn(crate::metrics::serve_http(l, metrics.clone(), async move {
+                let _ = sd.wait_for(|s| *s).await;
+            }))
+        });
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(grpc_listener);
+        let server = tonic::transport::Server::builder()
+            .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
+            .add_service(health_svc)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(planner_svc)
+            .serve_with_incoming_shutdown(incoming, grpc_shutdown);
+        let mut sd = shutdown_rx.clone();
+        tokio::pin!(server);
+        let res = tokio::select! {
+            r = &mut server => r.map_err(|e| Error::Internal(format!("gRPC server: {e}"))),
+            _ = async {
+                let _ = sd.wait_for(|s| *s).await;
+                tokio::time::sleep(drain_timeout).await;
+            } => {
+                tracing::warn!(?drain_timeout, "drain timeout reached: closing with requests in flight");
+                Ok(())
+            }
+        };
+        if let Some(t) = metrics_task {
+            let _ = t.await;
+        }
+        tracing::info!("server stopped");
+        res
+    });
+
+    Ok(ServerHandle {
+        grpc_addr,
+        metrics_addr,
+        state: handle_state,
+        shutdown: shutdown_tx,
+        ready: ready_rx,
+        join,
+    })
+}

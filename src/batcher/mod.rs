@@ -1,0 +1,582 @@
+//! Dynamic request batching (Triton semantics) in front of one compute resource.
+//!
+//! One background task owns a bounded, priority-levelled queue (FIFO within a level). It sends a
+//! batch at once when `max_batch_size` requests are waiting, otherwise when the **oldest** has
+//! waited `max_queue_delay`. Admission never waits: a full queue answers `RESOURCE_EXHAUSTED`, a
+//! closed (draining) one `UNAVAILABLE`, and a deadline that cannot cover the expected service
+//! time `DEADLINE_EXCEEDED`. Before each batch the task drops entries whose client went away
+//! (counted as cancelled) and entries whose deadline passed (answered `DEADLINE_EXCEEDED`,
+//! counted as expired): an expired request is never computed.
+//!
+//! The batcher is generic over the job and result types; the server plugs in "prepared frame ->
+//! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{Notify, oneshot, watch};
+
+use crate::error::{Error, Result};
+use crate::metrics::Metrics;
+
+/// Queue and batch settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatcherConfig {
+    /// Largest batch sent to the planner.
+    pub max_batch_size: usize,
+    /// Longest the oldest queued request waits for a fuller batch.
+    pub max_queue_delay: Duration,
+    /// Requests that may wait at once; more are rejected with RESOURCE_EXHAUSTED.
+    pub queue_capacity: usize,
+    /// Answer a request this long before its deadline, so the client sees our
+    /// DEADLINE_EXCEEDED rather than tonic's CANCELLED.
+    pub deadline_margin: Duration,
+}
+
+impl Default for BatcherConfig {
+    fn default() -> Self {
+        BatcherConfig {
+            max_batch_size: 8,
+            max_queue_delay: Duration::from_millis(5),
+            queue_capacity: 64,
+            deadline_margin: Duration::from_millis(5),
+        }
+    }
+}
+
+/// Scheduling priority; higher levels are always served first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Priority {
+    Low = 0,
+    Normal = 1,
+    High = 2,
+}
+
+const LEVELS: usize = 3;
+
+/// What a finished request gets back.
+#[derive(Debug)]
+pub struct Done<R> {
+    pub result: R,
+    /// Time spent waiting in the queue.
+    pub queue_wait: Duration,
+    /// Size of the batch it ran in.
+    pub batch_size: usize,
+}
+
+struct Entry<J, R> {
+    job: J,
+    enqueued: Instant,
+    deadline: Option<Instant>,
+    reply: oneshot::Sender<Result<Done<R>>>,
+}
+
+struct Queue<J, R> {
+    levels: [VecDeque<Entry<J, R>>; LEVELS],
+    len: usize,
+    closed: bool,
+}
+
+struct Shared<J, R> {
+    queue: Mutex<Queue<J, R>>,
+    notify: Notify,
+    cfg: BatcherConfig,
+    metrics: Arc<Metrics>,
+    /// EWMA of batch compute time, seconds, as f64 bits (0 = not measured yet).
+    service_time: AtomicU64,
+}
+
+impl<J, R> Shared<J, R> {
+    fn service_time(&self) -> Duration {
+        Duration::from_secs_f64(f64::from_bits(self.service_time.load(Ordering::Relaxed)))
+    }
+
+    fn record_service_time(&self, d: Duration) {
+        let old = f64::from_bits(self.service_time.load(Ordering::Relaxed));
+        let new = if old == 0.0 {
+            d.as_secs_f64()
+        } else {
+            0.8 * old + 0.2 * d.as_secs_f64()
+        };
+        self.service_time.store(new.to_bits(), Ordering::Relaxed);
+    }
+}
+
+/// Handle to a running batcher; cheap to clone.
+pub struct Batcher<J, R> {
+    shared: Arc<Shared<J, R>>,
+    idle: watch::Receiver<bool>,
+}
+
+impl<J, R> Clone for Batcher<J, R> {
+    fn clone(&self) -> Self {
+        Batcher {
+            shared: self.shared.clone(),
+            idle: self.idle.clone(),
+        }
+    }
+}
+
+impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
+    /// Spawns the queue task. `run` computes one batch (on the blocking pool) and must return
+    /// one result per job, in order.
+    pub fn spawn<F>(cfg: BatcherConfig, metrics: Arc<Metrics>, run: F) -> Self
+    where
+        F: Fn(Vec<J>) -> Vec<R> + Send + Sync + 'static,
+    {
+        assert!(cfg.max_batch_size > 0 && cfg.queue_capacity > 0);
+        let shared = Arc::new(Shared {
+            queue: Mutex::new(Queue {
+                levels: std::array::from_fn(|_| VecDeque::new()),
+                len: 0,
+                closed: false,
+            }),
+            notify: Notify::new(),
+            cfg,
+            metrics,
+            service_time: AtomicU64::new(0),
+        });
+        let (idle_tx, idle_rx) = watch::channel(true);
+        tokio::spawn(run_queue(shared.clone(), Arc::new(run), idle_tx));
+        Batcher {
+            shared,
+            idle: idle_rx,
+        }
+    }
+
+    /// Seeds the expected service time (e.g. from warm-up) used for up-front deadline checks.
+    pub fn set_expected_service_time(&self, d: Duration) {
+        self.shared.record_service_time(d);
+    }
+
+    /// Current expected time to compute one batch.
+    pub fn expected_service_time(&self) -> Duration {
+        self.shared.service_time()
+    }
+
+    /// Requests waiting now.
+    pub fn queue_len(&self) -> usize {
+        self.shared.queue.lock().expect("queue lock").len
+    }
+
+    /// Queues a job and waits for its result. Fails fast on a full or closed queue and on a
+    /// deadline that the expected service time cannot meet.
+    pub async fn submit(
+        &self,
+        job: J,
+        priority: Priority,
+        deadline: Option<Instant>,
+    ) -> Result<Done<R>> {
+        let sh = &self.shared;
+        let now = Instant::now();
+        if let Some(d) = deadline {
+            let need = sh.service_time() + sh.cfg.deadline_margin;
+            if d.saturating_duration_since(now) < need {
+                sh.metrics.rejected.with_label_values(&["deadline"]).inc();
+                return Err(Error::DeadlineExceeded(format!(
+                    "the remaining budget ({:.1} ms) cannot cover the expected service time ({:.1} ms)",
+                    d.saturating_duration_since(now).as_secs_f64() * 1e3,
+                    need.as_secs_f64() * 1e3
+                )));
+            }
+        }
+        let (tx, rx) = oneshot::channel();
+        {
+            let mut q = sh.queue.lock().expect("queue lock");
+            if q.closed {
+                sh.metrics.rejected.with_label_values(&["unavailable"]).inc();
+                return Err(Error::Unavailable("the server is draining".into()));
+            }
+            if q.len >= sh.cfg.queue_capacity {
+                sh.metrics.rejected.with_label_values(&["queue_full"]).inc();
+                return Err(Error::ResourceExhausted(format!(
+                    "queue full ({} waiting); retry later or on another replica",
+                    q.len
+                )));
+            }
+            q.levels[priority as usize].push_back(Entry {
+                job,
+                enqueued: now,
+                deadline,
+                reply: tx,
+            });
+            q.len += 1;
+            sh.metrics.queue_depth.set(q.len as i64);
+        }
+        sh.notify.notify_one();
+        let wait = async {
+            rx.await
+                .unwrap_or_else(|_| Err(Error::Internal("the batcher stopped".into())))
+        };
+        match deadline {
+            // Dropping `rx` on timeout tells the queue task to discard the entry uncomputed.
+            Some(d) => {
+                let answer_by = d.checked_sub(sh.cfg.deadline_margin).unwrap_or(d);
+                match tokio::time::timeout_at(answer_by.into(), wait).await {
+                    Ok(r) => r,
+                    Err(_) => Err(Error::DeadlineExceeded(
+                        "the deadline passed while the request was queued or running".into(),
+                    )),
+                }
+            }
+            None => wait.await,
+        }
+    }
+
+    /// Stops admission (new submits get UNAVAILABLE); queued work still runs.
+    pub fn close(&self) {
+        self.shared.queue.lock().expect("queue lock").closed = true;
+        self.shared.notify.notify_one();
+    }
+
+    /// Resolves once the queue is empty and no batch is running.
+    pub async fn drained(&self) {
+        let mut idle = self.idle.clone();
+        loop {
+            if *idle.borrow_and_update() && self.queue_len() == 0 {
+                return;
+            }
+            if idle.changed().await.is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// Removes cancelled and expired entries, answering the expired ones.
+fn prune<J, R>(q: &mut Queue<J, R>, metrics: &Metrics, now: Instant) {
+    for level in q.levels.iter_mut() {
+        let before = level.len();
+        let mut kept = VecDeque::with_capacity(before);
+        for e in level.drain(..) {
+            let expired = e.deadline.is_some_and(|d| d <= now);
+            if expired {
+                metrics.expired.inc();
+                let _ = e.reply.send(Err(Error::DeadlineExceeded(
+                    "the deadline passed while the request was queued".into(),
+                )));
+            } else if e.reply.is_closed() {
+                metrics.cancelled.inc();
+            } else {
+                kept.push_back(e);
+            }
+        }
+        q.len -= before - kept.len();
+        *level = kept;
+    }
+    metrics.queue_depth.set(q.len as i64);
+}
+
+fn oldest<J, R>(q: &Queue<J, R>) -> Option<Instant> {
+    q.levels
+        .iter()
+        .filter_map(|l| l.front().map(|e| e.enqueued))
+        .min()
+}
+
+/// Takes up to `n` entries, highest priority first, FIFO within a level.
+fn take<J, R>(q: &mut Queue<J, R>, n: usize) -> Vec<Entry<J, R>> {
+    let mut out = Vec::with_capacity(n.min(q.len));
+    for level in q.levels.iter_mut().rev() {
+        while out.len() < n {
+            match level.pop_front() {
+                Some(e) => out.push(e),
+                None => break,
+            }
+        }
+    }
+    q.len -= out.len();
+    out
+}
+
+async fn run_queue<J, R, F>(shared: Arc<Shared<J, R>>, run: Arc<F>, idle: watch::Sender<bool>)
+where
+    J: Send + 'static,
+    R: Send + 'static,
+    F: Fn(Vec<J>) -> Vec<R> + Send + Sync + 'static,
+{
+    let cfg = shared.cfg.clone();
+    loop {
+        // Wait for a batch to be due.
+        let batch = loop {
+            let notified = shared.notify.notified();
+            let wake_at = {
+                let mut q = shared.queue.lock().expect("queue lock");
+                let now = Instant::now();
+                prune(&mut q, &shared.metrics, now);
+                match oldest(&q) {
+                    None if q.closed => {
+                        let _ = idle.send(true);
+                        // Keep answering (nothing) until every handle is gone.
+                        None
+                    }
+                    None => None,
+                    Some(t0) => {
+                        let due = t0 + cfg.max_queue_delay;
+                        if q.len >= cfg.max_batch_size || due <= now || q.closed {
+                            let b = take(&mut q, cfg.max_batch_size);
+                            shared.metrics.queue_depth.set(q.len as i64);
+                            break b;
+                        }
+                        // Also wake for the earliest deadline so expiries are answered promptly.
+                        let first_deadline = q
+                            .levels
+                            .iter()
+                            .flat_map(|l| l.iter().filter_map(|e| e.deadline))
+                            .min();
+                        Some(first_deadline.map_or(due, |d| d.min(due)))
+                    }
+                }
+            };
+            match wake_at {
+                Some(t) => {
+                    tokio::select! {
+                        _ = notified => {},
+                        _ = tokio::time::sleep_until(t.into()) => {},
+                    }
+                }
+                None => {
+                    if Arc::strong_count(&shared) == 1 {
+                        return; // every Batcher handle is gone
+                    }
+                    tokio::select! {
+                        _ = notified => {},
+                        // Re-check periodically so a dropped handle ends the task.
+                        _ = tokio::time::sleep(Duration::from_millis(250)) => {},
+                    }
+                }
+            }
+        };
+        let _ = idle.send(false);
+        let now = Instant::now();
+        let n = batch.len();
+        let mut jobs = Vec::with_capacity(n);
+        let mut replies = Vec::with_capacity(n);
+        for e in batch {
+            let wait = now - e.enqueued;
+            shared.metrics.queue_wait.observe(wait.as_secs_f64());
+            jobs.push(e.job);
+            replies.push((e.reply, wait));
+        }
+        shared.metrics.batch_size.observe(n as f64);
+        let run = run.clone();
+        let t = Instant::now();
+        let results = tokio::task::spawn_blocking(move || run(jobs)).await;
+        shared.record_service_time(t.elapsed());
+        match results {
+            Ok(results) if results.len() == n => {
+                for ((reply, queue_wait), result) in replies.into_iter().zip(results) {
+                    let _ = reply.send(Ok(Done {
+                        result,
+                        queue_wait,
+                        batch_size: n,
+                    }));
+                }
+            }
+            Ok(results) => {
+                let msg = format!("planner returned {} results for {n} jobs", results.len());
+                for (reply, _) in replies {
+                    let _ = reply.send(Err(Error::Internal(msg.clone())));
+                }
+            }
+            Err(e) => {
+                for (reply, _) in replies {
+                    let _ = reply.send(Err(Error::Internal(format!("batch panicked: {e}"))));
+                }
+            }
+        }
+        let empty = shared.queue.lock().expect("queue lock").len == 0;
+        if empty {
+            let _ = idle.send(true);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    fn cfg(max_batch: usize, delay_ms: u64, cap: usize) -> BatcherConfig {
+        BatcherConfig {
+            max_batch_size: max_batch,
+            max_queue_delay: Duration::from_millis(delay_ms),
+            queue_capacity: cap,
+            deadline_margin: Duration::from_millis(2),
+        }
+    }
+
+    /// Doubles each job after `ms` milliseconds; records batch sizes.
+    fn slow_double(ms: u64, sizes: Arc<Mutex<Vec<usize>>>) -> impl Fn(Vec<u32>) -> Vec<u32> {
+        move |jobs| {
+            sizes.lock().unwrap().push(jobs.len());
+            std::thread::sleep(Duration::from_millis(ms));
+            jobs.into_iter().map(|j| j * 2).collect()
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn full_batch_goes_at_once_and_results_match_jobs() {
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let b = Batcher::spawn(cfg(4, 10_000, 16), Arc::new(Metrics::new()), slow_double(1, sizes.clone()));
+        let t = Instant::now();
+        let futs: Vec<_> = (0..4u32)
+            .map(|i| {
+                let b = b.clone();
+                tokio::spawn(async move { b.submit(i, Priority::Normal, None).await })
+            })
+            .collect();
+        for (i, f) in futs.into_iter().enumerate() {
+            let d = f.await.unwrap().unwrap();
+            assert_eq!(d.result, 2 * i as u32);
+            assert_eq!(d.batch_size, 4);
+        }
+        // Did not wait for the 10 s queue delay.
+        assert!(t.elapsed() < Duration::from_secs(5));
+        assert_eq!(*sizes.lock().unwrap(), vec![4]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn partial_batch_goes_after_the_queue_delay() {
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let b = Batcher::spawn(cfg(8, 50, 16), Arc::new(Metrics::new()), slow_double(0, sizes.clone()));
+        let t = Instant::now();
+        let d = b.submit(21, Priority::Normal, None).await.unwrap();
+        assert_eq!(d.result, 42);
+        assert!(t.elapsed() >= Duration::from_millis(50));
+        assert!(d.queue_wait >= Duration::from_millis(45));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn full_queue_is_rejected_at_once() {
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let m = Arc::new(Metrics::new());
+        let b = Batcher::spawn(cfg(1, 0, 2), m.clone(), slow_double(300, sizes));
+        // One running, two queued: the queue (capacity 2) is full.
+        let mut held = Vec::new();
+        for i in 0..3u32 {
+            let b = b.clone();
+            held.push(tokio::spawn(async move { b.submit(i, Priority::Normal, None).await }));
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+        let t = Instant::now();
+        let err = b.submit(9, Priority::Normal, None).await.unwrap_err();
+        assert!(matches!(err, Error::ResourceExhausted(_)), "{err}");
+        assert!(t.elapsed() < Duration::from_millis(50));
+        assert_eq!(m.rejected.with_label_values(&["queue_full"]).get(), 1);
+        for h in held {
+            h.await.unwrap().unwrap();
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn expired_requests_are_answered_and_never_computed() {
+        let computed = Arc::new(AtomicUsize::new(0));
+        let c2 = computed.clone();
+        let m = Arc::new(Metrics::new());
+        let b = Batcher::spawn(cfg(1, 0, 8), m.clone(), move |jobs: Vec<u32>| {
+            c2.fetch_add(jobs.len(), Ordering::SeqCst);
+            std::thread::sleep(Duration::from_millis(200));
+            jobs
+        });
+        let blocker = {
+            let b = b.clone();
+            tokio::spawn(async move { b.submit(0, Priority::Normal, None).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let t = Instant::now();
+        let err = b
+            .submit(1, Priority::Normal, Some(Instant::now() + Duration::from_millis(60)))
+            .await
+            .unwrap_err();
+        assert!(matches!(err, Error::DeadlineExceeded(_)), "{err}");
+        assert!(t.elapsed() < Duration::from_millis(150));
+        blocker.await.unwrap().unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert_eq!(computed.load(Ordering::SeqCst), 1, "the expired job ran");
+        assert_eq!(m.expired.get() + m.cancelled.get(), 1);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn hopeless_deadline_is_rejected_up_front() {
+        let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), |j: Vec<u32>| j);
+        b.set_expected_service_time(Duration::from_millis(500));
+        let err = b
+            .submit(1, Priority::Normal, Some(Instant::now() + Duration::from_millis(100)))
+            .await
+            .unwrap_err();
+        assert!(matches!(err, Error::DeadlineExceeded(_)));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn cancelled_requests_are_dropped_before_batching() {
+        let computed = Arc::new(Mutex::new(Vec::new()));
+        let c2 = computed.clone();
+        let m = Arc::new(Metrics::new());
+        let b = Batcher::spawn(cfg(1, 0, 8), m.clone(), move |jobs: Vec<u32>| {
+            c2.lock().unwrap().extend(jobs.iter().copied());
+            std::thread::sleep(Duration::from_millis(150));
+            jobs
+        });
+        let blocker = {
+            let b = b.clone();
+            tokio::spawn(async move { b.submit(0, Priority::Normal, None).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let gone = {
+            let b = b.clone();
+            tokio::spawn(async move { b.submit(7, Priority::Normal, None).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        gone.abort(); // the client went away
+        blocker.await.unwrap().unwrap();
+        b.submit(8, Priority::Normal, None).await.unwrap();
+        assert_eq!(*computed.lock().unwrap(), vec![0, 8]);
+        assert_eq!(m.cancelled.get(), 1);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn higher_priority_goes_first() {
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let o2 = order.clone();
+        let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), move |jobs: Vec<u32>| {
+            o2.lock().unwrap().extend(jobs.iter().copied());
+            std::thread::sleep(Duration::from_millis(80));
+            jobs
+        });
+        let mut hs = Vec::new();
+        for (i, p) in [(0, Priority::Normal), (1, Priority::Low), (2, Priority::Normal), (3, Priority::High)] {
+            let b = b.clone();
+            hs.push(tokio::spawn(async move { b.submit(i, p, None).await }));
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        for h in hs {
+            h.await.unwrap().unwrap();
+        }
+        assert_eq!(*order.lock().unwrap(), vec![0, 3, 2, 1]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn close_refuses_new_work_and_drains_queued_work() {
+        let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), |j: Vec<u32>| {
+            std::thread::sleep(Duration::from_millis(50));
+            j
+        });
+        let hs: Vec<_> = (0..3u32)
+            .map(|i| {
+                let b = b.clone();
+                tokio::spawn(async move { b.submit(i, Priority::Normal, None).await })
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        b.close();
+        let err = b.submit(5, Priority::Normal, None).await.unwrap_err();
+        assert!(matches!(err, Error::Unavailable(_)));
+        b.drained().await;
+        for h in hs {
+            assert!(h.await.unwrap().is_ok(), "accepted work is never lost");
+        }
+    }
+}

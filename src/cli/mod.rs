@@ -1,0 +1,112 @@
+//! The command line: one binary, one subcommand per job. Every setting has a flag and, for the
+//! server, an environment variable (12-factor); `--help` lists them with defaults.
+
+mod client;
+mod offline;
+mod serve;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "bevvlm", version, about = "BEV-VLM trajectory planning service")]
+struct Cli {
+    /// Log format: human or json.
+    #[arg(long, global = true, env = "BEVVLM_LOG_FORMAT", default_value = "human")]
+    log_format: LogFormat,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the gRPC server.
+    Serve(serve::ServeArgs),
+    /// Start a server on loopback, plan synthetic scenes through it, print and draw the results.
+    Demo(serve::DemoArgs),
+    /// Send one scene to a server and print the waypoints.
+    Plan(client::PlanArgs),
+    /// Render a scene's BEV-HD map to PNG, offline (no server, no model).
+    Render(offline::RenderArgs),
+    /// Write a synthetic dataset.
+    Synth(offline::SynthArgs),
+    /// Fit a frozen PCA basis over a dataset.
+    FitPca(offline::FitPcaArgs),
+}
+
+fn init_tracing(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Human => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing(cli.log_format);
+    let res = match cli.command {
+        Command::Serve(a) => serve::serve(a),
+        Command::Demo(a) => serve::demo(a),
+        Command::Plan(a) => client::plan(a),
+        Command::Render(a) => offline::render(a),
+        Command::Synth(a) => offline::synth(a),
+        Command::FitPca(a) => offline::fit_pca(a),
+    };
+    match res {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Where a command takes its scene from: a record file or a freshly generated synthetic scene.
+#[derive(clap::Args, Clone, Debug)]
+pub struct SceneSource {
+    /// A scene record (`<id>.pb` from `bevvlm synth`).
+    #[arg(long, conflicts_with = "synth")]
+    pub scene: Option<std::path::PathBuf>,
+    /// Generate a synthetic scene instead: KIND[:SEED], e.g. `turn_left:7`.
+    #[arg(long)]
+    pub synth: Option<String>,
+    /// Channels of a generated scene's BEV tensor.
+    #[arg(long, default_value_t = 64)]
+    pub channels: usize,
+}
+
+impl SceneSource {
+    pub fn load(&self) -> anyhow::Result<crate::proto::SceneRecord> {
+        use anyhow::Context;
+        match (&self.scene, &self.synth) {
+            (Some(p), _) => Ok(crate::synth::dataset::read_record(p)?),
+            (None, spec) => {
+                let spec = spec.as_deref().unwrap_or("straight");
+                let (kind, seed) = match spec.split_once(':') {
+                    Some((k, s)) => (k, s.parse::<u64>().context("seed after ':'")?),
+                    None => (spec, 0),
+                };
+                let kind: crate::synth::ScenarioKind =
+                    kind.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+                let cfg = crate::synth::SynthConfig {
+                    channels: self.channels,
+                    ..Default::default()
+                };
+                Ok(crate::synth::generate(kind, seed, &cfg))
+            }
+        }
+    }
+}

@@ -1,0 +1,192 @@
+//! `serve` and `demo`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use crate::api::Limits;
+use crate::planner::Planner;
+use crate::planner::baseline::{ConstantVelocity, LaneFollow};
+use crate::scene::Extent;
+use crate::scene::render::RenderConfig;
+use crate::server::{self, ServerConfig};
+
+/// Which planner the server runs.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum PlannerKind {
+    /// Baseline: follow the nearest lane centerline at the current speed.
+    LaneFollow,
+    /// Baseline: extrapolate the ego velocity.
+    ConstantVelocity,
+}
+
+/// Server settings shared by `serve` and `demo`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct PlannerArgs {
+    /// Planner to serve. Until the Qwen2.5-VL planner lands, the server runs a named baseline.
+    #[arg(long, env = "BEVVLM_PLANNER", value_enum, default_value = "lane-follow")]
+    pub planner: PlannerKind,
+    /// Frozen PCA basis (safetensors written by `fit-pca`); without it PCA is fitted per frame.
+    #[arg(long, env = "BEVVLM_PCA_BASIS")]
+    pub pca_basis: Option<PathBuf>,
+    /// Side of the BEV-HD map image in pixels (a multiple of 28; 448 = 256 image tokens).
+    #[arg(long, env = "BEVVLM_IMAGE_SIZE", default_value_t = 448)]
+    pub image_size: u32,
+    /// Half-extent of the image around the ego, metres.
+    #[arg(long, env = "BEVVLM_EXTENT_M", default_value_t = 50.0)]
+    pub extent_m: f64,
+    /// Largest accepted request message, bytes (default fits a 200x200x512 f32 tensor).
+    #[arg(long, env = "BEVVLM_MAX_MESSAGE_BYTES", default_value_t = 100 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+    /// Largest accepted BEV grid side (rows or cols).
+    #[arg(long, env = "BEVVLM_MAX_GRID_DIM", default_value_t = 1024)]
+    pub max_grid_dim: usize,
+    /// Largest accepted BEV channel count.
+    #[arg(long, env = "BEVVLM_MAX_CHANNELS", default_value_t = 1024)]
+    pub max_channels: usize,
+    /// Largest accepted number of map elements.
+    #[arg(long, env = "BEVVLM_MAX_MAP_ELEMENTS", default_value_t = 2000)]
+    pub max_map_elements: usize,
+}
+
+impl PlannerArgs {
+    fn planner(&self) -> Arc<dyn Planner> {
+        match self.planner {
+            PlannerKind::LaneFollow => Arc::new(LaneFollow),
+            PlannerKind::ConstantVelocity => Arc::new(ConstantVelocity),
+        }
+    }
+
+    fn config(&self, grpc_addr: SocketAddr, metrics_addr: Option<SocketAddr>) -> ServerConfig {
+        let mut limits = Limits {
+            max_message_bytes: self.max_message_bytes,
+            max_map_elements: self.max_map_elements,
+            ..Default::default()
+        };
+        limits.tensor.max_dim = self.max_grid_dim;
+        limits.tensor.max_channels = self.max_channels;
+        ServerConfig {
+            grpc_addr,
+            metrics_addr,
+            limits,
+            render: RenderConfig {
+                image_size: self.image_size,
+                extent: Extent::square(self.extent_m),
+            },
+            pca_basis: self.pca_basis.clone(),
+            ..Default::default()
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    /// gRPC listen address.
+    #[arg(long, env = "BEVVLM_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Prometheus `/metrics` HTTP listen address.
+    #[arg(long, env = "BEVVLM_METRICS_ADDR", default_value = "0.0.0.0:9090")]
+    pub metrics_addr: SocketAddr,
+    /// Seconds to finish in-flight requests after SIGTERM / SIGINT.
+    #[arg(long, env = "BEVVLM_DRAIN_TIMEOUT_S", default_value_t = 20)]
+    pub drain_timeout_s: u64,
+    #[command(flatten)]
+    pub planner: PlannerArgs,
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
+}
+
+/// Resolves on SIGTERM or SIGINT.
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = signal(SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {},
+            _ = tokio::signal::ctrl_c() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let mut cfg = args
+            .planner
+            .config(args.grpc_addr, Some(args.metrics_addr));
+        cfg.drain_timeout = Duration::from_secs(args.drain_timeout_s);
+        let planner = args.planner.planner();
+        let handle = server::start(cfg, planner).await?;
+        tracing::info!(
+            grpc = %handle.grpc_addr,
+            metrics = ?handle.metrics_addr,
+            model_id = %handle.state.info.model_id,
+            "listening (NOT_SERVING until warmed up)"
+        );
+        shutdown_signal().await;
+        handle.shutdown().await?;
+        Ok(())
+    })
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// Directory for the PNGs (predicted trajectory green, ground truth orange).
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Seed of the synthetic scenes (one per scenario type).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Channels of the synthetic BEV tensors.
+    #[arg(long, default_value_t = 64)]
+    pub channels: usize,
+    #[command(flatten)]
+    pub planner: PlannerArgs,
+}
+
+pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let cfg = args
+            .planner
+            .config(([127, 0, 0, 1], 0).into(), Some(([127, 0, 0, 1], 0).into()));
+        let handle = server::start(cfg, args.planner.planner()).await?;
+        handle.wait_ready().await?;
+        let addr = format!("http://{}", handle.grpc_addr);
+        println!(
+            "server on {} (metrics http://{}/metrics), planner {}",
+            addr,
+            handle.metrics_addr.map(|a| a.to_string()).unwrap_or_default(),
+            handle.state.info.model_id
+        );
+        std::fs::create_dir_all(&args.out)
+            .with_context(|| format!("creating {}", args.out.display()))?;
+        let mut client = super::client::connect(&addr).await?;
+        let info = client
+            .get_model_info(crate::proto::GetModelInfoRequest {})
+            .await?
+            .into_inner();
+        let synth = crate::synth::SynthConfig {
+            channels: args.channels,
+            ..Default::default()
+        };
+        for (i, kind) in crate::synth::ScenarioKind::ALL.iter().enumerate() {
+            let rec = crate::synth::generate(*kind, args.seed + i as u64, &synth);
+            let png = args.out.join(format!("{}.png", rec.scene_id));
+            let resp = super::client::plan_and_draw(&mut client, &info, &rec, Some(&png)).await?;
+            super::client::print_plan(&rec, &resp);
+            println!("  -> {}", png.display());
+        }
+        handle.shutdown().await?;
+        Ok(())
+    })
+}

@@ -1,0 +1,181 @@
+//! What a request needs from the server: limits, the PCA basis, render settings, the planner and
+//! the metrics; plus the two steps every request takes (prepare, plan).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use crate::api::{self, Limits};
+use crate::error::{Error, Result};
+use crate::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
+use crate::proto;
+use crate::scene::Scene;
+use crate::scene::pca::PcaBasis;
+use crate::scene::render::{self, RenderConfig, Rendered};
+
+use crate::metrics::Metrics;
+
+/// A validated request with its rendered BEV-HD map.
+pub struct Prepared {
+    pub scene: Scene,
+    pub rendered: Rendered,
+    pub decode_ms: f64,
+}
+
+impl Prepared {
+    pub fn pca_proto(&self) -> proto::PcaInfo {
+        proto::PcaInfo {
+            explained_variance: self.rendered.explained_variance.to_vec(),
+            frozen_basis: self.rendered.frozen_pca,
+        }
+    }
+}
+
+/// Shared, immutable-after-start server state.
+pub struct AppState {
+    pub planner: Arc<dyn Planner>,
+    pub info: PlannerInfo,
+    pub basis: Option<PcaBasis>,
+    pub render: RenderConfig,
+    pub limits: Limits,
+    pub metrics: Arc<Metrics>,
+    accepting: AtomicBool,
+}
+
+impl AppState {
+    pub fn new(
+        planner: Arc<dyn Planner>,
+        basis: Option<PcaBasis>,
+        render: RenderConfig,
+        limits: Limits,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        let info = planner.info();
+        AppState {
+            planner,
+            info,
+            basis,
+            render,
+            limits,
+            metrics,
+            accepting: AtomicBool::new(false),
+        }
+    }
+
+    /// Whether new requests are taken (false before warm-up and while draining).
+    pub fn accepting(&self) -> bool {
+        self.accepting.load(Ordering::Acquire)
+    }
+
+    pub fn set_accepting(&self, on: bool) {
+        self.accepting.store(on, Ordering::Release);
+    }
+
+    /// Fails with UNAVAILABLE unless the server takes requests.
+    pub fn check_accepting(&self) -> Result<()> {
+        if self.accepting() {
+            Ok(())
+        } else {
+            Err(Error::Unavailable(
+                "the planner is starting up or the server is draining".into(),
+            ))
+        }
+    }
+
+    /// Decode + validate, PCA, render (CPU-bound: call from a blocking thread).
+    pub fn prepare(&self, req: &proto::PlanRequest) -> Result<Prepared> {
+        let t = Instant::now();
+        let scene = api::scene_from_request(req, &self.limits)?;
+        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+        let rendered = render::render_bev_hd(&scene, self.basis.as_ref(), &self.render)?;
+        self.metrics.stage("decode", decode_ms);
+        self.metrics.stage("pca", rendered.pca_ms);
+        self.metrics.stage("render", rendered.render_ms);
+        Ok(Prepared {
+            scene,
+            rendered,
+            decode_ms,
+        })
+    }
+
+    /// Runs the planner on a prepared request (CPU-bound: call from a blocking thread).
+    pub fn plan(&self, p: &Prepared) -> Result<(PlanOutput, f64)> {
+        let t = Instant::now();
+        let out = self.planner.plan(&PlanInput {
+            scene: &p.scene,
+            image: &p.rendered.image,
+        })?;
+        let plan_ms = t.elapsed().as_secs_f64() * 1e3;
+        self.record_plan(&out, plan_ms);
+        Ok((out, plan_ms))
+    }
+
+    fn record_plan(&self, out: &PlanOutput, plan_ms: f64) {
+        let m = &self.metrics;
+        m.stage("plan", plan_ms);
+        if out.timings.vision_ms > 0.0 {
+            m.stage("vision", out.timings.vision_ms);
+            m.stage("prefill", out.timings.prefill_ms);
+            m.stage("decode_tokens", out.timings.decode_ms);
+        }
+        m.generated_tokens.inc_by(out.timings.generated_tokens as u64);
+        if let Some(reason) = &out.fallback {
+            // Reason label: the text before the first ':' keeps the cardinality bounded.
+            let label = reason.split(':').next().unwrap_or("other");
+            m.fallbacks.with_label_values(&[label]).inc();
+        }
+    }
+
+    /// Builds the response for a planned request.
+    pub fn response(
+        &self,
+        req: &proto::PlanRequest,
+        p: &Prepared,
+        out: PlanOutput,
+        plan_ms: f64,
+        queue_ms: f64,
+        started: Instant,
+    ) -> proto::PlanResponse {
+        let waypoints_global = match (&p.scene.pose, req.return_global) {
+            (Some(pose), true) => api::trajectory_to_global(&out.trajectory, pose),
+            _ => Vec::new(),
+        };
+        proto::PlanResponse {
+            request_id: req.request_id.clone(),
+            waypoints: api::trajectory_to_proto(&out.trajectory),
+            waypoints_global,
+            model_id: self.info.model_id.clone(),
+            generated_text: out.text.unwrap_or_default(),
+            fallback: out.fallback.is_some(),
+            fallback_reason: out.fallback.unwrap_or_default(),
+            timings: Some(proto::StageTimings {
+                decode_ms: p.decode_ms,
+                pca_ms: p.rendered.pca_ms,
+                render_ms: p.rendered.render_ms,
+                queue_ms,
+                vision_ms: out.timings.vision_ms,
+                prefill_ms: out.timings.prefill_ms,
+                decode_tokens_ms: out.timings.decode_ms,
+                plan_ms,
+                total_ms: started.elapsed().as_secs_f64() * 1e3,
+            }),
+            pca: Some(p.pca_proto()),
+        }
+    }
+
+    /// `GetModelInfo`.
+    pub fn model_info(&self) -> proto::ModelInfo {
+        proto::ModelInfo {
+            model_id: self.info.model_id.clone(),
+            planner: self.info.kind.clone(),
+            image_size: self.render.image_size,
+            image_extent: Some(api::extent_to_proto(&self.render.extent)),
+            expected_channels: self.basis.as_ref().map_or(0, |b| b.channels() as u32),
+            num_waypoints: crate::scene::NUM_WAYPOINTS as u32,
+            waypoint_dt: crate::scene::WAYPOINT_DT,
+            waypoint_format: self.info.waypoint_format.clone(),
+            limits: Some(self.limits.to_proto()),
+            frozen_pca: self.basis.is_some(),
+        }
+    }
+}
