@@ -19,6 +19,7 @@ pub mod api;
 pub mod batcher;
 // WIP(lead) pub mod cli;
 pub mod error;
+pub mod eval;
 pub mod metrics;
 pub mod planner;
 pub mod proto;

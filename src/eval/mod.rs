@@ -1,0 +1,3 @@
+//! Evaluation of planners on a dataset: L2 and collision rate in both conventions.
+
+pub mod metrics;
