@@ -1,3 +1,158 @@
-//! Evaluation of planners on a dataset: L2 and collision rate in both conventions.
+//! Evaluation of planners on a dataset, as in the paper: L2 and collision rate in both
+//! conventions, unparseable outputs and fallbacks, latency percentiles, a per-scenario breakdown,
+//! and the named baselines on the same scenes.
 
 pub mod metrics;
+pub mod report;
+
+use std::collections::BTreeMap;
+
+use crate::api;
+use crate::proto::{self, SceneRecord};
+use crate::scene::{NUM_WAYPOINTS, Trajectory};
+
+use metrics::{Accumulator, Occupancy, OrientedBox, Summary};
+
+/// Occupancy (vehicles and pedestrians, ST-P3 / VAD style) from a record's agent tracks.
+pub fn occupancy(rec: &SceneRecord) -> Occupancy {
+    let mut steps: Vec<Vec<OrientedBox>> = vec![Vec::new(); NUM_WAYPOINTS];
+    for track in &rec.agents {
+        for (k, b) in track.boxes.iter().take(NUM_WAYPOINTS).enumerate() {
+            steps[k].push(OrientedBox {
+                x: b.x,
+                y: b.y,
+                yaw: b.yaw,
+                length: b.length,
+                width: b.width,
+            });
+        }
+    }
+    Occupancy::new(steps)
+}
+
+/// One planner's answer on one scene.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// `None` when the planner failed or its output could not be used.
+    pub trajectory: Option<Trajectory>,
+    pub fallback: bool,
+    /// The model's text did not parse into six waypoints.
+    pub unparseable: bool,
+    pub latency_ms: f64,
+}
+
+impl Outcome {
+    /// From a server (or in-process) response.
+    pub fn from_response(r: &proto::PlanResponse, latency_ms: f64) -> Self {
+        Outcome {
+            trajectory: api::trajectory_from_proto(&r.waypoints, "waypoints").ok(),
+            fallback: r.fallback,
+            unparseable: r.fallback && r.fallback_reason.starts_with("unparseable"),
+            latency_ms,
+        }
+    }
+}
+
+/// Accumulates one planner's results over a dataset.
+#[derive(Debug, Default, Clone)]
+pub struct Evaluation {
+    pub overall: Accumulator,
+    pub by_scenario: BTreeMap<String, Accumulator>,
+    pub failures: usize,
+    pub fallbacks: usize,
+    pub unparseable: usize,
+    pub latencies_ms: Vec<f64>,
+    pub scenes: usize,
+}
+
+/// Summary of an [`Evaluation`], ready to print or serialise.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalSummary {
+    pub planner: String,
+    pub scenes: usize,
+    pub overall: Summary,
+    pub by_scenario: BTreeMap<String, Summary>,
+    /// Scenes where the planner returned no trajectory (errors).
+    pub failure_rate: f64,
+    pub fallback_rate: f64,
+    pub unparseable_rate: f64,
+    pub latency_ms_p50: f64,
+    pub latency_ms_p90: f64,
+    pub latency_ms_p99: f64,
+    pub latency_ms_max: f64,
+}
+
+/// Percentile of an unsorted sample (nearest rank).
+pub fn percentile(v: &[f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let rank = ((p / 100.0) * s.len() as f64).ceil().max(1.0) as usize;
+    s[rank.min(s.len()) - 1]
+}
+
+impl Evaluation {
+    /// Adds one scene. A failed plan counts in `failure_rate` and is scored as standing still
+    /// (so failures cannot improve the L2 numbers by being skipped).
+    pub fn add(&mut self, rec: &SceneRecord, occ: &Occupancy, out: &Outcome) -> crate::Result<()> {
+        let gt = api::trajectory_from_proto(&rec.ground_truth, "ground_truth")?;
+        self.scenes += 1;
+        self.latencies_ms.push(out.latency_ms);
+        self.fallbacks += usize::from(out.fallback);
+        self.unparseable += usize::from(out.unparseable);
+        let pred = match out.trajectory {
+            Some(t) => t,
+            None => {
+                self.failures += 1;
+                crate::scene::trajectory_from_xy([[0.0, 0.0]; NUM_WAYPOINTS])
+            }
+        };
+        if !rec.ground_truth_valid {
+            return Ok(());
+        }
+        self.overall.add(&pred, &gt, occ);
+        self.by_scenario
+            .entry(rec.scenario.clone())
+            .or_default()
+            .add(&pred, &gt, occ);
+        Ok(())
+    }
+
+    pub fn summary(&self, planner: &str) -> EvalSummary {
+        let n = self.scenes.max(1) as f64;
+        EvalSummary {
+            planner: planner.to_string(),
+            scenes: self.scenes,
+            overall: self.overall.summary(),
+            by_scenario: self
+                .by_scenario
+                .iter()
+                .map(|(k, v)| (k.clone(), v.summary()))
+                .collect(),
+            failure_rate: self.failures as f64 / n,
+            fallback_rate: self.fallbacks as f64 / n,
+            unparseable_rate: self.unparseable as f64 / n,
+            latency_ms_p50: percentile(&self.latencies_ms, 50.0),
+            latency_ms_p90: percentile(&self.latencies_ms, 90.0),
+            latency_ms_p99: percentile(&self.latencies_ms, 99.0),
+            latency_ms_max: self.latencies_ms.iter().copied().fold(0.0, f64::max),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&v, 50.0), 50.0);
+        assert_eq!(percentile(&v, 99.0), 99.0);
+        assert_eq!(percentile(&v, 100.0), 100.0);
+        assert_eq!(percentile(&[3.0], 90.0), 3.0);
+        assert_eq!(percentile(&[], 90.0), 0.0);
+    }
+}
