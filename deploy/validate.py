@@ -48,7 +48,10 @@ GAUGES = {
 }
 LABEL_VALUES = {
     "stage": {"decode", "pca", "render", "queue", "vision", "prefill", "decode_tokens", "plan"},
-    "method": {"Plan", "Render", "GetModelInfo", "PlanStream"},
+    # the gRPC path without its leading "/" (src/server/layers.rs), "other" for anything else
+    "method": {"bevvlm.v1.Planner/Plan", "bevvlm.v1.Planner/Render",
+               "bevvlm.v1.Planner/GetModelInfo", "bevvlm.v1.Planner/PlanStream",
+               "grpc.health.v1.Health/Check", "grpc.health.v1.Health/Watch", "other"},
 }
 REASON_VALUES = {"bevvlm_rejected_total": {"queue_full", "deadline", "unavailable"}}
 GRPC_CODES = {
@@ -75,6 +78,9 @@ SERVER_ENV = {
     "BEVVLM_MAX_MESSAGE_BYTES", "BEVVLM_MAX_BATCH_SIZE", "BEVVLM_MAX_QUEUE_DELAY_MS",
     "BEVVLM_QUEUE_CAPACITY", "BEVVLM_DRAIN_TIMEOUT_S", "BEVVLM_LOG_FORMAT", "RUST_LOG",
     "BEVVLM_TLS_CERT", "BEVVLM_TLS_KEY", "BEVVLM_TLS_CLIENT_CA", "BEVVLM_DEVICE",
+    # also read by `bevvlm serve` (src/cli/serve.rs)
+    "BEVVLM_PLANNER", "BEVVLM_IMAGE_SIZE", "BEVVLM_EXTENT_M", "BEVVLM_MAX_GRID_DIM",
+    "BEVVLM_MAX_CHANNELS", "BEVVLM_MAX_MAP_ELEMENTS",
 }
 
 CRD_KINDS = {("monitoring.coreos.com/v1", "ServiceMonitor"),

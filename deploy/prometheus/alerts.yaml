@@ -10,12 +10,13 @@ spec:
     - name: bevvlm.rules
       rules:
         - alert: BevvlmHighErrorRate
-          # Server-side failures (overload, internal, unavailable, deadline), not client errors
-          # such as INVALID_ARGUMENT.
+          # Planner calls (not health checks) failing with a server-side status (overload,
+          # internal, unavailable, deadline), not client errors such as INVALID_ARGUMENT.
+          # `method` is the gRPC path without the leading "/".
           expr: |
-            sum by (namespace) (rate(bevvlm_requests_total{code=~"UNKNOWN|INTERNAL|UNAVAILABLE|DATA_LOSS|UNIMPLEMENTED|DEADLINE_EXCEEDED|RESOURCE_EXHAUSTED"}[5m]))
+            sum by (namespace) (rate(bevvlm_requests_total{method=~"bevvlm[.]v1[.]Planner/.+", code=~"UNKNOWN|INTERNAL|UNAVAILABLE|DATA_LOSS|UNIMPLEMENTED|DEADLINE_EXCEEDED|RESOURCE_EXHAUSTED"}[5m]))
               /
-            sum by (namespace) (rate(bevvlm_requests_total[5m]))
+            sum by (namespace) (rate(bevvlm_requests_total{method=~"bevvlm[.]v1[.]Planner/.+"}[5m]))
               > 0.05
           for: 10m
           labels:
@@ -46,7 +47,7 @@ spec:
         - alert: BevvlmHighP99Latency
           expr: |
             histogram_quantile(0.99,
-              sum by (namespace, le) (rate(bevvlm_request_duration_seconds_bucket{method="Plan"}[5m]))
+              sum by (namespace, le) (rate(bevvlm_request_duration_seconds_bucket{method="bevvlm.v1.Planner/Plan"}[5m]))
             ) > 5
           for: 10m
           labels:
