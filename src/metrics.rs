@@ -34,6 +34,8 @@ pub struct Metrics {
     pub ready: IntGauge,
     /// `bevvlm_queue_depth`: requests waiting for the planner.
     pub queue_depth: IntGauge,
+    /// `bevvlm_queue_capacity`: configured queue bound (for saturation alerts).
+    pub queue_capacity: IntGauge,
     /// `bevvlm_queue_wait_seconds`: time from admission to the start of the request's batch.
     pub queue_wait: Histogram,
     /// `bevvlm_batch_size`: requests per planner batch.
@@ -92,6 +94,9 @@ impl Metrics {
             .expect("valid metric");
         let queue_depth = IntGauge::new("bevvlm_queue_depth", "Requests waiting for the planner")
             .expect("valid metric");
+        let queue_capacity =
+            IntGauge::new("bevvlm_queue_capacity", "Configured bound of the request queue")
+                .expect("valid metric");
         let queue_wait = Histogram::with_opts(
             HistogramOpts::new(
                 "bevvlm_queue_wait_seconds",
@@ -132,6 +137,7 @@ impl Metrics {
             Box::new(model_info.clone()),
             Box::new(ready.clone()),
             Box::new(queue_depth.clone()),
+            Box::new(queue_capacity.clone()),
             Box::new(queue_wait.clone()),
             Box::new(batch_size.clone()),
             Box::new(rejected.clone()),
@@ -150,6 +156,7 @@ impl Metrics {
             model_info,
             ready,
             queue_depth,
+            queue_capacity,
             queue_wait,
             batch_size,
             rejected,
@@ -181,28 +188,48 @@ impl Default for Metrics {
     }
 }
 
-/// Serves `GET /metrics` on `listener` until `shutdown` resolves.
+/// Serves `GET /metrics` (Prometheus text), `GET /readyz` (200 once warmed up, 503 while
+/// starting or draining) and `GET /healthz` (200 while the process serves HTTP) on `listener`
+/// until `shutdown` resolves. The plaintext probes are for deployments whose gRPC port uses TLS,
+/// which the kubelet's native gRPC probe cannot speak.
 pub async fn serve_http(
     listener: tokio::net::TcpListener,
     metrics: std::sync::Arc<Metrics>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    use axum::http::StatusCode;
     use axum::routing::get;
-    let app = axum::Router::new().route(
-        "/metrics",
-        get(move || {
-            let m = metrics.clone();
-            async move {
-                (
-                    [(
-                        axum::http::header::CONTENT_TYPE,
-                        "text/plain; version=0.0.4; charset=utf-8",
-                    )],
-                    m.render(),
-                )
-            }
-        }),
-    );
+    let m = metrics.clone();
+    let app = axum::Router::new()
+        .route(
+            "/metrics",
+            get(move || {
+                let m = m.clone();
+                async move {
+                    (
+                        [(
+                            axum::http::header::CONTENT_TYPE,
+                            "text/plain; version=0.0.4; charset=utf-8",
+                        )],
+                        m.render(),
+                    )
+                }
+            }),
+        )
+        .route(
+            "/readyz",
+            get(move || {
+                let ready = metrics.ready.get() == 1;
+                async move {
+                    if ready {
+                        (StatusCode::OK, "ready\n")
+                    } else {
+                        (StatusCode::SERVICE_UNAVAILABLE, "not ready\n")
+                    }
+                }
+            }),
+        )
+        .route("/healthz", get(|| async { "ok\n" }));
     axum::serve(listener, app)
         .with_graceful_shutdown(shutdown)
         .await

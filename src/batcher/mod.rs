@@ -127,6 +127,7 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         F: Fn(Vec<J>) -> Vec<R> + Send + Sync + 'static,
     {
         assert!(cfg.max_batch_size > 0 && cfg.queue_capacity > 0);
+        metrics.queue_capacity.set(cfg.queue_capacity as i64);
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue {
                 levels: std::array::from_fn(|_| VecDeque::new()),

@@ -8,6 +8,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::api::Limits;
+use crate::batcher::BatcherConfig;
 use crate::planner::Planner;
 use crate::planner::baseline::{ConstantVelocity, LaneFollow};
 use crate::scene::Extent;
@@ -50,6 +51,15 @@ pub struct PlannerArgs {
     /// Largest accepted number of map elements.
     #[arg(long, env = "BEVVLM_MAX_MAP_ELEMENTS", default_value_t = 2000)]
     pub max_map_elements: usize,
+    /// Largest batch the planner runs in one forward pass (1 = no batching).
+    #[arg(long, env = "BEVVLM_MAX_BATCH_SIZE", default_value_t = 8)]
+    pub max_batch_size: usize,
+    /// Longest the oldest queued request waits for a fuller batch, milliseconds.
+    #[arg(long, env = "BEVVLM_MAX_QUEUE_DELAY_MS", default_value_t = 5)]
+    pub max_queue_delay_ms: u64,
+    /// Requests that may wait at once; more get RESOURCE_EXHAUSTED immediately.
+    #[arg(long, env = "BEVVLM_QUEUE_CAPACITY", default_value_t = 64)]
+    pub queue_capacity: usize,
 }
 
 impl PlannerArgs {
@@ -77,6 +87,12 @@ impl PlannerArgs {
                 extent: Extent::square(self.extent_m),
             },
             pca_basis: self.pca_basis.clone(),
+            batching: BatcherConfig {
+                max_batch_size: self.max_batch_size.max(1),
+                max_queue_delay: Duration::from_millis(self.max_queue_delay_ms),
+                queue_capacity: self.queue_capacity.max(1),
+                ..Default::default()
+            },
             ..Default::default()
         }
     }
