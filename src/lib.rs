@@ -13,18 +13,20 @@
 //! - [`batcher`]: the bounded queue and dynamic batcher in front of the planner.
 //! - [`server`]: tonic service, health, reflection, tower layers.
 //! - [`metrics`]: Prometheus metrics and the `/metrics` endpoint.
+//! - [`model`]: Qwen2.5-VL in candle (vision tower, M-RoPE decoder, generation).
 //! - [`error`]: the error enum and its gRPC mapping.
 
 pub mod api;
 pub mod batcher;
-// WIP(lead) pub mod cli;
+pub mod cli;
 pub mod error;
+pub mod model;
 pub mod eval;
 pub mod metrics;
 pub mod planner;
 pub mod proto;
 pub mod scene;
-// WIP(lead) pub mod server;
+pub mod server;
 pub mod synth;
 
 pub use error::{Error, Result};

@@ -105,6 +105,7 @@ impl SceneSource {
                     channels: self.channels,
                     ..Default::default()
                 };
+                cfg.validate()?;
                 Ok(crate::synth::generate(kind, seed, &cfg))
             }
         }

@@ -118,6 +118,7 @@ pub fn synth(args: SynthArgs) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
+    cfg.validate()?;
     let t = std::time::Instant::now();
     let records = synth::generate_split(args.count, args.seed, &cfg);
     synth::dataset::write_dataset(&args.out, records, &cfg)?;
@@ -170,7 +171,7 @@ pub fn fit_pca(args: FitPcaArgs) -> anyhow::Result<()> {
     let ds = synth::dataset::Dataset::open(&args.data)?;
     let limits = Limits::default();
     let mut samples = Vec::new();
-    for (i, rec) in ds.records().enumerate() {
+    for (i, rec) in ds.iter().enumerate() {
         if args.max_scenes > 0 && i >= args.max_scenes {
             break;
         }

@@ -195,6 +195,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             channels: args.channels,
             ..Default::default()
         };
+        synth.validate()?;
         for (i, kind) in crate::synth::ScenarioKind::ALL.iter().enumerate() {
             let rec = crate::synth::generate(*kind, args.seed + i as u64, &synth);
             let png = args.out.join(format!("{}.png", rec.scene_id));

@@ -19,6 +19,7 @@ use tokio::sync::watch;
 use tonic_health::ServingStatus;
 
 use crate::api::Limits;
+use crate::batcher::BatcherConfig;
 use crate::error::{Error, Result};
 use crate::planner::{PlanInput, Planner};
 use crate::proto::planner_server::PlannerServer;
@@ -46,6 +47,7 @@ pub struct ServerConfig {
     pub drain_timeout: Duration,
     /// BEV channels of the synthetic warm-up frame when no basis fixes them.
     pub warmup_channels: usize,
+    pub batching: BatcherConfig,
 }
 
 impl Default for ServerConfig {
@@ -58,6 +60,7 @@ impl Default for ServerConfig {
             pca_basis: None,
             drain_timeout: Duration::from_secs(20),
             warmup_channels: 64,
+            batching: BatcherConfig::default(),
         }
     }
 }
@@ -131,6 +134,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         basis,
         cfg.render.clone(),
         cfg.limits.clone(),
+        cfg.batching.clone(),
         metrics.clone(),
     ));
     metrics
@@ -180,16 +184,19 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         let shutdown_rx = shutdown_rx.clone();
         tokio::spawn(async move {
             let st = state.clone();
-            let warm = tokio::task::spawn_blocking(move || -> Result<()> {
+            let warm = tokio::task::spawn_blocking(move || -> Result<std::time::Duration> {
                 let p = st.prepare(&req)?;
+                let t = std::time::Instant::now();
                 st.planner.warm_up(&PlanInput {
                     scene: &p.scene,
                     image: &p.rendered.image,
-                })
+                })?;
+                Ok(t.elapsed())
             })
             .await;
             match warm {
-                Ok(Ok(())) if !*shutdown_rx.borrow() => {
+                Ok(Ok(took)) if !*shutdown_rx.borrow() => {
+                    state.batcher.set_expected_service_time(took);
                     state.set_accepting(true);
                     state.metrics.ready.set(1);
                     health.set_service_status("", ServingStatus::Serving).await;
@@ -199,7 +206,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                     let _ = ready_tx.send(true);
                     tracing::info!(model_id = %state.info.model_id, "planner warmed up: SERVING");
                 }
-                Ok(Ok(())) => {}
+                Ok(Ok(_)) => {}
                 Ok(Err(e)) => tracing::error!(error = %e, "warm-up failed: staying NOT_SERVING"),
                 Err(e) => tracing::error!(error = %e, "warm-up panicked: staying NOT_SERVING"),
             }
@@ -222,6 +229,10 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 health
                     .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
                     .await;
+                // Everything accepted is answered: stop admission, finish the queue, then let
+                // tonic close the connections once the handlers have replied.
+                state.batcher.close();
+                state.batcher.drained().await;
             }
         };
         let metrics_task = metrics_listener.map(|l| {

@@ -3,7 +3,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
@@ -14,7 +14,9 @@ use crate::proto;
 use crate::proto::planner_server::Planner as PlannerApi;
 use crate::scene::render;
 
-use super::state::AppState;
+use crate::batcher::Priority;
+
+use super::state::{AppState, RequestMeta};
 
 /// The gRPC service; cheap to clone.
 #[derive(Clone)]
@@ -35,19 +37,76 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'sta
         .map_err(|e| Error::Internal(format!("worker task failed: {e}")))?
 }
 
-/// One Plan request end to end (shared by `Plan` and `PlanStream`).
-async fn plan_one(state: Arc<AppState>, req: proto::PlanRequest) -> Result<proto::PlanResponse> {
-    let started = Instant::now();
+/// Parses a `grpc-timeout` header value ("<= 8 digits><H|M|S|m|u|n>").
+pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
+    if v.len() < 2 || v.len() > 9 {
+        return None;
+    }
+    let (digits, unit) = v.split_at(v.len() - 1);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+/// The client's deadline, from `grpc-timeout`.
+fn deadline<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
+    req.metadata()
+        .get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(parse_grpc_timeout)
+        .map(|d| received + d)
+}
+
+fn priority(raw: i32) -> Priority {
+    match proto::Priority::try_from(raw) {
+        Ok(proto::Priority::High) => Priority::High,
+        Ok(proto::Priority::Low) => Priority::Low,
+        _ => Priority::Normal,
+    }
+}
+
+/// One Plan request end to end (shared by `Plan` and `PlanStream`): prepare on the blocking pool
+/// (in parallel with the model working on earlier batches), then queue for the planner.
+async fn plan_one(
+    state: Arc<AppState>,
+    req: proto::PlanRequest,
+    deadline: Option<Instant>,
+    started: Instant,
+) -> Result<proto::PlanResponse> {
     state.check_accepting()?;
-    let span = tracing::info_span!("plan", request_id = %req.request_id);
+    if let Some(d) = deadline
+        && d <= Instant::now() + state.batcher.expected_service_time()
+    {
+        state.metrics.rejected.with_label_values(&["deadline"]).inc();
+        return Err(Error::DeadlineExceeded(
+            "the remaining budget cannot cover the expected service time".into(),
+        ));
+    }
+    let meta = RequestMeta::of(&req);
+    let span = tracing::info_span!("plan", request_id = %meta.request_id);
     async move {
         let st = state.clone();
-        let res = blocking(move || {
-            let prepared = st.prepare(&req)?;
-            let (out, plan_ms) = st.plan(&prepared)?;
-            // No queue yet: requests go straight to the planner.
-            Ok(st.response(&req, &prepared, out, plan_ms, 0.0, started))
-        })
+        let res = async {
+            let prio = priority(req.priority);
+            let prepared = blocking(move || st.prepare(&req)).await?;
+            let (prepared, out, plan_ms, queue_wait) =
+                state.plan(prepared, prio, deadline).await?;
+            Ok(state.response(
+                &meta,
+                &prepared,
+                out,
+                plan_ms,
+                queue_wait.as_secs_f64() * 1e3,
+                started,
+            ))
+        }
         .await;
         match &res {
             Ok(r) => tracing::info!(
@@ -71,8 +130,10 @@ impl PlannerApi for PlannerService {
         &self,
         request: Request<proto::PlanRequest>,
     ) -> std::result::Result<Response<proto::PlanResponse>, Status> {
+        let started = Instant::now();
+        let deadline = deadline(&request, started);
         Ok(Response::new(
-            plan_one(self.state.clone(), request.into_inner()).await?,
+            plan_one(self.state.clone(), request.into_inner(), deadline, started).await?,
         ))
     }
 
@@ -129,7 +190,9 @@ impl PlannerApi for PlannerService {
         tokio::spawn(async move {
             while let Some(msg) = incoming.next().await {
                 let item = match msg {
-                    Ok(req) => plan_one(state.clone(), req).await.map_err(Status::from),
+                    Ok(req) => plan_one(state.clone(), req, None, Instant::now())
+                        .await
+                        .map_err(Status::from),
                     Err(status) => Err(status),
                 };
                 let stop = item.is_err();
@@ -141,5 +204,21 @@ impl PlannerApi for PlannerService {
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_units() {
+        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_grpc_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_grpc_timeout("5u"), Some(Duration::from_micros(5)));
+        assert_eq!(parse_grpc_timeout("m"), None);
+        assert_eq!(parse_grpc_timeout("123456789m"), None);
+        assert_eq!(parse_grpc_timeout("10x"), None);
     }
 }

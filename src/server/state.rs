@@ -3,9 +3,10 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::api::{self, Limits};
+use crate::batcher::{Batcher, BatcherConfig, Priority};
 use crate::error::{Error, Result};
 use crate::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
 use crate::proto;
@@ -14,6 +15,22 @@ use crate::scene::pca::PcaBasis;
 use crate::scene::render::{self, RenderConfig, Rendered};
 
 use crate::metrics::Metrics;
+
+/// The small parts of a request the response needs (the tensor is not kept around).
+#[derive(Debug, Clone, Default)]
+pub struct RequestMeta {
+    pub request_id: String,
+    pub return_global: bool,
+}
+
+impl RequestMeta {
+    pub fn of(req: &proto::PlanRequest) -> Self {
+        RequestMeta {
+            request_id: req.request_id.clone(),
+            return_global: req.return_global,
+        }
+    }
+}
 
 /// A validated request with its rendered BEV-HD map.
 pub struct Prepared {
@@ -31,6 +48,14 @@ impl Prepared {
     }
 }
 
+/// A prepared request after its batch ran.
+pub struct Planned {
+    pub prepared: Prepared,
+    pub output: Result<PlanOutput>,
+    /// Compute time of the batch it ran in, milliseconds.
+    pub plan_ms: f64,
+}
+
 /// Shared, immutable-after-start server state.
 pub struct AppState {
     pub planner: Arc<dyn Planner>,
@@ -39,18 +64,56 @@ pub struct AppState {
     pub render: RenderConfig,
     pub limits: Limits,
     pub metrics: Arc<Metrics>,
+    pub batcher: Batcher<Prepared, Planned>,
     accepting: AtomicBool,
 }
 
+/// Runs one batch through the planner (on the blocking pool).
+fn run_batch(planner: &dyn Planner, metrics: &Metrics, batch: Vec<Prepared>) -> Vec<Planned> {
+    let t = Instant::now();
+    let outputs = {
+        let inputs: Vec<PlanInput<'_>> = batch
+            .iter()
+            .map(|p| PlanInput {
+                scene: &p.scene,
+                image: &p.rendered.image,
+            })
+            .collect();
+        planner.plan_batch(&inputs)
+    };
+    let plan_ms = t.elapsed().as_secs_f64() * 1e3;
+    metrics.stage("plan", plan_ms);
+    let mut outputs = outputs.into_iter();
+    batch
+        .into_iter()
+        .map(|prepared| Planned {
+            prepared,
+            output: outputs
+                .next()
+                .unwrap_or_else(|| Err(Error::Internal("planner returned too few results".into()))),
+            plan_ms,
+        })
+        .collect()
+}
+
 impl AppState {
+    /// Builds the state and spawns the batcher (needs a tokio runtime).
     pub fn new(
         planner: Arc<dyn Planner>,
         basis: Option<PcaBasis>,
         render: RenderConfig,
         limits: Limits,
+        batching: BatcherConfig,
         metrics: Arc<Metrics>,
     ) -> Self {
         let info = planner.info();
+        let batcher = {
+            let planner = planner.clone();
+            let metrics = metrics.clone();
+            Batcher::spawn(batching, metrics.clone(), move |batch| {
+                run_batch(planner.as_ref(), &metrics, batch)
+            })
+        };
         AppState {
             planner,
             info,
@@ -58,6 +121,7 @@ impl AppState {
             render,
             limits,
             metrics,
+            batcher,
             accepting: AtomicBool::new(false),
         }
     }
@@ -98,21 +162,27 @@ impl AppState {
         })
     }
 
-    /// Runs the planner on a prepared request (CPU-bound: call from a blocking thread).
-    pub fn plan(&self, p: &Prepared) -> Result<(PlanOutput, f64)> {
-        let t = Instant::now();
-        let out = self.planner.plan(&PlanInput {
-            scene: &p.scene,
-            image: &p.rendered.image,
-        })?;
-        let plan_ms = t.elapsed().as_secs_f64() * 1e3;
-        self.record_plan(&out, plan_ms);
-        Ok((out, plan_ms))
+    /// Queues a prepared request for the planner and waits for its batch.
+    pub async fn plan(
+        &self,
+        p: Prepared,
+        priority: Priority,
+        deadline: Option<Instant>,
+    ) -> Result<(Prepared, PlanOutput, f64, Duration)> {
+        let done = self.batcher.submit(p, priority, deadline).await?;
+        let Planned {
+            prepared,
+            output,
+            plan_ms,
+        } = done.result;
+        self.metrics.stage("queue", done.queue_wait.as_secs_f64() * 1e3);
+        let out = output?;
+        self.record_plan(&out);
+        Ok((prepared, out, plan_ms, done.queue_wait))
     }
 
-    fn record_plan(&self, out: &PlanOutput, plan_ms: f64) {
+    fn record_plan(&self, out: &PlanOutput) {
         let m = &self.metrics;
-        m.stage("plan", plan_ms);
         if out.timings.vision_ms > 0.0 {
             m.stage("vision", out.timings.vision_ms);
             m.stage("prefill", out.timings.prefill_ms);
@@ -129,7 +199,7 @@ impl AppState {
     /// Builds the response for a planned request.
     pub fn response(
         &self,
-        req: &proto::PlanRequest,
+        req: &RequestMeta,
         p: &Prepared,
         out: PlanOutput,
         plan_ms: f64,

@@ -18,7 +18,7 @@ fn loopback_config() -> ServerConfig {
     let mut cfg = ServerConfig {
         grpc_addr: ([127, 0, 0, 1], 0).into(),
         metrics_addr: Some(([127, 0, 0, 1], 0).into()),
-        warmup_channels: 32,
+        warmup_channels: 64,
         ..Default::default()
     };
     cfg.limits.max_message_bytes = 8 * 1024 * 1024;
@@ -48,10 +48,10 @@ async fn client(h: &ServerHandle) -> PlannerClient<Channel> {
         .max_decoding_message_size(64 << 20)
 }
 
-/// A small but complete synthetic frame (100 x 100 x 32, f16, BEVFusion layout).
+/// A small but complete synthetic frame (100 x 100 x 64, f16, BEVFusion layout).
 fn request(kind: bevvlm::synth::ScenarioKind, seed: u64) -> PlanRequest {
     let cfg = bevvlm::synth::SynthConfig {
-        channels: 32,
+        channels: 64,
         grid: 100,
         cell_m: 1.0,
         ..Default::default()
