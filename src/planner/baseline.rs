@@ -4,7 +4,9 @@
 
 use super::{ModelTimings, PlanInput, PlanOutput, Planner, PlannerInfo};
 use crate::Result;
-use crate::scene::{EgoStatus, MapClass, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT, trajectory_from_xy};
+use crate::scene::{
+    EgoStatus, MapClass, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT, trajectory_from_xy,
+};
 
 /// Constant velocity: `p(t) = v * t` with the EGO-frame velocity from `ego_status`; a frame
 /// without ego status is treated as standing still.
@@ -207,6 +209,9 @@ mod tests {
     #[test]
     fn lane_follow_without_lanes_is_constant_velocity() {
         let s = scene(vec![], 4.0);
-        assert_eq!(LaneFollow::trajectory(&s), ConstantVelocity::trajectory(s.status.as_ref()));
+        assert_eq!(
+            LaneFollow::trajectory(&s),
+            ConstantVelocity::trajectory(s.status.as_ref())
+        );
     }
 }

@@ -1,0 +1,113 @@
+//! Kinematic sanity check of a generated trajectory. A trajectory that a car cannot drive is
+//! replaced by the baseline's, with the reason reported to the client.
+
+use super::config::KinematicLimits;
+use crate::scene::{EgoStatus, Trajectory, WAYPOINT_DT};
+
+/// `Ok` if the trajectory respects the limits, else the first violation.
+pub fn check(
+    traj: &Trajectory,
+    status: Option<&EgoStatus>,
+    lim: &KinematicLimits,
+) -> Result<(), String> {
+    let mut prev = [0.0f64, 0.0];
+    let mut prev_heading: Option<[f64; 2]> = None;
+    let mut prev_speed = status.map(|s| s.speed());
+    for (i, w) in traj.iter().enumerate() {
+        let d = [w.x - prev[0], w.y - prev[1]];
+        let len = d[0].hypot(d[1]);
+        let speed = len / WAYPOINT_DT;
+        if speed > lim.max_speed_mps {
+            return Err(format!(
+                "kinematics: speed {speed:.1} m/s at step {} exceeds {:.1}",
+                i + 1,
+                lim.max_speed_mps
+            ));
+        }
+        if let Some(v0) = prev_speed {
+            let a = (speed - v0) / WAYPOINT_DT;
+            if a.abs() > lim.max_accel_mps2 {
+                return Err(format!(
+                    "kinematics: acceleration {a:.1} m/s^2 at step {} exceeds {:.1}",
+                    i + 1,
+                    lim.max_accel_mps2
+                ));
+            }
+        }
+        if let Some(h) = prev_heading {
+            let lateral = (h[0] * d[1] - h[1] * d[0]).abs();
+            if lateral > lim.max_lateral_step_m {
+                return Err(format!(
+                    "kinematics: lateral jump {lateral:.1} m at step {} exceeds {:.1}",
+                    i + 1,
+                    lim.max_lateral_step_m
+                ));
+            }
+        }
+        if len > 0.05 {
+            prev_heading = Some([d[0] / len, d[1] / len]);
+        }
+        prev_speed = Some(speed);
+        prev = [w.x, w.y];
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::trajectory_from_xy;
+
+    fn lim() -> KinematicLimits {
+        KinematicLimits::default()
+    }
+
+    #[test]
+    fn smooth_trajectory_passes() {
+        let t = trajectory_from_xy(std::array::from_fn(|k| {
+            [5.0 * (k + 1) as f64, 0.1 * k as f64]
+        }));
+        let s = EgoStatus {
+            velocity: [10.0, 0.0],
+            ..Default::default()
+        };
+        assert_eq!(check(&t, Some(&s), &lim()), Ok(()));
+    }
+
+    #[test]
+    fn violations_are_named() {
+        let fast = trajectory_from_xy(std::array::from_fn(|k| [20.0 * (k + 1) as f64, 0.0]));
+        assert!(check(&fast, None, &lim()).unwrap_err().contains("speed"));
+        let jerk = trajectory_from_xy([
+            [5.0, 0.0],
+            [10.0, 0.0],
+            [10.5, 0.0],
+            [11.0, 0.0],
+            [11.5, 0.0],
+            [12.0, 0.0],
+        ]);
+        assert!(
+            check(&jerk, None, &lim())
+                .unwrap_err()
+                .contains("acceleration")
+        );
+        let jump = trajectory_from_xy([
+            [4.0, 0.0],
+            [8.0, 0.0],
+            [12.0, 5.0],
+            [16.0, 5.0],
+            [20.0, 5.0],
+            [24.0, 5.0],
+        ]);
+        let e = check(&jump, None, &lim()).unwrap_err();
+        assert!(e.contains("lateral"), "{e}");
+        // Launching at 10 m/s from standstill is a 20 m/s^2 acceleration.
+        let s = EgoStatus::default();
+        let t = trajectory_from_xy(std::array::from_fn(|k| [5.0 * (k + 1) as f64, 0.0]));
+        assert!(
+            check(&t, Some(&s), &lim())
+                .unwrap_err()
+                .contains("acceleration")
+        );
+    }
+}
