@@ -2,6 +2,7 @@
 //! server, an environment variable (12-factor); `--help` lists them with defaults.
 
 mod client;
+pub mod export;
 mod offline;
 mod serve;
 
@@ -10,10 +11,19 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bevvlm", version, about = "BEV-VLM trajectory planning service")]
+#[command(
+    name = "bevvlm",
+    version,
+    about = "BEV-VLM trajectory planning service"
+)]
 struct Cli {
     /// Log format: human or json.
-    #[arg(long, global = true, env = "BEVVLM_LOG_FORMAT", default_value = "human")]
+    #[arg(
+        long,
+        global = true,
+        env = "BEVVLM_LOG_FORMAT",
+        default_value = "human"
+    )]
     log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
@@ -39,6 +49,8 @@ enum Command {
     Synth(offline::SynthArgs),
     /// Fit a frozen PCA basis over a dataset.
     FitPca(offline::FitPcaArgs),
+    /// Export scenes as a multimodal SFT set (BEV-HD map PNGs + sharegpt JSONL).
+    ExportSft(export::ExportSftArgs),
 }
 
 fn init_tracing(format: LogFormat) {
@@ -64,6 +76,7 @@ pub fn main() -> ExitCode {
         Command::Render(a) => offline::render(a),
         Command::Synth(a) => offline::synth(a),
         Command::FitPca(a) => offline::fit_pca(a),
+        Command::ExportSft(a) => export::export_sft(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

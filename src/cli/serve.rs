@@ -11,34 +11,62 @@ use crate::api::Limits;
 use crate::batcher::BatcherConfig;
 use crate::planner::Planner;
 use crate::planner::baseline::{ConstantVelocity, LaneFollow};
+use crate::planner::vlm::VlmPlanner;
 use crate::scene::Extent;
 use crate::scene::render::RenderConfig;
 use crate::server::{self, ServerConfig};
 
 /// Which planner the server runs.
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum PlannerKind {
+    /// The Qwen2.5-VL planner from `--model` (or the embedded default model) if one is found,
+    /// else the lane-follow baseline (with a warning).
+    Auto,
+    /// The Qwen2.5-VL planner from `--model` (or the embedded default model).
+    Vlm,
     /// Baseline: follow the nearest lane centerline at the current speed.
     LaneFollow,
     /// Baseline: extrapolate the ego velocity.
     ConstantVelocity,
 }
 
+/// The model directory shipped in the repository (the embedded default model).
+pub const EMBEDDED_MODEL_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default");
+
+/// A loaded planner with the render settings and PCA basis it needs.
+pub struct LoadedPlanner {
+    pub planner: Arc<dyn Planner>,
+    pub render: Option<RenderConfig>,
+    pub pca_basis: Option<PathBuf>,
+}
+
 /// Server settings shared by `serve` and `demo`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct PlannerArgs {
-    /// Planner to serve. Until the Qwen2.5-VL planner lands, the server runs a named baseline.
-    #[arg(long, env = "BEVVLM_PLANNER", value_enum, default_value = "lane-follow")]
+    /// Planner to serve.
+    #[arg(long, env = "BEVVLM_PLANNER", value_enum, default_value = "auto")]
     pub planner: PlannerKind,
-    /// Frozen PCA basis (safetensors written by `fit-pca`); without it PCA is fitted per frame.
+    /// Qwen2.5-VL model directory (Hugging Face checkpoint + bevvlm.json). Default: the
+    /// embedded model shipped in the repository (models/default).
+    #[arg(long, env = "BEVVLM_MODEL")]
+    pub model: Option<PathBuf>,
+    /// Weight dtype for the VLM: f32, bf16 or f16 (f32 is fastest on CPU).
+    #[arg(long, env = "BEVVLM_DTYPE", default_value = "f32")]
+    pub dtype: String,
+    /// Device for the VLM: cpu, or cuda / cuda:N (needs a build with `--features cuda`).
+    #[arg(long, env = "BEVVLM_DEVICE", default_value = "cpu")]
+    pub device: String,
+    /// Frozen PCA basis (safetensors written by `fit-pca`); default: the model's own basis;
+    /// without any, PCA is fitted per frame (flagged in responses).
     #[arg(long, env = "BEVVLM_PCA_BASIS")]
     pub pca_basis: Option<PathBuf>,
     /// Side of the BEV-HD map image in pixels (a multiple of 28; 448 = 256 image tokens).
-    #[arg(long, env = "BEVVLM_IMAGE_SIZE", default_value_t = 448)]
-    pub image_size: u32,
-    /// Half-extent of the image around the ego, metres.
-    #[arg(long, env = "BEVVLM_EXTENT_M", default_value_t = 50.0)]
-    pub extent_m: f64,
+    /// Default: the model's `image_size`, or 448 for baselines.
+    #[arg(long, env = "BEVVLM_IMAGE_SIZE")]
+    pub image_size: Option<u32>,
+    /// Half-extent of the image around the ego, metres. Default: the model's, or 50.
+    #[arg(long, env = "BEVVLM_EXTENT_M")]
+    pub extent_m: Option<f64>,
     /// Largest accepted request message, bytes (default fits a 200x200x512 f32 tensor).
     #[arg(long, env = "BEVVLM_MAX_MESSAGE_BYTES", default_value_t = 100 * 1024 * 1024)]
     pub max_message_bytes: usize,
@@ -63,14 +91,68 @@ pub struct PlannerArgs {
 }
 
 impl PlannerArgs {
-    fn planner(&self) -> Arc<dyn Planner> {
-        match self.planner {
-            PlannerKind::LaneFollow => Arc::new(LaneFollow),
-            PlannerKind::ConstantVelocity => Arc::new(ConstantVelocity),
-        }
+    /// The model directory to use: `--model`, else the embedded one if it exists.
+    fn model_dir(&self) -> Option<PathBuf> {
+        self.model.clone().or_else(|| {
+            let d = PathBuf::from(EMBEDDED_MODEL_DIR);
+            d.join("config.json").exists().then_some(d)
+        })
     }
 
-    fn config(&self, grpc_addr: SocketAddr, metrics_addr: Option<SocketAddr>) -> ServerConfig {
+    /// Loads the selected planner (the VLM takes a while: weights, tokenizer, grammar index).
+    pub fn load(&self) -> anyhow::Result<LoadedPlanner> {
+        let baseline = |p: Arc<dyn Planner>| LoadedPlanner {
+            planner: p,
+            render: None,
+            pca_basis: None,
+        };
+        let kind = match (self.planner, self.model_dir()) {
+            (PlannerKind::Auto, None) => {
+                tracing::warn!(
+                    "no model directory (--model) and no embedded model at {EMBEDDED_MODEL_DIR}: \
+                     serving the lane-follow baseline"
+                );
+                PlannerKind::LaneFollow
+            }
+            (PlannerKind::Auto, Some(_)) => PlannerKind::Vlm,
+            (k, _) => k,
+        };
+        Ok(match kind {
+            PlannerKind::LaneFollow => baseline(Arc::new(LaneFollow)),
+            PlannerKind::ConstantVelocity => baseline(Arc::new(ConstantVelocity)),
+            PlannerKind::Vlm | PlannerKind::Auto => {
+                let dir = self
+                    .model_dir()
+                    .context("--planner vlm needs --model DIR (no embedded model found)")?;
+                let dtype = crate::model::parse_dtype(&self.dtype)?;
+                let device = crate::model::parse_device(&self.device)?;
+                let t = std::time::Instant::now();
+                let vlm = VlmPlanner::load(&dir, dtype, &device)
+                    .with_context(|| format!("loading the model from {}", dir.display()))?;
+                let cfg = vlm.config().clone();
+                tracing::info!(model = %dir.display(), model_id = %cfg.model_id,
+                    secs = t.elapsed().as_secs_f64(), "model loaded");
+                LoadedPlanner {
+                    pca_basis: vlm.pca_basis_path(),
+                    render: Some(RenderConfig {
+                        image_size: cfg.image_size,
+                        extent: Extent::square(cfg.extent_m),
+                    }),
+                    planner: Arc::new(vlm),
+                }
+            }
+        })
+    }
+
+    /// Server settings for a loaded planner: a model's own image size, extent and PCA basis
+    /// apply unless overridden by flags.
+    pub fn config(
+        &self,
+        loaded: &LoadedPlanner,
+        grpc_addr: SocketAddr,
+        metrics_addr: Option<SocketAddr>,
+    ) -> ServerConfig {
+        let model_render = loaded.render.unwrap_or_default();
         let mut limits = Limits {
             max_message_bytes: self.max_message_bytes,
             max_map_elements: self.max_map_elements,
@@ -83,10 +165,13 @@ impl PlannerArgs {
             metrics_addr,
             limits,
             render: RenderConfig {
-                image_size: self.image_size,
-                extent: Extent::square(self.extent_m),
+                image_size: self.image_size.unwrap_or(model_render.image_size),
+                extent: self
+                    .extent_m
+                    .map(Extent::square)
+                    .unwrap_or(model_render.extent),
             },
-            pca_basis: self.pca_basis.clone(),
+            pca_basis: self.pca_basis.clone().or_else(|| loaded.pca_basis.clone()),
             batching: BatcherConfig {
                 max_batch_size: self.max_batch_size.max(1),
                 max_queue_delay: Duration::from_millis(self.max_queue_delay_ms),
@@ -137,12 +222,12 @@ async fn shutdown_signal() {
 
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
+        let loaded = args.planner.load()?;
         let mut cfg = args
             .planner
-            .config(args.grpc_addr, Some(args.metrics_addr));
+            .config(&loaded, args.grpc_addr, Some(args.metrics_addr));
         cfg.drain_timeout = Duration::from_secs(args.drain_timeout_s);
-        let planner = args.planner.planner();
-        let handle = server::start(cfg, planner).await?;
+        let handle = server::start(cfg, loaded.planner).await?;
         tracing::info!(
             grpc = %handle.grpc_addr,
             metrics = ?handle.metrics_addr,
@@ -172,16 +257,22 @@ pub struct DemoArgs {
 
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
-        let cfg = args
-            .planner
-            .config(([127, 0, 0, 1], 0).into(), Some(([127, 0, 0, 1], 0).into()));
-        let handle = server::start(cfg, args.planner.planner()).await?;
+        let loaded = args.planner.load()?;
+        let cfg = args.planner.config(
+            &loaded,
+            ([127, 0, 0, 1], 0).into(),
+            Some(([127, 0, 0, 1], 0).into()),
+        );
+        let handle = server::start(cfg, loaded.planner).await?;
         handle.wait_ready().await?;
         let addr = format!("http://{}", handle.grpc_addr);
         println!(
             "server on {} (metrics http://{}/metrics), planner {}",
             addr,
-            handle.metrics_addr.map(|a| a.to_string()).unwrap_or_default(),
+            handle
+                .metrics_addr
+                .map(|a| a.to_string())
+                .unwrap_or_default(),
             handle.state.info.model_id
         );
         std::fs::create_dir_all(&args.out)
