@@ -1,0 +1,59 @@
+//! The server with a real Qwen2.5-VL planner (a tiny random-weight checkpoint written by
+//! `transformers`, see tools/qwen/make_fixtures.py): every answer is six waypoints, the
+//! generated text always parses (grammar-constrained decoding), and a kinematically impossible
+//! output falls back to the baseline with the reason.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use bevvlm::planner::Planner;
+use bevvlm::planner::vlm::VlmPlanner;
+use bevvlm::planner::vlm::format::parse_waypoints;
+use bevvlm::proto::planner_client::PlannerClient;
+use bevvlm::server::{self, ServerConfig};
+
+fn fixture() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vlm_planner_serves_grammar_valid_plans() {
+    let planner = VlmPlanner::load(&fixture(), candle_core::DType::F32, &candle_core::Device::Cpu)
+        .expect("fixture loads");
+    assert_eq!(planner.info().kind, "qwen2_5_vl");
+    let mut cfg = ServerConfig {
+        grpc_addr: ([127, 0, 0, 1], 0).into(),
+        metrics_addr: None,
+        ..Default::default()
+    };
+    cfg.render.image_size = planner.config().image_size;
+    let h = server::start(cfg, Arc::new(planner)).await.unwrap();
+    h.wait_ready().await.unwrap();
+    let mut c = PlannerClient::connect(format!("http://{}", h.grpc_addr))
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20);
+    let synth = bevvlm::synth::SynthConfig {
+        grid: 100,
+        cell_m: 1.0,
+        ..Default::default()
+    };
+    for (i, kind) in bevvlm::synth::ScenarioKind::ALL.iter().take(3).enumerate() {
+        let req = bevvlm::synth::generate(*kind, i as u64, &synth).request.unwrap();
+        let r = c.plan(req).await.expect("plan").into_inner();
+        assert_eq!(r.waypoints.len(), 6);
+        assert_eq!(r.model_id, "qwen2.5-vl");
+        let parsed = parse_waypoints(&r.generated_text)
+            .unwrap_or_else(|e| panic!("grammar let through {:?}: {e}", r.generated_text));
+        if r.fallback {
+            assert!(r.fallback_reason.starts_with("kinematics"), "{}", r.fallback_reason);
+        } else {
+            for (w, p) in r.waypoints.iter().zip(parsed.iter()) {
+                assert!((w.x - p.x).abs() < 1e-9 && (w.y - p.y).abs() < 1e-9);
+            }
+        }
+        let t = r.timings.unwrap();
+        assert!(t.vision_ms > 0.0 && t.prefill_ms > 0.0, "{t:?}");
+    }
+    h.shutdown().await.unwrap();
+}
