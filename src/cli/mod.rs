@@ -2,7 +2,9 @@
 //! server, an environment variable (12-factor); `--help` lists them with defaults.
 
 mod client;
+mod eval;
 pub mod export;
+mod loadtest;
 mod offline;
 mod serve;
 
@@ -51,6 +53,14 @@ enum Command {
     FitPca(offline::FitPcaArgs),
     /// Export scenes as a multimodal SFT set (BEV-HD map PNGs + sharegpt JSONL).
     ExportSft(export::ExportSftArgs),
+    /// Load-test a server: closed-loop concurrency sweep and/or open-loop Poisson rates, with
+    /// latency percentiles, status codes and the server's queue / batch metrics per level.
+    Loadtest(loadtest::LoadtestArgs),
+    /// Evaluate a planner on a dataset: L2 and collision rate (ST-P3 and UniAD conventions),
+    /// against the baselines on the same scenes.
+    Eval(eval::EvalArgs),
+    /// Run a Qwen2.5-VL checkpoint on one image and prompt (greedy), e.g. to check parity.
+    Generate(crate::model::cli::GenerateArgs),
 }
 
 fn init_tracing(format: LogFormat) {
@@ -77,6 +87,9 @@ pub fn main() -> ExitCode {
         Command::Synth(a) => offline::synth(a),
         Command::FitPca(a) => offline::fit_pca(a),
         Command::ExportSft(a) => export::export_sft(a),
+        Command::Loadtest(a) => loadtest::loadtest(a),
+        Command::Eval(a) => eval::eval(a),
+        Command::Generate(a) => crate::model::cli::run_generate(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

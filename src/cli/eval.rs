@@ -1,0 +1,324 @@
+//! `eval`: a dataset through a planner (in-process or a server), scored as in the paper, with
+//! the named baselines on the same scenes.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+
+use crate::api::{self, Limits};
+use crate::eval::{self, Evaluation, Outcome};
+use crate::planner::baseline::{ConstantVelocity, LaneFollow};
+use crate::planner::{PlanInput, Planner};
+use crate::proto::{self, SceneRecord};
+use crate::scene::pca::PcaBasis;
+use crate::scene::render::{self, GT_COLOR, PRED_COLOR, RenderConfig};
+use crate::synth;
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Dataset directory (from `synth`).
+    #[arg(long, conflicts_with = "synth_count")]
+    pub data: Option<PathBuf>,
+    /// Instead of a directory: generate this many synthetic scenes (all scenario types).
+    #[arg(long)]
+    pub synth_count: Option<usize>,
+    /// Seed of the generated scenes (use one the training split did not use).
+    #[arg(long, default_value_t = 99_000)]
+    pub seed: u64,
+    /// Channels of generated scenes.
+    #[arg(long, default_value_t = 64)]
+    pub channels: usize,
+    /// Evaluate a running server instead of an in-process planner.
+    #[arg(long)]
+    pub addr: Option<String>,
+    /// Skip the baselines.
+    #[arg(long)]
+    pub no_baselines: bool,
+    /// Write the summaries as JSON.
+    #[arg(long)]
+    pub json_out: Option<PathBuf>,
+    /// Write a PNG grid of example scenes (one per scenario; plan green, ground truth orange).
+    #[arg(long, default_value = "out/eval_examples.png")]
+    pub grid_out: PathBuf,
+    #[command(flatten)]
+    pub planner: super::serve::PlannerArgs,
+}
+
+/// Where the main planner runs.
+enum Target {
+    Local {
+        planner: std::sync::Arc<dyn Planner>,
+        basis: Option<PcaBasis>,
+        render: RenderConfig,
+    },
+    Remote {
+        rt: tokio::runtime::Runtime,
+        client: super::client::Client,
+    },
+}
+
+struct Progress {
+    total: usize,
+    start: Instant,
+}
+
+impl Progress {
+    fn tick(&self, done: usize) {
+        let width = 30;
+        let filled = (done * width).checked_div(self.total).unwrap_or(width);
+        let secs = self.start.elapsed().as_secs_f64();
+        let eta = if done > 0 {
+            secs / done as f64 * (self.total - done) as f64
+        } else {
+            0.0
+        };
+        eprint!(
+            "\r[{}{}] {done}/{} {secs:.0} s, eta {eta:.0} s ",
+            "=".repeat(filled),
+            " ".repeat(width - filled),
+            self.total
+        );
+        let _ = std::io::stderr().flush();
+    }
+}
+
+fn records(
+    args: &EvalArgs,
+) -> anyhow::Result<(usize, Box<dyn Iterator<Item = anyhow::Result<SceneRecord>>>)> {
+    match (&args.data, args.synth_count) {
+        (Some(dir), _) => {
+            let ds = synth::dataset::Dataset::open(dir)?;
+            let n = ds.len();
+            let it = (0..n).map(move |i| ds.load(i).map_err(anyhow::Error::from));
+            Ok((n, Box::new(it)))
+        }
+        (None, Some(n)) => {
+            let cfg = synth::SynthConfig {
+                channels: args.channels,
+                ..Default::default()
+            };
+            cfg.validate()?;
+            Ok((
+                n,
+                Box::new(synth::generate_split(n, args.seed, &cfg).map(Ok)),
+            ))
+        }
+        (None, None) => anyhow::bail!("give --data DIR or --synth-count N"),
+    }
+}
+
+/// Runs `planner` on an already validated scene, timing prepare + plan.
+fn plan_local(
+    planner: &dyn Planner,
+    basis: Option<&PcaBasis>,
+    cfg: &RenderConfig,
+    scene: &crate::scene::Scene,
+) -> (Outcome, Option<image::RgbImage>) {
+    let t = Instant::now();
+    let rendered = match render::render_bev_hd(scene, basis, cfg) {
+        Ok(r) => r,
+        Err(_) => {
+            return (
+                Outcome {
+                    trajectory: None,
+                    fallback: false,
+                    unparseable: false,
+                    latency_ms: 0.0,
+                },
+                None,
+            );
+        }
+    };
+    let out = planner.plan(&PlanInput {
+        scene,
+        image: &rendered.image,
+    });
+    let latency_ms = t.elapsed().as_secs_f64() * 1e3;
+    let outcome = match out {
+        Ok(o) => Outcome {
+            trajectory: Some(o.trajectory),
+            unparseable: o
+                .fallback
+                .as_deref()
+                .is_some_and(|r| r.starts_with("unparseable")),
+            fallback: o.fallback.is_some(),
+            latency_ms,
+        },
+        Err(_) => Outcome {
+            trajectory: None,
+            fallback: false,
+            unparseable: false,
+            latency_ms,
+        },
+    };
+    (outcome, Some(rendered.image))
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let mut target = match &args.addr {
+        Some(addr) => {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            let client = rt.block_on(super::client::connect(addr))?;
+            Target::Remote { rt, client }
+        }
+        None => {
+            let loaded = args.planner.load()?;
+            let cfg = args
+                .planner
+                .config(&loaded, ([127, 0, 0, 1], 0).into(), None);
+            cfg.render.validate()?;
+            let basis = cfg.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
+            Target::Local {
+                planner: loaded.planner,
+                basis,
+                render: cfg.render,
+            }
+        }
+    };
+    let main_name = match &mut target {
+        Target::Local { planner, .. } => planner.info().model_id,
+        Target::Remote { rt, client } => {
+            rt.block_on(client.get_model_info(proto::GetModelInfoRequest {}))?
+                .into_inner()
+                .model_id
+        }
+    };
+    let baselines: Vec<(String, Box<dyn Planner>)> = if args.no_baselines {
+        vec![]
+    } else {
+        vec![
+            (
+                ConstantVelocity::MODEL_ID.into(),
+                Box::new(ConstantVelocity),
+            ),
+            (LaneFollow::MODEL_ID.into(), Box::new(LaneFollow)),
+        ]
+    };
+    let base_render = RenderConfig::default();
+    let (total, recs) = records(&args)?;
+    let progress = Progress {
+        total,
+        start: Instant::now(),
+    };
+    let mut main_eval = Evaluation::default();
+    let mut base_evals = vec![Evaluation::default(); baselines.len()];
+    let mut examples: Vec<(String, image::RgbImage)> = Vec::new();
+    let mut seen_scenarios = std::collections::BTreeSet::new();
+    for (i, rec) in recs.enumerate() {
+        let rec = rec?;
+        let req = rec.request.as_ref().context("record without request")?;
+        let scene = api::scene_from_request(req, &Limits::default())
+            .with_context(|| format!("{}: invalid request", rec.scene_id))?;
+        let occ = eval::occupancy(&rec);
+        let want_example = seen_scenarios.insert(rec.scenario.clone());
+        let (outcome, image, render_cfg) = match &mut target {
+            Target::Local {
+                planner,
+                basis,
+                render,
+            } => {
+                let (o, img) = plan_local(planner.as_ref(), basis.as_ref(), render, &scene);
+                (o, img, *render)
+            }
+            Target::Remote { rt, client } => {
+                let t = Instant::now();
+                let r = rt.block_on(client.plan(req.clone()));
+                let latency_ms = t.elapsed().as_secs_f64() * 1e3;
+                let o = match r {
+                    Ok(r) => Outcome::from_response(&r.into_inner(), latency_ms),
+                    Err(_) => Outcome {
+                        trajectory: None,
+                        fallback: false,
+                        unparseable: false,
+                        latency_ms,
+                    },
+                };
+                let mut img = None;
+                let mut cfg = RenderConfig::default();
+                if want_example {
+                    let r = rt.block_on(client.render(req.clone()))?.into_inner();
+                    img = Some(
+                        image::load_from_memory_with_format(&r.png, image::ImageFormat::Png)?
+                            .to_rgb8(),
+                    );
+                    cfg.image_size = r.width;
+                }
+                (o, img, cfg)
+            }
+        };
+        if want_example && let Some(mut img) = image {
+            if let Ok(gt) = api::trajectory_from_proto(&rec.ground_truth, "ground_truth") {
+                render::draw_trajectory(&mut img, &render_cfg, &gt, GT_COLOR);
+            }
+            if let Some(t) = outcome.trajectory {
+                render::draw_trajectory(&mut img, &render_cfg, &t, PRED_COLOR);
+            }
+            examples.push((rec.scenario.clone(), img));
+        }
+        main_eval.add(&rec, &occ, &outcome)?;
+        for ((_, b), e) in baselines.iter().zip(base_evals.iter_mut()) {
+            let (o, _) = plan_local(b.as_ref(), None, &base_render, &scene);
+            e.add(&rec, &occ, &o)?;
+        }
+        progress.tick(i + 1);
+    }
+    eprintln!();
+    let mut summaries = vec![main_eval.summary(&main_name)];
+    for ((name, _), e) in baselines.iter().zip(&base_evals) {
+        summaries.push(e.summary(name));
+    }
+    println!("{}", eval::report::markdown(&summaries));
+    if let Some(p) = &args.json_out {
+        std::fs::write(p, serde_json::to_string_pretty(&summaries)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+        eprintln!("wrote {}", p.display());
+    }
+    if !examples.is_empty() {
+        write_grid(&args.grid_out, &examples)?;
+        eprintln!(
+            "wrote {} ({})",
+            args.grid_out.display(),
+            examples
+                .iter()
+                .map(|(s, _)| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Tiles the example images 4 per row, in the order given (row-major).
+fn write_grid(
+    path: &std::path::Path,
+    examples: &[(String, image::RgbImage)],
+) -> anyhow::Result<()> {
+    let side = examples.iter().map(|(_, i)| i.width()).max().unwrap_or(1);
+    let cols = examples.len().min(4) as u32;
+    let rows = (examples.len() as u32).div_ceil(cols);
+    let gap = 4;
+    let mut grid = image::RgbImage::from_pixel(
+        cols * (side + gap) - gap,
+        rows * (side + gap) - gap,
+        image::Rgb([255, 255, 255]),
+    );
+    for (k, (_, img)) in examples.iter().enumerate() {
+        let (c, r) = (k as u32 % cols, k as u32 / cols);
+        image::imageops::overlay(
+            &mut grid,
+            img,
+            (c * (side + gap)) as i64,
+            (r * (side + gap)) as i64,
+        );
+    }
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).ok();
+    }
+    grid.save(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
