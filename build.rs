@@ -1,11 +1,17 @@
 //! Compiles `proto/` with `protox` (pure Rust): no system `protoc` is needed.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let files = ["proto/bevvlm/v1/planner.proto", "proto/bevvlm/v1/dataset.proto"];
+    let files = [
+        "proto/bevvlm/v1/planner.proto",
+        "proto/bevvlm/v1/dataset.proto",
+    ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(files, ["proto"])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
-    std::fs::write(out.join("bevvlm_descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
+    std::fs::write(
+        out.join("bevvlm_descriptor.bin"),
+        prost::Message::encode_to_vec(&fds),
+    )?;
     tonic_prost_build::configure()
         .build_client(true)
         .build_server(true)

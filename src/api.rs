@@ -68,7 +68,10 @@ where
 {
     match E::try_from(raw) {
         Ok(v) if v != E::default() => Ok(v),
-        Ok(_) => Err(Error::invalid(field, "must be set (UNSPECIFIED is not accepted)")),
+        Ok(_) => Err(Error::invalid(
+            field,
+            "must be set (UNSPECIFIED is not accepted)",
+        )),
         Err(_) => Err(Error::invalid(field, format!("unknown enum value {raw}"))),
     }
 }
@@ -218,7 +221,10 @@ fn command(raw: i32) -> Result<Option<Command>> {
         Ok(proto::DrivingCommand::Straight) => Ok(Some(Command::Straight)),
         Ok(proto::DrivingCommand::Left) => Ok(Some(Command::Left)),
         Ok(proto::DrivingCommand::Right) => Ok(Some(Command::Right)),
-        Err(_) => Err(Error::invalid("command", format!("unknown enum value {raw}"))),
+        Err(_) => Err(Error::invalid(
+            "command",
+            format!("unknown enum value {raw}"),
+        )),
     }
 }
 
@@ -233,7 +239,10 @@ pub fn command_to_proto(c: Option<Command>) -> proto::DrivingCommand {
 }
 
 /// Validates the grid description and decodes the tensor.
-pub fn bev_from_proto(bev: &proto::BevTensor, limits: &TensorLimits) -> Result<crate::scene::BevGrid> {
+pub fn bev_from_proto(
+    bev: &proto::BevTensor,
+    limits: &TensorLimits,
+) -> Result<crate::scene::BevGrid> {
     let frame = GridFrame {
         extent: extent_from_proto(bev.extent.as_ref(), "bev.extent")?,
         row_dir: axis(bev.row_direction, "bev.row_direction")?,
@@ -259,7 +268,10 @@ pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<S
     };
     let pose = req.ego_pose.as_ref().map(pose).transpose()?;
     if req.return_global && pose.is_none() {
-        return Err(Error::invalid("ego_pose", "required when return_global is set"));
+        return Err(Error::invalid(
+            "ego_pose",
+            "required when return_global is set",
+        ));
     }
     if req.map_elements.len() > limits.max_map_elements {
         return Err(Error::invalid(
@@ -275,7 +287,10 @@ pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<S
     if total > limits.max_total_points {
         return Err(Error::invalid(
             "map_elements",
-            format!("{total} points in all, the limit is {}", limits.max_total_points),
+            format!(
+                "{total} points in all, the limit is {}",
+                limits.max_total_points
+            ),
         ));
     }
     let mut map = Vec::with_capacity(req.map_elements.len());
@@ -362,7 +377,11 @@ pub fn trajectory_from_proto(w: &[proto::Waypoint], field: &str) -> Result<Traje
     if w.len() != crate::scene::NUM_WAYPOINTS {
         return Err(Error::invalid(
             field,
-            format!("expected {} waypoints, got {}", crate::scene::NUM_WAYPOINTS, w.len()),
+            format!(
+                "expected {} waypoints, got {}",
+                crate::scene::NUM_WAYPOINTS,
+                w.len()
+            ),
         ));
     }
     Ok(std::array::from_fn(|i| crate::scene::Waypoint {

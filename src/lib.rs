@@ -13,6 +13,7 @@
 //! - [`batcher`]: the bounded queue and dynamic batcher in front of the planner.
 //! - [`server`]: tonic service, health, reflection, tower layers.
 //! - [`metrics`]: Prometheus metrics and the `/metrics` endpoint.
+//! - [`loadtest`]: the load generator behind `bevvlm loadtest` (closed / open loop, `/metrics` deltas).
 //! - [`model`]: Qwen2.5-VL in candle (vision tower, M-RoPE decoder, generation).
 //! - [`error`]: the error enum and its gRPC mapping.
 
@@ -20,9 +21,10 @@ pub mod api;
 pub mod batcher;
 pub mod cli;
 pub mod error;
-pub mod model;
 pub mod eval;
+pub mod loadtest;
 pub mod metrics;
+pub mod model;
 pub mod planner;
 pub mod proto;
 pub mod scene;

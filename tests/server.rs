@@ -26,7 +26,9 @@ fn loopback_config() -> ServerConfig {
 }
 
 async fn start(planner: Arc<dyn Planner>) -> ServerHandle {
-    let h = server::start(loopback_config(), planner).await.expect("server starts");
+    let h = server::start(loopback_config(), planner)
+        .await
+        .expect("server starts");
     tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
         .await
         .expect("ready in time")
@@ -163,10 +165,10 @@ async fn reflection_lists_the_service_v1_and_v1alpha() {
     use tokio_stream::StreamExt;
     let h = start(Arc::new(LaneFollow)).await;
     {
+        use tonic_reflection::pb::v1::ServerReflectionRequest;
         use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
         use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
         use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-        use tonic_reflection::pb::v1::ServerReflectionRequest;
         let mut c = ServerReflectionClient::new(channel(&h).await);
         let req = ServerReflectionRequest {
             host: String::new(),
@@ -186,10 +188,10 @@ async fn reflection_lists_the_service_v1_and_v1alpha() {
         assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
     }
     {
+        use tonic_reflection::pb::v1alpha::ServerReflectionRequest;
         use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient;
         use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest;
         use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse;
-        use tonic_reflection::pb::v1alpha::ServerReflectionRequest;
         let mut c = ServerReflectionClient::new(channel(&h).await);
         let req = ServerReflectionRequest {
             host: String::new(),
@@ -218,7 +220,10 @@ async fn metrics_expose_request_counts_and_stage_histograms() {
     bad.bev.as_mut().unwrap().dtype = 0;
     assert!(c.plan(bad).await.is_err());
     let body = http_get(h.metrics_addr.unwrap(), "/metrics").await;
-    assert!(body.starts_with("HTTP/1.0 200") || body.starts_with("HTTP/1.1 200"), "{body}");
+    assert!(
+        body.starts_with("HTTP/1.0 200") || body.starts_with("HTTP/1.1 200"),
+        "{body}"
+    );
     for needle in [
         "bevvlm_requests_total{code=\"OK\",method=\"bevvlm.v1.Planner/Plan\"} 1",
         "bevvlm_requests_total{code=\"INVALID_ARGUMENT\",method=\"bevvlm.v1.Planner/Plan\"} 1",
@@ -267,7 +272,12 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
     let mut c = client(&h).await;
     type Mutate = Box<dyn Fn(&mut PlanRequest)>;
     let cases: Vec<(&str, Mutate)> = vec![
-        ("bev.data", Box::new(|r| { r.bev.as_mut().unwrap().data.pop(); })),
+        (
+            "bev.data",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().data.pop();
+            }),
+        ),
         (
             "bev.data",
             Box::new(|r| {
@@ -287,13 +297,48 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
                 d[n - 1] = 0x7c;
             }),
         ),
-        ("bev.shape", Box::new(|r| { r.bev.as_mut().unwrap().shape.pop(); })),
-        ("bev.shape[1]", Box::new(|r| { r.bev.as_mut().unwrap().shape[1] = 0; })),
-        ("bev.shape[2]", Box::new(|r| { r.bev.as_mut().unwrap().shape[2] = 1_000_000; })),
-        ("bev.dtype", Box::new(|r| { r.bev.as_mut().unwrap().dtype = 17; })),
-        ("bev.dtype", Box::new(|r| { r.bev.as_mut().unwrap().dtype = 0; })),
-        ("bev.layout", Box::new(|r| { r.bev.as_mut().unwrap().layout = 9; })),
-        ("bev.row_direction", Box::new(|r| { r.bev.as_mut().unwrap().row_direction = 0; })),
+        (
+            "bev.shape",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().shape.pop();
+            }),
+        ),
+        (
+            "bev.shape[1]",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().shape[1] = 0;
+            }),
+        ),
+        (
+            "bev.shape[2]",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().shape[2] = 1_000_000;
+            }),
+        ),
+        (
+            "bev.dtype",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().dtype = 17;
+            }),
+        ),
+        (
+            "bev.dtype",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().dtype = 0;
+            }),
+        ),
+        (
+            "bev.layout",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().layout = 9;
+            }),
+        ),
+        (
+            "bev.row_direction",
+            Box::new(|r| {
+                r.bev.as_mut().unwrap().row_direction = 0;
+            }),
+        ),
         (
             "bev.col_direction",
             Box::new(|r| {
@@ -301,24 +346,47 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
                 b.col_direction = b.row_direction;
             }),
         ),
-        ("bev", Box::new(|r| { r.bev = None; })),
+        (
+            "bev",
+            Box::new(|r| {
+                r.bev = None;
+            }),
+        ),
         (
             "map_elements[0].points",
-            Box::new(|r| { r.map_elements[0].points.truncate(1); }),
+            Box::new(|r| {
+                r.map_elements[0].points.truncate(1);
+            }),
         ),
         (
             "map_elements[1].points[0].y",
-            Box::new(|r| { r.map_elements[1].points[0].y = f64::INFINITY; }),
+            Box::new(|r| {
+                r.map_elements[1].points[0].y = f64::INFINITY;
+            }),
         ),
         (
             "map_elements[0].points[1].x",
-            Box::new(|r| { r.map_elements[0].points[1].x = f64::NAN; }),
+            Box::new(|r| {
+                r.map_elements[0].points[1].x = f64::NAN;
+            }),
         ),
-        ("map_elements[0].map_class", Box::new(|r| { r.map_elements[0].map_class = 99; })),
-        ("map_elements[0].frame", Box::new(|r| { r.map_elements[0].frame = 0; })),
+        (
+            "map_elements[0].map_class",
+            Box::new(|r| {
+                r.map_elements[0].map_class = 99;
+            }),
+        ),
+        (
+            "map_elements[0].frame",
+            Box::new(|r| {
+                r.map_elements[0].frame = 0;
+            }),
+        ),
         (
             "ego_pose.rotation",
-            Box::new(|r| { r.ego_pose.as_mut().unwrap().rotation.as_mut().unwrap().w *= 2.0; }),
+            Box::new(|r| {
+                r.ego_pose.as_mut().unwrap().rotation.as_mut().unwrap().w *= 2.0;
+            }),
         ),
         (
             "ego_pose.rotation",
@@ -326,9 +394,24 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
                 r.ego_pose.as_mut().unwrap().rotation = Some(proto::Quaternion::default());
             }),
         ),
-        ("ego_pose", Box::new(|r| { r.ego_pose = None; })),
-        ("ego_status.velocity_x", Box::new(|r| { r.ego_status.as_mut().unwrap().velocity_x = f64::NAN; })),
-        ("command", Box::new(|r| { r.command = 12; })),
+        (
+            "ego_pose",
+            Box::new(|r| {
+                r.ego_pose = None;
+            }),
+        ),
+        (
+            "ego_status.velocity_x",
+            Box::new(|r| {
+                r.ego_status.as_mut().unwrap().velocity_x = f64::NAN;
+            }),
+        ),
+        (
+            "command",
+            Box::new(|r| {
+                r.command = 12;
+            }),
+        ),
     ];
     for (field, mutate) in &cases {
         let mut req = straight();

@@ -187,7 +187,10 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         {
             let mut q = sh.queue.lock().expect("queue lock");
             if q.closed {
-                sh.metrics.rejected.with_label_values(&["unavailable"]).inc();
+                sh.metrics
+                    .rejected
+                    .with_label_values(&["unavailable"])
+                    .inc();
                 return Err(Error::Unavailable("the server is draining".into()));
             }
             if q.len >= sh.cfg.queue_capacity {
@@ -421,7 +424,11 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn full_batch_goes_at_once_and_results_match_jobs() {
         let sizes = Arc::new(Mutex::new(Vec::new()));
-        let b = Batcher::spawn(cfg(4, 10_000, 16), Arc::new(Metrics::new()), slow_double(1, sizes.clone()));
+        let b = Batcher::spawn(
+            cfg(4, 10_000, 16),
+            Arc::new(Metrics::new()),
+            slow_double(1, sizes.clone()),
+        );
         let t = Instant::now();
         let futs: Vec<_> = (0..4u32)
             .map(|i| {
@@ -442,7 +449,11 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn partial_batch_goes_after_the_queue_delay() {
         let sizes = Arc::new(Mutex::new(Vec::new()));
-        let b = Batcher::spawn(cfg(8, 50, 16), Arc::new(Metrics::new()), slow_double(0, sizes.clone()));
+        let b = Batcher::spawn(
+            cfg(8, 50, 16),
+            Arc::new(Metrics::new()),
+            slow_double(0, sizes.clone()),
+        );
         let t = Instant::now();
         let d = b.submit(21, Priority::Normal, None).await.unwrap();
         assert_eq!(d.result, 42);
@@ -459,7 +470,9 @@ mod tests {
         let mut held = Vec::new();
         for i in 0..3u32 {
             let b = b.clone();
-            held.push(tokio::spawn(async move { b.submit(i, Priority::Normal, None).await }));
+            held.push(tokio::spawn(async move {
+                b.submit(i, Priority::Normal, None).await
+            }));
             tokio::time::sleep(Duration::from_millis(30)).await;
         }
         let t = Instant::now();
@@ -489,7 +502,11 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(20)).await;
         let t = Instant::now();
         let err = b
-            .submit(1, Priority::Normal, Some(Instant::now() + Duration::from_millis(60)))
+            .submit(
+                1,
+                Priority::Normal,
+                Some(Instant::now() + Duration::from_millis(60)),
+            )
             .await
             .unwrap_err();
         assert!(matches!(err, Error::DeadlineExceeded(_)), "{err}");
@@ -505,7 +522,11 @@ mod tests {
         let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), |j: Vec<u32>| j);
         b.set_expected_service_time(Duration::from_millis(500));
         let err = b
-            .submit(1, Priority::Normal, Some(Instant::now() + Duration::from_millis(100)))
+            .submit(
+                1,
+                Priority::Normal,
+                Some(Instant::now() + Duration::from_millis(100)),
+            )
             .await
             .unwrap_err();
         assert!(matches!(err, Error::DeadlineExceeded(_)));
@@ -542,13 +563,22 @@ mod tests {
     async fn higher_priority_goes_first() {
         let order = Arc::new(Mutex::new(Vec::new()));
         let o2 = order.clone();
-        let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), move |jobs: Vec<u32>| {
-            o2.lock().unwrap().extend(jobs.iter().copied());
-            std::thread::sleep(Duration::from_millis(80));
-            jobs
-        });
+        let b = Batcher::spawn(
+            cfg(1, 0, 8),
+            Arc::new(Metrics::new()),
+            move |jobs: Vec<u32>| {
+                o2.lock().unwrap().extend(jobs.iter().copied());
+                std::thread::sleep(Duration::from_millis(80));
+                jobs
+            },
+        );
         let mut hs = Vec::new();
-        for (i, p) in [(0, Priority::Normal), (1, Priority::Low), (2, Priority::Normal), (3, Priority::High)] {
+        for (i, p) in [
+            (0, Priority::Normal),
+            (1, Priority::Low),
+            (2, Priority::Normal),
+            (3, Priority::High),
+        ] {
             let b = b.clone();
             hs.push(tokio::spawn(async move { b.submit(i, p, None).await }));
             tokio::time::sleep(Duration::from_millis(10)).await;

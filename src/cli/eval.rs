@@ -190,13 +190,15 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let baselines: Vec<(String, Box<dyn Planner>)> = if args.no_baselines {
         vec![]
     } else {
-        vec![
+        let all: Vec<(String, Box<dyn Planner>)> = vec![
             (
                 ConstantVelocity::MODEL_ID.into(),
                 Box::new(ConstantVelocity),
             ),
             (LaneFollow::MODEL_ID.into(), Box::new(LaneFollow)),
-        ]
+        ];
+        // A baseline under evaluation is not repeated as its own comparison.
+        all.into_iter().filter(|(n, _)| *n != main_name).collect()
     };
     let base_render = RenderConfig::default();
     let (total, recs) = records(&args)?;

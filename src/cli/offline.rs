@@ -33,7 +33,10 @@ pub struct RenderArgs {
 
 pub fn render(args: RenderArgs) -> anyhow::Result<()> {
     let rec = args.source.load()?;
-    let req = rec.request.as_ref().context("scene record has no request")?;
+    let req = rec
+        .request
+        .as_ref()
+        .context("scene record has no request")?;
     let scene = api::scene_from_request(req, &Limits::default())?;
     let basis = args.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
     let cfg = RenderConfig {

@@ -173,7 +173,11 @@ pub fn collisions_oriented(traj: &Trajectory, occ: &Occupancy) -> [bool; NUM_WAY
             [traj[t - 1].x, traj[t - 1].y]
         };
         let (dx, dy) = (traj[t].x - prev[0], traj[t].y - prev[1]);
-        let yaw = if dx.hypot(dy) > 1e-3 { dy.atan2(dx) } else { 0.0 };
+        let yaw = if dx.hypot(dy) > 1e-3 {
+            dy.atan2(dx)
+        } else {
+            0.0
+        };
         let ego = OrientedBox {
             x: traj[t].x + EGO_FORWARD_OFFSET_M * yaw.cos(),
             y: traj[t].y + EGO_FORWARD_OFFSET_M * yaw.sin(),

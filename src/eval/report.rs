@@ -25,12 +25,18 @@ pub fn markdown(summaries: &[EvalSummary]) -> String {
         ("UniAD convention (value at t)", false),
     ] {
         let _ = writeln!(s, "**L2 (m), {title}**\n");
-        let _ = writeln!(s, "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|"
+        );
         for e in summaries {
             let _ = writeln!(s, "{}", row(&e.planner, &e.overall.l2, stp3, 1.0));
         }
         let _ = writeln!(s, "\n**Collision rate (%), {title}**\n");
-        let _ = writeln!(s, "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|");
+        let _ = writeln!(
+            s,
+            "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|"
+        );
         for e in summaries {
             let _ = writeln!(s, "{}", row(&e.planner, &e.overall.collision, stp3, 100.0));
         }
@@ -40,9 +46,16 @@ pub fn markdown(summaries: &[EvalSummary]) -> String {
         s,
         "**Collision rate (%), heading-rotated footprint vs oriented boxes, ST-P3 averaging**\n"
     );
-    let _ = writeln!(s, "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| planner | 1 s | 2 s | 3 s | avg |\n|---|---|---|---|---|"
+    );
     for e in summaries {
-        let _ = writeln!(s, "{}", row(&e.planner, &e.overall.collision_oriented, true, 100.0));
+        let _ = writeln!(
+            s,
+            "{}",
+            row(&e.planner, &e.overall.collision_oriented, true, 100.0)
+        );
     }
     let _ = writeln!(
         s,

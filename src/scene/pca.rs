@@ -10,17 +10,18 @@
 //!   frame); useful for inspection and when no basis has been fitted yet.
 //!
 //! Numerics: the covariance of the (strided, deterministic) pixel sample is accumulated in `f64`
-//! from centred data; the top three eigenvectors come from Lanczos iteration with full
-//! re-orthogonalisation on the `C x C` covariance (`C` up to 1024) and an implicit-QL solve of the
-//! small tridiagonal matrix, with a residual-based convergence check. Everything is
-//! deterministic: fixed sampling, a fixed pseudo-random start vector, a fixed sign convention.
+//! from shifted data (block sums of 64 products in `f32`); the top three eigenvectors come from
+//! Lanczos iteration with full re-orthogonalisation on the `C x C` covariance (`C` up to 1024)
+//! and an implicit-QL solve of the small tridiagonal matrix, with a residual-based convergence
+//! check. Everything is deterministic: fixed sampling, a fixed pseudo-random start vector, a
+//! fixed sign convention, and SSE2-only kernels (the same rounding on every x86_64 host).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use super::BevGrid;
+use super::{AxisDir, BevGrid};
 use crate::error::{Error, Result};
 
 /// Pixels sampled from a frame for a per-frame fit. The covariance costs `samples * C^2 / 2`
@@ -119,12 +120,15 @@ impl PcaBasis {
         let stride = total.div_ceil(PERCENTILE_CAP).max(1);
         let mut proj: [Vec<f32>; 3] = Default::default();
         let mut k = 0usize;
+        let w = [&components[0][..], &components[1][..], &components[2][..]];
+        let mut scratch = vec![0f32; c];
         for g in &grids {
-            for p in sample_indices(g.rows * g.cols, samples_per_grid) {
-                if k % stride == 0 {
+            for p in sample_indices(g, samples_per_grid) {
+                if k.is_multiple_of(stride) {
                     let x = &g.data[p * c..(p + 1) * c];
-                    for (comp, out) in components.iter().zip(proj.iter_mut()) {
-                        out.push(centred_dot(x, &mean, comp));
+                    let v = kernels::pixel(x, &mean, w, &mut scratch);
+                    for (out, v) in proj.iter_mut().zip(v) {
+                        out.push(v);
                     }
                 }
                 k += 1;
@@ -195,10 +199,10 @@ impl PcaBasis {
         let comps = bytes(&mut self.components.iter().flatten());
         let lo = bytes(&mut self.lo.iter());
         let hi = bytes(&mut self.hi.iter());
-        let view = |shape: Vec<usize>, data: &[u8]| {
+        fn view(shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> {
             TensorView::new(Dtype::F32, shape, data)
                 .map_err(|e| Error::Internal(format!("PCA basis: {e}")))
-        };
+        }
         let tensors = vec![
             ("mean", view(vec![c], &mean)?),
             ("components", view(vec![3, c], &comps)?),
@@ -268,7 +272,11 @@ impl PcaBasis {
         let (hs, hi) = read("hi")?;
         let c = match ms[..] {
             [c] if c > 0 => c,
-            _ => return Err(bad(format!("tensor `mean` has shape {ms:?}, expected [C > 0]"))),
+            _ => {
+                return Err(bad(format!(
+                    "tensor `mean` has shape {ms:?}, expected [C > 0]"
+                )));
+            }
         };
         if cs != [3, c] {
             return Err(bad(format!(
@@ -277,7 +285,9 @@ impl PcaBasis {
         }
         for (name, s) in [("lo", &ls), ("hi", &hs)] {
             if s[..] != [3] {
-                return Err(bad(format!("tensor `{name}` has shape {s:?}, expected [3]")));
+                return Err(bad(format!(
+                    "tensor `{name}` has shape {s:?}, expected [3]"
+                )));
             }
         }
         let basis = PcaBasis {
@@ -290,7 +300,9 @@ impl PcaBasis {
         let ev = match meta.get("explained_variance") {
             None => None,
             Some(s) => Some(serde_json::from_str::<[f32; 3]>(s).map_err(|e| {
-                bad(format!("metadata `explained_variance` is not [f, f, f]: {e}"))
+                bad(format!(
+                    "metadata `explained_variance` is not [f, f, f]: {e}"
+                ))
             })?),
         };
         Ok((basis, ev))
@@ -451,11 +463,36 @@ fn sample_count(n: usize, per_grid: usize) -> usize {
     n.min(per_grid)
 }
 
-/// `min(n, k)` pixel indices evenly strided over `0..n` (`i * n / k`): deterministic, and a
-/// non-integer step avoids sampling only a few columns of the grid.
-fn sample_indices(n: usize, k: usize) -> impl Iterator<Item = usize> {
+/// `min(rows * cols, k)` pixel indices (into `g.data` / `c`), evenly strided (`i * n / k`) over
+/// the cells in a *canonical ego order* (front to back, then left to right) rather than the
+/// grid's storage order: the same scene stored in another orientation (forward-up HWC,
+/// BEVFusion CHW, ...) samples the same cells, so a per-frame fit and the image come out the
+/// same. Deterministic; the non-integer step avoids sampling only a few columns.
+fn sample_indices(g: &BevGrid, k: usize) -> impl Iterator<Item = usize> + '_ {
+    let n = g.rows * g.cols;
     let k = sample_count(n, k);
-    (0..k).map(move |i| ((i as u128 * n as u128) / k as u128) as usize)
+    let f = &g.frame;
+    // Canonical order: outer index along EGO x from the front, inner along EGO y from the left.
+    let (nx, ny) = if f.row_dir.is_x() {
+        (g.rows, g.cols)
+    } else {
+        (g.cols, g.rows)
+    };
+    let along = |dir: AxisDir, n: usize, i: usize| match dir {
+        // Index grows toward the back / the right: canonical order already.
+        AxisDir::Backward | AxisDir::Right => i,
+        AxisDir::Forward | AxisDir::Left => n - 1 - i,
+    };
+    (0..k).map(move |i| {
+        let q = ((i as u128 * n as u128) / k as u128) as usize;
+        let (ix, iy) = (q / ny, q % ny);
+        let (r, c) = if f.row_dir.is_x() {
+            (along(f.row_dir, nx, ix), along(f.col_dir, ny, iy))
+        } else {
+            (along(f.row_dir, ny, iy), along(f.col_dir, nx, ix))
+        };
+        r * g.cols + c
+    })
 }
 
 /// `(lo, hi)` percentiles ([`PERCENTILES`]) of `v` (reordered in place); `(0, 0)` when empty.
@@ -469,28 +506,6 @@ fn percentiles(v: &mut [f32]) -> (f32, f32) {
     let lo = *v.select_nth_unstable_by(il, f32::total_cmp).1;
     let hi = *v.select_nth_unstable_by(ih, f32::total_cmp).1;
     (lo, hi)
-}
-
-/// `comp . (x - mean)` with 8 independent lanes (vectorises without fast-math).
-fn centred_dot(x: &[f32], mean: &[f32], comp: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    let (xc, xr) = x.split_at(x.len() / 8 * 8);
-    let (mc, mr) = mean.split_at(xc.len());
-    let (cc, cr) = comp.split_at(xc.len());
-    for ((x, m), w) in xc
-        .chunks_exact(8)
-        .zip(mc.chunks_exact(8))
-        .zip(cc.chunks_exact(8))
-    {
-        for l in 0..8 {
-            acc[l] += (x[l] - m[l]) * w[l];
-        }
-    }
-    let mut s: f32 = acc.iter().sum();
-    for ((x, m), w) in xr.iter().zip(mr).zip(cr) {
-        s += (x - m) * w;
-    }
-    s
 }
 
 /// Sums gathered in the projection pass.
@@ -515,12 +530,11 @@ impl ProjStats {
 }
 
 /// Projects every pixel onto the three components (`out`: 3 values per pixel) in one pass over
-/// the grid, gathering what the explained variance needs. The inner loop runs over contiguous
-/// channels with 8 independent lanes per accumulator so it vectorises; per-row `f32` partial
-/// sums are flushed into `f64`.
+/// the grid, gathering what the explained variance needs. The per-pixel work is
+/// [`kernels::pixel`] over contiguous channels; per-row `f32` partial sums are flushed into
+/// `f64`.
 fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
     let c = grid.channels;
-    let split = c / 8 * 8;
     let mut stats = ProjStats {
         proj_sum: [0.0; 3],
         proj_sq: [0.0; 3],
@@ -528,12 +542,12 @@ fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
         chan_sum: vec![0.0; c],
         n: grid.rows * grid.cols,
     };
-    let (m, w0, w1, w2) = (
-        &b.mean[..],
+    let m = &b.mean[..];
+    let w = [
         &b.components[0][..],
         &b.components[1][..],
         &b.components[2][..],
-    );
+    ];
     let mut row_chan = vec![0f32; c];
     for (row, out_row) in grid
         .data
@@ -543,42 +557,13 @@ fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
         row_chan.fill(0.0);
         let mut row_sq = 0f64;
         for (x, o) in row.chunks_exact(c).zip(out_row.chunks_exact_mut(3)) {
-            let mut a0 = [0f32; 8];
-            let mut a1 = [0f32; 8];
-            let mut a2 = [0f32; 8];
-            let mut aq = [0f32; 8];
-            for (((((x, m), w0), w1), w2), rc) in x[..split]
-                .chunks_exact(8)
-                .zip(m[..split].chunks_exact(8))
-                .zip(w0[..split].chunks_exact(8))
-                .zip(w1[..split].chunks_exact(8))
-                .zip(w2[..split].chunks_exact(8))
-                .zip(row_chan[..split].chunks_exact_mut(8))
-            {
-                for l in 0..8 {
-                    let d = x[l] - m[l];
-                    a0[l] += d * w0[l];
-                    a1[l] += d * w1[l];
-                    a2[l] += d * w2[l];
-                    aq[l] += d * d;
-                    rc[l] += d;
-                }
-            }
-            let mut p = [a0, a1, a2].map(|a| a.iter().sum::<f32>());
-            let mut q: f32 = aq.iter().sum();
-            for j in split..c {
-                let d = x[j] - m[j];
-                p[0] += d * w0[j];
-                p[1] += d * w1[j];
-                p[2] += d * w2[j];
-                q += d * d;
-                row_chan[j] += d;
-            }
+            let [p0, p1, p2, q] = kernels::pixel(x, m, w, &mut row_chan);
+            let p = [p0, p1, p2];
             o.copy_from_slice(&p);
             row_sq += q as f64;
-            for k in 0..3 {
-                stats.proj_sum[k] += p[k] as f64;
-                stats.proj_sq[k] += (p[k] as f64) * (p[k] as f64);
+            for ((s, q), &v) in stats.proj_sum.iter_mut().zip(&mut stats.proj_sq).zip(&p) {
+                *s += v as f64;
+                *q += (v as f64) * (v as f64);
             }
         }
         stats.sq += row_sq;
@@ -614,6 +599,8 @@ impl Fitted {
 /// in `f64`. Blocking turns `samples` passes over the `C x C` matrix into `samples / 64`, which
 /// is what makes `C = 512` affordable.
 const GRAM_BLOCK: usize = 64;
+/// Pixels averaged for the Gram pass's shift (see `fit_core`).
+const SHIFT_SAMPLES: usize = 256;
 
 /// Mean, covariance and top-3 eigenvectors of the strided sample of `grids`. Callers have
 /// checked that all grids are consistent and share the channel count.
@@ -621,33 +608,40 @@ fn fit_core(grids: &[&BevGrid], per_grid: usize) -> Fitted {
     let c = grids[0].channels;
     let samples = || {
         grids.iter().flat_map(move |g| {
-            sample_indices(g.rows * g.cols, per_grid).map(move |p| &g.data[p * c..(p + 1) * c])
+            sample_indices(g, per_grid).map(move |p| &g.data[p * c..(p + 1) * c])
         })
     };
-    // Pass 1: the mean, so the Gram pass works on centred data (no catastrophic cancellation
-    // for features with a large offset).
-    let mut sum = vec![0f64; c];
-    let mut n = 0usize;
-    for x in samples() {
-        for (s, v) in sum.iter_mut().zip(x) {
+    // Shift: the mean of a small strided sub-sample of the first grid. The Gram pass works on
+    // x - shift, and cov = E[(x - s)(x - s)^T] - (m - s)(m - s)^T is exact for any s; with s
+    // close to the mean m the correction is small, so features with a large common offset do
+    // not lose precision to cancellation. This saves a full pass over the samples (a cache and
+    // TLB miss per sampled pixel) compared to computing the exact mean first.
+    let mut shift = vec![0f64; c];
+    let mut ns = 0usize;
+    for p in sample_indices(grids[0], per_grid.min(SHIFT_SAMPLES)) {
+        for (s, v) in shift.iter_mut().zip(&grids[0].data[p * c..(p + 1) * c]) {
             *s += *v as f64;
         }
-        n += 1;
+        ns += 1;
     }
-    let mean: Vec<f64> = sum.iter().map(|s| s / n.max(1) as f64).collect();
-    let mean32: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
+    let shift32: Vec<f32> = shift
+        .iter()
+        .map(|s| (s / ns.max(1) as f64) as f32)
+        .collect();
 
-    // Pass 2: blocked Gram matrix of the centred samples (upper triangle), channel-major blocks
-    // so each entry is a contiguous dot product.
+    // One pass: blocked Gram matrix of the shifted samples (upper triangle), channel-major
+    // blocks so each entry is a contiguous dot product; the block row sums give the mean.
     let mut gram = vec![0f64; c * c];
     let mut dsum = vec![0f64; c];
     let mut block = vec![[0f32; GRAM_BLOCK]; c];
     let mut nb = 0;
+    let mut n = 0usize;
     for x in samples() {
-        for ((row, v), m) in block.iter_mut().zip(x).zip(&mean32) {
+        for ((row, v), m) in block.iter_mut().zip(x).zip(&shift32) {
             row[nb] = v - m;
         }
         nb += 1;
+        n += 1;
         if nb == GRAM_BLOCK {
             gram_block(&block, &mut gram, &mut dsum);
             nb = 0;
@@ -659,8 +653,8 @@ fn fit_core(grids: &[&BevGrid], per_grid: usize) -> Fitted {
         }
         gram_block(&block, &mut gram, &mut dsum);
     }
-    // Covariance (population): G / n - dbar dbar^T, dbar being the (tiny) residual mean of the
-    // f32-centred data. Mirror into a full symmetric matrix for the row-wise mat-vec.
+    // Covariance (population): G / n - dbar dbar^T, dbar = mean - shift. Mirror into a full
+    // symmetric matrix for the row-wise mat-vec.
     let nf = n.max(1) as f64;
     let dbar: Vec<f64> = dsum.iter().map(|s| s / nf).collect();
     for i in 0..c {
@@ -672,7 +666,11 @@ fn fit_core(grids: &[&BevGrid], per_grid: usize) -> Fitted {
     }
     let trace: f64 = (0..c).map(|i| gram[i * c + i].max(0.0)).sum();
     let (components, eigenvalues) = top3_eigen(&gram, c);
-    let mean = mean.iter().zip(&dbar).map(|(m, d)| m + d).collect();
+    let mean = shift32
+        .iter()
+        .zip(&dbar)
+        .map(|(&s, d)| s as f64 + d)
+        .collect();
     Fitted {
         mean,
         components,
@@ -681,48 +679,176 @@ fn fit_core(grids: &[&BevGrid], per_grid: usize) -> Fitted {
     }
 }
 
-/// Adds one block's Gram matrix (upper triangle) to `gram` and its row sums to `dsum`. Four
-/// columns at a time share each load of row `i`.
+/// Adds one block's Gram matrix (upper triangle, plus a few harmless lower entries) to `gram`
+/// and its row sums to `dsum`. Rows are taken in pairs against four columns at a time
+/// ([`kernels::dot2x4`]): six loads per 32 multiply-adds instead of two per four.
 fn gram_block(block: &[[f32; GRAM_BLOCK]], gram: &mut [f64], dsum: &mut [f64]) {
     let c = block.len();
-    for (i, a) in block.iter().enumerate() {
-        dsum[i] += a.iter().map(|&v| v as f64).sum::<f64>();
-        let g = &mut gram[i * c..(i + 1) * c];
+    for (s, a) in dsum.iter_mut().zip(block) {
+        *s += a.iter().map(|&v| v as f64).sum::<f64>();
+    }
+    let mut i = 0;
+    while i < c {
+        let i1 = (i + 1).min(c - 1);
+        let (a0, a1) = (&block[i], &block[i1]);
         let mut j = i;
-        while j + 4 <= c {
-            let d = dot4(a, &block[j], &block[j + 1], &block[j + 2], &block[j + 3]);
-            for (k, v) in d.iter().enumerate() {
-                g[j + k] += *v as f64;
+        while j < c {
+            let cols = [
+                j,
+                (j + 1).min(c - 1),
+                (j + 2).min(c - 1),
+                (j + 3).min(c - 1),
+            ];
+            let d = kernels::dot2x4(a0, a1, cols.map(|k| &block[k]));
+            for (k, &col) in cols.iter().enumerate().take(c - j) {
+                gram[i * c + col] += d[0][k] as f64;
+                if i1 != i {
+                    gram[i1 * c + col] += d[1][k] as f64;
+                }
             }
             j += 4;
         }
-        while j < c {
-            let d = dot4(a, &block[j], &block[j], &block[j], &block[j]);
-            g[j] += d[0] as f64;
-            j += 1;
-        }
+        i += 2;
     }
 }
 
-#[inline(always)]
-fn dot4(
-    a: &[f32; GRAM_BLOCK],
-    b0: &[f32; GRAM_BLOCK],
-    b1: &[f32; GRAM_BLOCK],
-    b2: &[f32; GRAM_BLOCK],
-    b3: &[f32; GRAM_BLOCK],
-) -> [f32; 4] {
-    let mut acc = [[0f32; 8]; 4];
-    for k in (0..GRAM_BLOCK).step_by(8) {
-        for l in 0..8 {
-            let x = a[k + l];
-            acc[0][l] += x * b0[k + l];
-            acc[1][l] += x * b1[k + l];
-            acc[2][l] += x * b2[k + l];
-            acc[3][l] += x * b3[k + l];
+/// The two hot loops, vectorised by hand.
+///
+/// LLVM scalarises multi-accumulator reductions written with `[f32; N]` lane arrays and then
+/// re-packs them with shuffles (measured: 4-8x slower than the intrinsics below), so on x86_64
+/// these use SSE2 intrinsics, which every x86_64 CPU has (no runtime detection, and identical
+/// rounding on every host: no FMA). Other targets get the portable lane-array version.
+mod kernels {
+    use super::GRAM_BLOCK;
+
+    /// `[w0 . d, w1 . d, w2 . d, d . d]` with `d = x - m`, summed in 4 lanes then pairwise;
+    /// also adds `d` to `dsum` (channel sums for the total variance).
+    #[cfg(target_arch = "x86_64")]
+    pub fn pixel(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
+        use std::arch::x86_64::*;
+        let c = x.len();
+        assert!(m.len() == c && dsum.len() == c && w.iter().all(|v| v.len() == c));
+        let n = c / 4 * 4;
+        // SAFETY: every load / store touches 4 floats at offset i with i + 4 <= n <= c, and all
+        // six slices have length c (asserted above). SSE2 is part of the x86_64 baseline.
+        let (mut out, h) = unsafe {
+            let mut s0 = _mm_setzero_ps();
+            let mut s1 = _mm_setzero_ps();
+            let mut s2 = _mm_setzero_ps();
+            let mut sq = _mm_setzero_ps();
+            let mut i = 0;
+            while i < n {
+                let d = _mm_sub_ps(
+                    _mm_loadu_ps(x.as_ptr().add(i)),
+                    _mm_loadu_ps(m.as_ptr().add(i)),
+                );
+                s0 = _mm_add_ps(s0, _mm_mul_ps(d, _mm_loadu_ps(w[0].as_ptr().add(i))));
+                s1 = _mm_add_ps(s1, _mm_mul_ps(d, _mm_loadu_ps(w[1].as_ptr().add(i))));
+                s2 = _mm_add_ps(s2, _mm_mul_ps(d, _mm_loadu_ps(w[2].as_ptr().add(i))));
+                sq = _mm_add_ps(sq, _mm_mul_ps(d, d));
+                let ds = dsum.as_mut_ptr().add(i);
+                _mm_storeu_ps(ds, _mm_add_ps(_mm_loadu_ps(ds), d));
+                i += 4;
+            }
+            let mut lanes = [[0f32; 4]; 4];
+            for (l, v) in lanes.iter_mut().zip([s0, s1, s2, sq]) {
+                _mm_storeu_ps(l.as_mut_ptr(), v);
+            }
+            (lanes.map(hsum), n)
+        };
+        for j in h..c {
+            let d = x[j] - m[j];
+            out[0] += d * w[0][j];
+            out[1] += d * w[1][j];
+            out[2] += d * w[2][j];
+            out[3] += d * d;
+            dsum[j] += d;
+        }
+        out
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    pub fn pixel(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
+        let mut acc = [[0f32; 4]; 4];
+        let n = x.len() / 4 * 4;
+        for i in (0..n).step_by(4) {
+            for l in 0..4 {
+                let d = x[i + l] - m[i + l];
+                acc[0][l] += d * w[0][i + l];
+                acc[1][l] += d * w[1][i + l];
+                acc[2][l] += d * w[2][i + l];
+                acc[3][l] += d * d;
+                dsum[i + l] += d;
+            }
+        }
+        let mut out = acc.map(hsum);
+        for j in n..x.len() {
+            let d = x[j] - m[j];
+            out[0] += d * w[0][j];
+            out[1] += d * w[1][j];
+            out[2] += d * w[2][j];
+            out[3] += d * d;
+            dsum[j] += d;
+        }
+        out
+    }
+
+    fn hsum(a: [f32; 4]) -> f32 {
+        (a[0] + a[1]) + (a[2] + a[3])
+    }
+
+    /// Dot products of rows `a0` and `a1` with four columns `b` over one Gram block:
+    /// `[[a0 . b[k]], [a1 . b[k]]]`. Eight accumulators share each load.
+    #[cfg(target_arch = "x86_64")]
+    pub fn dot2x4(
+        a0: &[f32; GRAM_BLOCK],
+        a1: &[f32; GRAM_BLOCK],
+        b: [&[f32; GRAM_BLOCK]; 4],
+    ) -> [[f32; 4]; 2] {
+        use std::arch::x86_64::*;
+        // SAFETY: all arrays hold GRAM_BLOCK floats (a multiple of 4); each load reads 4 floats
+        // at offset i with i + 4 <= GRAM_BLOCK.
+        unsafe {
+            let mut s0 = [_mm_setzero_ps(); 4];
+            let mut s1 = [_mm_setzero_ps(); 4];
+            let mut i = 0;
+            while i < GRAM_BLOCK {
+                let x0 = _mm_loadu_ps(a0.as_ptr().add(i));
+                let x1 = _mm_loadu_ps(a1.as_ptr().add(i));
+                for k in 0..4 {
+                    let y = _mm_loadu_ps(b[k].as_ptr().add(i));
+                    s0[k] = _mm_add_ps(s0[k], _mm_mul_ps(x0, y));
+                    s1[k] = _mm_add_ps(s1[k], _mm_mul_ps(x1, y));
+                }
+                i += 4;
+            }
+            let mut lanes = [[[0f32; 4]; 4]; 2];
+            for (l, s) in lanes.iter_mut().zip([s0, s1]) {
+                for (lk, v) in l.iter_mut().zip(s) {
+                    _mm_storeu_ps(lk.as_mut_ptr(), v);
+                }
+            }
+            lanes.map(|l| l.map(hsum))
         }
     }
-    acc.map(|v| v.iter().sum())
+
+    #[cfg(not(target_arch = "x86_64"))]
+    pub fn dot2x4(
+        a0: &[f32; GRAM_BLOCK],
+        a1: &[f32; GRAM_BLOCK],
+        b: [&[f32; GRAM_BLOCK]; 4],
+    ) -> [[f32; 4]; 2] {
+        let mut acc = [[[0f32; 4]; 4]; 2];
+        for i in (0..GRAM_BLOCK).step_by(4) {
+            for (k, bk) in b.iter().enumerate() {
+                for l in 0..4 {
+                    acc[0][k][l] += a0[i + l] * bk[i + l];
+                    acc[1][k][l] += a1[i + l] * bk[i + l];
+                }
+            }
+        }
+        acc.map(|r| r.map(hsum))
+    }
 }
 
 /// Deterministic pseudo-random numbers in `[-1, 1)` (SplitMix64), for Lanczos start vectors.
@@ -958,4 +1084,384 @@ fn tridiagonal_eigen(d: &[f64], e: &[f64]) -> (Vec<f64>, Vec<f64>) {
         }
     }
     (d, z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::{Extent, GridFrame};
+
+    fn unit(v: &mut [f64]) {
+        let n = dot64(v, v).sqrt();
+        v.iter_mut().for_each(|x| *x /= n);
+    }
+
+    /// `k` random orthonormal vectors in `c` dimensions (Gram-Schmidt).
+    fn orthonormal(rng: &mut SplitMix, k: usize, c: usize) -> Vec<Vec<f64>> {
+        let mut q: Vec<Vec<f64>> = Vec::new();
+        for _ in 0..k {
+            let mut v: Vec<f64> = (0..c).map(|_| rng.next()).collect();
+            reorthogonalise(&mut v, &q);
+            unit(&mut v);
+            q.push(v);
+        }
+        q
+    }
+
+    /// Approximately Gaussian (sum of 4 uniforms, unit variance).
+    fn gauss(rng: &mut SplitMix) -> f64 {
+        (0..4).map(|_| rng.next()).sum::<f64>() * (3.0f64 / 4.0).sqrt()
+    }
+
+    /// A 64 x 64 grid of `c` channels: offset + coefficients with standard deviations `sd` along
+    /// a random orthonormal basis, plus isotropic noise. Returns the grid and the basis.
+    fn planted(c: usize, sd: [f64; 3], noise: f64, seed: u64) -> (BevGrid, Vec<Vec<f64>>) {
+        let mut rng = SplitMix(seed);
+        let u = orthonormal(&mut rng, 3, c);
+        let offset: Vec<f64> = (0..c).map(|_| 10.0 * rng.next()).collect();
+        let (rows, cols) = (64, 64);
+        let mut data = Vec::with_capacity(rows * cols * c);
+        for _ in 0..rows * cols {
+            let a = sd.map(|s| s * gauss(&mut rng));
+            for j in 0..c {
+                let v = offset[j]
+                    + a[0] * u[0][j]
+                    + a[1] * u[1][j]
+                    + a[2] * u[2][j]
+                    + noise * gauss(&mut rng);
+                data.push(v as f32);
+            }
+        }
+        let g = BevGrid {
+            rows,
+            cols,
+            channels: c,
+            data,
+            frame: GridFrame::forward_up(Extent::default()),
+        };
+        (g, u)
+    }
+
+    fn cos(a: &[f32], b: &[f64]) -> f64 {
+        let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+        dot64(&a, b) / (dot64(&a, &a) * dot64(b, b)).sqrt()
+    }
+
+    #[test]
+    fn recovers_a_planted_subspace_and_its_variance() {
+        let c = 64;
+        let sd = [5.0, 3.0, 2.0];
+        let noise = 0.1;
+        let (g, u) = planted(c, sd, noise, 7);
+        let total = sd.iter().map(|s| s * s).sum::<f64>() + c as f64 * noise * noise;
+        let want = sd.map(|s| s * s / total);
+        let (basis, ev) = PcaBasis::fit([&g], usize::MAX).unwrap();
+        for k in 0..3 {
+            let ck = cos(&basis.components[k], &u[k]).abs();
+            assert!(ck > 0.99, "component {k}: |cos| = {ck}");
+            // In the span: the projection onto the planted basis keeps the norm.
+            let in_span: f64 = u
+                .iter()
+                .map(|uj| cos(&basis.components[k], uj).powi(2))
+                .sum();
+            assert!(
+                in_span > 0.99,
+                "component {k}: {in_span} of its norm in the span"
+            );
+            assert!((ev[k] as f64 - want[k]).abs() < 0.03, "{ev:?} vs {want:?}");
+        }
+        // Per-frame and frozen projections report the same shares for this frame.
+        let per_frame = project(&g, None).unwrap();
+        let frozen = project(&g, Some(&basis)).unwrap();
+        assert!(!per_frame.frozen && frozen.frozen);
+        for k in 0..3 {
+            assert!((per_frame.explained_variance[k] as f64 - want[k]).abs() < 0.03);
+            assert!(
+                (frozen.explained_variance[k] - ev[k]).abs() < 1e-3,
+                "{frozen:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn frozen_explained_variance_ignores_a_mean_shift() {
+        let (a, _) = planted(32, [4.0, 2.0, 1.0], 0.1, 21);
+        let (basis, ev) = PcaBasis::fit([&a], usize::MAX).unwrap();
+        // The same frame with every channel offset by 3: the same variance, away from the
+        // basis mean.
+        let b = BevGrid {
+            data: a.data.iter().map(|v| v + 3.0).collect(),
+            ..a.clone()
+        };
+        let p = project(&b, Some(&basis)).unwrap();
+        for k in 0..3 {
+            assert!(
+                (p.explained_variance[k] - ev[k]).abs() < 1e-3,
+                "{p:?} vs {ev:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn sampling_is_strided_and_orientation_free() {
+        use crate::scene::geometry::grid_to_ego;
+        let ext = Extent::default();
+        let grid = |frame| BevGrid {
+            rows: 50,
+            cols: 40,
+            channels: 1,
+            data: vec![0.0; 2000],
+            frame,
+        };
+        let frames = [
+            GridFrame::forward_up(ext),
+            GridFrame::bevfusion(ext),
+            GridFrame {
+                extent: ext,
+                row_dir: AxisDir::Left,
+                col_dir: AxisDir::Forward,
+            },
+        ];
+        // All pixels: a permutation.
+        let mut all: Vec<usize> = sample_indices(&grid(frames[1]), usize::MAX).collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..2000).collect::<Vec<_>>());
+        // 100 samples: spread over the whole grid, and the same EGO cells in every orientation
+        // (rows and columns swap roles, so the grid shapes follow the frame).
+        let cells = |frame: GridFrame| -> Vec<[i64; 2]> {
+            let (rows, cols) = if frame.row_dir.is_x() {
+                (50, 40)
+            } else {
+                (40, 50)
+            };
+            let g = BevGrid {
+                rows,
+                cols,
+                ..grid(frame)
+            };
+            sample_indices(&g, 100)
+                .map(|p| {
+                    let e = grid_to_ego(&frame, rows, cols, (p / cols) as f64, (p % cols) as f64);
+                    [(e[0] * 100.0).round() as i64, (e[1] * 100.0).round() as i64]
+                })
+                .collect()
+        };
+        let reference = cells(frames[0]);
+        assert_eq!(reference.len(), 100);
+        let xs: Vec<i64> = reference.iter().map(|c| c[0]).collect();
+        assert!(
+            xs.iter().max().unwrap() - xs.iter().min().unwrap() > 9000,
+            "{xs:?}"
+        );
+        for f in &frames[1..] {
+            assert_eq!(cells(*f), reference, "{f:?}");
+        }
+    }
+
+    #[test]
+    fn components_are_orthonormal_and_sign_normalised() {
+        let (g, _) = planted(48, [4.0, 2.0, 1.0], 0.3, 11);
+        let (b, _) = PcaBasis::fit([&g], 1000).unwrap();
+        for i in 0..3 {
+            for j in 0..3 {
+                let d: f32 = b.components[i]
+                    .iter()
+                    .zip(&b.components[j])
+                    .map(|(x, y)| x * y)
+                    .sum();
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((d - want).abs() < 1e-5, "<{i},{j}> = {d}");
+            }
+            let big = b.components[i]
+                .iter()
+                .copied()
+                .max_by(|x, y| x.abs().total_cmp(&y.abs()))
+                .unwrap();
+            assert!(big > 0.0, "component {i}: largest entry {big}");
+        }
+    }
+
+    #[test]
+    fn lanczos_matches_a_known_spectrum() {
+        let c = 50;
+        let mut rng = SplitMix(3);
+        let q = orthonormal(&mut rng, c, c);
+        let lambda: Vec<f64> = (0..c)
+            .map(|i| match i {
+                0 => 10.0,
+                1 => 7.0,
+                2 => 5.0,
+                _ => 1.0 / (i as f64),
+            })
+            .collect();
+        let mut a = vec![0f64; c * c];
+        for i in 0..c {
+            for j in 0..c {
+                a[i * c + j] = (0..c).map(|k| lambda[k] * q[k][i] * q[k][j]).sum();
+            }
+        }
+        let (v, l) = top3_eigen(&a, c);
+        for k in 0..3 {
+            assert!((l[k] - lambda[k]).abs() < 1e-9, "{l:?}");
+            assert!((dot64(&v[k], &q[k]).abs() - 1.0).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn degenerate_inputs_do_not_panic() {
+        // Fewer than three channels: missing components are zero.
+        let (g, _) = planted(2, [3.0, 1.0, 0.0], 0.0, 5);
+        let (b, ev) = PcaBasis::fit([&g], 500).unwrap();
+        assert!(b.components[2].iter().all(|&x| x == 0.0));
+        assert!((ev[0] + ev[1] - 1.0).abs() < 1e-3 && ev[2] == 0.0, "{ev:?}");
+        assert!(project(&g, None).is_ok());
+        // A constant frame: no variance, a black image.
+        let g = BevGrid {
+            rows: 4,
+            cols: 5,
+            channels: 8,
+            data: vec![3.0; 160],
+            frame: GridFrame::forward_up(Extent::default()),
+        };
+        let p = project(&g, None).unwrap();
+        assert_eq!(p.explained_variance, [0.0; 3]);
+        assert!(p.rgb.iter().all(|&v| v == 0));
+        // Inconsistent hand-built grids are errors, not panics.
+        let bad = BevGrid {
+            data: vec![0.0; 10],
+            ..g
+        };
+        assert!(project(&bad, None).is_err());
+        assert!(PcaBasis::fit([&bad], 10).is_err());
+        assert!(PcaBasis::fit(std::iter::empty(), 10).is_err());
+    }
+
+    #[test]
+    fn per_frame_normalisation_clips_at_the_percentiles() {
+        let (g, _) = planted(16, [3.0, 2.0, 1.0], 0.1, 9);
+        let p = project(&g, None).unwrap();
+        let n = (p.rows * p.cols) as f64;
+        for k in 0..3 {
+            let zeros = p.rgb.iter().skip(k).step_by(3).filter(|&&v| v == 0).count() as f64;
+            let full = p
+                .rgb
+                .iter()
+                .skip(k)
+                .step_by(3)
+                .filter(|&&v| v == 255)
+                .count() as f64;
+            assert!((0.005..0.02).contains(&(zeros / n)), "{k}: {zeros}");
+            assert!((0.005..0.02).contains(&(full / n)), "{k}: {full}");
+        }
+    }
+
+    #[test]
+    fn frozen_basis_rejects_a_channel_mismatch() {
+        let (g, _) = planted(16, [3.0, 2.0, 1.0], 0.1, 1);
+        let (b, _) = PcaBasis::fit([&g], 256).unwrap();
+        let (g8, _) = planted(8, [3.0, 2.0, 1.0], 0.1, 1);
+        match project(&g8, Some(&b)) {
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert_eq!(field, "bev.shape");
+                assert!(reason.contains("expects 16 channels"), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn fit_is_deterministic() {
+        let (g1, _) = planted(32, [3.0, 2.0, 1.0], 0.2, 2);
+        let (g2, _) = planted(32, [3.0, 2.0, 1.0], 0.2, 4);
+        let a = PcaBasis::fit([&g1, &g2], 700).unwrap();
+        let b = PcaBasis::fit(vec![&g1, &g2], 700).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(project(&g1, None).unwrap(), project(&g1, None).unwrap());
+    }
+
+    #[test]
+    fn save_load_round_trip() {
+        let (g, _) = planted(24, [3.0, 2.0, 1.0], 0.2, 6);
+        let (b, ev) = PcaBasis::fit([&g], 1024).unwrap();
+        let path =
+            std::env::temp_dir().join(format!("bevvlm-pca-{}.safetensors", std::process::id()));
+        b.save_with_explained_variance(&path, Some(ev)).unwrap();
+        let (back, ev_back) = PcaBasis::load_with_explained_variance(&path).unwrap();
+        assert_eq!(back, b);
+        assert_eq!(ev_back, Some(ev));
+        b.save(&path).unwrap();
+        assert_eq!(PcaBasis::load(&path).unwrap(), b);
+        std::fs::remove_file(&path).unwrap();
+        assert!(matches!(PcaBasis::load(&path), Err(Error::Io { .. })));
+    }
+
+    #[test]
+    fn load_rejects_malformed_files() {
+        let b = PcaBasis {
+            mean: vec![0.0; 4],
+            components: [
+                vec![1.0, 0.0, 0.0, 0.0],
+                vec![0.0, 1.0, 0.0, 0.0],
+                vec![0.0, 0.0, 1.0, 0.0],
+            ],
+            lo: [-1.0; 3],
+            hi: [1.0; 3],
+        };
+        let good = b.to_safetensors(None).unwrap();
+        assert_eq!(PcaBasis::from_safetensors(&good).unwrap().0, b);
+        let msg = |bytes: &[u8]| match PcaBasis::from_safetensors(bytes) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("accepted"),
+        };
+        assert!(msg(b"not a file").contains("not a safetensors file"));
+        // Hand-built files with a wrong shape, a missing tensor, a non-finite value.
+        let write = |tensors: Vec<(&str, Vec<usize>, Vec<f32>)>, format: &str| {
+            let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+                .into_iter()
+                .map(|(n, s, v)| {
+                    (
+                        n.to_string(),
+                        s,
+                        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    )
+                })
+                .collect();
+            let views: Vec<(String, TensorView)> = data
+                .iter()
+                .map(|(n, s, d)| {
+                    (
+                        n.clone(),
+                        TensorView::new(Dtype::F32, s.clone(), d).unwrap(),
+                    )
+                })
+                .collect();
+            let meta = HashMap::from([
+                ("format".to_string(), format.to_string()),
+                ("version".to_string(), VERSION.to_string()),
+            ]);
+            safetensors::serialize(views, Some(meta)).unwrap()
+        };
+        let ok = || {
+            vec![
+                ("mean", vec![4], vec![0.0; 4]),
+                ("components", vec![3, 4], vec![0.5; 12]),
+                ("lo", vec![3], vec![-1.0; 3]),
+                ("hi", vec![3], vec![1.0; 3]),
+            ]
+        };
+        assert!(PcaBasis::from_safetensors(&write(ok(), FORMAT)).is_ok());
+        assert!(msg(&write(ok(), "something.else")).contains("format"));
+        let mut t = ok();
+        t[1] = ("components", vec![2, 4], vec![0.5; 8]);
+        assert!(msg(&write(t, FORMAT)).contains("expected [3, 4]"));
+        let mut t = ok();
+        t.remove(3);
+        assert!(msg(&write(t, FORMAT)).contains("missing tensor `hi`"));
+        let mut t = ok();
+        t[0].2[2] = f32::NAN;
+        assert!(msg(&write(t, FORMAT)).contains("non-finite"));
+        let mut t = ok();
+        t[2].2[0] = 5.0;
+        assert!(msg(&write(t, FORMAT)).contains("lo[0]"));
+    }
 }

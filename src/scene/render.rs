@@ -1,7 +1,24 @@
-//! (in progress) BEV-HD map rendering.
+//! The BEV-HD map image (paper, section 3.1): PCA colours of the BEV grid, resampled into the
+//! ego-centric frame (ego at the centre, heading to the right, left up), with the vectorized HD
+//! map drawn on top, and trajectory overlays for figures.
+//!
+//! Resampling goes through [`ImageFrame`] and [`ego_to_grid`], so a grid in any orientation
+//! (forward-up HWC, BEVFusion's `(C, X, Y)`, ...) renders the same scene into the same image.
+//! Bilinear weights are quantised to 1/256 and blended in integers: the blend is then exactly
+//! symmetric under the axis swaps and mirrors between grid conventions, which is what makes two
+//! orientations of one scene come out byte-identical rather than "equal up to float rounding".
+//!
+//! Everything is deterministic: same input, same bytes (tiny-skia is a pure software
+//! rasteriser).
 
-use super::pca::PcaBasis;
-use super::{Extent, Scene, Waypoint};
+use std::time::Instant;
+
+use tiny_skia::{FillRule, LineCap, LineJoin, Paint, Path, PathBuilder, Pixmap, Stroke, Transform};
+
+use super::geometry::{ImageFrame, ego_to_grid};
+use super::pca::{self, PcaBasis, PcaImage};
+use super::tensor::validate_extent;
+use super::{Extent, GridFrame, MapClass, Scene, Waypoint};
 use crate::error::{Error, Result};
 
 /// Predicted trajectory colour (green, as in the paper's figures).
@@ -9,13 +26,28 @@ pub const PRED_COLOR: [u8; 3] = [40, 220, 60];
 /// Ground-truth trajectory colour (orange, as in the paper's figures).
 pub const GT_COLOR: [u8; 3] = [255, 150, 20];
 
+/// Largest accepted image side: 72 x 72 patches of 28 px, far beyond what the VLM is fed.
+pub const MAX_IMAGE_SIZE: u32 = 2016;
+/// Qwen2.5-VL merges 2 x 2 patches of 14 px into one token: sides must be multiples of 28.
+pub const PATCH: u32 = 28;
+
+/// Ego footprint drawn at the centre (nuScenes ego, as in the collision metric): length and
+/// width in metres, centred this far ahead of the ego origin (the rear axle).
+const EGO_LENGTH_M: f64 = 4.084;
+const EGO_WIDTH_M: f64 = 1.85;
+const EGO_CENTRE_AHEAD_M: f64 = 0.5;
+
+/// What image the planner sees.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RenderConfig {
+    /// Side of the square image, pixels; a multiple of [`PATCH`] (`(S / 28)^2` VLM tokens).
     pub image_size: u32,
+    /// EGO-frame area the image shows.
     pub extent: Extent,
 }
 
 impl Default for RenderConfig {
+    /// 448 px (256 tokens) over +-50 m (the paper's range): 0.22 m per pixel.
     fn default() -> Self {
         RenderConfig {
             image_size: 448,
@@ -25,30 +57,903 @@ impl Default for RenderConfig {
 }
 
 impl RenderConfig {
+    /// `image_size` must be a positive multiple of 28 up to [`MAX_IMAGE_SIZE`]; `extent` finite
+    /// with `min < max`.
     pub fn validate(&self) -> Result<()> {
-        Ok(())
+        let s = self.image_size;
+        if s == 0 || !s.is_multiple_of(PATCH) || s > MAX_IMAGE_SIZE {
+            return Err(Error::invalid(
+                "image_size",
+                format!("{s} must be a positive multiple of {PATCH} up to {MAX_IMAGE_SIZE}"),
+            ));
+        }
+        validate_extent(&self.extent, "image_extent")
+    }
+
+    /// The pixel frame of images rendered with this configuration.
+    pub fn frame(&self) -> ImageFrame {
+        ImageFrame::new(self.image_size, self.extent)
     }
 }
 
+/// A rendered BEV-HD map and what it took.
 #[derive(Debug, Clone)]
 pub struct Rendered {
     pub image: image::RgbImage,
+    /// Per component, the fraction of the frame's variance the colours carry.
     pub explained_variance: [f32; 3],
+    /// Whether a frozen PCA basis was used.
     pub frozen_pca: bool,
+    /// Time spent in [`pca::project`].
     pub pca_ms: f64,
+    /// Time spent resampling and drawing.
     pub render_ms: f64,
 }
 
-pub fn render_bev_hd(scene: &Scene, basis: Option<&PcaBasis>, cfg: &RenderConfig) -> Result<Rendered> {
-    let _ = (scene, basis, cfg);
-    Err(Error::Internal("render: not implemented yet".into()))
+/// Stroke style of one map class. Widths are in metres so the map scales with the image.
+struct Style {
+    color: [u8; 3],
+    width_m: f64,
 }
 
-pub fn draw_trajectory(img: &mut image::RgbImage, cfg: &RenderConfig, traj: &[Waypoint], color: [u8; 3]) {
-    let _ = (img, cfg, traj, color);
+/// The map palette, chosen to stand out against PCA colours and to stay clear of the
+/// trajectory colours (green / orange):
+/// - lane divider: white, 0.3 m
+/// - road divider: yellow, 0.45 m
+/// - road boundary: red, 0.6 m
+/// - pedestrian crossing: blue outline 0.3 m, with a 35 % translucent blue fill (closed polygon)
+/// - lane centerline: cyan, 0.2 m (thinnest: a guide, not a marking)
+/// - stop line: magenta, 1.0 m (thick, so it reads as a barrier)
+fn style(class: MapClass) -> Style {
+    let (color, width_m) = match class {
+        MapClass::LaneDivider => ([255, 255, 255], 0.3),
+        MapClass::RoadDivider => ([255, 220, 0], 0.45),
+        MapClass::RoadBoundary => ([235, 40, 40], 0.6),
+        MapClass::PedCrossing => ([60, 140, 255], 0.3),
+        MapClass::LaneCenterline => ([0, 220, 220], 0.2),
+        MapClass::StopLine => ([255, 0, 200], 1.0),
+    };
+    Style { color, width_m }
 }
 
+/// Alpha of the pedestrian-crossing fill.
+const CROSSING_FILL_ALPHA: u8 = 90;
+
+/// Draw order: fills below lines, the thick stop lines on top.
+const DRAW_ORDER: [MapClass; 6] = [
+    MapClass::PedCrossing,
+    MapClass::RoadBoundary,
+    MapClass::RoadDivider,
+    MapClass::LaneDivider,
+    MapClass::LaneCenterline,
+    MapClass::StopLine,
+];
+
+/// Renders the BEV-HD map: PCA of `scene.bev` (frozen `basis` when given), resampled bilinearly
+/// into the ego-centric image (pixels outside the grid are black), the map polylines of
+/// `scene.map` on top, and the ego box at the centre.
+pub fn render_bev_hd(
+    scene: &Scene,
+    basis: Option<&PcaBasis>,
+    cfg: &RenderConfig,
+) -> Result<Rendered> {
+    cfg.validate()?;
+    let t0 = Instant::now();
+    let pca = pca::project(&scene.bev, basis)?;
+    let pca_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+    let t1 = Instant::now();
+    let frame = cfg.frame();
+    let mut pixmap = Pixmap::new(cfg.image_size, cfg.image_size)
+        .ok_or_else(|| Error::Internal("cannot allocate the image".into()))?;
+    resample(&pca, &scene.bev.frame, &frame, pixmap.data_mut());
+    let canvas = Canvas::new(&frame);
+    for class in DRAW_ORDER {
+        for el in scene.map.iter().filter(|e| e.class == class) {
+            canvas.draw_element(&mut pixmap, class, &el.points);
+        }
+    }
+    canvas.draw_ego(&mut pixmap);
+    let image = pixmap_to_rgb(&pixmap);
+    let render_ms = t1.elapsed().as_secs_f64() * 1e3;
+    Ok(Rendered {
+        image,
+        explained_variance: pca.explained_variance,
+        frozen_pca: pca.frozen,
+        pca_ms,
+        render_ms,
+    })
+}
+
+/// Draws a trajectory like the paper's figures: an anti-aliased polyline from the ego origin
+/// through the waypoints, with a dot on each waypoint ([`PRED_COLOR`] for predictions,
+/// [`GT_COLOR`] for ground truth). Uses `img`'s own size with `cfg.extent`; non-finite
+/// waypoints are skipped.
+pub fn draw_trajectory(
+    img: &mut image::RgbImage,
+    cfg: &RenderConfig,
+    traj: &[Waypoint],
+    color: [u8; 3],
+) {
+    let frame = ImageFrame {
+        width: img.width(),
+        height: img.height(),
+        extent: cfg.extent,
+    };
+    let Some(mut pixmap) = rgb_to_pixmap(img) else {
+        return;
+    };
+    let canvas = Canvas::new(&frame);
+    let pts: Vec<[f64; 2]> = std::iter::once([0.0, 0.0])
+        .chain(traj.iter().map(|w| [w.x, w.y]))
+        .collect();
+    let paint = solid(color, 255);
+    let width = canvas.px(0.45).max(1.5) as f32;
+    canvas.stroke_polyline(&mut pixmap, &pts, &paint, width);
+    let r = canvas.px(0.6).max(2.0) as f32;
+    for p in &pts[1..] {
+        if let Some([u, v]) = canvas.to_px(*p).filter(|&uv| canvas.visible(uv, r as f64))
+            && let Some(c) = PathBuilder::from_circle(u as f32, v as f32, r)
+        {
+            pixmap.fill_path(&c, &paint, FillRule::Winding, Transform::identity(), None);
+        }
+    }
+    *img = pixmap_to_rgb(&pixmap);
+}
+
+/// PNG bytes of `img` (fast deflate: the image is sent per request; size matters less than
+/// latency).
 pub fn encode_png(img: &image::RgbImage) -> Result<Vec<u8>> {
-    let _ = img;
-    Err(Error::Internal("encode_png: not implemented yet".into()))
+    use image::ImageEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| Error::Internal(format!("PNG encoding: {e}")))?;
+    Ok(out)
+}
+
+/// Where one image axis samples one grid axis: the two neighbouring cells and the weight of the
+/// second in 1/256, or nothing outside the grid.
+#[derive(Clone, Copy)]
+struct Tap {
+    i0: usize,
+    i1: usize,
+    w: u32,
+}
+
+/// `t` is a fractional cell index (integers are cell centres) on an axis of `n` cells. Cells
+/// cover `[-0.5, n - 0.5]`; the outer half cells are clamped to the edge value.
+fn tap(t: f64, n: usize) -> Option<Tap> {
+    if !(t >= -0.5 && t <= n as f64 - 0.5) {
+        return None;
+    }
+    let f = t.floor();
+    let w = ((t - f) * 256.0).round() as u32;
+    let last = n as f64 - 1.0;
+    Some(Tap {
+        i0: f.clamp(0.0, last) as usize,
+        i1: (f + 1.0).clamp(0.0, last) as usize,
+        w,
+    })
+}
+
+/// Resamples the PCA image into `out` (RGBA, opaque). The maps from pixels to grid indices are
+/// separable (grid axes are EGO axes), so one tap table per image axis suffices.
+fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
+    let (rows, cols) = (pca.rows, pca.cols);
+    let row_from_x = grid.row_dir.is_x();
+    // Image column u -> EGO x; image row v -> EGO y.
+    let col_taps: Vec<Option<Tap>> = (0..frame.width)
+        .map(|u| {
+            let x = frame.pixel_to_ego([u as f64 + 0.5, 0.0])[0];
+            let rc = ego_to_grid(grid, rows, cols, [x, 0.0]);
+            if row_from_x {
+                tap(rc[0], rows)
+            } else {
+                tap(rc[1], cols)
+            }
+        })
+        .collect();
+    let row_taps: Vec<Option<Tap>> = (0..frame.height)
+        .map(|v| {
+            let y = frame.pixel_to_ego([0.0, v as f64 + 0.5])[1];
+            let rc = ego_to_grid(grid, rows, cols, [0.0, y]);
+            if row_from_x {
+                tap(rc[1], cols)
+            } else {
+                tap(rc[0], rows)
+            }
+        })
+        .collect();
+    let rgb = &pca.rgb;
+    let w = frame.width as usize;
+    for (v, line) in out.chunks_exact_mut(w * 4).enumerate() {
+        let ty = row_taps[v];
+        for (u, px) in line.chunks_exact_mut(4).enumerate() {
+            let (Some(ty), Some(tx)) = (ty, col_taps[u]) else {
+                px.copy_from_slice(&[0, 0, 0, 255]);
+                continue;
+            };
+            // (r, c) taps in grid terms.
+            let (tr, tc) = if row_from_x { (tx, ty) } else { (ty, tx) };
+            let at = |r: usize, c: usize| (r * cols + c) * 3;
+            let (p00, p01, p10, p11) = (
+                at(tr.i0, tc.i0),
+                at(tr.i0, tc.i1),
+                at(tr.i1, tc.i0),
+                at(tr.i1, tc.i1),
+            );
+            let (wr, wc) = (tr.w, tc.w);
+            let w00 = (256 - wr) * (256 - wc);
+            let w01 = (256 - wr) * wc;
+            let w10 = wr * (256 - wc);
+            let w11 = wr * wc;
+            for k in 0..3 {
+                let s = rgb[p00 + k] as u32 * w00
+                    + rgb[p01 + k] as u32 * w01
+                    + rgb[p10 + k] as u32 * w10
+                    + rgb[p11 + k] as u32 * w11;
+                px[k] = ((s + 32768) >> 16) as u8;
+            }
+            px[3] = 255;
+        }
+    }
+}
+
+fn solid(color: [u8; 3], alpha: u8) -> Paint<'static> {
+    let mut p = Paint::default();
+    p.set_color_rgba8(color[0], color[1], color[2], alpha);
+    p.anti_alias = true;
+    p
+}
+
+/// EGO metres -> pixels, with clipping to the image (plus a margin wider than any stroke, so
+/// clipped ends stay invisible). Clipping here, in `f64`, keeps far-away or huge coordinates
+/// from reaching the rasteriser as imprecise `f32`.
+struct Canvas {
+    frame: ImageFrame,
+    /// Pixels per metre (mean of both axes, for widths).
+    ppm: f64,
+    margin: f64,
+}
+
+impl Canvas {
+    fn new(frame: &ImageFrame) -> Self {
+        let e = &frame.extent;
+        let ppm = 0.5
+            * (frame.width as f64 / (e.x_max - e.x_min)
+                + frame.height as f64 / (e.y_max - e.y_min));
+        Canvas {
+            frame: *frame,
+            ppm,
+            margin: 8.0 + 2.0 * ppm,
+        }
+    }
+
+    /// A length in metres as pixels.
+    fn px(&self, metres: f64) -> f64 {
+        metres * self.ppm
+    }
+
+    fn to_px(&self, p: [f64; 2]) -> Option<[f64; 2]> {
+        let uv = self.frame.ego_to_pixel(p);
+        (uv[0].is_finite() && uv[1].is_finite()).then_some(uv)
+    }
+
+    fn visible(&self, uv: [f64; 2], r: f64) -> bool {
+        uv[0] >= -r
+            && uv[1] >= -r
+            && uv[0] <= self.frame.width as f64 + r
+            && uv[1] <= self.frame.height as f64 + r
+    }
+
+    /// Clip rectangle `(x0, y0, x1, y1)` in pixels.
+    fn clip(&self) -> [f64; 4] {
+        [
+            -self.margin,
+            -self.margin,
+            self.frame.width as f64 + self.margin,
+            self.frame.height as f64 + self.margin,
+        ]
+    }
+
+    fn draw_element(&self, pixmap: &mut Pixmap, class: MapClass, points: &[[f64; 2]]) {
+        let s = style(class);
+        let paint = solid(s.color, 255);
+        let width = self.px(s.width_m).max(1.0) as f32;
+        if class == MapClass::PedCrossing && points.len() >= 3 {
+            let poly: Vec<[f64; 2]> = points.iter().filter_map(|&p| self.to_px(p)).collect();
+            let clipped = clip_polygon(&poly, self.clip());
+            if let Some(path) = path_of(&clipped, true) {
+                let fill = solid(s.color, CROSSING_FILL_ALPHA);
+                pixmap.fill_path(&path, &fill, FillRule::Winding, Transform::identity(), None);
+                pixmap.stroke_path(&path, &paint, &stroke(width), Transform::identity(), None);
+            }
+        } else {
+            self.stroke_polyline(pixmap, points, &paint, width);
+        }
+    }
+
+    /// Strokes the visible runs of an EGO-frame polyline.
+    fn stroke_polyline(&self, pixmap: &mut Pixmap, points: &[[f64; 2]], paint: &Paint, width: f32) {
+        let rect = self.clip();
+        let mut run: Vec<[f64; 2]> = Vec::new();
+        let flush = |run: &mut Vec<[f64; 2]>, pixmap: &mut Pixmap| {
+            if let Some(path) = path_of(run, false) {
+                pixmap.stroke_path(&path, paint, &stroke(width), Transform::identity(), None);
+            }
+            run.clear();
+        };
+        let mut open_end = false;
+        for seg in points.windows(2) {
+            let (Some(a), Some(b)) = (self.to_px(seg[0]), self.to_px(seg[1])) else {
+                flush(&mut run, pixmap);
+                open_end = false;
+                continue;
+            };
+            match clip_segment(a, b, rect) {
+                Some((t0, t1)) => {
+                    let lerp = |t: f64| [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+                    if !(open_end && t0 == 0.0) {
+                        flush(&mut run, pixmap);
+                        run.push(lerp(t0));
+                    }
+                    run.push(lerp(t1));
+                    open_end = t1 == 1.0;
+                }
+                None => {
+                    flush(&mut run, pixmap);
+                    open_end = false;
+                }
+            }
+        }
+        flush(&mut run, pixmap);
+    }
+
+    /// The ego footprint, heading right: a light box with a dark outline and a dark wedge in
+    /// the front half pointing along +x.
+    fn draw_ego(&self, pixmap: &mut Pixmap) {
+        let (hx, hy) = (EGO_LENGTH_M / 2.0, EGO_WIDTH_M / 2.0);
+        let cx = EGO_CENTRE_AHEAD_M;
+        let body = [[cx - hx, hy], [cx + hx, hy], [cx + hx, -hy], [cx - hx, -hy]];
+        let nose = [
+            [cx + hx - 0.25, 0.0],
+            [cx + 0.2, hy * 0.7],
+            [cx + 0.2, -hy * 0.7],
+        ];
+        let to_px = |pts: &[[f64; 2]]| -> Vec<[f64; 2]> {
+            pts.iter().filter_map(|&p| self.to_px(p)).collect()
+        };
+        let dark = solid([20, 20, 20], 255);
+        if let Some(path) = path_of(&to_px(&body), true) {
+            let light = solid([235, 235, 235], 255);
+            pixmap.fill_path(
+                &path,
+                &light,
+                FillRule::Winding,
+                Transform::identity(),
+                None,
+            );
+            pixmap.stroke_path(&path, &dark, &stroke(1.0), Transform::identity(), None);
+        }
+        if let Some(path) = path_of(&to_px(&nose), true) {
+            pixmap.fill_path(&path, &dark, FillRule::Winding, Transform::identity(), None);
+        }
+    }
+}
+
+fn stroke(width: f32) -> Stroke {
+    Stroke {
+        width,
+        line_cap: LineCap::Round,
+        line_join: LineJoin::Round,
+        ..Stroke::default()
+    }
+}
+
+fn path_of(pts: &[[f64; 2]], close: bool) -> Option<Path> {
+    if pts.len() < 2 {
+        return None;
+    }
+    let mut pb = PathBuilder::new();
+    pb.move_to(pts[0][0] as f32, pts[0][1] as f32);
+    for p in &pts[1..] {
+        pb.line_to(p[0] as f32, p[1] as f32);
+    }
+    if close {
+        pb.close();
+    }
+    pb.finish()
+}
+
+/// Liang-Barsky: the parameter range `[t0, t1]` of segment `a -> b` inside `rect`
+/// (`[x0, y0, x1, y1]`), if any.
+fn clip_segment(a: [f64; 2], b: [f64; 2], rect: [f64; 4]) -> Option<(f64, f64)> {
+    let d = [b[0] - a[0], b[1] - a[1]];
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-d[0], a[0] - rect[0]),
+        (d[0], rect[2] - a[0]),
+        (-d[1], a[1] - rect[1]),
+        (d[1], rect[3] - a[1]),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// Sutherland-Hodgman: `poly` (closed, implicit last edge) clipped to `rect`.
+fn clip_polygon(poly: &[[f64; 2]], rect: [f64; 4]) -> Vec<[f64; 2]> {
+    let mut out = poly.to_vec();
+    // (axis, bound, keep the side where coordinate >= bound?)
+    for (axis, bound, keep_ge) in [
+        (0, rect[0], true),
+        (0, rect[2], false),
+        (1, rect[1], true),
+        (1, rect[3], false),
+    ] {
+        let input = std::mem::take(&mut out);
+        let inside = |p: &[f64; 2]| {
+            if keep_ge {
+                p[axis] >= bound
+            } else {
+                p[axis] <= bound
+            }
+        };
+        for (i, cur) in input.iter().enumerate() {
+            let prev = &input[(i + input.len() - 1) % input.len()];
+            let cross = |a: &[f64; 2], b: &[f64; 2]| {
+                let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
+            };
+            match (inside(prev), inside(cur)) {
+                (true, true) => out.push(*cur),
+                (true, false) => out.push(cross(prev, cur)),
+                (false, true) => {
+                    out.push(cross(prev, cur));
+                    out.push(*cur);
+                }
+                (false, false) => {}
+            }
+        }
+    }
+    out
+}
+
+fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
+    let mut pm = Pixmap::new(img.width(), img.height())?;
+    for (o, i) in pm
+        .data_mut()
+        .chunks_exact_mut(4)
+        .zip(img.as_raw().chunks_exact(3))
+    {
+        o[..3].copy_from_slice(i);
+        o[3] = 255;
+    }
+    Some(pm)
+}
+
+/// The pixmap is opaque everywhere (opaque background, source-over drawing), so premultiplied
+/// RGBA is plain RGBA and the alpha byte can be dropped.
+fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
+    let data: Vec<u8> = pm
+        .data()
+        .chunks_exact(4)
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .collect();
+    image::RgbImage::from_raw(pm.width(), pm.height(), data)
+        .unwrap_or_else(|| image::RgbImage::new(pm.width(), pm.height()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::geometry::grid_to_ego;
+    use crate::scene::tensor::{self, RawTensor, TensorLimits};
+    use crate::scene::{AxisDir, BevGrid, DType, Layout, MapElement};
+
+    /// Smooth structured features of an EGO point: a few Gaussian blobs mixed into `c`
+    /// channels, plus a deterministic ripple.
+    fn features(p: [f64; 2], c: usize) -> Vec<f32> {
+        let blobs = [
+            ([15.0, 5.0], 8.0),
+            ([-20.0, -10.0], 12.0),
+            ([5.0, -25.0], 6.0),
+            ([-5.0, 20.0], 10.0),
+        ];
+        let b: Vec<f64> = blobs
+            .iter()
+            .map(|(m, s)| {
+                let d2 = (p[0] - m[0]).powi(2) + (p[1] - m[1]).powi(2);
+                (-d2 / (2.0 * s * s)).exp()
+            })
+            .collect();
+        (0..c)
+            .map(|j| {
+                let w = |k: usize| (((j * 31 + k * 17) % 13) as f64 - 6.0) / 6.0;
+                let v = (0..4).map(|k| w(k) * b[k]).sum::<f64>()
+                    + 0.05 * ((p[0] * 0.7 + j as f64).sin() * (p[1] * 0.3).cos());
+                v as f32
+            })
+            .collect()
+    }
+
+    fn grid_in(frame: GridFrame, rows: usize, cols: usize, c: usize) -> BevGrid {
+        let mut data = Vec::with_capacity(rows * cols * c);
+        for r in 0..rows {
+            for col in 0..cols {
+                data.extend(features(
+                    grid_to_ego(&frame, rows, cols, r as f64, col as f64),
+                    c,
+                ));
+            }
+        }
+        BevGrid {
+            rows,
+            cols,
+            channels: c,
+            data,
+            frame,
+        }
+    }
+
+    fn scene(bev: BevGrid, map: Vec<MapElement>) -> Scene {
+        Scene {
+            bev,
+            map,
+            pose: None,
+            status: None,
+            command: None,
+            timestamp_us: 0,
+        }
+    }
+
+    /// An all-zero grid: its PCA image is black, so only the overlay shows.
+    fn black_scene(map: Vec<MapElement>) -> Scene {
+        let bev = BevGrid {
+            rows: 10,
+            cols: 10,
+            channels: 4,
+            data: vec![0.0; 400],
+            frame: GridFrame::forward_up(Extent::default()),
+        };
+        scene(bev, map)
+    }
+
+    fn el(class: MapClass, points: &[[f64; 2]]) -> MapElement {
+        MapElement {
+            class,
+            points: points.to_vec(),
+        }
+    }
+
+    fn max_diff(a: &image::RgbImage, b: &image::RgbImage) -> u8 {
+        a.as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(x, y)| x.abs_diff(*y))
+            .max()
+            .unwrap()
+    }
+
+    fn lit(img: &image::RgbImage, u: u32, v: u32) -> bool {
+        img.get_pixel(u, v).0.iter().any(|&c| c > 60)
+    }
+
+    #[test]
+    fn config_validation() {
+        assert!(RenderConfig::default().validate().is_ok());
+        for s in [0, 100, 2044, 2016 + 28] {
+            let c = RenderConfig {
+                image_size: s,
+                ..Default::default()
+            };
+            assert!(c.validate().is_err(), "{s}");
+        }
+        assert!(
+            RenderConfig {
+                image_size: 2016,
+                ..Default::default()
+            }
+            .validate()
+            .is_ok()
+        );
+        let nan = RenderConfig {
+            extent: Extent {
+                x_max: f64::NAN,
+                ..Extent::default()
+            },
+            ..Default::default()
+        };
+        assert!(nan.validate().is_err());
+        assert!(render_bev_hd(&black_scene(vec![]), None, &nan).is_err());
+    }
+
+    #[test]
+    fn forward_point_lands_on_column_313() {
+        let s = black_scene(vec![el(
+            MapClass::LaneDivider,
+            &[[20.0, -1.0], [20.0, 1.0]],
+        )]);
+        let img = render_bev_hd(&s, None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        assert!(lit(&img, 313, 224), "{:?}", img.get_pixel(313, 224));
+        assert!(!lit(&img, 310, 224) && !lit(&img, 317, 224));
+        // The line is 2 m long: +-4.48 px around the centre row.
+        assert!(lit(&img, 313, 220) && !lit(&img, 313, 232));
+    }
+
+    #[test]
+    fn left_point_lands_above_the_centre() {
+        let s = black_scene(vec![el(
+            MapClass::RoadBoundary,
+            &[[-1.0, 10.0], [1.0, 10.0]],
+        )]);
+        let img = render_bev_hd(&s, None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        // 224 - 44.8 = 179.2
+        assert!(lit(&img, 224, 179), "{:?}", img.get_pixel(224, 179));
+        assert!(!lit(&img, 224, 269) && !lit(&img, 224, 172));
+        // Road boundary red.
+        let p = img.get_pixel(224, 179).0;
+        assert!(p[0] > 200 && p[1] < 80, "{p:?}");
+    }
+
+    #[test]
+    fn ego_box_is_drawn_at_the_centre_pointing_right() {
+        let img = render_bev_hd(&black_scene(vec![]), None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        // Body: light, 4.084 m x 1.85 m around x = 0.5 m (u = 226.2).
+        assert!(lit(&img, 220, 224));
+        // The dark nose wedge is in the front half.
+        assert!(!lit(&img, 231, 224), "{:?}", img.get_pixel(231, 224));
+        assert!(!lit(&img, 224, 232) && !lit(&img, 240, 224));
+    }
+
+    #[test]
+    fn crossings_are_filled_and_clipped_lines_are_safe() {
+        let s = black_scene(vec![
+            el(
+                MapClass::PedCrossing,
+                &[[10.0, -4.0], [14.0, -4.0], [14.0, 4.0], [10.0, 4.0]],
+            ),
+            // Far outside, through the image, non-finite: clipped or skipped, no panic.
+            el(MapClass::LaneCenterline, &[[-1e9, 30.0], [1e9, 30.0]]),
+            el(
+                MapClass::StopLine,
+                &[[f64::NAN, 0.0], [40.0, -40.0], [40.0, 1e300]],
+            ),
+            el(MapClass::RoadDivider, &[[3.0, 3.0]]),
+        ]);
+        let img = render_bev_hd(&s, None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        // Inside the crossing (x = 12, y = 0 -> u = 277.8): translucent blue.
+        let p = img.get_pixel(277, 224).0;
+        assert!(p[2] > 10 && p[2] < 200 && p[2] > p[0], "{p:?}");
+        // The centerline at y = 30 (v = 89.6) spans the whole width.
+        assert!(lit(&img, 2, 89) && lit(&img, 445, 89));
+        // The stop line from (40, -40) going up (x = 40 -> u = 403.2).
+        assert!(lit(&img, 403, 300));
+    }
+
+    #[test]
+    fn the_feature_map_lands_where_the_ego_frame_says() {
+        // Channel 0 is 1 in a 4 m square around EGO (20, 10), 0 elsewhere; a hand-made basis
+        // maps channel 0 to red 0..255.
+        let basis = PcaBasis {
+            mean: vec![0.0; 3],
+            components: [
+                vec![1.0, 0.0, 0.0],
+                vec![0.0, 1.0, 0.0],
+                vec![0.0, 0.0, 1.0],
+            ],
+            lo: [0.0; 3],
+            hi: [1.0; 3],
+        };
+        for frame in [
+            GridFrame::forward_up(Extent::default()),
+            GridFrame::bevfusion(Extent::default()),
+        ] {
+            let mut g = grid_in(frame, 100, 100, 3);
+            for r in 0..100 {
+                for c in 0..100 {
+                    let p = grid_to_ego(&frame, 100, 100, r as f64, c as f64);
+                    let hot = (p[0] - 20.0).abs() < 2.0 && (p[1] - 10.0).abs() < 2.0;
+                    g.data[(r * 100 + c) * 3..(r * 100 + c) * 3 + 3].copy_from_slice(&[
+                        hot as u8 as f32,
+                        0.0,
+                        0.0,
+                    ]);
+                }
+            }
+            let img = render_bev_hd(&scene(g, vec![]), Some(&basis), &RenderConfig::default())
+                .unwrap()
+                .image;
+            // (20, 10) -> (u, v) = (313.6, 179.2).
+            assert_eq!(img.get_pixel(313, 179).0, [255, 0, 0], "{frame:?}");
+            // Its mirrors across either axis stay dark.
+            for (u, v) in [(313, 268), (134, 179), (134, 268)] {
+                assert_eq!(img.get_pixel(u, v).0, [0, 0, 0], "{frame:?} ({u}, {v})");
+            }
+        }
+    }
+
+    #[test]
+    fn pixels_outside_the_grid_are_black() {
+        // A grid covering +-25 m in a +-50 m image.
+        let g = grid_in(GridFrame::forward_up(Extent::square(25.0)), 50, 50, 16);
+        let img = render_bev_hd(&scene(g, vec![]), None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        assert_eq!(img.get_pixel(5, 5).0, [0, 0, 0]);
+        assert_eq!(img.get_pixel(111, 300).0, [0, 0, 0]);
+        let inside = (113..335)
+            .flat_map(|u| (113..335).map(move |v| (u, v)))
+            .filter(|&(u, v)| img.get_pixel(u, v).0 != [0, 0, 0])
+            .count();
+        assert!(inside > 40_000, "{inside}");
+    }
+
+    #[test]
+    fn grid_orientation_does_not_change_the_image() {
+        let ext = Extent::default();
+        let c = 24;
+        let up = grid_in(GridFrame::forward_up(ext), 200, 200, c);
+        // BEVFusion (C, X, Y) tensor, sent as CHW bytes and decoded.
+        let bf = grid_in(GridFrame::bevfusion(ext), 200, 200, c);
+        let (bytes, shape) = tensor::encode(&bf, DType::F32, Layout::Chw);
+        let bf = tensor::decode(
+            &RawTensor {
+                data: &bytes,
+                shape: &shape,
+                dtype: DType::F32,
+                layout: Layout::Chw,
+                frame: bf.frame,
+            },
+            &TensorLimits::default(),
+        )
+        .unwrap();
+        let map = vec![el(MapClass::LaneDivider, &[[-30.0, 1.75], [30.0, 1.75]])];
+        let cfg = RenderConfig::default();
+        let (basis, _) = PcaBasis::fit([&up], 4096).unwrap();
+        let a = render_bev_hd(&scene(up.clone(), map.clone()), Some(&basis), &cfg).unwrap();
+        let b = render_bev_hd(&scene(bf.clone(), map.clone()), Some(&basis), &cfg).unwrap();
+        assert_eq!(max_diff(&a.image, &b.image), 0, "frozen basis");
+        assert!(a.image.as_raw().iter().any(|&v| v > 100));
+        // Per-frame PCA samples cells in ego order, so it agrees too.
+        let a = render_bev_hd(&scene(up, map.clone()), None, &cfg).unwrap();
+        let b = render_bev_hd(&scene(bf, map), None, &cfg).unwrap();
+        assert!(max_diff(&a.image, &b.image) <= 1, "per-frame");
+        // And a mirrored, row-along-y grid as well.
+        let odd = GridFrame {
+            extent: ext,
+            row_dir: AxisDir::Left,
+            col_dir: AxisDir::Backward,
+        };
+        let g = grid_in(odd, 200, 200, c);
+        let o = render_bev_hd(&scene(g, vec![]), Some(&basis), &cfg).unwrap();
+        let u = render_bev_hd(
+            &scene(grid_in(GridFrame::forward_up(ext), 200, 200, c), vec![]),
+            Some(&basis),
+            &cfg,
+        )
+        .unwrap();
+        assert_eq!(max_diff(&o.image, &u.image), 0, "mirrored");
+    }
+
+    #[test]
+    fn half_precision_inputs_render_like_f32() {
+        let g = grid_in(GridFrame::forward_up(Extent::default()), 100, 100, 32);
+        let map = vec![el(MapClass::RoadBoundary, &[[-40.0, -8.0], [40.0, -8.0]])];
+        let cfg = RenderConfig::default();
+        let (basis, _) = PcaBasis::fit([&g], 4096).unwrap();
+        let via = |dtype: DType| {
+            let (bytes, shape) = tensor::encode(&g, dtype, Layout::Hwc);
+            tensor::decode(
+                &RawTensor {
+                    data: &bytes,
+                    shape: &shape,
+                    dtype,
+                    layout: Layout::Hwc,
+                    frame: g.frame,
+                },
+                &TensorLimits::default(),
+            )
+            .unwrap()
+        };
+        for b in [Some(&basis), None] {
+            let f32_img = render_bev_hd(&scene(via(DType::F32), map.clone()), b, &cfg)
+                .unwrap()
+                .image;
+            for dtype in [DType::F16, DType::BF16] {
+                let img = render_bev_hd(&scene(via(dtype), map.clone()), b, &cfg)
+                    .unwrap()
+                    .image;
+                let d = max_diff(&f32_img, &img);
+                assert!(d <= 2, "{dtype:?}, frozen {}: max diff {d}", b.is_some());
+            }
+        }
+    }
+
+    #[test]
+    fn rendering_is_deterministic() {
+        let g = grid_in(GridFrame::bevfusion(Extent::default()), 64, 64, 16);
+        let map = vec![
+            el(
+                MapClass::LaneDivider,
+                &[[-30.0, 1.75], [0.0, 1.9], [30.0, 2.5]],
+            ),
+            el(
+                MapClass::PedCrossing,
+                &[[10.0, -4.0], [14.0, -4.0], [14.0, 4.0], [10.0, 4.0]],
+            ),
+        ];
+        let s = scene(g, map);
+        let cfg = RenderConfig::default();
+        let a = render_bev_hd(&s, None, &cfg).unwrap();
+        let b = render_bev_hd(&s, None, &cfg).unwrap();
+        assert_eq!(a.image, b.image);
+        assert_eq!(a.explained_variance, b.explained_variance);
+        assert!(!a.frozen_pca);
+        assert_eq!(encode_png(&a.image).unwrap(), encode_png(&b.image).unwrap());
+    }
+
+    #[test]
+    fn trajectories_are_drawn_through_the_waypoints() {
+        let cfg = RenderConfig::default();
+        let mut img = image::RgbImage::new(448, 448);
+        let traj = crate::scene::trajectory_from_xy([
+            [2.0, 0.0],
+            [4.0, 0.0],
+            [6.0, 0.5],
+            [8.0, 1.0],
+            [10.0, 2.0],
+            [12.0, 3.0],
+        ]);
+        draw_trajectory(&mut img, &cfg, &traj, PRED_COLOR);
+        // Last waypoint (12, 3): u = 277.8, v = 210.6; a dot of radius 0.6 m.
+        assert_eq!(img.get_pixel(277, 210).0, PRED_COLOR);
+        // On the line between the origin and the first waypoint.
+        assert_eq!(img.get_pixel(228, 224).0, PRED_COLOR);
+        // Right of the origin only.
+        assert_eq!(img.get_pixel(215, 224).0, [0, 0, 0]);
+        draw_trajectory(&mut img, &cfg, &traj[..1], GT_COLOR);
+        assert_eq!(img.get_pixel(233, 224).0, GT_COLOR);
+        assert_eq!(img.get_pixel(277, 210).0, PRED_COLOR);
+    }
+
+    #[test]
+    fn png_round_trips() {
+        let s = black_scene(vec![el(MapClass::StopLine, &[[20.0, -3.0], [20.0, 3.0]])]);
+        let img = render_bev_hd(&s, None, &RenderConfig::default())
+            .unwrap()
+            .image;
+        let png = encode_png(&img).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let back = image::load_from_memory_with_format(&png, image::ImageFormat::Png)
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(back, img);
+    }
 }

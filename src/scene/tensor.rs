@@ -357,3 +357,251 @@ pub fn encode(grid: &BevGrid, dtype: DType, layout: Layout) -> (Vec<u8>, [u32; 3
     }
     (out, shape)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::AxisDir;
+
+    fn frame() -> GridFrame {
+        GridFrame::forward_up(Extent::default())
+    }
+
+    fn grid(rows: usize, cols: usize, channels: usize) -> BevGrid {
+        let data = (0..rows * cols * channels)
+            .map(|i| ((i * 7919) % 1000) as f32 / 100.0 - 5.0)
+            .collect();
+        BevGrid {
+            rows,
+            cols,
+            channels,
+            data,
+            frame: frame(),
+        }
+    }
+
+    fn raw<'a>(data: &'a [u8], shape: &'a [u32], dtype: DType, layout: Layout) -> RawTensor<'a> {
+        RawTensor {
+            data,
+            shape,
+            dtype,
+            layout,
+            frame: frame(),
+        }
+    }
+
+    /// The field and reason of an `InvalidArgument`, panicking on anything else.
+    fn invalid(r: Result<BevGrid>) -> (String, String) {
+        match r {
+            Err(Error::InvalidArgument { field, reason }) => (field, reason),
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn rejects_wrong_rank() {
+        let d = [0u8; 16];
+        let (f, r) = invalid(decode(
+            &raw(&d, &[2, 2], DType::F32, Layout::Hwc),
+            &TensorLimits::default(),
+        ));
+        assert_eq!(f, "bev.shape");
+        assert!(r.contains("3 dimensions"), "{r}");
+    }
+
+    #[test]
+    fn rejects_zero_dimension() {
+        let (f, r) = invalid(decode(
+            &raw(&[], &[2, 0, 3], DType::F32, Layout::Hwc),
+            &TensorLimits::default(),
+        ));
+        assert_eq!(f, "bev.shape[1]");
+        assert!(r.contains("> 0"), "{r}");
+    }
+
+    #[test]
+    fn rejects_dimensions_over_their_limits() {
+        let lim = TensorLimits {
+            max_dim: 8,
+            max_channels: 4,
+            max_values: 1000,
+        };
+        let (f, r) = invalid(decode(&raw(&[], &[9, 2, 2], DType::F32, Layout::Hwc), &lim));
+        assert_eq!(f, "bev.shape[0]");
+        assert!(r.contains("max_dim") && r.contains('8'), "{r}");
+        // CHW: channels come first.
+        let (f, r) = invalid(decode(&raw(&[], &[5, 2, 2], DType::F32, Layout::Chw), &lim));
+        assert_eq!(f, "bev.shape[0]");
+        assert!(r.contains("max_channels"), "{r}");
+        let (f, r) = invalid(decode(
+            &raw(&[], &[8, 8, 4], DType::F32, Layout::Hwc),
+            &TensorLimits {
+                max_values: 100,
+                ..lim
+            },
+        ));
+        assert_eq!(f, "bev.shape");
+        assert!(r.contains("max_values"), "{r}");
+    }
+
+    #[test]
+    fn hostile_shapes_error_without_overflow_or_allocation() {
+        let unlimited = TensorLimits {
+            max_dim: usize::MAX,
+            max_channels: usize::MAX,
+            max_values: usize::MAX,
+        };
+        let m = u32::MAX;
+        // On 64-bit the value count fits but the byte count does not match (or overflows).
+        let e = decode(
+            &raw(&[0; 8], &[m, m, m], DType::F32, Layout::Hwc),
+            &unlimited,
+        );
+        assert!(matches!(e, Err(Error::InvalidArgument { .. })), "{e:?}");
+        let e = decode(
+            &raw(&[0; 8], &[m, m, 2], DType::F16, Layout::Chw),
+            &unlimited,
+        );
+        assert!(matches!(e, Err(Error::InvalidArgument { .. })), "{e:?}");
+    }
+
+    #[test]
+    fn rejects_byte_length_mismatch_with_expected_and_got() {
+        let d = [0u8; 47];
+        let (f, r) = invalid(decode(
+            &raw(&d, &[2, 2, 3], DType::F32, Layout::Hwc),
+            &TensorLimits::default(),
+        ));
+        assert_eq!(f, "bev.data");
+        assert!(
+            r.contains("expected 48 bytes") && r.contains("got 47"),
+            "{r}"
+        );
+        let (_, r) = invalid(decode(
+            &raw(&d, &[2, 2, 3], DType::BF16, Layout::Hwc),
+            &TensorLimits::default(),
+        ));
+        assert!(r.contains("expected 24 bytes"), "{r}");
+    }
+
+    #[test]
+    fn rejects_non_finite_values_with_their_position() {
+        let mut g = grid(3, 4, 5);
+        // HWC index of (row 2, col 1, channel 3).
+        g.data[(2 * 4 + 1) * 5 + 3] = f32::NAN;
+        for layout in [Layout::Hwc, Layout::Chw] {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let (bytes, shape) = encode(&g, dtype, layout);
+                let (f, r) = invalid(decode(
+                    &raw(&bytes, &shape, dtype, layout),
+                    &TensorLimits::default(),
+                ));
+                assert_eq!(f, "bev.data");
+                assert!(
+                    r.contains("row 2, col 1, channel 3") && r.contains("not finite"),
+                    "{layout:?} {dtype:?}: {r}"
+                );
+            }
+        }
+        // f16 overflow becomes inf: also rejected.
+        let mut g = grid(2, 2, 2);
+        g.data[0] = 1e6;
+        let (bytes, shape) = encode(&g, DType::F16, Layout::Hwc);
+        let (f, r) = invalid(decode(
+            &raw(&bytes, &shape, DType::F16, Layout::Hwc),
+            &TensorLimits::default(),
+        ));
+        assert_eq!(f, "bev.data");
+        assert!(r.contains("index 0"), "{r}");
+    }
+
+    #[test]
+    fn rejects_parallel_axes() {
+        let g = grid(2, 2, 1);
+        let (bytes, shape) = encode(&g, DType::F32, Layout::Hwc);
+        let mut t = raw(&bytes, &shape, DType::F32, Layout::Hwc);
+        t.frame.row_dir = AxisDir::Left;
+        t.frame.col_dir = AxisDir::Right;
+        let (f, r) = invalid(decode(&t, &TensorLimits::default()));
+        assert_eq!(f, "bev.col_direction");
+        assert!(
+            r.contains("perpendicular") && r.contains("row_direction"),
+            "{r}"
+        );
+    }
+
+    #[test]
+    fn rejects_bad_extents() {
+        let g = grid(2, 2, 1);
+        let (bytes, shape) = encode(&g, DType::F32, Layout::Hwc);
+        for ext in [
+            Extent {
+                x_min: f64::NAN,
+                ..Extent::default()
+            },
+            Extent {
+                y_max: f64::INFINITY,
+                ..Extent::default()
+            },
+            Extent {
+                x_min: 5.0,
+                x_max: 5.0,
+                ..Extent::default()
+            },
+            Extent {
+                y_min: 1.0,
+                y_max: -1.0,
+                ..Extent::default()
+            },
+        ] {
+            let mut t = raw(&bytes, &shape, DType::F32, Layout::Hwc);
+            t.frame.extent = ext;
+            let (f, _) = invalid(decode(&t, &TensorLimits::default()));
+            assert_eq!(f, "bev.extent", "{ext:?}");
+        }
+    }
+
+    #[test]
+    fn round_trips_every_dtype_and_layout() {
+        // Sizes that are not multiples of the transpose tile.
+        let g = grid(37, 53, 70);
+        for layout in [Layout::Hwc, Layout::Chw] {
+            for (dtype, tol) in [(DType::F32, 0.0), (DType::F16, 5e-3), (DType::BF16, 4e-2)] {
+                let (bytes, shape) = encode(&g, dtype, layout);
+                assert_eq!(bytes.len(), g.data.len() * dtype.size());
+                let d = decode(
+                    &raw(&bytes, &shape, dtype, layout),
+                    &TensorLimits::default(),
+                )
+                .unwrap();
+                assert_eq!((d.rows, d.cols, d.channels), (37, 53, 70));
+                assert_eq!(d.frame, g.frame);
+                let err = d
+                    .data
+                    .iter()
+                    .zip(&g.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(err <= tol, "{layout:?} {dtype:?}: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn chw_decode_matches_a_naive_transpose() {
+        let (ch, r, c) = (67usize, 9usize, 70usize);
+        let vals: Vec<f32> = (0..ch * r * c).map(|i| i as f32).collect();
+        let bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let shape = [ch as u32, r as u32, c as u32];
+        let d = decode(
+            &raw(&bytes, &shape, DType::F32, Layout::Chw),
+            &TensorLimits::default(),
+        )
+        .unwrap();
+        for k in 0..ch {
+            for p in 0..r * c {
+                assert_eq!(d.data[p * ch + k], vals[k * r * c + p]);
+            }
+        }
+    }
+}

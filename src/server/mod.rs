@@ -123,11 +123,7 @@ fn warmup_request(cfg: &ServerConfig, basis: Option<&PcaBasis>) -> crate::proto:
 /// Binds, spawns the server, and warms the planner up in the background.
 pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<ServerHandle> {
     cfg.render.validate()?;
-    let basis = cfg
-        .pca_basis
-        .as_deref()
-        .map(PcaBasis::load)
-        .transpose()?;
+    let basis = cfg.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
     let metrics = Arc::new(Metrics::new());
     let state = Arc::new(AppState::new(
         planner,
@@ -153,7 +149,9 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
     let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
 
     let (health, health_svc) = tonic_health::server::health_reporter();
-    health.set_service_status("", ServingStatus::NotServing).await;
+    health
+        .set_service_status("", ServingStatus::NotServing)
+        .await;
     health
         .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
         .await;
@@ -225,7 +223,9 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 tracing::info!("shutdown requested: NOT_SERVING, draining");
                 state.set_accepting(false);
                 state.metrics.ready.set(0);
-                health.set_service_status("", ServingStatus::NotServing).await;
+                health
+                    .set_service_status("", ServingStatus::NotServing)
+                    .await;
                 health
                     .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
                     .await;

@@ -84,7 +84,11 @@ async fn plan_one(
     if let Some(d) = deadline
         && d <= Instant::now() + state.batcher.expected_service_time()
     {
-        state.metrics.rejected.with_label_values(&["deadline"]).inc();
+        state
+            .metrics
+            .rejected
+            .with_label_values(&["deadline"])
+            .inc();
         return Err(Error::DeadlineExceeded(
             "the remaining budget cannot cover the expected service time".into(),
         ));
@@ -96,8 +100,7 @@ async fn plan_one(
         let res = async {
             let prio = priority(req.priority);
             let prepared = blocking(move || st.prepare(&req)).await?;
-            let (prepared, out, plan_ms, queue_wait) =
-                state.plan(prepared, prio, deadline).await?;
+            let (prepared, out, plan_ms, queue_wait) = state.plan(prepared, prio, deadline).await?;
             Ok(state.response(
                 &meta,
                 &prepared,
@@ -122,7 +125,8 @@ async fn plan_one(
     .await
 }
 
-type PlanStreamOut = Pin<Box<dyn Stream<Item = std::result::Result<proto::PlanResponse, Status>> + Send>>;
+type PlanStreamOut =
+    Pin<Box<dyn Stream<Item = std::result::Result<proto::PlanResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl PlannerApi for PlannerService {
@@ -149,7 +153,8 @@ impl PlannerApi for PlannerService {
         let resp = blocking(move || {
             let p = st.prepare(&req)?;
             let png = render::encode_png(&p.rendered.image)?;
-            let frame = crate::scene::geometry::ImageFrame::new(st.render.image_size, st.render.extent);
+            let frame =
+                crate::scene::geometry::ImageFrame::new(st.render.image_size, st.render.extent);
             Ok(proto::RenderResponse {
                 request_id: req.request_id.clone(),
                 png,

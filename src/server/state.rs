@@ -175,7 +175,8 @@ impl AppState {
             output,
             plan_ms,
         } = done.result;
-        self.metrics.stage("queue", done.queue_wait.as_secs_f64() * 1e3);
+        self.metrics
+            .stage("queue", done.queue_wait.as_secs_f64() * 1e3);
         let out = output?;
         self.record_plan(&out);
         Ok((prepared, out, plan_ms, done.queue_wait))
@@ -188,7 +189,8 @@ impl AppState {
             m.stage("prefill", out.timings.prefill_ms);
             m.stage("decode_tokens", out.timings.decode_ms);
         }
-        m.generated_tokens.inc_by(out.timings.generated_tokens as u64);
+        m.generated_tokens
+            .inc_by(out.timings.generated_tokens as u64);
         if let Some(reason) = &out.fallback {
             // Reason label: the text before the first ':' keeps the cardinality bounded.
             let label = reason.split(':').next().unwrap_or("other");

@@ -446,6 +446,36 @@ def make_case(ckpt: Path, case_dir: Path, w: int, h: int, seed: int, prompt: str
     return meta
 
 
+def make_resize_case(ckpt: Path, case_dir: Path, w: int, h: int, seed: int) -> dict:
+    """Pixel values only, for an image whose size is not a multiple of 28 (PIL bicubic resize)."""
+    if case_dir.exists():
+        shutil.rmtree(case_dir)
+    case_dir.mkdir(parents=True)
+    draw_image(w, h, seed).save(case_dir / "image.png")
+    img = Image.open(case_dir / "image.png").convert("RGB")
+    ip = Qwen2VLImageProcessor.from_pretrained(ckpt)
+    out = ip(images=[img], return_tensors="pt")
+    pix, grid = out["pixel_values"], out["image_grid_thw"]
+    rows = list(range(0, pix.shape[0], max(1, pix.shape[0] // 4)))[:4]
+    tensors = {
+        "image_grid_thw": grid[0].to(torch.int64).contiguous(),
+        "pixel_values": f32(pix[rows]),
+        "pixel_rows": torch.tensor(rows, dtype=torch.int64),
+        "pixel_sum": torch.tensor(
+            [
+                pix.double().sum().item(),
+                pix.double().abs().sum().item(),
+                (pix.double().reshape(-1) * pixel_weights(pix.numel())).sum().item(),
+            ],
+            dtype=torch.float64,
+        ),
+    }
+    save_file(tensors, str(case_dir / "ref.safetensors"))
+    meta = {"checkpoint": ckpt.name, "width": w, "height": h, "grid": grid[0].tolist()}
+    (case_dir / "case.json").write_text(json.dumps(meta, indent=2))
+    return meta
+
+
 def write_config_layouts(out: Path) -> None:
     """config.json of Qwen2.5-VL-3B-Instruct in the three layouts."""
     out.mkdir(parents=True, exist_ok=True)
@@ -573,7 +603,7 @@ def main() -> None:
     prompt = "Plan six waypoints [(x, y), ...] for 12.5 m/s, turn left."
     cases = [
         # (name, checkpoint, width, height, seed, prompt, new tokens, pixel row step)
-        ("tied_112x112", "tied", 112, 112, 11, prompt, 20, 4),
+        ("tied_112x112", "tied", 112, 112, 11, prompt, 20, 8),
         ("tied_224x168", "tied", 224, 168, 12, "What is in the picture?", 20, 16),
         ("untied_112x224", "untied", 112, 224, 13, prompt, 20, 16),
     ]
@@ -582,6 +612,10 @@ def main() -> None:
         meta = make_case(out / ck, out / "cases" / name, w, h, seed, p, n, step)
         summary[name] = {k: meta[k] for k in ["checkpoint", "width", "height", "seq_len", "num_image_tokens"]}
         print(name, summary[name], repr(meta["generated_text"][:60]))
+    # Sizes that are not multiples of 28: up-, down- and max_pixels-limited resizes.
+    for name, w, h, seed in [("resize_130x100", 130, 100, 21), ("resize_700x90", 700, 90, 22),
+                             ("resize_1100x1000", 1100, 1000, 23)]:
+        print(name, make_resize_case(out / "tied", out / "cases" / name, w, h, seed))
     write_config_layouts(out / "configs")
     total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"total fixture size: {total / 1e6:.2f} MB")

@@ -1,0 +1,105 @@
+//! Speed benchmark of the candle Qwen2.5-VL on the random-weight medium checkpoint made by
+//! `tools/qwen/bench_torch.py make DIR` (run both sides with `tools/qwen/bench.sh`).
+//!
+//!     cargo bench --bench qwen_speed -- DIR [--dtype f32|bf16] [--repeats N]
+//!
+//! Prints one JSON line: median vision (preprocessing + tower), prefill, decode (per token),
+//! end-to-end seconds, and the peak RSS.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use bevvlm::model::{GenerateOptions, Qwen25VL, parse_dtype};
+use candle_core::Device;
+
+const NEW_TOKENS: usize = 17;
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn min(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
+fn main() {
+    let mut args = std::env::args().skip(1).filter(|a| a != "--bench");
+    let mut dir: Option<PathBuf> = None;
+    let mut dtype = "f32".to_string();
+    let mut repeats = 3usize;
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--dtype" => dtype = args.next().expect("--dtype VALUE"),
+            "--repeats" => repeats = args.next().expect("--repeats N").parse().expect("a number"),
+            _ if dir.is_none() && !a.starts_with('-') => dir = Some(PathBuf::from(a)),
+            _ => {}
+        }
+    }
+    let Some(dir) = dir.or_else(|| std::env::var_os("QWEN_BENCH_DIR").map(PathBuf::from)) else {
+        eprintln!("usage: cargo bench --bench qwen_speed -- DIR [--dtype f32|bf16] [--repeats N]");
+        eprintln!("(make DIR with: .venv/bin/python tools/qwen/bench_torch.py make DIR); skipping");
+        return;
+    };
+    let t = Instant::now();
+    let model = Qwen25VL::load(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu).expect("load");
+    let load_s = t.elapsed().as_secs_f64();
+    let image = image::open(dir.join("bench.png"))
+        .expect("bench.png")
+        .to_rgb8();
+    let prompt = std::fs::read_to_string(dir.join("bench_prompt.txt")).expect("bench_prompt.txt");
+    let opts = GenerateOptions {
+        stop_tokens: Some(vec![]),
+        ..GenerateOptions::greedy(NEW_TOKENS)
+    };
+    let _ = model.generate(&image, &prompt, &opts).expect("warm-up");
+    let (mut vis, mut pre, mut dec, mut e2e) = (vec![], vec![], vec![], vec![]);
+    let mut last = None;
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        let g = model.generate(&image, &prompt, &opts).expect("generate");
+        e2e.push(t.elapsed().as_secs_f64());
+        vis.push(g.timings.vision_ms / 1e3);
+        pre.push(g.timings.prefill_ms / 1e3);
+        dec.push(g.timings.decode_ms / 1e3);
+        last = Some(g);
+    }
+    let g = last.unwrap();
+    let mins = serde_json::json!({
+        "vision_s": min(&vis),
+        "prefill_s": min(&pre),
+        "decode_per_token_s": min(&dec) / (NEW_TOKENS - 1) as f64,
+        "e2e_s": min(&e2e),
+    });
+    let decode = median(dec);
+    let v = serde_json::json!({
+        "impl": format!("candle-{dtype}"),
+        "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "prompt_tokens": g.prompt_token_ids.len(),
+        "new_tokens": g.token_ids.len(),
+        "load_s": load_s,
+        "vision_s": median(vis),
+        "prefill_s": median(pre),
+        "decode_s": decode,
+        "decode_per_token_s": decode / (NEW_TOKENS - 1) as f64,
+        "e2e_s": median(e2e),
+        "peak_rss_mb": peak_rss_mb(),
+        "min": mins,
+        "tokens": g.token_ids,
+    });
+    println!("{v}");
+}

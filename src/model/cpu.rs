@@ -1,0 +1,172 @@
+//! CPU fast paths that candle lacks: a multi-threaded, SIMD f32 matrix-vector product for
+//! the decode steps (a handful of rows times a `[out, in]` weight). candle's matmul with one row
+//! runs at a few GB/s; decoding is bound by reading the weights, so this matters for every
+//! generated token (above all the LM head: vocab x hidden).
+
+use candle_core::{DType, Device, Result, Storage, Tensor};
+use rayon::prelude::*;
+
+/// Largest number of activation rows the small-batch kernel is used for.
+pub const MAX_ROWS: usize = 8;
+
+#[inline]
+fn dot_scalar(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = a.len() / 8;
+    for c in 0..chunks {
+        for l in 0..8 {
+            acc[l] += a[c * 8 + l] * b[c * 8 + l];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for i in chunks * 8..a.len() {
+        s += a[i] * b[i];
+    }
+    s
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len();
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let mut acc0 = _mm256_setzero_ps();
+    let mut acc1 = _mm256_setzero_ps();
+    let mut acc2 = _mm256_setzero_ps();
+    let mut acc3 = _mm256_setzero_ps();
+    let mut i = 0;
+    // SAFETY: all loads are within `n` elements of both slices.
+    unsafe {
+        while i + 32 <= n {
+            acc0 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc0);
+            acc1 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 8)), _mm256_loadu_ps(pb.add(i + 8)), acc1);
+            acc2 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 16)), _mm256_loadu_ps(pb.add(i + 16)), acc2);
+            acc3 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 24)), _mm256_loadu_ps(pb.add(i + 24)), acc3);
+            i += 32;
+        }
+        while i + 8 <= n {
+            acc0 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc0);
+            i += 8;
+        }
+        let acc = _mm256_add_ps(_mm256_add_ps(acc0, acc1), _mm256_add_ps(acc2, acc3));
+        let hi = _mm256_extractf128_ps(acc, 1);
+        let lo = _mm256_castps256_ps128(acc);
+        let s4 = _mm_add_ps(hi, lo);
+        let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+        let s1 = _mm_add_ss(s2, _mm_shuffle_ps(s2, s2, 1));
+        let mut s = _mm_cvtss_f32(s1);
+        while i < n {
+            s += *pa.add(i) * *pb.add(i);
+            i += 1;
+        }
+        s
+    }
+}
+
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[inline]
+fn dot(a: &[f32], b: &[f32], avx2: bool) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: the CPU supports AVX2 and FMA (checked by `has_avx2`).
+        return unsafe { dot_avx2(a, b) };
+    }
+    let _ = avx2;
+    dot_scalar(a, b)
+}
+
+/// `out[r][i] = x[r] . w[i] (+ bias[i])` for `x: [rows, k]`, `w: [n, k]`, row-major.
+pub fn matvec_rows(x: &[f32], w: &[f32], bias: Option<&[f32]>, rows: usize, k: usize, n: usize) -> Vec<f32> {
+    let avx2 = has_avx2();
+    let mut out_t = vec![0f32; n * rows]; // [n, rows], transposed back below
+    // ~64 KiB of weights per task.
+    let chunk = (16384 / k.max(1)).clamp(1, 256);
+    out_t.par_chunks_mut(chunk * rows).enumerate().for_each(|(ci, o)| {
+        let i0 = ci * chunk;
+        for (j, oo) in o.chunks_mut(rows).enumerate() {
+            let i = i0 + j;
+            let wr = &w[i * k..(i + 1) * k];
+            let b = bias.map_or(0.0, |b| b[i]);
+            for (r, v) in oo.iter_mut().enumerate() {
+                *v = dot(&x[r * k..(r + 1) * k], wr, avx2) + b;
+            }
+        }
+    });
+    if rows == 1 {
+        return out_t;
+    }
+    let mut out = vec![0f32; rows * n];
+    for i in 0..n {
+        for r in 0..rows {
+            out[r * n + i] = out_t[i * rows + r];
+        }
+    }
+    out
+}
+
+fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    if t.dtype() != DType::F32 || !t.is_contiguous() {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else { return None };
+    let data = cpu.as_slice::<f32>().ok()?;
+    let start = layout.start_offset();
+    Some(f(&data[start..start + t.elem_count()]))
+}
+
+/// `x [rows, k] @ w[n, k]^T + bias` with the fast kernel when it applies (CPU, f32,
+/// contiguous, few rows); `None` otherwise.
+pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    let (rows, k) = x.dims2()?;
+    if rows > MAX_ROWS || !matches!(x.device(), Device::Cpu) {
+        return Ok(None);
+    }
+    let (n, k2) = w.dims2()?;
+    if k != k2 {
+        return Ok(None);
+    }
+    let out = cpu_f32_slice(x, |xs| {
+        cpu_f32_slice(w, |ws| match bias {
+            None => Some(matvec_rows(xs, ws, None, rows, k, n)),
+            Some(b) => cpu_f32_slice(b, |bs| matvec_rows(xs, ws, Some(bs), rows, k, n)),
+        })
+        .flatten()
+    })
+    .flatten();
+    match out {
+        Some(v) => Ok(Some(Tensor::from_vec(v, (rows, n), x.device())?)),
+        None => Ok(None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_candle_matmul() {
+        let dev = Device::Cpu;
+        for (rows, k, n) in [(1, 64, 37), (3, 1000, 129), (8, 33, 5)] {
+            let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let want = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+            let got = small_matmul_t(&x, &w, Some(&b)).unwrap().unwrap();
+            let d = (want - got).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
+        }
+    }
+}

@@ -1,0 +1,233 @@
+//! Decoding options, token selection (greedy / seeded temperature + top-p sampling) and the
+//! per-step logits hook used for constrained decoding.
+
+/// A per-step hook on the logits before a token is chosen, e.g. a grammar that sets the logits
+/// of disallowed tokens to `f32::NEG_INFINITY`.
+pub trait LogitsProcessor {
+    /// `generated`: the tokens produced so far in this request (not the prompt);
+    /// `logits`: the next-token logits (vocab size), changed in place.
+    fn process(&mut self, generated: &[u32], logits: &mut [f32]);
+}
+
+impl<F: FnMut(&[u32], &mut [f32])> LogitsProcessor for F {
+    fn process(&mut self, generated: &[u32], logits: &mut [f32]) {
+        self(generated, logits)
+    }
+}
+
+/// How tokens are chosen.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sampling {
+    /// Arg-max (ties: the lowest id, as `torch.argmax`).
+    Greedy,
+    /// Softmax sampling at `temperature` within the smallest top-p nucleus, seeded.
+    Sample {
+        temperature: f32,
+        top_p: f32,
+        seed: u64,
+    },
+}
+
+/// Options of one `generate` call.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenerateOptions {
+    /// Upper bound on generated tokens (stop tokens included).
+    pub max_new_tokens: usize,
+    pub sampling: Sampling,
+    /// Tokens that end generation (kept in `token_ids`, dropped from `text`). `None`: the model's
+    /// defaults (generation_config.json / config.json eos ids, `<|im_end|>`, `<|endoftext|>`).
+    pub stop_tokens: Option<Vec<u32>>,
+    /// Also return the logits of every step (`Generation::step_logits`); for tests.
+    pub return_step_logits: bool,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        GenerateOptions {
+            max_new_tokens: 64,
+            sampling: Sampling::Greedy,
+            stop_tokens: None,
+            return_step_logits: false,
+        }
+    }
+}
+
+impl GenerateOptions {
+    /// Greedy decoding of at most `max_new_tokens`.
+    pub fn greedy(max_new_tokens: usize) -> Self {
+        GenerateOptions {
+            max_new_tokens,
+            ..Default::default()
+        }
+    }
+}
+
+/// Wall-clock milliseconds per stage of one request.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timings {
+    /// Preprocessing + vision tower.
+    pub vision_ms: f64,
+    /// Prompt forward up to the first token's logits.
+    pub prefill_ms: f64,
+    /// All decode steps after the first token.
+    pub decode_ms: f64,
+    /// Tokenisation and template rendering.
+    pub tokenize_ms: f64,
+}
+
+/// The result of one `generate` call.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    /// Generated ids (the stop token, if one ended generation, included).
+    pub token_ids: Vec<u32>,
+    /// Decoded text of the generated ids without special tokens.
+    pub text: String,
+    /// The full prompt after image-pad expansion.
+    pub prompt_token_ids: Vec<u32>,
+    /// Logits of the first generated position (the prefill's last row), before any processor.
+    pub first_logits: Vec<f32>,
+    /// With `return_step_logits`: the raw logits of every step (step 0 = `first_logits`).
+    pub step_logits: Vec<Vec<f32>>,
+    /// Whether a stop token ended generation (else `max_new_tokens` did).
+    pub stopped: bool,
+    pub timings: Timings,
+}
+
+/// A small, deterministic PRNG (SplitMix64) for seeded sampling.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `[0, 1)`.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// Arg-max; the first maximum wins; NaN never wins.
+pub fn argmax(logits: &[f32]) -> u32 {
+    let mut best = 0usize;
+    let mut bv = f32::NEG_INFINITY;
+    for (i, &v) in logits.iter().enumerate() {
+        if v > bv {
+            bv = v;
+            best = i;
+        }
+    }
+    best as u32
+}
+
+/// Chooses the next token from (already processed) logits.
+pub struct Sampler {
+    sampling: Sampling,
+    rng: Rng,
+}
+
+impl Sampler {
+    pub fn new(sampling: &Sampling) -> Self {
+        let seed = match sampling {
+            Sampling::Sample { seed, .. } => *seed,
+            Sampling::Greedy => 0,
+        };
+        Sampler {
+            sampling: sampling.clone(),
+            rng: Rng::new(seed),
+        }
+    }
+
+    pub fn pick(&mut self, logits: &[f32]) -> u32 {
+        match self.sampling {
+            Sampling::Greedy => argmax(logits),
+            Sampling::Sample {
+                temperature, top_p, ..
+            } => {
+                if temperature <= 0.0 {
+                    return argmax(logits);
+                }
+                let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if !max.is_finite() {
+                    return argmax(logits);
+                }
+                let mut probs: Vec<(u32, f64)> = logits
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.is_finite())
+                    .map(|(i, &v)| (i as u32, (((v - max) / temperature) as f64).exp()))
+                    .collect();
+                let z: f64 = probs.iter().map(|p| p.1).sum();
+                probs.iter_mut().for_each(|p| p.1 /= z);
+                probs.sort_by(|a, b| {
+                    b.1.partial_cmp(&a.1)
+                        .unwrap_or(std::cmp::Ordering::Equal)
+                        .then(a.0.cmp(&b.0))
+                });
+                let top_p = top_p.clamp(0.0, 1.0) as f64;
+                let mut keep = probs.len();
+                if top_p < 1.0 {
+                    let mut acc = 0.0;
+                    for (i, p) in probs.iter().enumerate() {
+                        acc += p.1;
+                        if acc >= top_p {
+                            keep = i + 1;
+                            break;
+                        }
+                    }
+                }
+                let probs = &probs[..keep.max(1)];
+                let total: f64 = probs.iter().map(|p| p.1).sum();
+                let mut r = self.rng.next_f64() * total;
+                for p in probs {
+                    r -= p.1;
+                    if r < 0.0 {
+                        return p.0;
+                    }
+                }
+                probs[probs.len() - 1].0
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn greedy_takes_first_max() {
+        assert_eq!(argmax(&[0.0, 2.0, 2.0, -1.0]), 1);
+        assert_eq!(argmax(&[f32::NAN, 1.0]), 1);
+    }
+
+    #[test]
+    fn sampling_is_seeded_and_respects_top_p() {
+        let logits = [3.0f32, 2.9, -5.0, -5.0];
+        let s = Sampling::Sample {
+            temperature: 1.0,
+            top_p: 0.9,
+            seed: 7,
+        };
+        let a: Vec<u32> = {
+            let mut sm = Sampler::new(&s);
+            (0..50).map(|_| sm.pick(&logits)).collect()
+        };
+        let b: Vec<u32> = {
+            let mut sm = Sampler::new(&s);
+            (0..50).map(|_| sm.pick(&logits)).collect()
+        };
+        assert_eq!(a, b);
+        assert!(a.iter().all(|&t| t < 2));
+        assert!(a.contains(&0) && a.contains(&1));
+    }
+}

@@ -1,0 +1,180 @@
+//! Small building blocks shared by the vision tower and the language model.
+
+use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// A linear layer `y = x W^T + b` that flattens leading dimensions into one matmul.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `[out, in]`.
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn load(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = if bias {
+            Some(vb.get(out_dim, "bias")?)
+        } else {
+            None
+        };
+        Ok(Linear { weight, bias })
+    }
+
+    /// Several linears with the same input, stacked along the output (e.g. q/k/v, gate/up):
+    /// one matmul instead of several.
+    pub fn load_fused(parts: &[(VarBuilder, usize)], in_dim: usize, bias: bool) -> Result<Self> {
+        let ls = parts
+            .iter()
+            .map(|(vb, out)| Linear::load(vb, in_dim, *out, bias))
+            .collect::<Result<Vec<_>>>()?;
+        let ws: Vec<&Tensor> = ls.iter().map(|l| &l.weight).collect();
+        let weight = Tensor::cat(&ws, 0)?;
+        let bias = if bias {
+            let bs: Vec<&Tensor> = ls.iter().map(|l| l.bias.as_ref().unwrap()).collect();
+            Some(Tensor::cat(&bs, 0)?)
+        } else {
+            None
+        };
+        Ok(Linear { weight, bias })
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.dim(0).unwrap_or(0)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = if x.is_contiguous() {
+            x.reshape((rows, in_dim))?
+        } else {
+            x.contiguous()?.reshape((rows, in_dim))?
+        };
+        let mut y = x2.matmul(&self.weight.t()?)?;
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(b)?;
+        }
+        let mut out_dims = dims[..dims.len() - 1].to_vec();
+        out_dims.push(self.out_dim());
+        y.reshape(out_dims)
+    }
+}
+
+/// RMSNorm computed in f32 (as `Qwen2RMSNorm`), scaled by `weight` in the model dtype.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    pub weight: Tensor,
+    pub eps: f64,
+}
+
+impl RmsNorm {
+    pub fn load(vb: &VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(RmsNorm {
+            weight: vb.get(dim, "weight")?,
+            eps,
+        })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dtype = x.dtype();
+        if dtype == DType::F32 {
+            let x = if x.is_contiguous() {
+                x.clone()
+            } else {
+                x.contiguous()?
+            };
+            return candle_nn::ops::rms_norm(&x, &self.weight, self.eps as f32);
+        }
+        // transformers: normalise in f32, cast back, then multiply by the weight.
+        let xf = x.to_dtype(DType::F32)?;
+        let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = xf.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        normed.to_dtype(dtype)?.broadcast_mul(&self.weight)
+    }
+}
+
+/// Exact (erf) or tanh-approximated GELU; the merger uses the exact one. The tanh variant only
+/// exists to show in tests that the difference is visible.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Gelu {
+    #[default]
+    Erf,
+    Tanh,
+}
+
+impl Gelu {
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Gelu::Erf => x.gelu_erf(),
+            Gelu::Tanh => x.gelu(),
+        }
+    }
+}
+
+/// An activation by its transformers name.
+pub fn activation(name: &str, x: &Tensor) -> Result<Tensor> {
+    match name {
+        "silu" | "swish" => candle_nn::ops::silu(x),
+        "gelu" => x.gelu_erf(),
+        "gelu_pytorch_tanh" | "gelu_new" => x.gelu(),
+        "relu" => x.relu(),
+        "quick_gelu" => x.broadcast_mul(&candle_nn::ops::sigmoid(&(x * 1.702)?)?),
+        other => candle_core::bail!("unsupported activation {other}"),
+    }
+}
+
+/// Bidirectional softmax attention over `q`, `k`, `v` of shape `[batch, len, head_dim]`.
+/// Query rows are processed in chunks so that the score matrix stays bounded.
+pub fn sdpa_bidirectional(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {
+    const MAX_SCORES: usize = 64 << 20; // elements per chunk of scores
+    let (b, len, _) = q.dims3()?;
+    let kv_len = k.dim(1)?;
+    let kt = k.transpose(1, 2)?;
+    let chunk = (MAX_SCORES / (b * kv_len).max(1)).max(1);
+    if chunk >= len {
+        return attend(q, &kt, v, scale, None);
+    }
+    let mut outs = Vec::new();
+    let mut start = 0;
+    while start < len {
+        let n = chunk.min(len - start);
+        outs.push(attend(&q.narrow(1, start, n)?, &kt, v, scale, None)?);
+        start += n;
+    }
+    Tensor::cat(&outs, 1)
+}
+
+/// `softmax(q k^T * scale + mask) v` with `kt` already transposed; softmax in f32.
+pub fn attend(
+    q: &Tensor,
+    kt: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let dtype = q.dtype();
+    let mut s = (q.matmul(kt)? * scale)?;
+    if dtype != DType::F32 {
+        s = s.to_dtype(DType::F32)?;
+    }
+    if let Some(m) = mask {
+        s = s.broadcast_add(m)?;
+    }
+    let mut p = candle_nn::ops::softmax_last_dim(&s)?;
+    if dtype != DType::F32 {
+        p = p.to_dtype(dtype)?;
+    }
+    p.matmul(v)
+}
+
+/// Builds a `[rows, cols]` f32 tensor on `device` from row-major data.
+pub fn tensor2(data: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Result<Tensor> {
+    Tensor::from_vec(data, (rows, cols), device)
+}

@@ -1,0 +1,386 @@
+//! The Qwen2 language model with multimodal (3-D) rotary position embeddings.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use super::config::{Config, TextConfig};
+use super::nn::{Linear, RmsNorm, activation, attend};
+use super::vision::apply_rope;
+
+/// 3-D (t, h, w) positions of a prompt, and the offset that decode steps add.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RopeIndex {
+    /// `positions[axis][i]` for axis t, h, w.
+    pub positions: [Vec<i64>; 3],
+    /// `max(position) + 1 - seq_len`; a decode token at cache length `p` sits at `p + delta`.
+    pub delta: i64,
+}
+
+impl RopeIndex {
+    /// Plain 1-D positions `offset..offset + len` on all three axes.
+    pub fn one_d(len: usize, offset: i64) -> Self {
+        let p: Vec<i64> = (0..len as i64).map(|i| i + offset).collect();
+        RopeIndex {
+            positions: [p.clone(), p.clone(), p],
+            delta: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.positions[0].len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// transformers' `get_rope_index` for one sequence with images (no video): text tokens count up
+/// on all axes; an image block starting at `base` gets `(base, base + y, base + x)` over its
+/// merged grid; text after it continues at `max + 1`.
+pub fn get_rope_index(ids: &[u32], grids: &[[usize; 3]], cfg: &Config) -> Result<RopeIndex> {
+    let m = cfg.vision.spatial_merge_size;
+    let img = cfg.image_token_id;
+    let n_images = ids
+        .windows(2)
+        .filter(|w| w[0] == cfg.vision_start_token_id && w[1] == img)
+        .count();
+    if ids
+        .windows(2)
+        .any(|w| w[0] == cfg.vision_start_token_id && w[1] == cfg.video_token_id)
+    {
+        candle_core::bail!("video inputs are not supported");
+    }
+    if n_images == 0 {
+        return Ok(RopeIndex::one_d(ids.len(), 0));
+    }
+    if grids.len() < n_images {
+        candle_core::bail!("{n_images} images in the prompt but {} grids", grids.len());
+    }
+    let mut pos: [Vec<i64>; 3] = [Vec::with_capacity(ids.len()), Vec::new(), Vec::new()];
+    pos[1].reserve(ids.len());
+    pos[2].reserve(ids.len());
+    let mut st = 0usize;
+    let mut next = 0i64; // max position so far + 1
+    for &[t, h, w] in grids.iter().take(n_images) {
+        let ed = match ids[st..].iter().position(|&x| x == img) {
+            Some(i) => st + i,
+            None => candle_core::bail!("fewer image tokens than images"),
+        };
+        for i in 0..(ed - st) as i64 {
+            for p in pos.iter_mut() {
+                p.push(next + i);
+            }
+        }
+        let base = next + (ed - st) as i64;
+        let (lh, lw) = (h / m, w / m);
+        let mut max = base - 1;
+        for _ti in 0..t {
+            // Still images: the temporal index is 0 (second_per_grid_t = 0).
+            for y in 0..lh as i64 {
+                for x in 0..lw as i64 {
+                    pos[0].push(base);
+                    pos[1].push(base + y);
+                    pos[2].push(base + x);
+                    max = max.max(base + y.max(x));
+                }
+            }
+        }
+        next = max + 1;
+        st = ed + t * lh * lw;
+        if st > ids.len() {
+            candle_core::bail!("image grid larger than its run of image tokens");
+        }
+    }
+    for i in 0..(ids.len() - st) as i64 {
+        for p in pos.iter_mut() {
+            p.push(next + i);
+        }
+    }
+    let max = pos
+        .iter()
+        .flat_map(|p| p.iter().copied())
+        .max()
+        .unwrap_or(-1);
+    let delta = max + 1 - ids.len() as i64;
+    Ok(RopeIndex {
+        positions: pos,
+        delta,
+    })
+}
+
+struct Attention {
+    /// q, k and v projections stacked: `[(heads + 2 kv_heads) * head_dim, hidden]`.
+    qkv: Linear,
+    o: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+struct Mlp {
+    /// gate and up projections stacked: `[2 * intermediate, hidden]`.
+    gate_up: Linear,
+    down: Linear,
+    intermediate: usize,
+    act: String,
+}
+
+struct DecoderLayer {
+    input_norm: RmsNorm,
+    post_norm: RmsNorm,
+    attn: Attention,
+    mlp: Mlp,
+}
+
+/// Per-sequence key/value cache of all layers.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    layers: Vec<candle_nn::kv_cache::KvCache>,
+    len: usize,
+}
+
+impl KvCache {
+    /// An empty cache with room for `capacity` tokens (it grows when needed).
+    pub fn new(num_layers: usize, capacity: usize) -> Self {
+        KvCache {
+            layers: (0..num_layers)
+                .map(|_| candle_nn::kv_cache::KvCache::new(2, capacity.max(1)))
+                .collect(),
+            len: 0,
+        }
+    }
+
+    /// Tokens cached so far.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// `cos` / `sin` tables `[len, head_dim / 2]` (f32) of a run of tokens.
+#[derive(Debug, Clone)]
+pub struct RopeTables {
+    pub cos: Tensor,
+    pub sin: Tensor,
+}
+
+/// The language model.
+pub struct TextModel {
+    cfg: TextConfig,
+    embed_tokens: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Tensor,
+    tied: bool,
+    inv_freq: Vec<f32>,
+    device: Device,
+    dtype: DType,
+}
+
+impl TextModel {
+    /// `vb` points at the text model's root (`model` or `model.language_model`); `lm_head` is
+    /// `None` for a tied head.
+    pub fn load(vb: VarBuilder, lm_head: Option<VarBuilder>, cfg: &TextConfig) -> Result<Self> {
+        let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
+        let embed_tokens = vb.pp("embed_tokens").get((cfg.vocab_size, hs), "weight")?;
+        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
+        for i in 0..cfg.num_hidden_layers {
+            let l = vb.pp("layers").pp(i);
+            let a = l.pp("self_attn");
+            let m = l.pp("mlp");
+            layers.push(DecoderLayer {
+                input_norm: RmsNorm::load(&l.pp("input_layernorm"), hs, cfg.rms_norm_eps)?,
+                post_norm: RmsNorm::load(&l.pp("post_attention_layernorm"), hs, cfg.rms_norm_eps)?,
+                attn: Attention {
+                    qkv: Linear::load_fused(
+                        &[
+                            (a.pp("q_proj"), cfg.num_attention_heads * hd),
+                            (a.pp("k_proj"), cfg.num_key_value_heads * hd),
+                            (a.pp("v_proj"), cfg.num_key_value_heads * hd),
+                        ],
+                        hs,
+                        true,
+                    )?,
+                    o: Linear::load(&a.pp("o_proj"), cfg.num_attention_heads * hd, hs, false)?,
+                    heads: cfg.num_attention_heads,
+                    kv_heads: cfg.num_key_value_heads,
+                    head_dim: hd,
+                },
+                mlp: Mlp {
+                    gate_up: Linear::load_fused(
+                        &[
+                            (m.pp("gate_proj"), cfg.intermediate_size),
+                            (m.pp("up_proj"), cfg.intermediate_size),
+                        ],
+                        hs,
+                        false,
+                    )?,
+                    down: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, false)?,
+                    intermediate: cfg.intermediate_size,
+                    act: cfg.hidden_act.clone(),
+                },
+            });
+        }
+        let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
+        let (lm_head, tied) = match lm_head {
+            Some(h) => (h.get((cfg.vocab_size, hs), "weight")?, false),
+            None => (embed_tokens.clone(), true),
+        };
+        // Default RoPE: inv_freq_j = theta^(-2j / head_dim), computed in f32 as transformers.
+        let inv_freq = (0..hd / 2)
+            .map(|j| 1.0f32 / (cfg.rope_theta as f32).powf((2 * j) as f32 / hd as f32))
+            .collect();
+        Ok(TextModel {
+            cfg: cfg.clone(),
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            tied,
+            inv_freq,
+            device: vb.device().clone(),
+            dtype: vb.dtype(),
+        })
+    }
+
+    pub fn config(&self) -> &TextConfig {
+        &self.cfg
+    }
+
+    /// Whether the LM head is the transposed embedding matrix.
+    pub fn is_tied(&self) -> bool {
+        self.tied
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Token embeddings `[len, hidden]`.
+    pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        let t = Tensor::new(ids, &self.device)?;
+        self.embed_tokens.index_select(&t, 0)
+    }
+
+    /// M-RoPE tables for explicit 3-D positions: frequency `j` takes its position from axis t
+    /// for `j < s0`, h for `j < s0 + s1`, else w (`mrope_section = [s0, s1, s2]`).
+    pub fn rope_tables(&self, positions: &[Vec<i64>; 3]) -> Result<RopeTables> {
+        let len = positions[0].len();
+        let half = self.inv_freq.len();
+        let [s0, s1, _] = self.cfg.mrope_section;
+        let mut cos = Vec::with_capacity(len * half);
+        let mut sin = Vec::with_capacity(len * half);
+        for i in 0..len {
+            for (j, &f) in self.inv_freq.iter().enumerate() {
+                let axis = if j < s0 {
+                    0
+                } else if j < s0 + s1 {
+                    1
+                } else {
+                    2
+                };
+                let a = positions[axis][i] as f32 * f;
+                cos.push(a.cos());
+                sin.push(a.sin());
+            }
+        }
+        Ok(RopeTables {
+            cos: Tensor::from_vec(cos, (len, half), &self.device)?,
+            sin: Tensor::from_vec(sin, (len, half), &self.device)?,
+        })
+    }
+
+    /// Runs the decoder on `x` (`[1, len, hidden]`), appending to `cache`; returns the final-norm
+    /// hidden states `[1, len, hidden]`. Attention is causal over cache + new tokens.
+    pub fn forward(&self, x: &Tensor, rope: &RopeTables, cache: &mut KvCache) -> Result<Tensor> {
+        let (_b, len, _) = x.dims3()?;
+        let past = cache.len;
+        let mask = if len > 1 {
+            let g = self.cfg.num_attention_heads / self.cfg.num_key_value_heads;
+            let total = past + len;
+            let mut m = vec![0f32; g * len * total];
+            for r in 0..g * len {
+                let i = r % len;
+                for j in past + i + 1..total {
+                    m[r * total + j] = f32::NEG_INFINITY;
+                }
+            }
+            Some(Tensor::from_vec(m, (g * len, total), &self.device)?)
+        } else {
+            None
+        };
+        let mut x = x.to_dtype(self.dtype)?;
+        for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            let h = layer.input_norm.forward(&x)?;
+            let a = layer.attn.forward(&h, rope, kv, mask.as_ref())?;
+            x = (x + a)?;
+            let h = layer.post_norm.forward(&x)?;
+            x = (x + layer.mlp.forward(&h)?)?;
+        }
+        cache.len += len;
+        self.norm.forward(&x)
+    }
+
+    /// LM-head logits (f32) of hidden states `[.., hidden]`.
+    pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
+        let dims = h.dims().to_vec();
+        let hs = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let h2 = h.contiguous()?.reshape((rows, hs))?;
+        let l = match super::cpu::small_matmul_t(&h2, &self.lm_head, None)? {
+            Some(l) => l,
+            None => h2.matmul(&self.lm_head.t()?)?.to_dtype(DType::F32)?,
+        };
+        let mut out = dims[..dims.len() - 1].to_vec();
+        out.push(self.cfg.vocab_size);
+        l.reshape(out)
+    }
+}
+
+impl Mlp {
+    fn forward(&self, h: &Tensor) -> Result<Tensor> {
+        let gu = self.gate_up.forward(h)?;
+        let i = self.intermediate;
+        let last = gu.rank() - 1;
+        let g = activation(&self.act, &gu.narrow(last, 0, i)?)?;
+        self.down.forward(&(g * gu.narrow(last, i, i)?)?)
+    }
+}
+
+impl Attention {
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        cache: &mut candle_nn::kv_cache::KvCache,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (b, len, _) = x.dims3()?;
+        let (h, kvh, d) = (self.heads, self.kv_heads, self.head_dim);
+        let qkv = self.qkv.forward(x)?.reshape((b, len, h + 2 * kvh, d))?;
+        let q = qkv.narrow(2, 0, h)?.transpose(1, 2)?.contiguous()?;
+        let k = qkv.narrow(2, h, kvh)?.transpose(1, 2)?.contiguous()?;
+        let v = qkv.narrow(2, h + kvh, kvh)?.transpose(1, 2)?.contiguous()?;
+        let q = apply_rope(&q, &rope.cos, &rope.sin)?;
+        let k = apply_rope(&k, &rope.cos, &rope.sin)?;
+        let (k, v) = cache.append(&k, &v)?;
+        // GQA without copies: q heads [kv0: h0..h(g-1), kv1: ...] -> [b, kvh, g * len, d].
+        let g = h / kvh;
+        let q = q.reshape((b, kvh, g * len, d))?;
+        let scale = 1.0 / (d as f64).sqrt();
+        let o = attend(&q, &k.transpose(2, 3)?, &v, scale, mask)?; // [b, kvh, g * len, d]
+        let o = o
+            .reshape((b, h, len, d))?
+            .transpose(1, 2)?
+            .reshape((b, len, h * d))?;
+        self.o.forward(&o)
+    }
+}

@@ -1,0 +1,568 @@
+#!/usr/bin/env python3
+"""Trains a Qwen2.5-VL-architecture BEV-VLM planner on an `export-sft` directory.
+
+From scratch (the shipped models/default; CPU is enough):
+
+    .venv/bin/python tools/train/train.py --data /work/data/sft_train --val /work/data/sft_val \
+        --tokenizer tools/train/tokenizer.json --bevvlm-json models/default/bevvlm.json \
+        --out /work/data/run --steps 3000 --batch-size 16 --lr 1e-3 --threads 2
+
+Fine-tuning a real checkpoint (e.g. Qwen/Qwen2.5-VL-3B-Instruct downloaded to a local dir) on a
+GPU, full or LoRA (`pip install -r tools/train/requirements-gpu.txt` for peft):
+
+    python tools/train/train.py --base /models/Qwen2.5-VL-3B-Instruct --device cuda --bf16 \
+        --data sft_train --val sft_val --bevvlm-json bevvlm.json --out run3b \
+        --steps 4000 --batch-size 8 --lr 2e-5 --warmup 100 --freeze-vision [--lora] \
+        [--gradient-checkpointing]
+
+What it does:
+* every example is the Rust planner's exact input: the model's chat template with one image and
+  the export's prompt, `<|image_pad|>` expanded to (S/28)^2 tokens; the target is the export's
+  assistant text followed by `<|im_end|>`; the loss covers only those target tokens;
+* images are the export's PNGs (rendered by the serving code); pixel values are computed like
+  `Qwen2VLImageProcessor` (checked against it at start-up) from a uint8 cache held in memory;
+* AdamW (no weight decay on norms, biases and embeddings), linear warm-up then cosine decay to
+  `--min-lr-ratio`, gradient clipping, fixed seeds; the loss is logged every `--log-every`
+  steps to stdout and `<out>/log.jsonl`; a greedy-decoding evaluation on `--val` (parse rate,
+  L2 against the ground truth and the constant-velocity baseline) runs every `--eval-every`
+  steps; a resumable checkpoint (`<out>/checkpoint/`: model, optimiser, step) is written
+  every `--save-every` steps, and `<out>/final/` is a complete model directory at the end.
+"""
+
+import argparse
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+from transformers import (  # noqa: E402
+    Qwen2_5_VLConfig,
+    Qwen2_5_VLForConditionalGeneration,
+    Qwen2_5_VLProcessor,
+    Qwen2TokenizerFast,
+    Qwen2VLImageProcessor,
+)
+
+# The official Qwen2.5-VL-Instruct chat template (as tools/qwen/make_fixtures.py).
+CHAT_TEMPLATE = (
+    "{% set image_count = namespace(value=0) %}{% set video_count = namespace(value=0) %}"
+    "{% for message in messages %}{% if loop.first and message['role'] != 'system' %}"
+    "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}"
+    "<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}"
+    "{{ message['content'] }}<|im_end|>\n{% else %}{% for content in message['content'] %}"
+    "{% if content['type'] == 'image' or 'image' in content or 'image_url' in content %}"
+    "{% set image_count.value = image_count.value + 1 %}{% if add_vision_id %}Picture "
+    "{{ image_count.value }}: {% endif %}<|vision_start|><|image_pad|><|vision_end|>"
+    "{% elif content['type'] == 'video' or 'video' in content %}"
+    "{% set video_count.value = video_count.value + 1 %}{% if add_vision_id %}Video "
+    "{{ video_count.value }}: {% endif %}<|vision_start|><|video_pad|><|vision_end|>"
+    "{% elif 'text' in content %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n"
+    "{% endif %}{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+)
+
+
+def parse_args():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="export-sft output directory (training)")
+    ap.add_argument("--val", help="export-sft directory for the periodic greedy evaluation")
+    ap.add_argument("--out", required=True, help="run directory (log, checkpoints, final model)")
+    ap.add_argument("--tokenizer", default="tools/train/tokenizer.json",
+                    help="tokenizer.json for a from-scratch model (build_tokenizer.py)")
+    ap.add_argument("--bevvlm-json", required=True,
+                    help="the model's bevvlm.json (copied into the model dir with its PCA basis)")
+    ap.add_argument("--base", help="fine-tune this Qwen2.5-VL checkpoint dir instead of training from scratch")
+    ap.add_argument("--lora", action="store_true", help="with --base: LoRA on the language model (peft)")
+    ap.add_argument("--lora-r", type=int, default=16)
+    ap.add_argument("--lora-alpha", type=int, default=32)
+    ap.add_argument("--freeze-vision", action="store_true", help="do not train the vision tower")
+    ap.add_argument("--gradient-checkpointing", action="store_true")
+    # From-scratch architecture.
+    ap.add_argument("--text-hidden", type=int, default=256)
+    ap.add_argument("--text-layers", type=int, default=4)
+    ap.add_argument("--text-heads", type=int, default=4)
+    ap.add_argument("--text-kv-heads", type=int, default=2)
+    ap.add_argument("--text-intermediate", type=int, default=704)
+    ap.add_argument("--vision-hidden", type=int, default=128)
+    ap.add_argument("--vision-depth", type=int, default=4)
+    ap.add_argument("--vision-heads", type=int, default=4)
+    ap.add_argument("--vision-intermediate", type=int, default=512)
+    ap.add_argument("--fullatt", default="1,3", help="vision full-attention block indexes")
+    # Optimisation.
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--min-lr-ratio", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--grad-clip", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CPU with AMX, or CUDA)")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--limit", type=int, default=0, help="use only the first N training examples")
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--eval-every", type=int, default=0, help="0: only at the end")
+    ap.add_argument("--eval-count", type=int, default=50)
+    ap.add_argument("--save-every", type=int, default=250)
+    ap.add_argument("--max-time-min", type=float, default=0,
+                    help="stop (and save) after this many minutes even if --steps is not reached")
+    ap.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
+    ap.add_argument("--save-dtype", default="bfloat16", choices=["bfloat16", "float32"],
+                    help="dtype of the final model.safetensors")
+    ap.add_argument("--model-id", default=None, help="override bevvlm.json's model_id in the final dir")
+    return ap.parse_args()
+
+
+def seed_all(seed: int):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_tokenizer(path: str) -> Qwen2TokenizerFast:
+    ids = json.loads(Path(path + ".ids.json").read_text())
+    tok = Qwen2TokenizerFast(
+        tokenizer_file=path,
+        eos_token="<|im_end|>",
+        pad_token="<|endoftext|>",
+        additional_special_tokens=ids["special_tokens"],
+        model_max_length=32768,
+    )
+    tok.chat_template = CHAT_TEMPLATE
+    return tok, ids
+
+
+def make_processor(image_processor, tokenizer) -> Qwen2_5_VLProcessor:
+    try:
+        from transformers import Qwen2VLVideoProcessor
+
+        video_processor = Qwen2VLVideoProcessor()
+    except Exception:  # needs torchvision; videos are not used
+        video_processor = None
+    return Qwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
+                               video_processor=video_processor, chat_template=CHAT_TEMPLATE)
+
+
+def make_image_processor(size: int) -> Qwen2VLImageProcessor:
+    # min/max_pixels bracket size x size, so BEV images (multiples of 28) are never resized.
+    return Qwen2VLImageProcessor(
+        min_pixels=56 * 56,
+        max_pixels=max(28 * 28 * 1280, size * size),
+        patch_size=14,
+        temporal_patch_size=2,
+        merge_size=2,
+        image_mean=common.IMAGE_MEAN,
+        image_std=common.IMAGE_STD,
+    )
+
+
+def scratch_config(args, ids) -> Qwen2_5_VLConfig:
+    head_dim = args.text_hidden // args.text_heads
+    half = head_dim // 2
+    # Qwen's [16, 24, 24] of 64, scaled: t gets 1/4, h and w 3/8 each.
+    t = half // 4
+    h = (half - t) // 2
+    mrope = [t, h, half - t - h]
+    text = dict(
+        vocab_size=ids["vocab_size"],
+        hidden_size=args.text_hidden,
+        intermediate_size=args.text_intermediate,
+        num_hidden_layers=args.text_layers,
+        num_attention_heads=args.text_heads,
+        num_key_value_heads=args.text_kv_heads,
+        hidden_act="silu",
+        max_position_embeddings=4096,
+        rms_norm_eps=1e-6,
+        rope_theta=1000000.0,
+        rope_scaling={"type": "mrope", "mrope_section": mrope},
+        tie_word_embeddings=True,
+        initializer_range=0.02,
+        use_sliding_window=False,
+        bos_token_id=ids["bos_token_id"],
+        eos_token_id=ids["eos_token_id"],
+        pad_token_id=ids["pad_token_id"],
+    )
+    vision = dict(
+        depth=args.vision_depth,
+        hidden_size=args.vision_hidden,
+        hidden_act="silu",
+        intermediate_size=args.vision_intermediate,
+        num_heads=args.vision_heads,
+        in_channels=3,
+        patch_size=14,
+        spatial_merge_size=2,
+        temporal_patch_size=2,
+        window_size=112,
+        out_hidden_size=args.text_hidden,
+        fullatt_block_indexes=[int(x) for x in args.fullatt.split(",") if x != ""],
+        initializer_range=0.02,
+    )
+    return Qwen2_5_VLConfig(
+        text_config=text,
+        vision_config=vision,
+        image_token_id=ids["image_token_id"],
+        video_token_id=ids["video_token_id"],
+        vision_start_token_id=ids["vision_start_token_id"],
+        vision_end_token_id=ids["vision_end_token_id"],
+        vision_token_id=ids["vision_token_id"],
+        **text,
+    )
+
+
+class Examples:
+    """Tokenised examples and their images (uint8, in memory)."""
+
+    def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0):
+        t0 = time.time()
+        self.items = common.load_export(dir_, limit)
+        n_img = common.image_tokens(image_size)
+        self.prompt = [common.prompt_ids(tokenizer, it["prompt"], n_img) for it in self.items]
+        self.target = [tokenizer(it["target"], add_special_tokens=False)["input_ids"] + [eos_id]
+                       for it in self.items]
+        self.images = common.load_images_u8([it["image"] for it in self.items], image_size)
+        self.image_size = image_size
+        lens = [len(p) + len(t) for p, t in zip(self.prompt, self.target)]
+        print(f"{dir_}: {len(self.items)} examples, sequence length {min(lens)}..{max(lens)} "
+              f"(target {min(map(len, self.target))}..{max(map(len, self.target))}), "
+              f"loaded in {time.time() - t0:.1f} s", flush=True)
+
+    def __len__(self):
+        return len(self.items)
+
+    def batch(self, idx, pad_id):
+        seqs = [self.prompt[i] + self.target[i] for i in idx]
+        n = max(map(len, seqs))
+        input_ids = torch.full((len(idx), n), pad_id, dtype=torch.long)
+        labels = torch.full((len(idx), n), -100, dtype=torch.long)
+        mask = torch.zeros((len(idx), n), dtype=torch.long)
+        for r, i in enumerate(idx):
+            s = seqs[r]
+            input_ids[r, : len(s)] = torch.tensor(s)
+            mask[r, : len(s)] = 1
+            p = len(self.prompt[i])
+            labels[r, p: len(s)] = torch.tensor(self.target[i])
+        pix = common.patchify(torch.from_numpy(self.images[idx]))
+        grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
+        return dict(input_ids=input_ids, attention_mask=mask, labels=labels,
+                    pixel_values=pix, image_grid_thw=grid)
+
+
+def check_against_processor(ex: Examples, tokenizer, image_processor):
+    """The fast path (uint8 cache + patchify, manual template expansion) must give what the
+    transformers processor gives."""
+    from PIL import Image
+
+    proc = make_processor(image_processor, tokenizer)
+    it = ex.items[0]
+    img = Image.open(it["image"]).convert("RGB")
+    text = common.chat_prompt(tokenizer, it["prompt"])
+    ref = proc(text=[text], images=[img], return_tensors="pt")
+    assert ref["input_ids"][0].tolist() == ex.prompt[0], "prompt tokenisation differs from the processor"
+    mine = common.patchify(torch.from_numpy(ex.images[:1]))
+    d = (mine - ref["pixel_values"]).abs().max().item()
+    assert d < 1e-5, f"pixel values differ from Qwen2VLImageProcessor by {d}"
+    assert ref["image_grid_thw"][0].tolist() == common.grid_thw(ex.image_size)
+    # Joint tokenisation of prompt + target equals the concatenation (what generation sees).
+    joint = tokenizer(proc.tokenizer.decode(ex.prompt[0]) + it["target"], add_special_tokens=True)["input_ids"]
+    assert joint == ex.prompt[0] + ex.target[0][:-1], "target tokens depend on the prompt boundary"
+
+
+def lr_at(step, args):
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    p = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
+    return args.lr * (args.min_lr_ratio + (1 - args.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def param_groups(model, wd):
+    decay, no_decay = [], []
+    for n, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if p.ndim < 2 or "norm" in n or "ln_q" in n or "embed_tokens" in n:
+            no_decay.append(p)
+        else:
+            decay.append(p)
+    return [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+@torch.no_grad()
+def greedy_eval(model, ex: Examples, tokenizer, device, count, max_new_tokens, eos_ids, batch=25,
+                autocast=None):
+    """Greedy decoding on the first `count` examples (left-padded batches): parse rate, L2 of the
+    model (unparseable outputs fall back to constant velocity, as the server falls back) and of
+    the constant-velocity baseline, ST-P3 and UniAD conventions."""
+    model.eval()
+    n = min(count, len(ex))
+    pad = tokenizer.pad_token_id
+    texts, preds, gts, cvs, ok = [], [], [], [], 0
+    per_scenario = {}
+    for s in range(0, n, batch):
+        idx = list(range(s, min(n, s + batch)))
+        L = max(len(ex.prompt[i]) for i in idx)
+        input_ids = torch.full((len(idx), L), pad, dtype=torch.long)
+        mask = torch.zeros((len(idx), L), dtype=torch.long)
+        for r, i in enumerate(idx):
+            p = ex.prompt[i]
+            input_ids[r, L - len(p):] = torch.tensor(p)
+            mask[r, L - len(p):] = 1
+        pix = common.patchify(torch.from_numpy(ex.images[idx]))
+        grid = torch.tensor([common.grid_thw(ex.image_size)] * len(idx), dtype=torch.long)
+        ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
+        with ctx:
+            out = model.generate(input_ids=input_ids.to(device), attention_mask=mask.to(device),
+                                 pixel_values=pix.to(device), image_grid_thw=grid.to(device),
+                                 max_new_tokens=max_new_tokens, do_sample=False,
+                                 eos_token_id=eos_ids, pad_token_id=pad)
+        for r, i in enumerate(idx):
+            gen = out[r, L:].tolist()
+            text = tokenizer.decode(gen, skip_special_tokens=True)
+            texts.append(text)
+            m = ex.items[i]["meta"]
+            gt = m["ground_truth"]
+            cv = common.cv_baseline(m)
+            p = common.parse_waypoints(text)
+            if p is not None:
+                ok += 1
+            pred = p if p is not None else cv
+            preds.append(pred)
+            gts.append(gt)
+            cvs.append(cv)
+            sc = ex.items[i]["scenario"]
+            per_scenario.setdefault(sc, [[], [], []])
+            per_scenario[sc][0].append(pred)
+            per_scenario[sc][1].append(gt)
+            per_scenario[sc][2].append(cv)
+    model.train()
+    res = {
+        "count": n,
+        "parsed": ok,
+        "model": common.l2_metrics(preds, gts),
+        "cv": common.l2_metrics(cvs, gts),
+        "per_scenario": {k: {"model_stp3_avg": common.l2_metrics(v[0], v[1])["stp3_avg"],
+                             "cv_stp3_avg": common.l2_metrics(v[2], v[1])["stp3_avg"], "n": len(v[0])}
+                         for k, v in sorted(per_scenario.items())},
+        "examples": [{"scene_id": ex.items[i]["scene_id"], "target": ex.items[i]["target"],
+                      "generated": texts[i]} for i in range(min(3, n))],
+    }
+    res["ratio_stp3_avg"] = res["model"]["stp3_avg"] / max(1e-9, res["cv"]["stp3_avg"])
+    return res
+
+
+class _null:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *a):
+        return False
+
+
+def save_model_dir(model, tokenizer, image_processor, ids, args, out: Path, extra_card=None):
+    """A complete model directory: HF files, bevvlm.json and its PCA basis."""
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    m = model
+    if hasattr(m, "merge_and_unload"):
+        m = m.merge_and_unload()
+    gc = m.generation_config
+    gc.eos_token_id = ids["eos_token_ids"]
+    gc.pad_token_id = ids["pad_token_id"]
+    gc.bos_token_id = ids["bos_token_id"]
+    gc.do_sample = False
+    gc.temperature = None
+    gc.top_p = None
+    gc.top_k = None
+    dtype = torch.bfloat16 if args.save_dtype == "bfloat16" else torch.float32
+    orig = next(m.parameters()).dtype
+    m.to(dtype)
+    m.config.torch_dtype = dtype
+    m.save_pretrained(out, safe_serialization=True)
+    m.to(orig)
+    proc = make_processor(image_processor, tokenizer)
+    proc.save_pretrained(out)
+    # tokenizer.json is enough for the fast tokenizer and the Rust loader.
+    for f in ["vocab.json", "merges.txt"]:
+        (out / f).unlink(missing_ok=True)
+    # The chat template also in tokenizer_config.json (older loaders read it there).
+    tc_path = out / "tokenizer_config.json"
+    tc = json.loads(tc_path.read_text())
+    tc["chat_template"] = CHAT_TEMPLATE
+    tc_path.write_text(json.dumps(tc, indent=2, ensure_ascii=False) + "\n")
+    if not (out / "chat_template.json").exists():
+        (out / "chat_template.json").write_text(json.dumps({"chat_template": CHAT_TEMPLATE}, indent=2) + "\n")
+    bj = json.loads(Path(args.bevvlm_json).read_text())
+    if args.model_id:
+        bj["model_id"] = args.model_id
+    if bj.get("pca_basis"):
+        src = Path(args.bevvlm_json).parent / bj["pca_basis"]
+        shutil.copy(src, out / Path(bj["pca_basis"]).name)
+        bj["pca_basis"] = Path(bj["pca_basis"]).name
+    (out / "bevvlm.json").write_text(json.dumps(bj, indent=2) + "\n")
+    if extra_card:
+        (out / "train_summary.json").write_text(json.dumps(extra_card, indent=2) + "\n")
+
+
+def main():
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    seed_all(args.seed)
+    device = torch.device(args.device)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bj = json.loads(Path(args.bevvlm_json).read_text())
+    image_size = bj.get("image_size", 448)
+    max_new = bj.get("max_new_tokens", 96)
+
+    if args.base:
+        proc = Qwen2_5_VLProcessor.from_pretrained(args.base)
+        tokenizer = proc.tokenizer
+        image_processor = make_image_processor(image_size)
+        cfg_json = json.loads((Path(args.base) / "config.json").read_text())
+        eos = tokenizer.convert_tokens_to_ids("<|im_end|>")
+        ids = {
+            "vocab_size": cfg_json.get("vocab_size"),
+            "pad_token_id": tokenizer.convert_tokens_to_ids("<|endoftext|>"),
+            "bos_token_id": tokenizer.convert_tokens_to_ids("<|endoftext|>"),
+            "eos_token_id": eos,
+            "eos_token_ids": [eos, tokenizer.convert_tokens_to_ids("<|endoftext|>")],
+        }
+        if tokenizer.chat_template is None:
+            tokenizer.chat_template = CHAT_TEMPLATE
+        model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            # f32 master weights for full fine-tuning (bf16 autocast does the compute); LoRA keeps
+            # the frozen base in bf16.
+            args.base, dtype=torch.bfloat16 if (args.bf16 and args.lora) else torch.float32,
+            attn_implementation="sdpa")
+    else:
+        tokenizer, ids = make_tokenizer(args.tokenizer)
+        image_processor = make_image_processor(image_size)
+        cfg = scratch_config(args, ids)
+        model = Qwen2_5_VLForConditionalGeneration._from_config(cfg, attn_implementation="sdpa")
+    if args.freeze_vision:
+        for n, p in model.named_parameters():
+            if "visual" in n:
+                p.requires_grad_(False)
+    if args.lora:
+        from peft import LoraConfig, get_peft_model
+
+        lcfg = LoraConfig(r=args.lora_r, lora_alpha=args.lora_alpha, lora_dropout=0.05,
+                          target_modules=r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)")
+        model = get_peft_model(model, lcfg)
+        model.print_trainable_parameters()
+    if args.gradient_checkpointing:
+        model.gradient_checkpointing_enable()
+    model.to(device)
+    n_params = sum(p.numel() for p in model.parameters())
+    n_vis = sum(p.numel() for n, p in model.named_parameters() if "visual" in n)
+    print(f"model: {n_params / 1e6:.2f} M parameters ({n_vis / 1e6:.2f} M vision), "
+          f"{sum(p.numel() for p in model.parameters() if p.requires_grad) / 1e6:.2f} M trainable", flush=True)
+
+    train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit)
+    check_against_processor(train, tokenizer, image_processor)
+    val = Examples(args.val, tokenizer, image_size, ids["eos_token_id"], args.eval_count) if args.val else None
+
+    opt = torch.optim.AdamW(param_groups(model, args.weight_decay), lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
+    start = 0
+    ck = out / "checkpoint"
+    if args.resume and (ck / "state.pt").exists():
+        st = torch.load(ck / "state.pt", map_location="cpu", weights_only=False)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        start = st["step"]
+        random.setstate(st["py_rng"])
+        torch.set_rng_state(st["torch_rng"])
+        print(f"resumed at step {start}", flush=True)
+
+    rng = np.random.default_rng(args.seed)
+    order, pos, epoch = rng.permutation(len(train)), 0, 0
+    # Skip what a resumed run already consumed.
+    for _ in range(start):
+        if pos + args.batch_size > len(order):
+            order, pos, epoch = rng.permutation(len(train)), 0, epoch + 1
+        pos += args.batch_size
+
+    log = open(out / "log.jsonl", "a")
+    meta = {"args": vars(args), "params": n_params, "vision_params": n_vis, "train_examples": len(train),
+            "torch": torch.__version__}
+    (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+    model.train()
+    t_start = time.time()
+    acc_loss, acc_n, t_log = 0.0, 0, time.time()
+    last_eval = None
+    step = start
+    autocast = args.bf16
+    while step < args.steps:
+        if pos + args.batch_size > len(order):
+            order, pos, epoch = rng.permutation(len(train)), 0, epoch + 1
+        idx = order[pos: pos + args.batch_size]
+        pos += args.batch_size
+        b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args)
+        ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
+        with ctx:
+            loss = model(**b).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+        opt.step()
+        step += 1
+        acc_loss += loss.item()
+        acc_n += 1
+        if step % args.log_every == 0 or step == args.steps:
+            dt = time.time() - t_log
+            rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr_at(step - 1, args),
+                   "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+            print(json.dumps(rec), flush=True)
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            acc_loss, acc_n, t_log = 0.0, 0, time.time()
+        timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
+        if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
+            te = time.time()
+            last_eval = greedy_eval(model, val, tokenizer, device, args.eval_count, max_new,
+                                    ids["eos_token_ids"], autocast=autocast)
+            last_eval["step"] = step
+            print("eval " + json.dumps({k: last_eval[k] for k in ["step", "parsed", "count", "ratio_stp3_avg"]}
+                                       | {"model_stp3_avg": last_eval["model"]["stp3_avg"],
+                                          "cv_stp3_avg": last_eval["cv"]["stp3_avg"],
+                                          "eval_s": round(time.time() - te, 1)}), flush=True)
+            log.write(json.dumps({"eval": last_eval}) + "\n")
+            log.flush()
+            t_log += time.time() - te
+        if step % args.save_every == 0 or step == args.steps or timeout:
+            ck.mkdir(exist_ok=True)
+            tmp = ck / "state.pt.tmp"
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                        "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
+            os.replace(tmp, ck / "state.pt")
+        if timeout:
+            print(f"stopping at step {step}: --max-time-min reached", flush=True)
+            break
+    wall = time.time() - t_start
+    final_eval = None
+    if val is not None:
+        final_eval = greedy_eval(model, val, tokenizer, device, args.eval_count, max_new,
+                                 ids["eos_token_ids"], autocast=autocast)
+        final_eval["step"] = step
+        log.write(json.dumps({"eval": final_eval}) + "\n")
+        print("final eval " + json.dumps(final_eval), flush=True)
+    summary = {"steps": step, "wall_s": wall, "params": n_params, "train_examples": len(train),
+               "batch_size": args.batch_size, "final_eval": final_eval}
+    save_model_dir(model, tokenizer, image_processor, ids, args, out / "final", summary)
+    print(f"done: {step} steps in {wall / 60:.1f} min -> {out / 'final'}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
