@@ -464,3 +464,20 @@ fn cli_json_has_the_documented_fields() {
     assert_eq!(v["prompt_token_ids"].as_array().unwrap().len(), c.meta["seq_len"].as_u64().unwrap() as usize);
     assert_eq!(v["first_logits"].as_array().unwrap().len(), 1024);
 }
+
+/// bf16 / f16 weights load and run; logits stay close to the f32 reference (loose bound: the
+/// tiny model's activations are large, and bf16 keeps 8 bits of mantissa).
+#[test]
+fn half_precision_runs_close_to_f32() {
+    let c = case("tied_112x112");
+    let reference = c.f32_rows("step_logits");
+    for dtype in [DType::BF16, DType::F16] {
+        let m = Qwen25VL::load(&fixtures().join("tied"), dtype, &Device::Cpu).unwrap();
+        let g = m.generate(&c.image, c.prompt(), &GenerateOptions { stop_tokens: Some(vec![]), ..GenerateOptions::greedy(2) }).unwrap();
+        let d = max_abs(&g.first_logits, &reference[0]);
+        let scale = reference[0].iter().fold(0f32, |a, &b| a.max(b.abs()));
+        eprintln!("{dtype:?}: first logits max abs diff {d:.3e} (max |logit| {scale:.2})");
+        assert!(d < 0.1 * scale, "{dtype:?}: {d}");
+        assert_eq!(g.token_ids.len(), 2);
+    }
+}

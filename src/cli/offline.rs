@@ -190,7 +190,7 @@ pub fn fit_pca(args: FitPcaArgs) -> anyhow::Result<()> {
     }
     anyhow::ensure!(!samples.is_empty(), "no scenes in {}", args.data.display());
     let (basis, ev) = PcaBasis::fit(samples.iter(), usize::MAX)?;
-    basis.save(&args.out)?;
+    basis.save_with_explained_variance(&args.out, Some(ev))?;
     println!(
         "fitted PCA on {} scenes x {} px, C = {}: explained variance {:.3} {:.3} {:.3} (sum {:.3}) -> {}",
         samples.len(),

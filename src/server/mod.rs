@@ -128,7 +128,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
     let state = Arc::new(AppState::new(
         planner,
         basis,
-        cfg.render.clone(),
+        cfg.render,
         cfg.limits.clone(),
         cfg.batching.clone(),
         metrics.clone(),

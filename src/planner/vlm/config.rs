@@ -137,7 +137,7 @@ impl VlmConfig {
         if self.format != FORMAT {
             return Err(format!("format must be {FORMAT:?}, got {:?}", self.format));
         }
-        if self.image_size == 0 || self.image_size % 28 != 0 {
+        if self.image_size == 0 || !self.image_size.is_multiple_of(28) {
             return Err(format!(
                 "image_size {} is not a multiple of 28",
                 self.image_size
