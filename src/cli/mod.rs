@@ -63,9 +63,11 @@ enum Command {
     Generate(crate::model::cli::GenerateArgs),
 }
 
-fn init_tracing(format: LogFormat) {
+/// Logs go to stderr; `RUST_LOG` overrides `default_level`.
+fn init_tracing(format: LogFormat, default_level: &str) {
     use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_level));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);
@@ -78,7 +80,12 @@ fn init_tracing(format: LogFormat) {
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_tracing(cli.log_format);
+    // The demo prints its own results; the server's per-request logs would drown them.
+    let level = match cli.command {
+        Command::Demo(_) | Command::Eval(_) => "warn",
+        _ => "info",
+    };
+    init_tracing(cli.log_format, level);
     let res = match cli.command {
         Command::Serve(a) => serve::serve(a),
         Command::Demo(a) => serve::demo(a),
