@@ -190,9 +190,11 @@ async fn exported_images_match_the_server_and_targets_parse_to_the_ground_truth(
             );
             assert_eq!(p.t, g.t);
         }
+        // meta.jsonl holds the unrounded values (serde_json's float parsing may be 1 ulp off).
         for (k, g) in gt.iter().enumerate() {
-            assert_eq!(meta["ground_truth"][k][0].as_f64().unwrap(), g.x);
-            assert_eq!(meta["ground_truth"][k][1].as_f64().unwrap(), g.y);
+            let m = &meta["ground_truth"][k];
+            assert!((m[0].as_f64().unwrap() - g.x).abs() < 1e-12);
+            assert!((m[1].as_f64().unwrap() - g.y).abs() < 1e-12);
         }
     }
     h.shutdown().await.unwrap();

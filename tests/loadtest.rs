@@ -86,7 +86,7 @@ fn assert_accounted(r: &loadtest::LevelReport) {
     assert!(r.sent > 0, "nothing sent");
     assert_eq!(r.recorded(), r.sent, "one outcome per request sent");
     assert_eq!(
-        server_codes + r.client_timeouts + transport,
+        server_codes + r.client_timeouts() + transport,
         r.sent,
         "ok + each error code + client timeouts + transport errors == sent: {r:?}"
     );
@@ -103,6 +103,11 @@ fn assert_accounted(r: &loadtest::LevelReport) {
             );
         }
     }
+    let by_outcome: u64 = r.latency_by_outcome.values().map(|s| s.count).sum();
+    assert_eq!(
+        by_outcome, r.sent,
+        "per-outcome latencies cover every request"
+    );
     let hist: u64 = r.latency_hist_all.iter().map(|b| b.count).sum();
     assert_eq!(hist, r.sent);
 }
@@ -134,7 +139,8 @@ async fn closed_loop_over_a_small_queue_counts_every_rejection() {
         r.codes
     );
     assert!(r.ok > 0, "some requests succeed: {:?}", r.codes);
-    assert_eq!(r.client_timeouts, 0);
+    assert_eq!(r.client_timeouts(), 0);
+    assert_eq!(r.client_limit, 0, "nothing hangs");
     assert!(r.transport_errors.is_empty(), "{:?}", r.transport_errors);
     assert!(r.latency_ok.p50_ms.unwrap() >= per_call.as_secs_f64() * 1e3);
     assert!(r.achieved_all_rps > r.achieved_ok_rps);
@@ -152,7 +158,9 @@ async fn closed_loop_over_a_small_queue_counts_every_rejection() {
     // max_batch_size = 1: one planner call per OK request, all of size 1.
     assert_eq!(d.batches, r.ok as f64);
     assert_eq!(d.queue_wait_count, r.ok as f64);
-    assert_eq!(d.batch_size, vec![("1".to_string(), r.ok as f64)]);
+    assert_eq!(d.batch_size.len(), 1, "{:?}", d.batch_size);
+    assert_eq!(d.batch_size[0].sizes, "1");
+    assert_eq!(d.batch_size[0].batches, r.ok as f64);
     assert_eq!(d.batch_size_mean, Some(1.0));
     assert!(d.plan_mean_ms.unwrap() >= per_call.as_secs_f64() * 1e3);
     assert!(d.queue_wait_mean_ms.is_some());
@@ -195,7 +203,7 @@ async fn open_loop_overload_with_deadlines_answers_every_request() {
         .iter()
         .map(|c| r.codes.get(*c).copied().unwrap_or(0))
         .sum::<u64>()
-        + r.client_timeouts;
+        + r.client_timeouts();
     assert!(
         missed > 0,
         "3x overload with a 300 ms budget misses deadlines: {:?}",
@@ -205,13 +213,13 @@ async fn open_loop_overload_with_deadlines_answers_every_request() {
         r.codes.get("DEADLINE_EXCEEDED").copied().unwrap_or(0) > 0,
         "the server answers DEADLINE_EXCEEDED itself: {:?} client timeouts {}",
         r.codes,
-        r.client_timeouts
+        r.client_timeouts()
     );
     assert!(
         r.ok > 0,
         "{:?} client timeouts {}",
         r.codes,
-        r.client_timeouts
+        r.client_timeouts()
     );
     assert!(r.transport_errors.is_empty(), "{:?}", r.transport_errors);
     // Every answer within the budget plus scheduling slack: nothing hangs.
@@ -220,10 +228,11 @@ async fn open_loop_overload_with_deadlines_answers_every_request() {
         "{:?}",
         r.latency_all
     );
+    assert_eq!(r.client_limit, 0, "nothing hangs");
     let d = r.server.as_ref().expect("server metrics were read");
     // A call the client abandoned may or may not reach the server's counters.
     assert!(d.plan_requests_total <= r.sent as f64);
-    assert!(d.plan_requests_total >= (r.sent - r.client_timeouts) as f64);
+    assert!(d.plan_requests_total >= (r.sent - r.client_timeouts()) as f64);
     assert!(d.batch_size_mean.unwrap() >= 1.0);
     h.shutdown().await.unwrap();
 }

@@ -139,11 +139,8 @@ fn check_case(name: &str) {
         .rope_index(&prepared.input_ids, &[prepared.image.grid_thw])
         .unwrap();
     let ref_pos = c.t("position_ids").to_vec2::<i64>().unwrap();
-    for axis in 0..3 {
-        assert_eq!(
-            ri.positions[axis], ref_pos[axis],
-            "position ids, axis {axis}"
-        );
+    for (axis, want) in ref_pos.iter().enumerate() {
+        assert_eq!(&ri.positions[axis], want, "position ids, axis {axis}");
     }
     assert_eq!(ri.delta, c.i64s("rope_delta")[0], "rope delta");
 
@@ -447,7 +444,9 @@ fn pixel_parity_after_resize() {
         );
         assert!(diff <= PIXEL_TOL, "{name}: pixel values differ by {diff}");
         for d in sd {
-            assert!(d <= 1e-3, "{name}: pixel checksum differs by {d}");
+            // f64 sums of up to 15M values in another order: allow rounding relative to the size.
+            let tol = 1e-3 * (1.0 + sums[1] / 1e6);
+            assert!(d <= tol, "{name}: pixel checksum differs by {d} (tolerance {tol})");
         }
     }
 }
@@ -456,12 +455,23 @@ fn pixel_parity_after_resize() {
 fn cli_json_has_the_documented_fields() {
     let c = case("tied_112x112");
     let m = model("tied");
-    let g = m.generate(&c.image, c.prompt(), &GenerateOptions::greedy(3)).unwrap();
+    let g = m
+        .generate(&c.image, c.prompt(), &GenerateOptions::greedy(3))
+        .unwrap();
     let v = bevvlm::model::cli::generation_json(&g);
-    for k in ["token_ids", "text", "prompt_token_ids", "first_logits", "timings"] {
+    for k in [
+        "token_ids",
+        "text",
+        "prompt_token_ids",
+        "first_logits",
+        "timings",
+    ] {
         assert!(v.get(k).is_some(), "missing {k}");
     }
-    assert_eq!(v["prompt_token_ids"].as_array().unwrap().len(), c.meta["seq_len"].as_u64().unwrap() as usize);
+    assert_eq!(
+        v["prompt_token_ids"].as_array().unwrap().len(),
+        c.meta["seq_len"].as_u64().unwrap() as usize
+    );
     assert_eq!(v["first_logits"].as_array().unwrap().len(), 1024);
 }
 
@@ -473,7 +483,16 @@ fn half_precision_runs_close_to_f32() {
     let reference = c.f32_rows("step_logits");
     for dtype in [DType::BF16, DType::F16] {
         let m = Qwen25VL::load(&fixtures().join("tied"), dtype, &Device::Cpu).unwrap();
-        let g = m.generate(&c.image, c.prompt(), &GenerateOptions { stop_tokens: Some(vec![]), ..GenerateOptions::greedy(2) }).unwrap();
+        let g = m
+            .generate(
+                &c.image,
+                c.prompt(),
+                &GenerateOptions {
+                    stop_tokens: Some(vec![]),
+                    ..GenerateOptions::greedy(2)
+                },
+            )
+            .unwrap();
         let d = max_abs(&g.first_logits, &reference[0]);
         let scale = reference[0].iter().fold(0f32, |a, &b| a.max(b.abs()));
         eprintln!("{dtype:?}: first logits max abs diff {d:.3e} (max |logit| {scale:.2})");

@@ -194,8 +194,33 @@ pub struct ServeArgs {
     /// Seconds to finish in-flight requests after SIGTERM / SIGINT.
     #[arg(long, env = "BEVVLM_DRAIN_TIMEOUT_S", default_value_t = 20)]
     pub drain_timeout_s: u64,
+    /// PEM certificate chain (leaf first): serve gRPC over TLS. Needs --tls-key. The metrics
+    /// endpoint stays plaintext.
+    #[arg(long, env = "BEVVLM_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert (PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "BEVVLM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA bundle: require client certificates signed by it (mTLS). Needs --tls-cert.
+    #[arg(long, env = "BEVVLM_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
     #[command(flatten)]
     pub planner: PlannerArgs,
+}
+
+impl ServeArgs {
+    /// The TLS settings from --tls-cert / --tls-key / --tls-client-ca (read and checked now).
+    pub fn tls(&self) -> anyhow::Result<Option<server::TlsConfig>> {
+        match (&self.tls_cert, &self.tls_key) {
+            (None, None) => Ok(None),
+            (Some(cert), Some(key)) => Ok(Some(server::TlsConfig::from_files(
+                cert,
+                key,
+                self.tls_client_ca.as_deref(),
+            )?)),
+            _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+        }
+    }
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -221,12 +246,15 @@ async fn shutdown_signal() {
 }
 
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    // TLS files are read before the (possibly slow) model load so a typo fails at once.
+    let tls = args.tls()?;
     runtime()?.block_on(async {
         let loaded = args.planner.load()?;
         let mut cfg = args
             .planner
             .config(&loaded, args.grpc_addr, Some(args.metrics_addr));
         cfg.drain_timeout = Duration::from_secs(args.drain_timeout_s);
+        cfg.tls = tls;
         let handle = server::start(cfg, loaded.planner).await?;
         tracing::info!(
             grpc = %handle.grpc_addr,

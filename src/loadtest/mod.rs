@@ -335,7 +335,7 @@ async fn send(
         r.set_timeout(t);
     }
     match tokio::time::timeout(limit, client.plan(r)).await {
-        Err(_) => Outcome::ClientTimeout,
+        Err(_) => Outcome::ClientLimit,
         Ok(Ok(_)) => Outcome::Server(Code::Ok),
         Ok(Err(status)) => stats::classify(&status),
     }
@@ -510,6 +510,14 @@ impl PhaseCtx<'_> {
     }
 }
 
+/// Batches whose size fell in one `bevvlm_batch_size` bucket.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BatchBucket {
+    /// The sizes the bucket holds: `"3"`, `"5-6"`, `">64"`.
+    pub sizes: String,
+    pub batches: f64,
+}
+
 /// Server-side numbers of one level: differences of two `/metrics` snapshots.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct ServerDelta {
@@ -527,8 +535,8 @@ pub struct ServerDelta {
     pub stage_mean_ms: BTreeMap<String, f64>,
     /// Mean requests per batch (`bevvlm_batch_size`).
     pub batch_size_mean: Option<f64>,
-    /// Batches per batch-size bucket (label `"5-6"` = sizes 5 and 6), non-cumulative.
-    pub batch_size: Vec<(String, f64)>,
+    /// Batches per batch-size bucket, non-cumulative; only buckets with batches.
+    pub batch_size: Vec<BatchBucket>,
     /// `bevvlm_rejected_total` by reason.
     pub rejected: BTreeMap<String, f64>,
     pub expired: f64,
@@ -604,7 +612,10 @@ pub fn server_delta(before: &prom::Exposition, after: &prom::Exposition) -> Serv
             .bucket_counts()
             .into_iter()
             .filter(|b| b.count != 0.0)
-            .map(|b| (size_label(b.lo, b.hi), b.count))
+            .map(|b| BatchBucket {
+                sizes: size_label(b.lo, b.hi),
+                batches: b.count,
+            })
             .collect(),
         rejected: delta_map(
             after.by_label("bevvlm_rejected_total", "reason", &[]),
@@ -636,8 +647,11 @@ pub struct LevelReport {
     pub errors: u64,
     /// Statuses the server sent, OK included, by code name.
     pub codes: BTreeMap<String, u64>,
-    /// Calls the client gave up on (grpc-timeout enforced client-side, or the hard limit).
-    pub client_timeouts: u64,
+    /// Calls cut off on the client when their grpc-timeout passed (tonic enforces the deadline
+    /// it sends): bounded by the deadline, not lost.
+    pub client_deadline: u64,
+    /// Calls without an answer within `request_limit_s`: hung.
+    pub client_limit: u64,
     /// Calls that ended without a status from the server, by the code tonic mapped them to.
     pub transport_errors: BTreeMap<String, u64>,
     pub warmup_sent: u64,
@@ -658,6 +672,8 @@ pub struct LevelReport {
     pub max_send_lag_ms: Option<f64>,
     pub latency_ok: LatencySummary,
     pub latency_all: LatencySummary,
+    /// Latency per outcome: `"OK"`, each error code, `"client_timeout"`, `"transport:CODE"`.
+    pub latency_by_outcome: BTreeMap<String, LatencySummary>,
     /// Non-cumulative latency histogram of all responses.
     pub latency_hist_all: Vec<stats::HistBucket>,
     pub server: Option<ServerDelta>,
@@ -669,6 +685,11 @@ pub struct LevelReport {
 }
 
 impl LevelReport {
+    /// Client-side timeouts of both kinds.
+    pub fn client_timeouts(&self) -> u64 {
+        self.client_deadline + self.client_limit
+    }
+
     /// Outcomes recorded (equals `sent` unless the load generator itself failed).
     pub fn recorded(&self) -> u64 {
         self.stats.recorded()
@@ -800,7 +821,8 @@ pub async fn run_level(
             .iter()
             .map(|(k, v)| (k.to_string(), *v))
             .collect(),
-        client_timeouts: st.client_timeouts(),
+        client_deadline: st.client_deadlines(),
+        client_limit: st.client_limits(),
         transport_errors: st
             .transport()
             .iter()
@@ -818,6 +840,7 @@ pub async fn run_level(
             .then(|| ph.max_lag.as_secs_f64() * 1e3),
         latency_ok: st.ok_summary(),
         latency_all: st.all_summary(),
+        latency_by_outcome: st.by_outcome(),
         latency_hist_all: st.all_histogram(),
         server,
         server_error,
@@ -984,6 +1007,10 @@ pub fn latency_chart(levels: &[LevelReport], subtitle: &str) -> plot::Chart {
                     x: l.achieved_ok_rps,
                     y,
                     label: l.label.clone(),
+                    group: match l.config.mode {
+                        LoadMode::Closed { .. } => 0,
+                        LoadMode::Open { .. } => 1,
+                    },
                 })
             })
             .collect(),
@@ -1005,6 +1032,7 @@ pub fn latency_chart(levels: &[LevelReport], subtitle: &str) -> plot::Chart {
                 l.latency_all.p99_ms
             }),
         ],
+        note: "circles: closed loop (c = concurrency); squares: open loop (r = rate)".into(),
     }
 }
 
@@ -1100,10 +1128,12 @@ mod tests {
         assert!((d.queue_wait_mean_ms.unwrap() - 6.0).abs() < 1e-9);
         assert_eq!(d.queue_wait_count, 2.0);
         assert!((d.batch_size_mean.unwrap() - 3.0).abs() < 1e-9);
-        assert_eq!(
-            d.batch_size,
-            vec![("1".into(), 1.0), ("3".into(), 2.0), ("5-6".into(), 1.0)]
-        );
+        let sizes: Vec<(&str, f64)> = d
+            .batch_size
+            .iter()
+            .map(|b| (b.sizes.as_str(), b.batches))
+            .collect();
+        assert_eq!(sizes, vec![("1", 1.0), ("3", 2.0), ("5-6", 1.0)]);
         assert!((d.stage_mean_ms["plan"] - 40.0).abs() < 1e-9);
     }
 }

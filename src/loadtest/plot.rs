@@ -7,12 +7,14 @@ use std::path::Path;
 use anyhow::Context;
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect, Stroke, StrokeDash, Transform};
 
-/// One data point; `label` (may be empty) is written next to it.
+/// One data point; `label` (may be empty) is written next to it. Lines join consecutive points
+/// of the same `group` only; group 0 is marked with circles, any other with squares.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Point {
     pub x: f64,
     pub y: f64,
     pub label: String,
+    pub group: u32,
 }
 
 /// A polyline with markers, in the order of its points.
@@ -44,6 +46,8 @@ pub struct Chart {
     pub y_label: String,
     pub y_scale: YScale,
     pub series: Vec<Series>,
+    /// Explains the marker shapes (written under the legend when non-empty).
+    pub note: String,
 }
 
 pub const WIDTH: u32 = 1000;
@@ -152,13 +156,31 @@ const FONT: [[u8; 5]; 95] = [
     [0x08, 0x04, 0x08, 0x10, 0x08], // ~
 ];
 
-fn glyph(c: char) -> [u8; 5] {
+/// Lower-case letters with descenders, redrawn over 9 rows (bit 8 is the lowest) so that they
+/// sit on the baseline like the others instead of being squeezed into 7 rows.
+fn descender(c: char) -> Option<[u16; 5]> {
+    Some(match c {
+        'g' => [0x138, 0x144, 0x144, 0x144, 0x0FC],
+        'j' => [0x100, 0x100, 0x100, 0x0FD, 0x000],
+        'p' => [0x1FC, 0x044, 0x044, 0x044, 0x038],
+        'q' => [0x038, 0x044, 0x044, 0x044, 0x1FC],
+        'y' => [0x13C, 0x140, 0x140, 0x120, 0x0FC],
+        _ => return None,
+    })
+}
+
+/// Column bitmaps of a character (bit 0 = top row), `?` for anything outside printable ASCII.
+fn glyph(c: char) -> [u16; 5] {
+    if let Some(g) = descender(c) {
+        return g;
+    }
     let i = c as u32;
-    if (0x20..=0x7E).contains(&i) {
+    let cols = if (0x20..=0x7E).contains(&i) {
         FONT[(i - 0x20) as usize]
     } else {
         FONT[('?' as u32 - 0x20) as usize]
-    }
+    };
+    cols.map(u16::from)
 }
 
 /// Width in pixels of `text` at `scale` (6 font pixels per character, the last column blank).
@@ -189,7 +211,7 @@ fn draw_text(
     for (i, c) in text.chars().enumerate() {
         let cols = glyph(c);
         for (gx, col) in cols.iter().enumerate() {
-            for gy in 0..7 {
+            for gy in 0..9 {
                 if col >> gy & 1 == 0 {
                     continue;
                 }
@@ -230,8 +252,13 @@ fn line(pm: &mut Pixmap, pts: &[(f32, f32)], rgb: [u8; 3], width: f32, dash: boo
     pm.stroke_path(&path, &paint(rgb), &stroke, Transform::identity(), None);
 }
 
-fn marker(pm: &mut Pixmap, x: f32, y: f32, rgb: [u8; 3]) {
-    if let Some(c) = PathBuilder::from_circle(x, y, 4.5) {
+fn marker(pm: &mut Pixmap, x: f32, y: f32, rgb: [u8; 3], square: bool) {
+    let path = if square {
+        Rect::from_xywh(x - 4.5, y - 4.5, 9.0, 9.0).map(PathBuilder::from_rect)
+    } else {
+        PathBuilder::from_circle(x, y, 4.5)
+    };
+    if let Some(c) = path {
         pm.fill_path(
             &c,
             &paint(rgb),
@@ -240,6 +267,17 @@ fn marker(pm: &mut Pixmap, x: f32, y: f32, rgb: [u8; 3]) {
             None,
         );
     }
+}
+
+/// `text` cut to at most `max_px` wide at `scale`, ending in `...` when cut.
+fn fit(text: &str, max_px: f32, scale: f32) -> String {
+    if text_width(text, scale) <= max_px {
+        return text.to_string();
+    }
+    let keep = ((max_px / scale + 1.0) / 6.0) as usize;
+    let mut s: String = text.chars().take(keep.saturating_sub(3)).collect();
+    s.push_str("...");
+    s
 }
 
 /// Step of about `span / target` rounded to 1, 2 or 5 times a power of ten.
@@ -400,8 +438,17 @@ pub fn render(chart: &Chart) -> anyhow::Result<image::RgbImage> {
     line(&mut pm, &[(x0, y1), (x0, y0), (x1, y0)], black, 2.0, false);
 
     // Titles and axis labels.
-    draw_text(&mut pm, &chart.title, x0, 16.0, 3.0, black, false);
-    draw_text(&mut pm, &chart.subtitle, x0, 48.0, 2.0, [90, 90, 90], false);
+    draw_text(
+        &mut pm,
+        &fit(&chart.title, w - 40.0, 3.0),
+        20.0,
+        14.0,
+        3.0,
+        black,
+        false,
+    );
+    let sub = fit(&chart.subtitle, w - 40.0, 2.0);
+    draw_text(&mut pm, &sub, 20.0, 46.0, 2.0, [90, 90, 90], false);
     let xl = &chart.x_label;
     draw_text(
         &mut pm,
@@ -427,34 +474,35 @@ pub fn render(chart: &Chart) -> anyhow::Result<image::RgbImage> {
         true,
     );
 
-    // Series.
+    // Series: lines per group, then markers, then labels on a white patch.
     for s in &chart.series {
-        let pts: Vec<(f32, f32)> = s
+        let pts: Vec<&Point> = s
             .points
             .iter()
             .filter(|p| p.x.is_finite() && p.y.is_finite())
-            .map(|p| (px(p.x), py(p.y)))
             .collect();
-        line(&mut pm, &pts, s.color, 2.5, s.dashed);
-        for &(x, y) in &pts {
-            marker(&mut pm, x, y, s.color);
+        for run in pts.chunk_by(|a, b| a.group == b.group) {
+            let xy: Vec<(f32, f32)> = run.iter().map(|p| (px(p.x), py(p.y))).collect();
+            line(&mut pm, &xy, s.color, 2.5, s.dashed);
         }
-        if s.show_labels {
-            for p in s
-                .points
-                .iter()
-                .filter(|p| p.x.is_finite() && p.y.is_finite())
-            {
-                draw_text(
-                    &mut pm,
-                    &p.label,
-                    px(p.x) + 7.0,
-                    py(p.y) - 18.0,
-                    2.0,
-                    s.color,
-                    false,
-                );
+        for p in &pts {
+            marker(&mut pm, px(p.x), py(p.y), s.color, p.group != 0);
+        }
+    }
+    let mut white = Paint::default();
+    white.set_color(Color::from_rgba8(255, 255, 255, 200));
+    for s in chart.series.iter().filter(|s| s.show_labels) {
+        for p in s
+            .points
+            .iter()
+            .filter(|p| p.x.is_finite() && p.y.is_finite())
+        {
+            let (lx, ly) = (px(p.x) + 7.0, py(p.y) - 22.0);
+            let patch = Rect::from_xywh(lx - 2.0, ly - 2.0, text_width(&p.label, 2.0) + 4.0, 22.0);
+            if let Some(r) = patch {
+                pm.fill_rect(r, &white, Transform::identity(), None);
             }
+            draw_text(&mut pm, &p.label, lx, ly, 2.0, s.color, false);
         }
     }
 
@@ -469,9 +517,21 @@ pub fn render(chart: &Chart) -> anyhow::Result<image::RgbImage> {
             2.5,
             s.dashed,
         );
-        marker(&mut pm, lx + 18.0, ly + 7.0, s.color);
+        marker(&mut pm, lx + 18.0, ly + 7.0, s.color, false);
         draw_text(&mut pm, &s.name, lx + 46.0, ly, 2.0, black, false);
         ly += 22.0;
+    }
+    if !chart.note.is_empty() {
+        let note = fit(&chart.note, x1 - x0 - 32.0, 2.0);
+        draw_text(
+            &mut pm,
+            &note,
+            x0 + 16.0,
+            ly + 2.0,
+            2.0,
+            [90, 90, 90],
+            false,
+        );
     }
 
     let data: Vec<u8> = pm
@@ -515,9 +575,11 @@ mod tests {
                         x: 10.0 * (i + 1) as f64,
                         y,
                         label: format!("c={}", 1 << i),
+                        group: (i / 2) as u32,
                     })
                     .collect(),
             }],
+            note: "circles: closed loop; squares: open loop".into(),
         }
     }
 
@@ -567,7 +629,10 @@ mod tests {
     fn glyphs_cover_printable_ascii() {
         assert_eq!(glyph('0'), [0x3E, 0x51, 0x49, 0x45, 0x3E]);
         assert_eq!(glyph('A'), [0x7E, 0x11, 0x11, 0x11, 0x7E]);
-        assert_eq!(glyph('~'), FONT[94]);
+        assert_eq!(glyph('~'), FONT[94].map(u16::from));
+        assert_eq!(glyph('p')[0], 0x1FC, "descenders reach below the baseline");
+        assert_eq!(fit("abcdef", text_width("abcdef", 2.0), 2.0), "abcdef");
+        assert_eq!(fit("abcdefghij", text_width("abcdef", 2.0), 2.0), "abc...");
         assert_eq!(glyph('é'), glyph('?'));
         assert_eq!(text_width("ab", 2.0), 22.0);
     }

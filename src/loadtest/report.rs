@@ -32,7 +32,7 @@ fn rps(v: f64) -> String {
     }
 }
 
-/// Every non-OK outcome of a level: `RESOURCE_EXHAUSTED=12 client_timeout=1 transport:UNAVAILABLE=2`
+/// Every non-OK outcome of a level: `RESOURCE_EXHAUSTED=12 client_deadline=1 transport:UNAVAILABLE=2`
 /// (`none` when everything was OK).
 pub fn error_breakdown(l: &LevelReport) -> String {
     let mut parts: Vec<String> = l
@@ -41,8 +41,11 @@ pub fn error_breakdown(l: &LevelReport) -> String {
         .filter(|(k, _)| k.as_str() != "OK")
         .map(|(k, v)| format!("{k}={v}"))
         .collect();
-    if l.client_timeouts > 0 {
-        parts.push(format!("client_timeout={}", l.client_timeouts));
+    if l.client_deadline > 0 {
+        parts.push(format!("client_deadline={}", l.client_deadline));
+    }
+    if l.client_limit > 0 {
+        parts.push(format!("client_limit(hung)={}", l.client_limit));
     }
     for (k, v) in &l.transport_errors {
         parts.push(format!("transport:{k}={v}"));
@@ -148,7 +151,7 @@ pub fn server_table(levels: &[LevelReport]) -> String {
         let sizes = d
             .batch_size
             .iter()
-            .map(|(k, v)| format!("{k}:{}", fmt_num(*v)))
+            .map(|b| format!("{}:{}", b.sizes, fmt_num(b.batches)))
             .collect::<Vec<_>>()
             .join(" ");
         let rejected = if d.rejected.is_empty() {

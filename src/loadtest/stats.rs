@@ -16,9 +16,13 @@ use serde::Serialize;
 pub enum Outcome {
     /// A gRPC status the server sent (OK or an error code).
     Server(tonic::Code),
-    /// The client's own deadline expired before an answer came: the `grpc-timeout` that tonic's
-    /// channel enforces on the client side, or the load generator's hard per-request limit.
-    ClientTimeout,
+    /// The request's deadline passed on the client before an answer came: tonic's channel
+    /// enforces the `grpc-timeout` it sends and answers CANCELLED "Timeout expired" locally.
+    /// Bounded by the deadline: the call was cut off, not lost.
+    ClientDeadline,
+    /// No answer within the load generator's hard per-request limit (`request_limit_s`): a call
+    /// that hung.
+    ClientLimit,
     /// No status from the server (connection refused or reset, HTTP/2 protocol error, ...);
     /// the code is the one tonic mapped the transport error to.
     Transport(tonic::Code),
@@ -42,12 +46,23 @@ pub fn classify(status: &tonic::Status) -> Outcome {
     };
     loop {
         if src.downcast_ref::<tonic::TimeoutExpired>().is_some() {
-            return Outcome::ClientTimeout;
+            return Outcome::ClientDeadline;
         }
         match src.source() {
             Some(next) => src = next,
             None => return Outcome::Transport(status.code()),
         }
+    }
+}
+
+/// The name an outcome is reported under: the code name for server statuses,
+/// `client_deadline`, `client_limit`, or `transport:CODE`.
+pub fn outcome_name(o: Outcome) -> String {
+    match o {
+        Outcome::Server(c) => code_name(c).to_string(),
+        Outcome::ClientDeadline => "client_deadline".to_string(),
+        Outcome::ClientLimit => "client_limit".to_string(),
+        Outcome::Transport(c) => format!("transport:{}", code_name(c)),
     }
 }
 
@@ -140,7 +155,10 @@ pub struct LevelStats {
     all_latency: Vec<f64>,
     /// Statuses the server sent, OK included, by code name.
     codes: BTreeMap<&'static str, u64>,
-    client_timeouts: u64,
+    /// Latencies by outcome name (see [`outcome_name`]).
+    by_outcome: BTreeMap<String, Vec<f64>>,
+    client_deadlines: u64,
+    client_limits: u64,
     /// Transport errors by the code tonic mapped them to.
     transport: BTreeMap<&'static str, u64>,
 }
@@ -149,6 +167,10 @@ impl LevelStats {
     pub fn record(&mut self, outcome: Outcome, latency: Duration) {
         let s = latency.as_secs_f64();
         self.all_latency.push(s);
+        self.by_outcome
+            .entry(outcome_name(outcome))
+            .or_default()
+            .push(s);
         match outcome {
             Outcome::Server(c) => {
                 if c == tonic::Code::Ok {
@@ -156,7 +178,8 @@ impl LevelStats {
                 }
                 *self.codes.entry(code_name(c)).or_default() += 1;
             }
-            Outcome::ClientTimeout => self.client_timeouts += 1,
+            Outcome::ClientDeadline => self.client_deadlines += 1,
+            Outcome::ClientLimit => self.client_limits += 1,
             Outcome::Transport(c) => *self.transport.entry(code_name(c)).or_default() += 1,
         }
     }
@@ -167,7 +190,11 @@ impl LevelStats {
         for (k, v) in other.codes {
             *self.codes.entry(k).or_default() += v;
         }
-        self.client_timeouts += other.client_timeouts;
+        self.client_deadlines += other.client_deadlines;
+        self.client_limits += other.client_limits;
+        for (k, v) in other.by_outcome {
+            self.by_outcome.entry(k).or_default().extend(v);
+        }
         for (k, v) in other.transport {
             *self.transport.entry(k).or_default() += v;
         }
@@ -196,8 +223,14 @@ impl LevelStats {
         &self.codes
     }
 
-    pub fn client_timeouts(&self) -> u64 {
-        self.client_timeouts
+    /// Calls cut off on the client at their `grpc-timeout`.
+    pub fn client_deadlines(&self) -> u64 {
+        self.client_deadlines
+    }
+
+    /// Calls that hit the hard per-request limit (hung).
+    pub fn client_limits(&self) -> u64 {
+        self.client_limits
     }
 
     pub fn transport(&self) -> &BTreeMap<&'static str, u64> {
@@ -210,7 +243,10 @@ impl LevelStats {
 
     /// Server statuses + client timeouts + transport errors: equals [`Self::recorded`].
     pub fn accounted(&self) -> u64 {
-        self.codes.values().sum::<u64>() + self.client_timeouts + self.transport_errors()
+        self.codes.values().sum::<u64>()
+            + self.client_deadlines
+            + self.client_limits
+            + self.transport_errors()
     }
 
     pub fn ok_summary(&self) -> LatencySummary {
@@ -219,6 +255,15 @@ impl LevelStats {
 
     pub fn all_summary(&self) -> LatencySummary {
         summarize(&mut self.all_latency.clone())
+    }
+
+    /// Latency summary per outcome (`"OK"`, `"RESOURCE_EXHAUSTED"`, `"client_timeout"`,
+    /// `"transport:UNAVAILABLE"`, ...).
+    pub fn by_outcome(&self) -> BTreeMap<String, LatencySummary> {
+        self.by_outcome
+            .iter()
+            .map(|(k, v)| (k.clone(), summarize(&mut v.clone())))
+            .collect()
     }
 
     /// Latency histogram of all responses.
@@ -278,23 +323,33 @@ mod tests {
         a.record(Outcome::Server(tonic::Code::Ok), ms(30));
         a.record(Outcome::Server(tonic::Code::ResourceExhausted), ms(1));
         let mut b = LevelStats::default();
-        b.record(Outcome::ClientTimeout, ms(500));
+        b.record(Outcome::ClientDeadline, ms(500));
+        b.record(Outcome::ClientLimit, ms(900));
         b.record(Outcome::Transport(tonic::Code::Unavailable), ms(2));
         b.record(Outcome::Server(tonic::Code::DeadlineExceeded), ms(100));
         a.merge(b);
-        assert_eq!(a.recorded(), 6);
-        assert_eq!(a.accounted(), 6);
+        assert_eq!(a.recorded(), 7);
+        assert_eq!(a.accounted(), 7);
         assert_eq!(a.ok(), 2);
-        assert_eq!(a.errors(), 4);
+        assert_eq!(a.errors(), 5);
         assert_eq!(a.code("OK"), 2);
         assert_eq!(a.code("RESOURCE_EXHAUSTED"), 1);
         assert_eq!(a.code("DEADLINE_EXCEEDED"), 1);
-        assert_eq!(a.client_timeouts(), 1);
+        assert_eq!(a.client_deadlines(), 1);
+        assert_eq!(a.client_limits(), 1);
         assert_eq!(a.transport_errors(), 1);
         assert_eq!(a.transport().get("UNAVAILABLE"), Some(&1));
         assert_eq!(a.ok_summary().max_ms, Some(30.0));
-        assert_eq!(a.all_summary().max_ms, Some(500.0));
+        assert_eq!(a.all_summary().max_ms, Some(900.0));
         assert_eq!(a.all_summary().min_ms, Some(1.0));
+        let by = a.by_outcome();
+        assert_eq!(by.len(), 6);
+        assert_eq!(by["OK"].count, 2);
+        assert_eq!(by["OK"].p99_ms, Some(30.0));
+        assert_eq!(by["RESOURCE_EXHAUSTED"].p99_ms, Some(1.0));
+        assert_eq!(by["client_deadline"].max_ms, Some(500.0));
+        assert_eq!(by["client_limit"].max_ms, Some(900.0));
+        assert_eq!(by["transport:UNAVAILABLE"].count, 1);
     }
 
     #[test]
@@ -319,7 +374,7 @@ mod tests {
         );
         let t = tonic::Status::from_error(Box::new(tonic::TimeoutExpired(())));
         assert_eq!(t.code(), tonic::Code::Cancelled);
-        assert_eq!(classify(&t), Outcome::ClientTimeout);
+        assert_eq!(classify(&t), Outcome::ClientDeadline);
         let io = std::io::Error::new(std::io::ErrorKind::ConnectionReset, "reset");
         let e = tonic::Status::from_error(Box::new(io));
         assert_eq!(classify(&e), Outcome::Transport(tonic::Code::Unknown));

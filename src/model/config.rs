@@ -266,8 +266,8 @@ impl VisionConfig {
             fullatt_block_indexes: fullatt,
         };
         if c.num_heads == 0
-            || c.hidden_size % c.num_heads != 0
-            || (c.hidden_size / c.num_heads) % 4 != 0
+            || !c.hidden_size.is_multiple_of(c.num_heads)
+            || !(c.hidden_size / c.num_heads).is_multiple_of(4)
         {
             return Err(Error::invalid(
                 "config.vision_config.num_heads",
@@ -279,7 +279,9 @@ impl VisionConfig {
         }
         if c.spatial_merge_size == 0
             || c.patch_size == 0
-            || c.window_size % (c.spatial_merge_size * c.patch_size) != 0
+            || !c
+                .window_size
+                .is_multiple_of(c.spatial_merge_size * c.patch_size)
         {
             return Err(Error::invalid(
                 "config.vision_config.window_size",
@@ -383,6 +385,7 @@ impl Default for PreprocessorConfig {
             temporal_patch_size: 2,
             merge_size: 2,
             image_mean: [0.481_454_66, 0.457_827_5, 0.408_210_73],
+            #[allow(clippy::excessive_precision)] // transformers' constants, verbatim
             image_std: [0.268_629_54, 0.261_302_58, 0.275_777_11],
             rescale_factor: 1.0 / 255.0,
             do_resize: true,

@@ -40,9 +40,21 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     unsafe {
         while i + 32 <= n {
             acc0 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc0);
-            acc1 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 8)), _mm256_loadu_ps(pb.add(i + 8)), acc1);
-            acc2 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 16)), _mm256_loadu_ps(pb.add(i + 16)), acc2);
-            acc3 = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 24)), _mm256_loadu_ps(pb.add(i + 24)), acc3);
+            acc1 = _mm256_fmadd_ps(
+                _mm256_loadu_ps(pa.add(i + 8)),
+                _mm256_loadu_ps(pb.add(i + 8)),
+                acc1,
+            );
+            acc2 = _mm256_fmadd_ps(
+                _mm256_loadu_ps(pa.add(i + 16)),
+                _mm256_loadu_ps(pb.add(i + 16)),
+                acc2,
+            );
+            acc3 = _mm256_fmadd_ps(
+                _mm256_loadu_ps(pa.add(i + 24)),
+                _mm256_loadu_ps(pb.add(i + 24)),
+                acc3,
+            );
             i += 32;
         }
         while i + 8 <= n {
@@ -88,22 +100,32 @@ fn dot(a: &[f32], b: &[f32], avx2: bool) -> f32 {
 }
 
 /// `out[r][i] = x[r] . w[i] (+ bias[i])` for `x: [rows, k]`, `w: [n, k]`, row-major.
-pub fn matvec_rows(x: &[f32], w: &[f32], bias: Option<&[f32]>, rows: usize, k: usize, n: usize) -> Vec<f32> {
+pub fn matvec_rows(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    rows: usize,
+    k: usize,
+    n: usize,
+) -> Vec<f32> {
     let avx2 = has_avx2();
     let mut out_t = vec![0f32; n * rows]; // [n, rows], transposed back below
     // ~64 KiB of weights per task.
     let chunk = (16384 / k.max(1)).clamp(1, 256);
-    out_t.par_chunks_mut(chunk * rows).enumerate().for_each(|(ci, o)| {
-        let i0 = ci * chunk;
-        for (j, oo) in o.chunks_mut(rows).enumerate() {
-            let i = i0 + j;
-            let wr = &w[i * k..(i + 1) * k];
-            let b = bias.map_or(0.0, |b| b[i]);
-            for (r, v) in oo.iter_mut().enumerate() {
-                *v = dot(&x[r * k..(r + 1) * k], wr, avx2) + b;
+    out_t
+        .par_chunks_mut(chunk * rows)
+        .enumerate()
+        .for_each(|(ci, o)| {
+            let i0 = ci * chunk;
+            for (j, oo) in o.chunks_mut(rows).enumerate() {
+                let i = i0 + j;
+                let wr = &w[i * k..(i + 1) * k];
+                let b = bias.map_or(0.0, |b| b[i]);
+                for (r, v) in oo.iter_mut().enumerate() {
+                    *v = dot(&x[r * k..(r + 1) * k], wr, avx2) + b;
+                }
             }
-        }
-    });
+        });
     if rows == 1 {
         return out_t;
     }
@@ -121,7 +143,9 @@ fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
         return None;
     }
     let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else { return None };
+    let Storage::Cpu(cpu) = &*storage else {
+        return None;
+    };
     let data = cpu.as_slice::<f32>().ok()?;
     let start = layout.start_offset();
     Some(f(&data[start..start + t.elem_count()]))
@@ -163,9 +187,20 @@ mod tests {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
             let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
-            let want = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+            let want = x
+                .matmul(&w.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b)
+                .unwrap();
             let got = small_matmul_t(&x, &w, Some(&b)).unwrap().unwrap();
-            let d = (want - got).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = (want - got)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
         }
     }

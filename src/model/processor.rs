@@ -219,7 +219,7 @@ impl ImageProcessor {
         let c = &self.config;
         if !c.do_resize {
             let f = c.patch_size * c.merge_size;
-            if height % f != 0 || width % f != 0 {
+            if !height.is_multiple_of(f) || !width.is_multiple_of(f) {
                 return Err(Error::invalid(
                     "image",
                     format!("{width}x{height} is not a multiple of {f} and do_resize is off"),
@@ -337,10 +337,12 @@ mod tests {
             // Encode the 14x14 patch index in the red channel.
             *p = image::Rgb([((y / 14) * 4 + x / 14) as u8, 0, 0]);
         }
-        let mut cfg = PreprocessorConfig::default();
-        cfg.do_normalize = false;
-        cfg.do_rescale = false;
-        cfg.min_pixels = 1;
+        let cfg = PreprocessorConfig {
+            do_normalize: false,
+            do_rescale: false,
+            min_pixels: 1,
+            ..Default::default()
+        };
         let p = ImageProcessor::new(cfg).preprocess(&img).unwrap();
         assert_eq!(p.grid_thw, [1, 2, 4]);
         // Merged cell (0,0): patches (0,0),(0,1),(1,0),(1,1); cell (0,1): (0,2),(0,3),(1,2),(1,3).

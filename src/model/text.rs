@@ -278,6 +278,7 @@ impl TextModel {
         let [s0, s1, _] = self.cfg.mrope_section;
         let mut cos = Vec::with_capacity(len * half);
         let mut sin = Vec::with_capacity(len * half);
+        #[allow(clippy::needless_range_loop)]
         for i in 0..len {
             for (j, &f) in self.inv_freq.iter().enumerate() {
                 let axis = if j < s0 {

@@ -9,6 +9,7 @@
 pub mod layers;
 pub mod service;
 pub mod state;
+pub mod tls;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -29,6 +30,7 @@ use crate::scene::render::RenderConfig;
 pub use crate::metrics::Metrics;
 pub use service::PlannerService;
 pub use state::AppState;
+pub use tls::TlsConfig;
 
 /// The health-check service name clients probe (besides the whole-server name "").
 pub const HEALTH_SERVICE: &str = "bevvlm.v1.Planner";
@@ -48,6 +50,8 @@ pub struct ServerConfig {
     /// BEV channels of the synthetic warm-up frame when no basis fixes them.
     pub warmup_channels: usize,
     pub batching: BatcherConfig,
+    /// TLS on the gRPC listener (mTLS when it has a client CA); `None` = plaintext.
+    pub tls: Option<TlsConfig>,
 }
 
 impl Default for ServerConfig {
@@ -61,6 +65,7 @@ impl Default for ServerConfig {
             drain_timeout: Duration::from_secs(20),
             warmup_channels: 64,
             batching: BatcherConfig::default(),
+            tls: None,
         }
     }
 }
@@ -138,6 +143,12 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         .with_label_values(&[&state.info.model_id, &state.info.kind])
         .set(1);
 
+    // TLS is configured before binding so bad key material fails `start`, not the first call.
+    let grpc_builder = match &cfg.tls {
+        Some(tls) => tls.apply(tonic::transport::Server::builder())?,
+        None => tonic::transport::Server::builder(),
+    };
+
     let grpc_listener = bind(cfg.grpc_addr).await?;
     let grpc_addr = grpc_listener
         .local_addr()
@@ -147,6 +158,9 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         None => None,
     };
     let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
+    if let Some(tls) = &cfg.tls {
+        tracing::info!(%grpc_addr, mtls = tls.mtls(), "gRPC over TLS");
+    }
 
     let (health, health_svc) = tonic_health::server::health_reporter();
     health
@@ -242,7 +256,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
             }))
         });
         let incoming = tokio_stream::wrappers::TcpListenerStream::new(grpc_listener);
-        let server = tonic::transport::Server::builder()
+        let server = grpc_builder
             .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
             .add_service(health_svc)
             .add_service(reflection_v1)

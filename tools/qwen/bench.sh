@@ -36,7 +36,9 @@ runs = [json.loads(l) for l in open(sys.argv[1])]
 best = {}
 for r in runs:
     b = best.setdefault(r["impl"], dict(r))
-    for k in ["vision_s", "prefill_s", "decode_per_token_s", "e2e_s", "peak_rss_mb"]:
+    for k in ["vision_s", "prefill_s", "decode_per_token_s", "e2e_s", "peak_rss_mb", "generate_s"]:
+        if k not in r:
+            continue
         v = r.get("min", {}).get(k, r[k]) if k != "peak_rss_mb" else r[k]
         b[k] = min(b.get(k, v), v, r[k])
 base = best.get("pytorch-f32")
@@ -45,8 +47,8 @@ cols = [("vision_s", "vision (s)"), ("prefill_s", "prefill (s)"),
         ("decode_per_token_s", "decode/token (ms)"), ("e2e_s", "end-to-end (s)"), ("peak_rss_mb", "peak RSS (MB)")]
 print(f"prompt tokens: {runs[0]['prompt_tokens']}, new tokens: {runs[0]['new_tokens']}, "
       f"threads: {runs[0]['threads']}, runs: {len(runs)} (best of each)")
-print("| impl | " + " | ".join(c[1] for c in cols) + " | e2e vs PyTorch f32 |")
-print("|---" * (len(cols) + 2) + "|")
+print("| impl | " + " | ".join(c[1] for c in cols) + " | transformers generate() (s) | e2e vs PyTorch f32 |")
+print("|---" * (len(cols) + 3) + "|")
 for i in order:
     b = best[i]
     cells = []
@@ -54,7 +56,8 @@ for i in order:
         v = b[k] * (1000 if k == "decode_per_token_s" else 1)
         cells.append(f"{v:.1f}" if k in ("decode_per_token_s", "peak_rss_mb") else f"{v:.3f}")
     ratio = f"{b['e2e_s'] / base['e2e_s']:.2f}x" if base else "-"
-    print(f"| {i} | " + " | ".join(cells) + f" | {ratio} |")
+    gen = f"{b['generate_s']:.3f}" if "generate_s" in b else "-"
+    print(f"| {i} | " + " | ".join(cells) + f" | {gen} | {ratio} |")
 if base:
     print()
     print("per-stage ratio candle-f32 / pytorch-f32:", ", ".join(

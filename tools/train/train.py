@@ -109,6 +109,8 @@ def parse_args():
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CPU with AMX, or CUDA)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not torch.compile the decoder layers and vision blocks")
     ap.add_argument("--limit", type=int, default=0, help="use only the first N training examples")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--eval-every", type=int, default=0, help="0: only at the end")
@@ -232,6 +234,8 @@ class Examples:
         self.images = common.load_images_u8([it["image"] for it in self.items], image_size)
         self.image_size = image_size
         lens = [len(p) + len(t) for p, t in zip(self.prompt, self.target)]
+        # Batches are padded to one length (static shapes for torch.compile).
+        self.max_len = max(lens)
         print(f"{dir_}: {len(self.items)} examples, sequence length {min(lens)}..{max(lens)} "
               f"(target {min(map(len, self.target))}..{max(map(len, self.target))}), "
               f"loaded in {time.time() - t0:.1f} s", flush=True)
@@ -241,7 +245,7 @@ class Examples:
 
     def batch(self, idx, pad_id):
         seqs = [self.prompt[i] + self.target[i] for i in idx]
-        n = max(map(len, seqs))
+        n = max(self.max_len, max(map(len, seqs)))
         input_ids = torch.full((len(idx), n), pad_id, dtype=torch.long)
         labels = torch.full((len(idx), n), -100, dtype=torch.long)
         mask = torch.zeros((len(idx), n), dtype=torch.long)
@@ -277,10 +281,15 @@ def check_against_processor(ex: Examples, tokenizer, image_processor):
     assert joint == ex.prompt[0] + ex.target[0][:-1], "target tokens depend on the prompt boundary"
 
 
-def lr_at(step, args):
+def lr_at(step, args, elapsed_min=0.0):
+    """Linear warm-up, then cosine decay over the run; with --max-time-min the run's progress
+    is the larger of the step and the time fractions, so a time-limited run still ends at the
+    minimum learning rate."""
     if step < args.warmup:
         return args.lr * (step + 1) / args.warmup
     p = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
+    if args.max_time_min:
+        p = max(p, min(1.0, elapsed_min / args.max_time_min))
     return args.lr * (args.min_lr_ratio + (1 - args.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
@@ -319,7 +328,8 @@ def greedy_eval(model, ex: Examples, tokenizer, device, count, max_new_tokens, e
         pix = common.patchify(torch.from_numpy(ex.images[idx]))
         grid = torch.tensor([common.grid_thw(ex.image_size)] * len(idx), dtype=torch.long)
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
-        with ctx:
+        # Generation has changing shapes: run the compiled blocks eagerly.
+        with ctx, torch.compiler.set_stance("force_eager"):
             out = model.generate(input_ids=input_ids.to(device), attention_mask=mask.to(device),
                                  pixel_values=pix.to(device), image_grid_thw=grid.to(device),
                                  max_new_tokens=max_new_tokens, do_sample=False,
@@ -386,7 +396,7 @@ def save_model_dir(model, tokenizer, image_processor, ids, args, out: Path, extr
     dtype = torch.bfloat16 if args.save_dtype == "bfloat16" else torch.float32
     orig = next(m.parameters()).dtype
     m.to(dtype)
-    m.config.torch_dtype = dtype
+    m.config.dtype = dtype
     m.save_pretrained(out, safe_serialization=True)
     m.to(orig)
     proc = make_processor(image_processor, tokenizer)
@@ -470,6 +480,17 @@ def main():
 
     train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit)
     check_against_processor(train, tokenizer, image_processor)
+    # Speed-ups that compute the same function: batched window attention, compiled blocks.
+    probe = {k: v.to(device) for k, v in train.batch(list(range(min(args.batch_size, len(train)))), ids["pad_token_id"]).items()}
+    with torch.no_grad():
+        ref_loss = model(**probe).loss.item()
+    common.install_fast_vision_attention()
+    if not args.no_compile:
+        common.compile_blocks(model)
+    with torch.no_grad():
+        fast_loss = model(**probe).loss.item()
+    assert abs(fast_loss - ref_loss) < 1e-4 * max(1.0, abs(ref_loss)), (ref_loss, fast_loss)
+    print(f"fast path check: loss {ref_loss:.6f} (reference) vs {fast_loss:.6f}", flush=True)
     val = Examples(args.val, tokenizer, image_size, ids["eos_token_id"], args.eval_count) if args.val else None
 
     opt = torch.optim.AdamW(param_groups(model, args.weight_decay), lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
@@ -508,8 +529,9 @@ def main():
         idx = order[pos: pos + args.batch_size]
         pos += args.batch_size
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}
+        lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, args)
+            g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
             loss = model(**b).loss
@@ -522,7 +544,7 @@ def main():
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
-            rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr_at(step - 1, args),
+            rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
                    "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")

@@ -1,0 +1,720 @@
+//! Overload and soak checks against the real binary (`bevvlm serve --planner lane-follow`) on
+//! loopback ports. A plain binary (no criterion): it prints its numbers and exits non-zero when a
+//! check fails.
+//!
+//! ```sh
+//! cargo bench --bench soak                              # overload, then soak
+//! cargo bench --bench soak -- overload --duration-s 20 --factor 4
+//! cargo bench --bench soak -- soak --requests 10000
+//! ```
+//!
+//! **overload**: a server with a small queue (`--queue-capacity 2 --max-batch-size 1`); the
+//! sustainable rate R is measured closed-loop (4 in flight), then requests arrive open-loop
+//! (Poisson) at `factor x R` for `duration` seconds, each with a deadline (grpc-timeout,
+//! `--deadline-ms`) and a client-side hang bound. Checks: every call is answered OK,
+//! RESOURCE_EXHAUSTED or DEADLINE_EXCEEDED (none hangs, none lost, no other code), and health
+//! is still SERVING afterwards (and a Plan succeeds). Prints counts by code, OK and rejection
+//! latency percentiles, and the server's own rejection counters from `/metrics`.
+//!
+//! **soak**: `requests` mixed calls (valid; bad dtype; a NaN; short data; a non-unit quaternion;
+//! over `--max-message-bytes`) from 4 concurrent clients on 2 connections. Checks: each kind
+//! gets its expected code (OK / INVALID_ARGUMENT / RESOURCE_EXHAUSTED), none hangs, and the
+//! server's VmRSS at the end is within 10 % of its VmRSS after warm-up (the first 10 %).
+//!
+//! Requests are 100 x 100 x 64 f16 synthetic frames (1.3 MB) so that the soak finishes in a few
+//! minutes on 2 cores.
+
+use std::collections::BTreeMap;
+use std::net::TcpListener;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use bevvlm::proto::planner_client::PlannerClient;
+use bevvlm::proto::{self, PlanRequest};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::Mutex;
+use tonic::Code;
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+// ---- options ---------------------------------------------------------------------------------
+
+#[derive(Debug, Clone)]
+struct Opts {
+    overload: bool,
+    soak: bool,
+    duration_s: f64,
+    factor: f64,
+    deadline_ms: u64,
+    queue_capacity: usize,
+    requests: usize,
+    concurrency: usize,
+    seed: u64,
+}
+
+fn parse_opts() -> Opts {
+    let mut o = Opts {
+        overload: false,
+        soak: false,
+        duration_s: 20.0,
+        factor: 4.0,
+        deadline_ms: 1000,
+        queue_capacity: 2,
+        requests: 10_000,
+        concurrency: 4,
+        seed: 1,
+    };
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut num = |name: &str| -> f64 {
+            args.next()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| panic!("{name} needs a number"))
+        };
+        match a.as_str() {
+            "overload" => o.overload = true,
+            "soak" => o.soak = true,
+            "--duration-s" => o.duration_s = num(&a),
+            "--factor" => o.factor = num(&a),
+            "--deadline-ms" => o.deadline_ms = num(&a) as u64,
+            "--queue-capacity" => o.queue_capacity = num(&a) as usize,
+            "--requests" => o.requests = num(&a) as usize,
+            "--concurrency" => o.concurrency = (num(&a) as usize).max(1),
+            "--seed" => o.seed = num(&a) as u64,
+            // cargo bench passes --bench; libtest-style filters are ignored.
+            "--bench" => {}
+            other if other.starts_with('-') => panic!("unknown option {other}"),
+            _ => {}
+        }
+    }
+    if !o.overload && !o.soak {
+        o.overload = true;
+        o.soak = true;
+    }
+    o
+}
+
+// ---- the server ------------------------------------------------------------------------------
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The `bevvlm serve` child; killed on drop if still running.
+struct Server {
+    child: Child,
+    grpc_port: u16,
+    metrics_port: u16,
+    log: std::path::PathBuf,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+impl Server {
+    fn spawn(extra: &[&str]) -> Server {
+        let grpc_port = free_port();
+        let metrics_port = free_port();
+        let log = std::env::temp_dir().join(format!(
+            "bevvlm-soak-{}-{grpc_port}.log",
+            std::process::id()
+        ));
+        let child = Command::new(env!("CARGO_BIN_EXE_bevvlm"))
+            .args([
+                "serve",
+                "--planner",
+                "lane-follow",
+                "--drain-timeout-s",
+                "10",
+            ])
+            .arg("--grpc-addr")
+            .arg(format!("127.0.0.1:{grpc_port}"))
+            .arg("--metrics-addr")
+            .arg(format!("127.0.0.1:{metrics_port}"))
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .expect("spawn bevvlm serve");
+        Server {
+            child,
+            grpc_port,
+            metrics_port,
+            log,
+        }
+    }
+
+    fn endpoint(&self) -> Endpoint {
+        Endpoint::from_shared(format!("http://127.0.0.1:{}", self.grpc_port))
+            .unwrap()
+            .connect_timeout(Duration::from_secs(2))
+    }
+
+    async fn wait_serving(&mut self) {
+        let t = Instant::now();
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                panic!(
+                    "server exited early ({st}); log:\n{}",
+                    std::fs::read_to_string(&self.log).unwrap_or_default()
+                );
+            }
+            if let Ok(ch) = self.endpoint().connect().await
+                && health(ch).await == Some(ServingStatus::Serving as i32)
+            {
+                return;
+            }
+            assert!(t.elapsed() < Duration::from_secs(60), "not SERVING in 60 s");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// (VmRSS, VmHWM) in KiB.
+    fn rss_kib(&self) -> (u64, u64) {
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
+            .unwrap_or_default();
+        let field = |name: &str| {
+            s.lines()
+                .find(|l| l.starts_with(name))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        };
+        (field("VmRSS:"), field("VmHWM:"))
+    }
+
+    /// The `/metrics` lines starting with one of `prefixes`.
+    async fn metrics(&self, prefixes: &[&str]) -> Vec<String> {
+        let Ok(Ok(mut s)) = tokio::time::timeout(
+            Duration::from_secs(2),
+            tokio::net::TcpStream::connect(("127.0.0.1", self.metrics_port)),
+        )
+        .await
+        else {
+            return vec!["(metrics unreachable)".into()];
+        };
+        let _ = s
+            .write_all(b"GET /metrics HTTP/1.0\r\nHost: localhost\r\n\r\n")
+            .await;
+        let mut body = String::new();
+        let _ = tokio::time::timeout(Duration::from_secs(2), s.read_to_string(&mut body)).await;
+        body.lines()
+            .filter(|l| prefixes.iter().any(|p| l.starts_with(p)))
+            .map(str::to_owned)
+            .collect()
+    }
+
+    /// SIGTERM and a bounded wait; true if it exited 0.
+    fn stop(mut self) -> bool {
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.child.id().to_string())
+            .status();
+        for _ in 0..300 {
+            if let Ok(Some(st)) = self.child.try_wait() {
+                let _ = std::fs::remove_file(&self.log);
+                return st.success();
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        false
+    }
+}
+
+async fn health(ch: Channel) -> Option<i32> {
+    let mut h = HealthClient::new(ch);
+    let mut req = tonic::Request::new(HealthCheckRequest {
+        service: "bevvlm.v1.Planner".into(),
+    });
+    req.set_timeout(Duration::from_secs(2));
+    match tokio::time::timeout(Duration::from_secs(3), h.check(req)).await {
+        Ok(Ok(r)) => Some(r.into_inner().status),
+        _ => None,
+    }
+}
+
+// ---- requests --------------------------------------------------------------------------------
+
+fn frame(seed: u64, channels: usize) -> PlanRequest {
+    let cfg = bevvlm::synth::SynthConfig {
+        channels,
+        grid: 100,
+        cell_m: 1.0,
+        ..Default::default()
+    };
+    let kinds = bevvlm::synth::ScenarioKind::ALL;
+    bevvlm::synth::generate(kinds[seed as usize % kinds.len()], seed, &cfg)
+        .request
+        .unwrap()
+}
+
+fn client(ch: Channel) -> PlannerClient<Channel> {
+    PlannerClient::new(ch)
+        .max_encoding_message_size(64 << 20)
+        .max_decoding_message_size(16 << 20)
+}
+
+/// One call's result: `Ok(code)` or `Err(())` if it hung past `bound`.
+async fn call(
+    c: &mut PlannerClient<Channel>,
+    req: PlanRequest,
+    deadline: Duration,
+    bound: Duration,
+) -> Result<Code, ()> {
+    let mut r = tonic::Request::new(req);
+    r.set_timeout(deadline);
+    match tokio::time::timeout(bound, c.plan(r)).await {
+        Err(_) => Err(()),
+        Ok(Ok(resp)) => {
+            if resp.into_inner().waypoints.len() == 6 {
+                Ok(Code::Ok)
+            } else {
+                Ok(Code::DataLoss)
+            }
+        }
+        Ok(Err(s)) => Ok(s.code()),
+    }
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn summary(v: &mut [f64]) -> String {
+    format!(
+        "n {} p50 {:.1} p90 {:.1} p99 {:.1} max {:.1} ms",
+        v.len(),
+        pct(v, 0.5),
+        pct(v, 0.9),
+        pct(v, 0.99),
+        pct(v, 1.0)
+    )
+}
+
+// ---- overload --------------------------------------------------------------------------------
+
+async fn overload(o: &Opts) -> bool {
+    let qcap = o.queue_capacity.to_string();
+    let mut srv = Server::spawn(&[
+        "--max-batch-size",
+        "1",
+        "--max-queue-delay-ms",
+        "0",
+        "--queue-capacity",
+        &qcap,
+        "--max-message-bytes",
+        "8388608",
+    ]);
+    srv.wait_serving().await;
+    let reqs: Arc<Vec<PlanRequest>> = Arc::new((0..8).map(|i| frame(o.seed + i, 64)).collect());
+    let channels: Vec<Channel> = (0..4).map(|_| srv.endpoint().connect_lazy()).collect();
+
+    // Sustainable rate: closed loop, 4 in flight, 1 s warm-up then 4 s measured.
+    let measure = |secs: f64| {
+        let reqs = reqs.clone();
+        let channels = channels.clone();
+        async move {
+            let ok = Arc::new(AtomicU64::new(0));
+            let t0 = Instant::now();
+            let mut tasks = Vec::new();
+            for (i, ch) in channels.iter().enumerate() {
+                let (reqs, ok, mut c) = (reqs.clone(), ok.clone(), client(ch.clone()));
+                tasks.push(tokio::spawn(async move {
+                    let mut k = i;
+                    while t0.elapsed().as_secs_f64() < secs {
+                        let r = reqs[k % reqs.len()].clone();
+                        k += 1;
+                        if call(&mut c, r, Duration::from_secs(30), Duration::from_secs(60)).await
+                            == Ok(Code::Ok)
+                        {
+                            ok.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                }));
+            }
+            for t in tasks {
+                let _ = t.await;
+            }
+            ok.load(Ordering::Relaxed) as f64 / t0.elapsed().as_secs_f64()
+        }
+    };
+    measure(1.0).await;
+    let sustainable = measure(4.0).await;
+    let rate = sustainable * o.factor;
+    println!(
+        "overload: sustainable {sustainable:.1} req/s (closed loop, 4 in flight); offering \
+         {rate:.1} req/s (x{}) open loop for {} s, deadline {} ms, queue capacity {}",
+        o.factor, o.duration_s, o.deadline_ms, o.queue_capacity
+    );
+
+    // Open loop (Poisson arrivals, seeded).
+    let deadline = Duration::from_millis(o.deadline_ms);
+    let bound = deadline + Duration::from_secs(10);
+    let codes: Arc<Mutex<BTreeMap<String, u64>>> = Arc::default();
+    let lat: Arc<Mutex<BTreeMap<String, Vec<f64>>>> = Arc::default();
+    let hung = Arc::new(AtomicU64::new(0));
+    let in_flight = Arc::new(AtomicUsize::new(0));
+    let max_in_flight = 4096usize;
+    let mut not_sent = 0u64;
+    let mut sent = 0u64;
+    let mut rng = o.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut exp = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let u = ((rng >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+        -u.ln()
+    };
+    let t0 = tokio::time::Instant::now();
+    let mut next = t0;
+    let mut tasks = Vec::new();
+    while next.duration_since(t0).as_secs_f64() < o.duration_s {
+        tokio::time::sleep_until(next).await;
+        next += Duration::from_secs_f64(exp() / rate);
+        if in_flight.load(Ordering::Relaxed) >= max_in_flight {
+            not_sent += 1;
+            continue;
+        }
+        let r = reqs[sent as usize % reqs.len()].clone();
+        let mut c = client(channels[sent as usize % channels.len()].clone());
+        sent += 1;
+        let (codes, lat, hung, in_flight) =
+            (codes.clone(), lat.clone(), hung.clone(), in_flight.clone());
+        in_flight.fetch_add(1, Ordering::Relaxed);
+        tasks.push(tokio::spawn(async move {
+            let t = Instant::now();
+            let res = call(&mut c, r, deadline, bound).await;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            in_flight.fetch_sub(1, Ordering::Relaxed);
+            match res {
+                Err(()) => {
+                    hung.fetch_add(1, Ordering::Relaxed);
+                }
+                Ok(code) => {
+                    let k = format!("{code:?}");
+                    *codes.lock().await.entry(k.clone()).or_default() += 1;
+                    lat.lock().await.entry(k).or_default().push(ms);
+                }
+            }
+        }));
+    }
+    let offered_s = t0.elapsed().as_secs_f64();
+    let mut lost = 0u64;
+    for t in tasks {
+        if tokio::time::timeout(bound + Duration::from_secs(5), t)
+            .await
+            .is_err()
+        {
+            lost += 1;
+        }
+    }
+    let drained_s = t0.elapsed().as_secs_f64();
+
+    let codes = codes.lock().await.clone();
+    let mut lat = lat.lock().await.clone();
+    let answered: u64 = codes.values().sum();
+    let allowed = ["Ok", "ResourceExhausted", "DeadlineExceeded"];
+    let other: u64 = codes
+        .iter()
+        .filter(|(k, _)| !allowed.contains(&k.as_str()))
+        .map(|(_, v)| v)
+        .sum();
+    let mut rejections: Vec<f64> = ["ResourceExhausted", "DeadlineExceeded"]
+        .iter()
+        .flat_map(|k| lat.get(*k).cloned().unwrap_or_default())
+        .collect();
+    println!(
+        "overload: sent {sent} in {offered_s:.1} s ({:.1} req/s), not sent (client cap \
+         {max_in_flight} in flight) {not_sent}, answered {answered}, hung {}, lost {lost}; all \
+         answered after {drained_s:.1} s",
+        sent as f64 / offered_s,
+        hung.load(Ordering::Relaxed)
+    );
+    println!("overload: codes {codes:?}");
+    for (k, v) in lat.iter_mut() {
+        println!("overload: latency {k}: {}", summary(v));
+    }
+    println!(
+        "overload: rejection latency (RESOURCE_EXHAUSTED + DEADLINE_EXCEEDED): {}",
+        summary(&mut rejections)
+    );
+    for l in srv
+        .metrics(&[
+            "bevvlm_rejected_total",
+            "bevvlm_expired_total",
+            "bevvlm_cancelled_total",
+            "bevvlm_requests_total{code",
+            "bevvlm_requests_total{method=\"Plan\"",
+        ])
+        .await
+    {
+        println!("overload: server {l}");
+    }
+
+    // Still SERVING, and serving.
+    let st = health(srv.endpoint().connect_lazy()).await;
+    let mut c = client(srv.endpoint().connect_lazy());
+    let after = call(
+        &mut c,
+        reqs[0].clone(),
+        Duration::from_secs(30),
+        Duration::from_secs(60),
+    )
+    .await;
+    let serving = st == Some(ServingStatus::Serving as i32);
+    println!(
+        "overload: health after {} ; Plan after {after:?}",
+        match st {
+            Some(1) => "SERVING".to_string(),
+            other => format!("{other:?}"),
+        }
+    );
+    let exited_ok = srv.stop();
+    let pass = hung.load(Ordering::Relaxed) == 0
+        && lost == 0
+        && other == 0
+        && answered == sent
+        && serving
+        && after == Ok(Code::Ok)
+        && exited_ok;
+    println!(
+        "overload: {} (hung 0, lost 0, only OK / RESOURCE_EXHAUSTED / DEADLINE_EXCEEDED, SERVING \
+         after, clean exit {exited_ok})",
+        if pass { "PASS" } else { "FAIL" }
+    );
+    pass
+}
+
+// ---- soak ------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Kind {
+    Valid,
+    BadDtype,
+    NaN,
+    ShortData,
+    BadQuaternion,
+    Oversize,
+}
+
+impl Kind {
+    /// 20-slot cycle: 11 valid, 2 of each invalid kind, 1 oversize.
+    fn of(i: usize) -> Kind {
+        match i % 20 {
+            0..=10 => Kind::Valid,
+            11 | 12 => Kind::BadDtype,
+            13 | 14 => Kind::NaN,
+            15 | 16 => Kind::ShortData,
+            17 | 18 => Kind::BadQuaternion,
+            _ => Kind::Oversize,
+        }
+    }
+
+    fn expected(self) -> Code {
+        match self {
+            Kind::Valid => Code::Ok,
+            Kind::Oversize => Code::ResourceExhausted,
+            _ => Code::InvalidArgument,
+        }
+    }
+}
+
+fn soak_request(kind: Kind, i: usize, valid: &[PlanRequest], big: &PlanRequest) -> PlanRequest {
+    let mut r = if kind == Kind::Oversize {
+        big.clone()
+    } else {
+        valid[i % valid.len()].clone()
+    };
+    r.request_id = format!("soak-{i}");
+    let bev = r.bev.as_mut().unwrap();
+    match kind {
+        Kind::Valid | Kind::Oversize => {}
+        Kind::BadDtype => bev.dtype = [0, 7, -1][i % 3],
+        Kind::NaN => {
+            // f16 quiet NaN somewhere in the tensor (found only by the full value scan).
+            let n = bev.data.len() / 2;
+            let k = (i * 7919) % n;
+            bev.data[2 * k..2 * k + 2].copy_from_slice(&0x7e00u16.to_le_bytes());
+        }
+        Kind::ShortData => {
+            let cut = 1 + i % 1000;
+            bev.data.truncate(bev.data.len() - cut);
+        }
+        Kind::BadQuaternion => {
+            r.ego_pose = Some(proto::Pose {
+                translation: Some(proto::Vec3::default()),
+                rotation: Some(proto::Quaternion {
+                    w: 1.0,
+                    x: 0.5,
+                    y: 0.0,
+                    z: 0.0,
+                }),
+            });
+        }
+    }
+    r
+}
+
+async fn soak(o: &Opts) -> bool {
+    // 4 MiB message limit: the valid frames are 1.3 MB, the oversize ones (256 channels) 5.1 MB.
+    let mut srv = Server::spawn(&[
+        "--max-message-bytes",
+        "4194304",
+        "--queue-capacity",
+        "64",
+        "--max-batch-size",
+        "4",
+    ]);
+    srv.wait_serving().await;
+    let valid: Arc<Vec<PlanRequest>> = Arc::new((0..8).map(|i| frame(o.seed + i, 64)).collect());
+    let big = Arc::new(frame(o.seed, 256));
+    let n = o.requests;
+    let warmup = (n / 10).max(1);
+    let channels: Vec<Channel> = (0..2).map(|_| srv.endpoint().connect_lazy()).collect();
+    let next = Arc::new(AtomicUsize::new(0));
+    let done = Arc::new(AtomicUsize::new(0));
+    let results: Arc<Mutex<BTreeMap<(Kind, String), u64>>> = Arc::default();
+    let hung = Arc::new(AtomicU64::new(0));
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..o.concurrency {
+        let mut c = client(channels[w % channels.len()].clone());
+        let (valid, big, next, done, results, hung) = (
+            valid.clone(),
+            big.clone(),
+            next.clone(),
+            done.clone(),
+            results.clone(),
+            hung.clone(),
+        );
+        tasks.push(tokio::spawn(async move {
+            loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= n {
+                    break;
+                }
+                let kind = Kind::of(i);
+                let r = soak_request(kind, i, &valid, &big);
+                let res = call(&mut c, r, Duration::from_secs(30), Duration::from_secs(60)).await;
+                match res {
+                    Err(()) => {
+                        hung.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Ok(code) => {
+                        *results
+                            .lock()
+                            .await
+                            .entry((kind, format!("{code:?}")))
+                            .or_default() += 1;
+                    }
+                }
+                done.fetch_add(1, Ordering::Relaxed);
+            }
+        }));
+    }
+    // RSS samples: after warm-up, every 10 %, and at the end.
+    let mut samples: Vec<(usize, u64)> = Vec::new();
+    let mut after_warmup = None;
+    let mut next_sample = warmup;
+    while done.load(Ordering::Relaxed) < n && t0.elapsed() < Duration::from_secs(3600) {
+        let d = done.load(Ordering::Relaxed);
+        if d >= next_sample {
+            let (rss, _) = srv.rss_kib();
+            samples.push((d, rss));
+            if after_warmup.is_none() {
+                after_warmup = Some(rss);
+            }
+            next_sample += (n / 10).max(1);
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    for t in tasks {
+        let _ = t.await;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let (end_rss, hwm) = srv.rss_kib();
+    samples.push((done.load(Ordering::Relaxed), end_rss));
+    let results = results.lock().await.clone();
+    let mut mismatched = 0u64;
+    println!(
+        "soak: {} requests in {secs:.1} s ({:.1} req/s), {} clients on 2 connections",
+        done.load(Ordering::Relaxed),
+        done.load(Ordering::Relaxed) as f64 / secs,
+        o.concurrency
+    );
+    for ((kind, code), count) in &results {
+        let ok = format!("{:?}", kind.expected()) == *code;
+        if !ok {
+            mismatched += count;
+        }
+        println!(
+            "soak: {kind:?} -> {code}: {count}{}",
+            if ok { "" } else { "  (UNEXPECTED)" }
+        );
+    }
+    let warm = after_warmup.unwrap_or(end_rss);
+    let ratio = end_rss as f64 / warm.max(1) as f64;
+    println!(
+        "soak: server VmRSS after warm-up ({warmup} requests) {warm} KiB, at the end {end_rss} \
+         KiB, ratio {ratio:.3}; VmHWM {hwm} KiB; samples (done, KiB) {samples:?}"
+    );
+    for l in srv
+        .metrics(&[
+            "bevvlm_requests_total{code",
+            "bevvlm_requests_total{method=\"Plan\"",
+        ])
+        .await
+    {
+        println!("soak: server {l}");
+    }
+    let exited_ok = srv.stop();
+    let hung = hung.load(Ordering::Relaxed);
+    let pass = mismatched == 0 && hung == 0 && ratio <= 1.10 && exited_ok;
+    println!(
+        "soak: {} (unexpected codes {mismatched}, hung {hung}, RSS ratio {ratio:.3} <= 1.10, \
+         clean exit {exited_ok})",
+        if pass { "PASS" } else { "FAIL" }
+    );
+    pass
+}
+
+fn main() {
+    let o = parse_opts();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut pass = true;
+    rt.block_on(async {
+        if o.overload {
+            pass &= overload(&o).await;
+        }
+        if o.soak {
+            pass &= soak(&o).await;
+        }
+    });
+    if !pass {
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,307 @@
+//! SIGTERM under load against the real binary: `bevvlm serve` on loopback, several client tasks
+//! sending Plan continuously (each call with a deadline), then `kill -TERM`.
+//!
+//! Checks: the process exits 0 within the drain bound; every call the server accepted was
+//! answered OK (the only other answer allowed is UNAVAILABLE: refused while draining, or the
+//! connection refused after exit); no call hangs; after the signal, health never reports SERVING
+//! again (NOT_SERVING, or the connection is refused).
+
+use std::net::TcpListener;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use bevvlm::proto::PlanRequest;
+use bevvlm::proto::planner_client::PlannerClient;
+use tonic::Code;
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+const DRAIN_TIMEOUT_S: u64 = 10;
+const CLIENT_TASKS: usize = 4;
+/// Deadline each call carries (grpc-timeout).
+const CALL_DEADLINE: Duration = Duration::from_secs(10);
+/// Client-side hard bound: a call still running after this counts as hung.
+const HANG_BOUND: Duration = Duration::from_secs(15);
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Kills the server if the test fails before it exits.
+struct ChildGuard(Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn request(seed: u64) -> PlanRequest {
+    let cfg = bevvlm::synth::SynthConfig {
+        channels: 64,
+        grid: 100,
+        cell_m: 1.0,
+        ..Default::default()
+    };
+    let kind =
+        bevvlm::synth::ScenarioKind::ALL[seed as usize % bevvlm::synth::ScenarioKind::ALL.len()];
+    bevvlm::synth::generate(kind, seed, &cfg).request.unwrap()
+}
+
+#[derive(Default)]
+struct Counts {
+    ok: AtomicU64,
+    ok_after_signal: AtomicU64,
+    unavailable: AtomicU64,
+    unavailable_before_signal: AtomicU64,
+    other: AtomicU64,
+    hung: AtomicU64,
+    /// Refusals by code and message.
+    refusals: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
+}
+
+/// Whether an error means the call was never admitted (so it needs no OK):
+/// - UNAVAILABLE from the admission check ("... the server is draining" from `check_accepting`);
+/// - UNAVAILABLE from the transport (connection refused / reset before the call was sent);
+/// - CANCELLED "operation was canceled": hyper's client never dispatched the call because its
+///   connection was closing (GOAWAY) - it did not reach a handler.
+///
+/// Not a refusal: UNAVAILABLE "the server is draining" from the batcher, which comes after the
+/// request passed admission (it was accepted, then dropped), and any other code.
+fn refused(s: &tonic::Status) -> bool {
+    match s.code() {
+        Code::Unavailable => s.message() != "unavailable: the server is draining",
+        Code::Cancelled => s.message() == "operation was canceled",
+        _ => false,
+    }
+}
+
+async fn health_status(ch: Channel) -> Result<i32, tonic::Status> {
+    let mut h = HealthClient::new(ch);
+    let mut req = tonic::Request::new(HealthCheckRequest {
+        service: "bevvlm.v1.Planner".into(),
+    });
+    req.set_timeout(Duration::from_secs(1));
+    match tokio::time::timeout(Duration::from_secs(2), h.check(req)).await {
+        Ok(r) => r.map(|r| r.into_inner().status),
+        Err(_) => Err(tonic::Status::deadline_exceeded("health check hung")),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_drains_and_exits_zero() {
+    let grpc_port = free_port();
+    let metrics_port = free_port();
+    let log = std::env::temp_dir().join(format!("bevvlm-drain-{}.log", std::process::id()));
+    let mut guard = ChildGuard(
+        Command::new(env!("CARGO_BIN_EXE_bevvlm"))
+            .args(["serve", "--planner", "lane-follow", "--max-batch-size", "1"])
+            .arg("--grpc-addr")
+            .arg(format!("127.0.0.1:{grpc_port}"))
+            .arg("--metrics-addr")
+            .arg(format!("127.0.0.1:{metrics_port}"))
+            .args(["--drain-timeout-s", &DRAIN_TIMEOUT_S.to_string()])
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .expect("spawn bevvlm serve"),
+    );
+    let pid = guard.0.id();
+    let endpoint = Endpoint::from_shared(format!("http://127.0.0.1:{grpc_port}"))
+        .unwrap()
+        .connect_timeout(Duration::from_secs(1));
+
+    // SERVING, bounded.
+    let t = Instant::now();
+    loop {
+        assert!(
+            guard.0.try_wait().unwrap().is_none(),
+            "server exited early; log: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        if let Ok(ch) = endpoint.connect().await
+            && health_status(ch).await.ok() == Some(ServingStatus::Serving as i32)
+        {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(60), "not SERVING in 60 s");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    eprintln!("SERVING after {:.2} s", t.elapsed().as_secs_f64());
+
+    let counts = Arc::new(Counts::default());
+    let signalled = Arc::new(AtomicBool::new(false));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut tasks = Vec::new();
+    for task in 0..CLIENT_TASKS {
+        // One connection per task.
+        let ch = endpoint.connect_lazy();
+        let (counts, signalled, stop) = (counts.clone(), signalled.clone(), stop.clone());
+        let reqs: Vec<PlanRequest> = (0..4).map(|i| request(task as u64 * 10 + i)).collect();
+        tasks.push(tokio::spawn(async move {
+            let mut c = PlannerClient::new(ch).max_encoding_message_size(16 << 20);
+            let mut i = 0usize;
+            // Bounded loop: at most 100k calls per task.
+            while !stop.load(Ordering::Acquire) && i < 100_000 {
+                let mut req = tonic::Request::new(reqs[i % reqs.len()].clone());
+                req.set_timeout(CALL_DEADLINE);
+                i += 1;
+                match tokio::time::timeout(HANG_BOUND, c.plan(req)).await {
+                    Err(_) => {
+                        counts.hung.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Ok(Ok(r)) => {
+                        assert_eq!(r.into_inner().waypoints.len(), 6);
+                        counts.ok.fetch_add(1, Ordering::Relaxed);
+                        if signalled.load(Ordering::Acquire) {
+                            counts.ok_after_signal.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Ok(Err(s)) if refused(&s) => {
+                        counts.unavailable.fetch_add(1, Ordering::Relaxed);
+                        *counts
+                            .refusals
+                            .lock()
+                            .unwrap()
+                            .entry(format!("{:?}: {}", s.code(), s.message()))
+                            .or_default() += 1;
+                        // Answered before the signal was even sent: refused while SERVING.
+                        if !signalled.load(Ordering::Acquire) {
+                            counts
+                                .unavailable_before_signal
+                                .fetch_add(1, Ordering::Relaxed);
+                        }
+                        // Refused: back off a little instead of spinning on reconnects.
+                        tokio::time::sleep(Duration::from_millis(20)).await;
+                    }
+                    Ok(Err(s)) => {
+                        eprintln!("task {task}: not served: {:?}: {}", s.code(), s.message());
+                        counts.other.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            }
+        }));
+    }
+
+    // Load for a while, then SIGTERM.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let ok_before = counts.ok.load(Ordering::Relaxed);
+    assert!(ok_before > 0, "no request succeeded before the signal");
+    // A health connection opened before the signal (it sees NOT_SERVING during the drain; a
+    // new connection after the listener closed is refused).
+    let health_ch = endpoint.connect_lazy();
+    assert_eq!(
+        health_status(health_ch.clone()).await.ok(),
+        Some(ServingStatus::Serving as i32)
+    );
+    signalled.store(true, Ordering::Release);
+    let t_sig = Instant::now();
+    let st = Command::new("kill")
+        .arg("-TERM")
+        .arg(pid.to_string())
+        .status()
+        .unwrap();
+    assert!(st.success(), "kill -TERM failed");
+
+    // Health after the signal: never SERVING once it has changed, and changed soon.
+    let mut serving_after = 0u32;
+    let mut first_not_serving: Option<Duration> = None;
+    let mut health_seen = Vec::new();
+    let exit = loop {
+        if let Some(st) = guard.0.try_wait().unwrap() {
+            break Some(st);
+        }
+        if t_sig.elapsed() > Duration::from_secs(DRAIN_TIMEOUT_S + 5) {
+            break None;
+        }
+        let h = health_status(health_ch.clone()).await;
+        let label = match &h {
+            Ok(s) if *s == ServingStatus::Serving as i32 => "SERVING",
+            Ok(_) => "NOT_SERVING",
+            Err(_) => "refused",
+        };
+        if label == "SERVING" {
+            if first_not_serving.is_some() {
+                serving_after += 1;
+            }
+        } else if first_not_serving.is_none() {
+            first_not_serving = Some(t_sig.elapsed());
+        }
+        if health_seen.last() != Some(&label) {
+            health_seen.push(label);
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    };
+    let exit_after = t_sig.elapsed();
+    // After exit: the connection is refused.
+    let after_exit = health_status(endpoint.connect_lazy()).await;
+    if first_not_serving.is_none() {
+        first_not_serving = Some(exit_after);
+    }
+    // Let the clients observe the refusal, then stop them.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    stop.store(true, Ordering::Release);
+    for t in tasks {
+        tokio::time::timeout(HANG_BOUND + Duration::from_secs(5), t)
+            .await
+            .expect("client task finished")
+            .expect("client task did not panic");
+    }
+
+    let c = |a: &AtomicU64| a.load(Ordering::Relaxed);
+    println!(
+        "drain: ok {} (before signal {}, finished after signal {}), refused {} (before signal \
+         {}; {:?}), accepted but not OK {}, hung {}; health after signal {:?} (first non-SERVING after {:.3} s); \
+         exit {:?} after {:.3} s (bound {} s)",
+        c(&counts.ok),
+        ok_before,
+        c(&counts.ok_after_signal),
+        c(&counts.unavailable),
+        c(&counts.unavailable_before_signal),
+        counts.refusals.lock().unwrap(),
+        c(&counts.other),
+        c(&counts.hung),
+        health_seen,
+        first_not_serving.unwrap().as_secs_f64(),
+        exit,
+        exit_after.as_secs_f64(),
+        DRAIN_TIMEOUT_S,
+    );
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    let _ = std::fs::remove_file(&log);
+    let exit = exit.unwrap_or_else(|| panic!("no exit within the drain bound; log:\n{log_text}"));
+    assert!(exit.success(), "exit status {exit:?}; log:\n{log_text}");
+    assert!(
+        exit_after < Duration::from_secs(DRAIN_TIMEOUT_S + 2),
+        "exit took {exit_after:?}"
+    );
+    assert_eq!(c(&counts.hung), 0, "calls hung");
+    assert_eq!(c(&counts.other), 0, "accepted calls not answered OK");
+    assert_eq!(
+        c(&counts.unavailable_before_signal),
+        0,
+        "UNAVAILABLE while SERVING"
+    );
+    assert_eq!(serving_after, 0, "SERVING again after NOT_SERVING");
+    assert!(
+        first_not_serving.unwrap() < Duration::from_secs(3),
+        "health still SERVING {first_not_serving:?} after the signal"
+    );
+    assert!(
+        after_exit.is_err(),
+        "health answered after exit: {after_exit:?}"
+    );
+}
