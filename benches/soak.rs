@@ -5,7 +5,7 @@
 //! ```sh
 //! cargo bench --bench soak                              # overload, then soak
 //! cargo bench --bench soak -- overload --duration-s 20 --factor 4
-//! cargo bench --bench soak -- soak --requests 10000
+//! cargo bench --bench soak -- soak --requests 10000 [--warmup 1000]
 //! ```
 //!
 //! **overload**: a server with a small queue (`--queue-capacity 2 --max-batch-size 1`); the
@@ -20,6 +20,11 @@
 //! over `--max-message-bytes`) from 4 concurrent clients on 2 connections. Checks: each kind
 //! gets its expected code (OK / INVALID_ARGUMENT / RESOURCE_EXHAUSTED), none hangs, and the
 //! server's VmRSS at the end is within 10 % of its VmRSS after warm-up (the first 10 %).
+//!
+//! Server RSS grows during the first several thousand requests as glibc's per-thread malloc
+//! arenas fill (the blocking pool runs decode / PCA / render on many threads) and then levels
+//! off; the second-half ratio printed with it separates that from a leak. `MALLOC_ARENA_MAX=2`
+//! in the environment (the server inherits it) shows the effect.
 //!
 //! Requests are 100 x 100 x 64 f16 synthetic frames (1.3 MB) so that the soak finishes in a few
 //! minutes on 2 cores.
@@ -52,6 +57,8 @@ struct Opts {
     deadline_ms: u64,
     queue_capacity: usize,
     requests: usize,
+    /// Soak requests before the "after warm-up" RSS reading (default: 10 % of `requests`).
+    warmup: Option<usize>,
     concurrency: usize,
     seed: u64,
 }
@@ -65,6 +72,7 @@ fn parse_opts() -> Opts {
         deadline_ms: 1000,
         queue_capacity: 2,
         requests: 10_000,
+        warmup: None,
         concurrency: 4,
         seed: 1,
     };
@@ -83,6 +91,7 @@ fn parse_opts() -> Opts {
             "--deadline-ms" => o.deadline_ms = num(&a) as u64,
             "--queue-capacity" => o.queue_capacity = num(&a) as usize,
             "--requests" => o.requests = num(&a) as usize,
+            "--warmup" => o.warmup = Some(num(&a) as usize),
             "--concurrency" => o.concurrency = (num(&a) as usize).max(1),
             "--seed" => o.seed = num(&a) as u64,
             // cargo bench passes --bench; libtest-style filters are ignored.
@@ -288,8 +297,29 @@ async fn call(
                 Ok(Code::DataLoss)
             }
         }
-        Ok(Err(s)) => Ok(s.code()),
+        Ok(Err(s)) => {
+            note_message(&s);
+            Ok(s.code())
+        }
     }
+}
+
+/// The first message seen per status code (printed with the counts).
+static MESSAGES: std::sync::Mutex<BTreeMap<String, String>> =
+    std::sync::Mutex::new(BTreeMap::new());
+
+fn note_message(s: &tonic::Status) {
+    let mut m = MESSAGES.lock().unwrap_or_else(|p| p.into_inner());
+    m.entry(format!("{:?}", s.code()))
+        .or_insert_with(|| s.message().chars().take(160).collect());
+}
+
+fn messages() -> String {
+    let m = MESSAGES.lock().unwrap_or_else(|p| p.into_inner());
+    m.iter()
+        .map(|(k, v)| format!("{k}: {v:?}"))
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
@@ -451,6 +481,7 @@ async fn overload(o: &Opts) -> bool {
         hung.load(Ordering::Relaxed)
     );
     println!("overload: codes {codes:?}");
+    println!("overload: first message per code: {}", messages());
     for (k, v) in lat.iter_mut() {
         println!("overload: latency {k}: {}", summary(v));
     }
@@ -586,10 +617,11 @@ async fn soak(o: &Opts) -> bool {
         "4",
     ]);
     srv.wait_serving().await;
+    MESSAGES.lock().unwrap_or_else(|p| p.into_inner()).clear();
     let valid: Arc<Vec<PlanRequest>> = Arc::new((0..8).map(|i| frame(o.seed + i, 64)).collect());
     let big = Arc::new(frame(o.seed, 256));
     let n = o.requests;
-    let warmup = (n / 10).max(1);
+    let warmup = o.warmup.unwrap_or(n / 10).clamp(1, n.max(1));
     let channels: Vec<Channel> = (0..2).map(|_| srv.endpoint().connect_lazy()).collect();
     let next = Arc::new(AtomicUsize::new(0));
     let done = Arc::new(AtomicUsize::new(0));
@@ -672,8 +704,19 @@ async fn soak(o: &Opts) -> bool {
             if ok { "" } else { "  (UNEXPECTED)" }
         );
     }
+    println!("soak: first message per code: {}", messages());
     let warm = after_warmup.unwrap_or(end_rss);
     let ratio = end_rss as f64 / warm.max(1) as f64;
+    // Growth over the second half alone (a leak keeps growing; allocator warm-up levels off).
+    let half = samples
+        .iter()
+        .find(|(d, _)| *d >= n / 2)
+        .map_or(warm, |&(_, r)| r);
+    println!(
+        "soak: second half: VmRSS {half} KiB at {} requests -> {end_rss} KiB, ratio {:.3}",
+        n / 2,
+        end_rss as f64 / half.max(1) as f64
+    );
     println!(
         "soak: server VmRSS after warm-up ({warmup} requests) {warm} KiB, at the end {end_rss} \
          KiB, ratio {ratio:.3}; VmHWM {hwm} KiB; samples (done, KiB) {samples:?}"

@@ -804,7 +804,7 @@ fn huge_map_point_counts_within_one_message() {
             };
             req.map_elements = vec![el; elements];
             let total = elements * per_element;
-            let over = total > 200_000 || per_element > 2000 || per_element < 2 || elements > 2000;
+            let over = total > 200_000 || !(2..=2000).contains(&per_element) || elements > 2000;
             let accepted = stats.accepted.load(Ordering::Relaxed);
             check_request(&req, stats)?;
             if over {

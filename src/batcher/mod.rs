@@ -31,7 +31,8 @@ pub struct BatcherConfig {
     /// Requests that may wait at once; more are rejected with RESOURCE_EXHAUSTED.
     pub queue_capacity: usize,
     /// Answer a request this long before its deadline, so the client sees our
-    /// DEADLINE_EXCEEDED rather than tonic's CANCELLED.
+    /// DEADLINE_EXCEEDED rather than its own timer or tonic's CANCELLED (covers the response's
+    /// trip back and the client's scheduling jitter).
     pub deadline_margin: Duration,
 }
 
@@ -41,7 +42,7 @@ impl Default for BatcherConfig {
             max_batch_size: 8,
             max_queue_delay: Duration::from_millis(5),
             queue_capacity: 64,
-            deadline_margin: Duration::from_millis(5),
+            deadline_margin: Duration::from_millis(25),
         }
     }
 }

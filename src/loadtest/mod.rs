@@ -1,5 +1,5 @@
-//! Load generator for `bevvlm.v1.Planner/Plan`, following ghz / Triton perf_analyzer
-//! conventions (see `README.md`, "Load testing").
+//! Load generator for `bevvlm.v1.Planner/Plan` (`bevvlm loadtest`), following the conventions
+//! of ghz and Triton's perf_analyzer.
 //!
 //! - **Closed loop** ([`LoadMode::Closed`]): `concurrency` workers, each sending its next request
 //!   as soon as the previous one is answered. Latency is measured from just before the call.
@@ -1022,17 +1022,22 @@ pub fn latency_chart(levels: &[LevelReport], subtitle: &str) -> plot::Chart {
         y_label: "latency (ms)".into(),
         y_scale: plot::YScale::Auto,
         series: vec![
-            series("p50 (OK)", [31, 119, 180], false, false, |l| {
+            series("p50 of OK", [31, 119, 180], false, false, |l| {
                 l.latency_ok.p50_ms
             }),
-            series("p99 (OK)", [214, 39, 40], false, true, |l| {
+            series("p99 of OK", [214, 39, 40], false, true, |l| {
                 l.latency_ok.p99_ms
             }),
-            series("p99 (all responses)", [255, 127, 14], true, false, |l| {
+            series("p99 of all", [255, 127, 14], true, false, |l| {
                 l.latency_all.p99_ms
             }),
         ],
-        note: "circles: closed loop (c = concurrency); squares: open loop (r = rate)".into(),
+        notes: vec![
+            "circles: closed loop".into(),
+            "  (c = concurrency)".into(),
+            "squares: open loop".into(),
+            "  (r = requests/s)".into(),
+        ],
     }
 }
 

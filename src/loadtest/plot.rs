@@ -46,14 +46,15 @@ pub struct Chart {
     pub y_label: String,
     pub y_scale: YScale,
     pub series: Vec<Series>,
-    /// Explains the marker shapes (written under the legend when non-empty).
-    pub note: String,
+    /// Lines written under the legend (e.g. what the marker shapes mean).
+    pub notes: Vec<String>,
 }
 
-pub const WIDTH: u32 = 1000;
+pub const WIDTH: u32 = 1200;
 pub const HEIGHT: u32 = 640;
 const LEFT: f32 = 100.0;
-const RIGHT: f32 = 40.0;
+/// Room for the legend right of the plot area.
+const RIGHT: f32 = 300.0;
 const TOP: f32 = 80.0;
 const BOTTOM: f32 = 80.0;
 
@@ -506,10 +507,11 @@ pub fn render(chart: &Chart) -> anyhow::Result<image::RgbImage> {
         }
     }
 
-    // Legend, top left inside the plot area.
-    let mut ly = y1 + 12.0;
+    // Legend, right of the plot area.
+    let lx = x1 + 24.0;
+    let room = w - lx - 10.0;
+    let mut ly = y1;
     for s in &chart.series {
-        let lx = x0 + 16.0;
         line(
             &mut pm,
             &[(lx, ly + 7.0), (lx + 36.0, ly + 7.0)],
@@ -518,20 +520,15 @@ pub fn render(chart: &Chart) -> anyhow::Result<image::RgbImage> {
             s.dashed,
         );
         marker(&mut pm, lx + 18.0, ly + 7.0, s.color, false);
-        draw_text(&mut pm, &s.name, lx + 46.0, ly, 2.0, black, false);
-        ly += 22.0;
+        let name = fit(&s.name, room - 46.0, 2.0);
+        draw_text(&mut pm, &name, lx + 46.0, ly, 2.0, black, false);
+        ly += 24.0;
     }
-    if !chart.note.is_empty() {
-        let note = fit(&chart.note, x1 - x0 - 32.0, 2.0);
-        draw_text(
-            &mut pm,
-            &note,
-            x0 + 16.0,
-            ly + 2.0,
-            2.0,
-            [90, 90, 90],
-            false,
-        );
+    ly += 12.0;
+    for note in &chart.notes {
+        let note = fit(note, room, 2.0);
+        draw_text(&mut pm, &note, lx, ly, 2.0, [90, 90, 90], false);
+        ly += 20.0;
     }
 
     let data: Vec<u8> = pm
@@ -579,7 +576,7 @@ mod tests {
                     })
                     .collect(),
             }],
-            note: "circles: closed loop; squares: open loop".into(),
+            notes: vec!["circles: closed loop".into(), "squares: open loop".into()],
         }
     }
 

@@ -496,6 +496,202 @@ impl Qwen25VL {
         })
     }
 
+    /// Batched [`generate_prepared`](Self::generate_prepared): one vision pass over all images,
+    /// one left-padded prefill (per-sequence M-RoPE positions, padding masked, causal within each
+    /// sequence) and one decoder forward per step for the whole batch, each sequence with its own
+    /// logits processor. Finished sequences stay in the batch (fed a dummy token) but are masked
+    /// out of everything that matters: their outputs are ignored and nobody attends across
+    /// sequences. `processors` is empty or one per prompt. Timings are those of the whole batch.
+    pub fn generate_prepared_batch(
+        &self,
+        prompts: &[&PreparedPrompt],
+        opts: &GenerateOptions,
+        mut processors: Vec<Option<&mut dyn LogitsProcessor>>,
+    ) -> Result<Vec<Generation>> {
+        let b = prompts.len();
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        if processors.is_empty() {
+            processors = (0..b).map(|_| None).collect();
+        }
+        if processors.len() != b {
+            return Err(Error::Internal(format!(
+                "{} logits processors for {b} prompts",
+                processors.len()
+            )));
+        }
+        let t0 = Instant::now();
+        let images: Vec<&ProcessedImage> = prompts.iter().map(|p| &p.image).collect();
+        let all_embeds = self.encode_images(&images)?;
+        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+        let t1 = Instant::now();
+        let m = self.config.vision.spatial_merge_size;
+        let mut embeds = Vec::with_capacity(b);
+        let mut ris = Vec::with_capacity(b);
+        let mut off = 0usize;
+        for p in prompts {
+            let n = p.image.num_tokens(m);
+            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
+            off += n;
+            embeds.push(self.input_embeddings(&p.input_ids, &img)?);
+            ris.push(self.rope_index(&p.input_ids, &[p.image.grid_thw])?);
+        }
+        let lens: Vec<usize> = prompts.iter().map(|p| p.input_ids.len()).collect();
+        let lmax = *lens.iter().max().unwrap_or(&1);
+        let pads: Vec<usize> = lens.iter().map(|&l| lmax - l).collect();
+        let hidden = self.config.text.hidden_size;
+        let mut rows = Vec::with_capacity(b);
+        let mut positions: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        for s in 0..b {
+            let e = if pads[s] > 0 {
+                let z = Tensor::zeros((pads[s], hidden), embeds[s].dtype(), &self.device)
+                    .map_err(cerr)?;
+                Tensor::cat(&[&z, &embeds[s]], 0).map_err(cerr)?
+            } else {
+                embeds[s].clone()
+            };
+            rows.push(e);
+            for (a, pa) in positions.iter_mut().enumerate() {
+                pa.extend(std::iter::repeat_n(0i64, pads[s]));
+                pa.extend_from_slice(&ris[s].positions[a]);
+            }
+        }
+        let x = Tensor::stack(&rows, 0).map_err(cerr)?;
+        let tables = self.text.rope_tables(&positions).map_err(cerr)?;
+        let g = self.text.kv_groups();
+        // Prefill mask: a real query i sees pad..=i, a padding query sees 0..=i (never NaN).
+        let mut mask = vec![0f32; b * g * lmax * lmax];
+        for s in 0..b {
+            for r in 0..g * lmax {
+                let i = r % lmax;
+                let row = &mut mask[(s * g * lmax + r) * lmax..(s * g * lmax + r + 1) * lmax];
+                for (j, v) in row.iter_mut().enumerate() {
+                    let visible = j <= i && (i < pads[s] || j >= pads[s]);
+                    if !visible {
+                        *v = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        }
+        let mask = Tensor::from_vec(mask, (b, 1, g * lmax, lmax), &self.device).map_err(cerr)?;
+        let mut cache = KvCache::new(
+            self.config.text.num_hidden_layers,
+            lmax + opts.max_new_tokens + 1,
+        );
+        let h = self
+            .text
+            .forward_batch(&x, &tables, &mask, &mut cache)
+            .map_err(cerr)?;
+        let last = h.narrow(1, lmax - 1, 1).map_err(cerr)?;
+        let mut logits: Vec<Vec<f32>> = self
+            .text
+            .logits(&last)
+            .map_err(cerr)?
+            .reshape((b, self.config.text.vocab_size))
+            .map_err(cerr)?
+            .to_vec2()
+            .map_err(cerr)?;
+        let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
+
+        let t2 = Instant::now();
+        let stops: &[u32] = opts.stop_tokens.as_deref().unwrap_or(&self.stop_tokens);
+        let mut samplers: Vec<generation::Sampler> = (0..b)
+            .map(|_| generation::Sampler::new(&opts.sampling))
+            .collect();
+        let first_logits = logits.clone();
+        let mut step_logits: Vec<Vec<Vec<f32>>> = vec![Vec::new(); b];
+        let mut generated: Vec<Vec<u32>> = vec![Vec::new(); b];
+        let mut stopped = vec![false; b];
+        let mut done = vec![opts.max_new_tokens == 0; b];
+        loop {
+            for s in 0..b {
+                if done[s] {
+                    continue;
+                }
+                if opts.return_step_logits {
+                    step_logits[s].push(logits[s].clone());
+                }
+                if let Some(p) = processors[s].as_deref_mut() {
+                    p.process(&generated[s], &mut logits[s]);
+                }
+                let tok = samplers[s].pick(&logits[s]);
+                generated[s].push(tok);
+                if stops.contains(&tok) {
+                    stopped[s] = true;
+                    done[s] = true;
+                } else if generated[s].len() >= opts.max_new_tokens {
+                    done[s] = true;
+                }
+            }
+            if done.iter().all(|&d| d) {
+                break;
+            }
+            let past = cache.len();
+            let total = past + 1;
+            let toks: Vec<u32> = (0..b)
+                .map(|s| generated[s].last().copied().unwrap_or(0))
+                .collect();
+            let pos: Vec<i64> = (0..b)
+                .map(|s| (past - pads[s]) as i64 + ris[s].delta)
+                .collect();
+            let tables = self
+                .text
+                .rope_tables(&[pos.clone(), pos.clone(), pos])
+                .map_err(cerr)?;
+            let mut mask = vec![0f32; b * g * total];
+            for s in 0..b {
+                for r in 0..g {
+                    let row = &mut mask[(s * g + r) * total..(s * g + r + 1) * total];
+                    row[..pads[s]].fill(f32::NEG_INFINITY);
+                }
+            }
+            let mask = Tensor::from_vec(mask, (b, 1, g, total), &self.device).map_err(cerr)?;
+            let x = self
+                .text
+                .embed(&toks)
+                .map_err(cerr)?
+                .unsqueeze(1)
+                .map_err(cerr)?;
+            let h = self
+                .text
+                .forward_batch(&x, &tables, &mask, &mut cache)
+                .map_err(cerr)?;
+            logits = self
+                .text
+                .logits(&h)
+                .map_err(cerr)?
+                .reshape((b, self.config.text.vocab_size))
+                .map_err(cerr)?
+                .to_vec2()
+                .map_err(cerr)?;
+        }
+        let decode_ms = t2.elapsed().as_secs_f64() * 1e3;
+        let mut out = Vec::with_capacity(b);
+        for (s, p) in prompts.iter().enumerate() {
+            let text = self
+                .tokenizer
+                .decode(&generated[s], true)
+                .map_err(|e| Error::Internal(format!("tokenizer decode: {e}")))?;
+            out.push(Generation {
+                token_ids: std::mem::take(&mut generated[s]),
+                text,
+                prompt_token_ids: p.input_ids.clone(),
+                first_logits: first_logits[s].clone(),
+                step_logits: std::mem::take(&mut step_logits[s]),
+                stopped: stopped[s],
+                timings: Timings {
+                    vision_ms,
+                    prefill_ms,
+                    decode_ms,
+                    tokenize_ms: 0.0,
+                },
+            });
+        }
+        Ok(out)
+    }
+
     /// Vision-tower output of a prepared prompt, optionally with a deliberate mistake.
     #[doc(hidden)]
     pub fn debug_vision(&self, prepared: &PreparedPrompt, flags: DebugFlags) -> Result<Tensor> {

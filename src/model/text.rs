@@ -330,6 +330,35 @@ impl TextModel {
         self.norm.forward(&x)
     }
 
+    /// Query heads per key/value head.
+    pub fn kv_groups(&self) -> usize {
+        self.cfg.num_attention_heads / self.cfg.num_key_value_heads
+    }
+
+    /// Batched decoder pass: `x` is `[b, len, hidden]`, `rope` holds `b * len` rows (sequence
+    /// after sequence), `mask` is an additive f32 mask `[b, 1, g * len, past + len]`
+    /// (`g` = [`kv_groups`](Self::kv_groups); row `r` is query `r % len`). `cache` is one cache
+    /// of batch `b` (all sequences padded to the same length). Returns `[b, len, hidden]`.
+    pub fn forward_batch(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        mask: &Tensor,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
+        let (_b, len, _) = x.dims3()?;
+        let mut x = x.to_dtype(self.dtype)?;
+        for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            let h = layer.input_norm.forward(&x)?;
+            let a = layer.attn.forward_batch(&h, rope, kv, mask)?;
+            x = (x + a)?;
+            let h = layer.post_norm.forward(&x)?;
+            x = (x + layer.mlp.forward(&h)?)?;
+        }
+        cache.len += len;
+        self.norm.forward(&x)
+    }
+
     /// LM-head logits (f32) of hidden states `[.., hidden]`.
     pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
         let dims = h.dims().to_vec();
@@ -357,6 +386,34 @@ impl Mlp {
 }
 
 impl Attention {
+    /// As `forward` for a batch whose rope tables hold `b * len` rows (per-sequence positions).
+    fn forward_batch(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        cache: &mut candle_nn::kv_cache::KvCache,
+        mask: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, len, _) = x.dims3()?;
+        let (h, kvh, d) = (self.heads, self.kv_heads, self.head_dim);
+        let qkv = self.qkv.forward(x)?.reshape((b, len, h + 2 * kvh, d))?;
+        let q = qkv.narrow(2, 0, h)?.transpose(1, 2)?.contiguous()?;
+        let k = qkv.narrow(2, h, kvh)?.transpose(1, 2)?.contiguous()?;
+        let v = qkv.narrow(2, h + kvh, kvh)?.transpose(1, 2)?.contiguous()?;
+        let q = rope_flat(&q, rope)?;
+        let k = rope_flat(&k, rope)?;
+        let (k, v) = cache.append(&k, &v)?;
+        let g = h / kvh;
+        let q = q.reshape((b, kvh, g * len, d))?;
+        let scale = 1.0 / (d as f64).sqrt();
+        let o = attend(&q, &k.transpose(2, 3)?, &v, scale, Some(mask))?;
+        let o = o
+            .reshape((b, h, len, d))?
+            .transpose(1, 2)?
+            .reshape((b, len, h * d))?;
+        self.o.forward(&o)
+    }
+
     fn forward(
         &self,
         x: &Tensor,
@@ -384,4 +441,16 @@ impl Attention {
             .reshape((b, len, h * d))?;
         self.o.forward(&o)
     }
+}
+
+/// Rotary embedding of `x` `[b, heads, len, d]` with `b * len` rows of tables: the batch is
+/// folded into the time axis (`[1, heads, b * len, d]`).
+fn rope_flat(x: &Tensor, rope: &RopeTables) -> Result<Tensor> {
+    let (b, h, len, d) = x.dims4()?;
+    if b == 1 {
+        return apply_rope(x, &rope.cos, &rope.sin);
+    }
+    let xf = x.transpose(0, 1)?.contiguous()?.reshape((1, h, b * len, d))?;
+    let y = apply_rope(&xf, &rope.cos, &rope.sin)?;
+    y.reshape((h, b, len, d))?.transpose(0, 1)?.contiguous()
 }

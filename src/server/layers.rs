@@ -115,8 +115,13 @@ where
             .find(|m| **m == path)
             .map(|m| &m[1..])
             .unwrap_or("other");
-        let metrics = self.metrics.clone();
         let start = Instant::now();
+        let mut guard = Unfinished {
+            metrics: self.metrics.clone(),
+            method,
+            start,
+            done: false,
+        };
         let fut = self.inner.call(req);
         Box::pin(async move {
             let mut resp = fut.await?;
@@ -128,16 +133,42 @@ where
                 .and_then(|v| v.parse::<i32>().ok())
                 .map(tonic::Code::from_i32)
                 .unwrap_or(tonic::Code::Ok);
-            metrics
-                .requests
-                .with_label_values(&[method, code_name(code)])
-                .inc();
-            metrics
-                .request_duration
-                .with_label_values(&[method])
-                .observe(start.elapsed().as_secs_f64());
+            guard.finish(code_name(code));
             Ok(resp)
         })
+    }
+}
+
+/// Records a call once: with its status when it completes, or as CANCELLED when the client
+/// goes away first (the handler future is dropped), so the server's error rate does not miss
+/// abandoned calls.
+struct Unfinished {
+    metrics: Arc<Metrics>,
+    method: &'static str,
+    start: Instant,
+    done: bool,
+}
+
+impl Unfinished {
+    fn finish(&mut self, code: &str) {
+        if self.done {
+            return;
+        }
+        self.done = true;
+        self.metrics
+            .requests
+            .with_label_values(&[self.method, code])
+            .inc();
+        self.metrics
+            .request_duration
+            .with_label_values(&[self.method])
+            .observe(self.start.elapsed().as_secs_f64());
+    }
+}
+
+impl Drop for Unfinished {
+    fn drop(&mut self) {
+        self.finish("CANCELLED");
     }
 }
 

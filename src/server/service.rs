@@ -81,6 +81,7 @@ async fn plan_one(
     started: Instant,
 ) -> Result<proto::PlanResponse> {
     state.check_accepting()?;
+    let _permit = state.admit()?;
     if let Some(d) = deadline
         && d <= Instant::now() + state.batcher.expected_service_time()
     {
@@ -147,6 +148,7 @@ impl PlannerApi for PlannerService {
     ) -> std::result::Result<Response<proto::RenderResponse>, Status> {
         let started = Instant::now();
         self.state.check_accepting()?;
+        let _permit = self.state.admit()?;
         let req = request.into_inner();
         let span = tracing::info_span!("render", request_id = %req.request_id);
         let st = self.state.clone();

@@ -65,6 +65,10 @@ pub struct AppState {
     pub limits: Limits,
     pub metrics: Arc<Metrics>,
     pub batcher: Batcher<Prepared, Planned>,
+    /// Bounds the requests admitted at once (being prepared, queued or planned) to the queue
+    /// capacity plus one batch, so that overload is refused at the door with
+    /// RESOURCE_EXHAUSTED before any decode / PCA / render work is spent on it.
+    pub admission: Arc<tokio::sync::Semaphore>,
     accepting: AtomicBool,
 }
 
@@ -107,6 +111,7 @@ impl AppState {
         metrics: Arc<Metrics>,
     ) -> Self {
         let info = planner.info();
+        let admitted = batching.queue_capacity + batching.max_batch_size;
         let batcher = {
             let planner = planner.clone();
             let metrics = metrics.clone();
@@ -114,7 +119,9 @@ impl AppState {
                 run_batch(planner.as_ref(), &metrics, batch)
             })
         };
+        let admission = Arc::new(tokio::sync::Semaphore::new(admitted));
         AppState {
+            admission,
             planner,
             info,
             basis,
@@ -133,6 +140,16 @@ impl AppState {
 
     pub fn set_accepting(&self, on: bool) {
         self.accepting.store(on, Ordering::Release);
+    }
+
+    /// Admits one request without waiting, or RESOURCE_EXHAUSTED.
+    pub fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit> {
+        self.admission.clone().try_acquire_owned().map_err(|_| {
+            self.metrics.rejected.with_label_values(&["queue_full"]).inc();
+            Error::ResourceExhausted(
+                "too many requests in flight; retry later or on another replica".into(),
+            )
+        })
     }
 
     /// Fails with UNAVAILABLE unless the server takes requests.
