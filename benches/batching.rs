@@ -244,7 +244,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
         let cfg = ServerConfig {
             grpc_addr: ([127, 0, 0, 1], 0).into(),
             metrics_addr: Some(([127, 0, 0, 1], 0).into()),
-            render: render.clone(),
+            render,
             pca_basis: basis.clone(),
             warmup_channels: channels,
             batching: BatcherConfig {

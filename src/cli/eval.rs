@@ -84,9 +84,12 @@ impl Progress {
     }
 }
 
+/// A stream of scene records.
+type Records = Box<dyn Iterator<Item = anyhow::Result<SceneRecord>>>;
+
 fn records(
     args: &EvalArgs,
-) -> anyhow::Result<(usize, Box<dyn Iterator<Item = anyhow::Result<SceneRecord>>>)> {
+) -> anyhow::Result<(usize, Records)> {
     match (&args.data, args.synth_count) {
         (Some(dir), _) => {
             let ds = synth::dataset::Dataset::open(dir)?;

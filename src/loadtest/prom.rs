@@ -142,7 +142,10 @@ pub fn parse_value(s: &str) -> Option<f64> {
 
 /// Parses `{k="v",...}` starting at `s` (which begins with `{`); returns the labels and the
 /// rest of the line after `}`.
-fn parse_labels(s: &str, line: usize) -> Result<(Vec<(String, String)>, &str), ParseError> {
+/// Label pairs of one sample.
+type Labels = Vec<(String, String)>;
+
+fn parse_labels(s: &str, line: usize) -> Result<(Labels, &str), ParseError> {
     let mut labels = Vec::new();
     let mut rest = &s[1..];
     loop {

@@ -450,7 +450,10 @@ fn rope_flat(x: &Tensor, rope: &RopeTables) -> Result<Tensor> {
     if b == 1 {
         return apply_rope(x, &rope.cos, &rope.sin);
     }
-    let xf = x.transpose(0, 1)?.contiguous()?.reshape((1, h, b * len, d))?;
+    let xf = x
+        .transpose(0, 1)?
+        .contiguous()?
+        .reshape((1, h, b * len, d))?;
     let y = apply_rope(&xf, &rope.cos, &rope.sin)?;
     y.reshape((h, b, len, d))?.transpose(0, 1)?.contiguous()
 }

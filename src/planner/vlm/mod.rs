@@ -111,4 +111,55 @@ impl Planner for VlmPlanner {
             },
         })
     }
+
+    /// Several frames in one batched forward (one vision pass, one padded prefill, one decoder
+    /// step for all unfinished sequences), each with its own grammar state. A batch of one, or
+    /// one whose batched run fails, goes through [`plan`](Planner::plan) item by item.
+    fn plan_batch(&self, inputs: &[PlanInput<'_>]) -> Vec<Result<PlanOutput>> {
+        if inputs.len() <= 1 {
+            return inputs.iter().map(|i| self.plan(i)).collect();
+        }
+        let mut out: Vec<Option<Result<PlanOutput>>> = (0..inputs.len()).map(|_| None).collect();
+        let mut idx = Vec::new();
+        let mut prepared = Vec::new();
+        for (k, input) in inputs.iter().enumerate() {
+            let prompt = format::render_prompt(&self.cfg.prompt_template, input.scene);
+            match self.model.prepare(input.image, &prompt) {
+                Ok(p) => {
+                    idx.push(k);
+                    prepared.push(p);
+                }
+                Err(e) => out[k] = Some(Err(e)),
+            }
+        }
+        if prepared.len() >= 2 {
+            let mut states: Vec<_> = prepared.iter().map(|_| self.grammar.start()).collect();
+            let procs: Vec<Option<&mut dyn crate::model::LogitsProcessor>> = states
+                .iter_mut()
+                .map(|s| Some(s as &mut dyn crate::model::LogitsProcessor))
+                .collect();
+            let refs: Vec<&crate::model::PreparedPrompt> = prepared.iter().collect();
+            let opts = GenerateOptions::greedy(self.cfg.max_new_tokens);
+            if let Ok(gens) = self.model.generate_prepared_batch(&refs, &opts, procs) {
+                for (&k, g) in idx.iter().zip(gens) {
+                    let (trajectory, fallback) = self.decide(&inputs[k], &g.text);
+                    out[k] = Some(Ok(PlanOutput {
+                        trajectory,
+                        text: Some(g.text),
+                        fallback,
+                        timings: ModelTimings {
+                            vision_ms: g.timings.vision_ms,
+                            prefill_ms: g.timings.prefill_ms,
+                            decode_ms: g.timings.decode_ms,
+                            generated_tokens: g.token_ids.len(),
+                        },
+                    }));
+                }
+            }
+        }
+        out.into_iter()
+            .zip(inputs)
+            .map(|(o, i)| o.unwrap_or_else(|| self.plan(i)))
+            .collect()
+    }
 }
