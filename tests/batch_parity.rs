@@ -132,3 +132,115 @@ fn batch_matches_one_by_one() {
         .unwrap();
     check(&a, &b[0], "batch of one");
 }
+
+#[test]
+fn vlm_plan_batch_matches_plan() {
+    use bevvlm::planner::vlm::VlmPlanner;
+    use bevvlm::planner::{PlanInput, Planner};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied");
+    let planner = VlmPlanner::load(&dir, DType::F32, &Device::Cpu).expect("load");
+    let synth = bevvlm::synth::SynthConfig {
+        grid: 100,
+        cell_m: 1.0,
+        ..Default::default()
+    };
+    let rcfg = bevvlm::scene::render::RenderConfig {
+        image_size: planner.config().image_size,
+        ..Default::default()
+    };
+    let mut scenes = Vec::new();
+    for (i, kind) in bevvlm::synth::ScenarioKind::ALL.iter().take(3).enumerate() {
+        let req = bevvlm::synth::generate(*kind, i as u64, &synth)
+            .request
+            .unwrap();
+        scenes.push(bevvlm::api::scene_from_request(&req, &Default::default()).unwrap());
+    }
+    let images: Vec<image::RgbImage> = scenes
+        .iter()
+        .map(|s| {
+            bevvlm::scene::render::render_bev_hd(s, None, &rcfg)
+                .unwrap()
+                .image
+        })
+        .collect();
+    let inputs: Vec<PlanInput> = scenes
+        .iter()
+        .zip(&images)
+        .map(|(scene, image)| PlanInput { scene, image })
+        .collect();
+    let alone: Vec<_> = inputs.iter().map(|i| planner.plan(i).unwrap()).collect();
+    let batched = planner.plan_batch(&inputs);
+    assert_eq!(batched.len(), 3);
+    // The batched path (not the per-item fallback) ran: all items share the batch's timings.
+    let t: Vec<f64> = batched
+        .iter()
+        .map(|b| b.as_ref().unwrap().timings.prefill_ms)
+        .collect();
+    assert!(t[0] == t[1] && t[1] == t[2], "not batched: {t:?}");
+    for (a, b) in alone.iter().zip(batched) {
+        let b = b.unwrap();
+        assert_eq!(a.text, b.text);
+        assert_eq!(a.trajectory, b.trajectory);
+        assert_eq!(a.fallback, b.fallback);
+        assert_eq!(a.timings.generated_tokens, b.timings.generated_tokens);
+    }
+}
+
+/// Throughput of one batch of 4 against 4 sequential calls on the medium bench checkpoint
+/// (`tools/qwen/bench_torch.py make target/qwen_bench`):
+///
+///     cargo test --test batch_parity -- --ignored --nocapture
+#[test]
+#[ignore]
+fn batch4_throughput() {
+    use std::time::Instant;
+    let dir = std::env::var("QWEN_BENCH_DIR")
+        .unwrap_or_else(|_| format!("{}/target/qwen_bench", env!("CARGO_MANIFEST_DIR")));
+    let dir = Path::new(&dir);
+    let m = Qwen25VL::load(dir, DType::F32, &Device::Cpu).expect("load");
+    let img = image::open(dir.join("bench.png")).unwrap().to_rgb8();
+    let base = std::fs::read_to_string(dir.join("bench_prompt.txt")).unwrap();
+    let prepared: Vec<PreparedPrompt> = ["", " Now.", " Carefully, please.", " Go"]
+        .iter()
+        .map(|s| m.prepare(&img, &format!("{}{s}", base.trim())).unwrap())
+        .collect();
+    let mut opts = GenerateOptions::greedy(17);
+    opts.stop_tokens = Some(Vec::new());
+    let _ = m.generate_prepared(&prepared[0], &opts, None).unwrap();
+    let refs: Vec<&PreparedPrompt> = prepared.iter().collect();
+    let (mut seq_s, mut bat_s) = (f64::INFINITY, f64::INFINITY);
+    let mut same = 0;
+    for _ in 0..2 {
+        let t = Instant::now();
+        let a: Vec<Generation> = prepared
+            .iter()
+            .map(|p| m.generate_prepared(p, &opts, None).unwrap())
+            .collect();
+        seq_s = seq_s.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let b = m.generate_prepared_batch(&refs, &opts, Vec::new()).unwrap();
+        bat_s = bat_s.min(t.elapsed().as_secs_f64());
+        same = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, y)| x.token_ids == y.token_ids)
+            .count();
+        let d = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| max_abs(&x.first_logits, &y.first_logits))
+            .fold(0.0, f32::max);
+        println!("first-logits max abs diff {d:e}");
+    }
+    let toks = 4.0 * 17.0;
+    println!(
+        "{{\"prompt_tokens\":{:?},\"sequential_s\":{seq_s:.3},\"batch4_s\":{bat_s:.3},\"sequential_tok_s\":{:.2},\"batch4_tok_s\":{:.2},\"speedup\":{:.2},\"identical_token_seqs\":{same}}}",
+        prepared
+            .iter()
+            .map(|p| p.input_ids.len())
+            .collect::<Vec<_>>(),
+        toks / seq_s,
+        toks / bat_s,
+        seq_s / bat_s
+    );
+}

@@ -105,6 +105,8 @@ def parse_args():
     ap.add_argument("--warmup", type=int, default=100)
     ap.add_argument("--weight-decay", type=float, default=0.05)
     ap.add_argument("--grad-clip", type=float, default=1.0)
+    ap.add_argument("--aux-weight", type=float, default=0.0,
+                    help="weight of the auxiliary waypoint regression (0 = off), see AuxHead")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CPU with AMX, or CUDA)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
@@ -259,6 +261,38 @@ class Examples:
         grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
         return dict(input_ids=input_ids, attention_mask=mask, labels=labels,
                     pixel_values=pix, image_grid_thw=grid)
+
+
+class AuxHead(torch.nn.Module):
+    """Training-only auxiliary loss (not part of the saved model): a linear regression from the
+    final hidden state at every position that predicts a target token to the twelve ground-truth
+    numbers (x scaled by 1/20, y by 1/5). Its dense, smooth gradient teaches the network early to
+    gather speed, acceleration, yaw rate, command and the map into the positions that write the
+    waypoint digits, which the token loss alone learns only after a long plateau."""
+
+    SCALE = (20.0, 5.0)
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.proj = torch.nn.Linear(hidden, 2 * common.NUM_WAYPOINTS)
+        torch.nn.init.zeros_(self.proj.weight)
+        torch.nn.init.zeros_(self.proj.bias)
+
+    def loss(self, hidden, labels, gt):
+        # hidden[:, i] predicts labels[:, i + 1]
+        pos = labels[:, 1:] != -100
+        h = hidden[:, :-1][pos]  # [n, H]
+        rows = torch.nonzero(pos)[:, 0]
+        y = gt[rows]  # [n, 12]
+        return torch.nn.functional.mse_loss(self.proj(h.float()), y)
+
+    @classmethod
+    def targets(cls, metas):
+        out = []
+        for m in metas:
+            g = m["ground_truth"]
+            out.append([v / cls.SCALE[j] for p in g for j, v in enumerate(p)])
+        return torch.tensor(out, dtype=torch.float32)
 
 
 def check_against_processor(ex: Examples, tokenizer, image_processor):
@@ -493,13 +527,31 @@ def main():
     print(f"fast path check: loss {ref_loss:.6f} (reference) vs {fast_loss:.6f}", flush=True)
     val = Examples(args.val, tokenizer, image_size, ids["eos_token_id"], args.eval_count) if args.val else None
 
-    opt = torch.optim.AdamW(param_groups(model, args.weight_decay), lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
+    aux = AuxHead(model.config.get_text_config().hidden_size).to(device) if args.aux_weight > 0 else None
+    groups = param_groups(model, args.weight_decay)
+    if aux is not None:
+        groups.append({"params": list(aux.parameters()), "weight_decay": 0.0})
+    opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
     start = 0
     ck = out / "checkpoint"
     if args.resume and (ck / "state.pt").exists():
         st = torch.load(ck / "state.pt", map_location="cpu", weights_only=False)
         model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
+        if aux is not None and st.get("aux") is not None:
+            aux.load_state_dict(st["aux"])
+        try:
+            opt.load_state_dict(st["opt"])
+        except ValueError:
+            # The parameter groups changed (e.g. the auxiliary head was switched on): keep the
+            # model's moments, start the new group fresh.
+            o = st["opt"]
+            n_old = len(o["param_groups"])
+            cur = opt.state_dict()
+            cur["state"] = {k: v for k, v in o["state"].items()}
+            for i in range(n_old):
+                cur["param_groups"][i].update({k: v for k, v in o["param_groups"][i].items() if k != "params"})
+            opt.load_state_dict(cur)
+            print("optimizer state restored for the model's parameter groups only", flush=True)
         start = st["step"]
         random.setstate(st["py_rng"])
         torch.set_rng_state(st["torch_rng"])
@@ -519,7 +571,7 @@ def main():
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     model.train()
     t_start = time.time()
-    acc_loss, acc_n, t_log = 0.0, 0, time.time()
+    acc_loss, acc_aux, acc_n, t_log = 0.0, 0.0, 0, time.time()
     last_eval = None
     step = start
     autocast = args.bf16
@@ -529,27 +581,36 @@ def main():
         idx = order[pos: pos + args.batch_size]
         pos += args.batch_size
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}
+        aux_loss = None
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            loss = model(**b).loss
+            if aux is None:
+                loss = model(**b).loss
+            else:
+                o = model(**b, output_hidden_states=True)
+                gt = AuxHead.targets([train.items[i]["meta"] for i in idx]).to(device)
+                aux_loss = aux.loss(o.hidden_states[-1], b["labels"], gt)
+                lm_loss = o.loss
+                loss = lm_loss + args.aux_weight * aux_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
         opt.step()
         step += 1
-        acc_loss += loss.item()
+        acc_loss += (loss if aux_loss is None else lm_loss).item()
+        acc_aux += 0.0 if aux_loss is None else aux_loss.item()
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
             rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
-                   "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+                   "aux_loss": acc_aux / acc_n if aux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
-            acc_loss, acc_n, t_log = 0.0, 0, time.time()
+            acc_loss, acc_aux, acc_n, t_log = 0.0, 0.0, 0, time.time()
         timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
         if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
             te = time.time()
@@ -567,6 +628,7 @@ def main():
             ck.mkdir(exist_ok=True)
             tmp = ck / "state.pt.tmp"
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                        "aux": aux.state_dict() if aux is not None else None,
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
         if timeout:
