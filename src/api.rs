@@ -201,7 +201,36 @@ fn pose(p: &proto::Pose) -> Result<Pose> {
     })
 }
 
+/// Bounds on a plausible ego state; larger values are sensor or client bugs, and would make the
+/// baselines extrapolate to non-finite waypoints.
+const MAX_SPEED_MPS: f64 = 100.0;
+const MAX_ACCEL_MPS2: f64 = 50.0;
+const MAX_YAW_RATE: f64 = 10.0;
+/// Map points farther than this from the ego (m) are rejected.
+const MAX_COORD_M: f64 = 1.0e6;
+
+fn bounded(v: f64, max: f64, field: &str) -> Result<f64> {
+    let v = finite(v, || field.to_string())?;
+    if v.abs() > max {
+        return Err(Error::invalid(field, format!("|{v}| exceeds {max}")));
+    }
+    Ok(v)
+}
+
 fn status(s: &proto::EgoStatus) -> Result<EgoStatus> {
+    bounded(s.velocity_x, MAX_SPEED_MPS, "ego_status.velocity_x")?;
+    bounded(s.velocity_y, MAX_SPEED_MPS, "ego_status.velocity_y")?;
+    bounded(
+        s.acceleration_x,
+        MAX_ACCEL_MPS2,
+        "ego_status.acceleration_x",
+    )?;
+    bounded(
+        s.acceleration_y,
+        MAX_ACCEL_MPS2,
+        "ego_status.acceleration_y",
+    )?;
+    bounded(s.yaw_rate, MAX_YAW_RATE, "ego_status.yaw_rate")?;
     Ok(EgoStatus {
         velocity: [
             finite(s.velocity_x, || "ego_status.velocity_x".into())?,
@@ -326,10 +355,24 @@ pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<S
         for (j, p) in e.points.iter().enumerate() {
             let x = finite(p.x, || format!("map_elements[{i}].points[{j}].x"))?;
             let y = finite(p.y, || format!("map_elements[{i}].points[{j}].y"))?;
-            points.push(match global_pose {
+            let p = match global_pose {
                 Some(pose) => global_to_ego(pose, [x, y]),
                 None => [x, y],
-            });
+            };
+            // Extreme global coordinates minus an extreme ego translation can overflow.
+            if !(p[0].is_finite() && p[1].is_finite())
+                || p[0].abs() > MAX_COORD_M
+                || p[1].abs() > MAX_COORD_M
+            {
+                return Err(Error::invalid(
+                    format!("map_elements[{i}].points[{j}]"),
+                    format!(
+                        "lies {:.3e} m from the ego; at most {MAX_COORD_M:.0e} m is accepted",
+                        p[0].hypot(p[1])
+                    ),
+                ));
+            }
+            points.push(p);
         }
         map.push(MapElement { class, points });
     }

@@ -407,6 +407,18 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
             }),
         ),
         (
+            "ego_status.yaw_rate",
+            Box::new(|r| {
+                r.ego_status.as_mut().unwrap().yaw_rate = 1e9;
+            }),
+        ),
+        (
+            "map_elements[0].points[0]",
+            Box::new(|r| {
+                r.map_elements[0].points[0].x = 1e300;
+            }),
+        ),
+        (
             "command",
             Box::new(|r| {
                 r.command = 12;

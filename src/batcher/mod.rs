@@ -153,6 +153,11 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         self.shared.record_service_time(d);
     }
 
+    /// How long before a deadline requests are answered.
+    pub fn deadline_margin(&self) -> Duration {
+        self.shared.cfg.deadline_margin
+    }
+
     /// Current expected time to compute one batch.
     pub fn expected_service_time(&self) -> Duration {
         self.shared.service_time()

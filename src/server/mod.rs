@@ -243,10 +243,9 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 health
                     .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
                     .await;
-                // Everything accepted is answered: stop admission, finish the queue, then let
-                // tonic close the connections once the handlers have replied.
-                state.batcher.close();
-                state.batcher.drained().await;
+                // Everything accepted is answered: admission is closed above (new calls get
+                // UNAVAILABLE), and tonic's graceful shutdown waits for every running handler,
+                // including those still preparing or queued, bounded by the drain timeout.
             }
         };
         let metrics_task = metrics_listener.map(|l| {

@@ -137,9 +137,24 @@ impl PlannerApi for PlannerService {
     ) -> std::result::Result<Response<proto::PlanResponse>, Status> {
         let started = Instant::now();
         let deadline = deadline(&request, started);
-        Ok(Response::new(
-            plan_one(self.state.clone(), request.into_inner(), deadline, started).await?,
-        ))
+        let work = plan_one(self.state.clone(), request.into_inner(), deadline, started);
+        // Answer DEADLINE_EXCEEDED ourselves (a margin before the client's timer and tonic's
+        // CANCELLED), also when the time runs out during preparation, not only in the queue.
+        let resp = match deadline {
+            Some(d) => {
+                let margin = self.state.batcher.deadline_margin();
+                let answer_by = d.checked_sub(margin).unwrap_or(d);
+                tokio::time::timeout_at(answer_by.into(), work)
+                    .await
+                    .unwrap_or_else(|_| {
+                        Err(Error::DeadlineExceeded(
+                            "the deadline passed before the plan was ready".into(),
+                        ))
+                    })?
+            }
+            None => work.await?,
+        };
+        Ok(Response::new(resp))
     }
 
     async fn render(

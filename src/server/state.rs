@@ -145,7 +145,10 @@ impl AppState {
     /// Admits one request without waiting, or RESOURCE_EXHAUSTED.
     pub fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit> {
         self.admission.clone().try_acquire_owned().map_err(|_| {
-            self.metrics.rejected.with_label_values(&["queue_full"]).inc();
+            self.metrics
+                .rejected
+                .with_label_values(&["queue_full"])
+                .inc();
             Error::ResourceExhausted(
                 "too many requests in flight; retry later or on another replica".into(),
             )
