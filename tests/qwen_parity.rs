@@ -446,7 +446,10 @@ fn pixel_parity_after_resize() {
         for d in sd {
             // f64 sums of up to 15M values in another order: allow rounding relative to the size.
             let tol = 1e-3 * (1.0 + sums[1] / 1e6);
-            assert!(d <= tol, "{name}: pixel checksum differs by {d} (tolerance {tol})");
+            assert!(
+                d <= tol,
+                "{name}: pixel checksum differs by {d} (tolerance {tol})"
+            );
         }
     }
 }

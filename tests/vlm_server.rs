@@ -18,8 +18,12 @@ fn fixture() -> std::path::PathBuf {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn vlm_planner_serves_grammar_valid_plans() {
-    let planner = VlmPlanner::load(&fixture(), candle_core::DType::F32, &candle_core::Device::Cpu)
-        .expect("fixture loads");
+    let planner = VlmPlanner::load(
+        &fixture(),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .expect("fixture loads");
     assert_eq!(planner.info().kind, "qwen2_5_vl");
     let mut cfg = ServerConfig {
         grpc_addr: ([127, 0, 0, 1], 0).into(),
@@ -39,14 +43,20 @@ async fn vlm_planner_serves_grammar_valid_plans() {
         ..Default::default()
     };
     for (i, kind) in bevvlm::synth::ScenarioKind::ALL.iter().take(3).enumerate() {
-        let req = bevvlm::synth::generate(*kind, i as u64, &synth).request.unwrap();
+        let req = bevvlm::synth::generate(*kind, i as u64, &synth)
+            .request
+            .unwrap();
         let r = c.plan(req).await.expect("plan").into_inner();
         assert_eq!(r.waypoints.len(), 6);
         assert_eq!(r.model_id, "qwen2.5-vl");
         let parsed = parse_waypoints(&r.generated_text)
             .unwrap_or_else(|e| panic!("grammar let through {:?}: {e}", r.generated_text));
         if r.fallback {
-            assert!(r.fallback_reason.starts_with("kinematics"), "{}", r.fallback_reason);
+            assert!(
+                r.fallback_reason.starts_with("kinematics"),
+                "{}",
+                r.fallback_reason
+            );
         } else {
             for (w, p) in r.waypoints.iter().zip(parsed.iter()) {
                 assert!((w.x - p.x).abs() < 1e-9 && (w.y - p.y).abs() < 1e-9);

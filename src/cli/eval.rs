@@ -87,9 +87,7 @@ impl Progress {
 /// A stream of scene records.
 type Records = Box<dyn Iterator<Item = anyhow::Result<SceneRecord>>>;
 
-fn records(
-    args: &EvalArgs,
-) -> anyhow::Result<(usize, Records)> {
+fn records(args: &EvalArgs) -> anyhow::Result<(usize, Records)> {
     match (&args.data, args.synth_count) {
         (Some(dir), _) => {
             let ds = synth::dataset::Dataset::open(dir)?;
