@@ -6,6 +6,7 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::api;
+use crate::planner::vlm::format::fmt_num;
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::{self, ModelInfo, PlanResponse, SceneRecord};
 use crate::scene::render::{self, GT_COLOR, PRED_COLOR, RenderConfig};
@@ -78,7 +79,7 @@ pub async fn plan_and_draw(
 
 fn fmt_xy(w: &[proto::Waypoint]) -> String {
     w.iter()
-        .map(|p| format!("({:.2},{:.2})", p.x, p.y))
+        .map(|p| format!("({},{})", fmt_num(p.x, 2), fmt_num(p.y, 2)))
         .collect::<Vec<_>>()
         .join(" ")
 }
