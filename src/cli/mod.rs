@@ -2,6 +2,7 @@
 //! server, an environment variable (12-factor); `--help` lists them with defaults.
 
 mod client;
+mod config_file;
 mod eval;
 pub mod export;
 mod loadtest;
@@ -10,7 +11,7 @@ mod serve;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(
@@ -79,7 +80,14 @@ fn init_tracing(format: LogFormat, default_level: &str) {
 
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let argv = match config_file::merge(&Cli::command(), std::env::args_os().collect()) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    let cli = Cli::parse_from(argv);
     // The demo prints its own results; the server's per-request logs would drown them.
     let level = match cli.command {
         Command::Demo(_) | Command::Eval(_) => "warn",

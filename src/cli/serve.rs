@@ -43,6 +43,10 @@ pub struct LoadedPlanner {
 /// Server settings shared by `serve` and `demo`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct PlannerArgs {
+    /// TOML file of settings: keys are these flags' long names (`max-batch-size = 4`).
+    /// Precedence: flag, then environment variable, then this file, then the default.
+    #[arg(long, env = "BEVVLM_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
     /// Planner to serve.
     #[arg(long, env = "BEVVLM_PLANNER", value_enum, default_value = "auto")]
     pub planner: PlannerKind,
@@ -88,6 +92,13 @@ pub struct PlannerArgs {
     /// Requests that may wait at once; more get RESOURCE_EXHAUSTED immediately.
     #[arg(long, env = "BEVVLM_QUEUE_CAPACITY", default_value_t = 64)]
     pub queue_capacity: usize,
+    /// Threads of the model's compute pool (0 = one per core).
+    #[arg(long, env = "BEVVLM_COMPUTE_THREADS", default_value_t = 0)]
+    pub compute_threads: usize,
+    /// OS `nice` value of the compute threads (0-19). Above 0 the network path preempts model
+    /// compute, so rejections and health checks stay fast under load; 0 disables.
+    #[arg(long, env = "BEVVLM_COMPUTE_NICE", default_value_t = 10)]
+    pub compute_nice: i32,
 }
 
 impl PlannerArgs {
@@ -178,6 +189,8 @@ impl PlannerArgs {
                 queue_capacity: self.queue_capacity.max(1),
                 ..Default::default()
             },
+            compute_threads: self.compute_threads,
+            compute_nice: self.compute_nice,
             ..Default::default()
         }
     }
@@ -224,6 +237,7 @@ impl ServeArgs {
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    server::memory::tune_allocator();
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -3,6 +3,7 @@
 //! the same way.
 
 pub mod baseline;
+pub mod pool;
 pub mod vlm;
 
 use crate::Result;

@@ -6,7 +6,9 @@
 //! NOT_SERVING, new calls UNAVAILABLE, in-flight calls finish (bounded by the drain timeout),
 //! then the listeners close.
 
+pub mod admission;
 pub mod layers;
+pub mod memory;
 pub mod service;
 pub mod state;
 pub mod tls;
@@ -22,6 +24,7 @@ use tonic_health::ServingStatus;
 use crate::api::Limits;
 use crate::batcher::BatcherConfig;
 use crate::error::{Error, Result};
+use crate::planner::pool::ComputePool;
 use crate::planner::{PlanInput, Planner};
 use crate::proto::planner_server::PlannerServer;
 use crate::scene::pca::PcaBasis;
@@ -52,6 +55,11 @@ pub struct ServerConfig {
     pub batching: BatcherConfig,
     /// TLS on the gRPC listener (mTLS when it has a client CA); `None` = plaintext.
     pub tls: Option<TlsConfig>,
+    /// Threads of the model's compute pool (0 = one per core).
+    pub compute_threads: usize,
+    /// `nice` value of the compute threads (0-19; 0 = same priority as the network path),
+    /// so that admission, rejections and health checks stay fast while a batch runs.
+    pub compute_nice: i32,
 }
 
 impl Default for ServerConfig {
@@ -66,6 +74,8 @@ impl Default for ServerConfig {
             warmup_channels: 64,
             batching: BatcherConfig::default(),
             tls: None,
+            compute_threads: 0,
+            compute_nice: 10,
         }
     }
 }
@@ -136,6 +146,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         cfg.render,
         cfg.limits.clone(),
         cfg.batching.clone(),
+        Arc::new(ComputePool::new(cfg.compute_threads, cfg.compute_nice)?),
         metrics.clone(),
     ));
     metrics
@@ -199,9 +210,11 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
             let warm = tokio::task::spawn_blocking(move || -> Result<std::time::Duration> {
                 let p = st.prepare(&req)?;
                 let t = std::time::Instant::now();
-                st.planner.warm_up(&PlanInput {
-                    scene: &p.scene,
-                    image: &p.rendered.image,
+                st.compute.install(|| {
+                    st.planner.warm_up(&PlanInput {
+                        scene: &p.scene,
+                        image: &p.rendered.image,
+                    })
                 })?;
                 Ok(t.elapsed())
             })
@@ -257,6 +270,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         let incoming = tokio_stream::wrappers::TcpListenerStream::new(grpc_listener);
         let server = grpc_builder
             .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
+            .layer(admission::AdmissionLayer::new(state.clone()))
             .add_service(health_svc)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -5,6 +5,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use tokio::sync::OwnedSemaphorePermit;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
@@ -16,6 +17,7 @@ use crate::scene::render;
 
 use crate::batcher::Priority;
 
+use super::admission::Admitted;
 use super::state::{AppState, RequestMeta};
 
 /// The gRPC service; cheap to clone.
@@ -79,9 +81,15 @@ async fn plan_one(
     req: proto::PlanRequest,
     deadline: Option<Instant>,
     started: Instant,
+    permit: Option<OwnedSemaphorePermit>,
 ) -> Result<proto::PlanResponse> {
-    state.check_accepting()?;
-    let _permit = state.admit()?;
+    let _permit = match permit {
+        Some(p) => p,
+        None => {
+            state.check_accepting()?;
+            state.admit()?
+        }
+    };
     if let Some(d) = deadline
         && d <= Instant::now() + state.batcher.expected_service_time()
     {
@@ -137,7 +145,14 @@ impl PlannerApi for PlannerService {
     ) -> std::result::Result<Response<proto::PlanResponse>, Status> {
         let started = Instant::now();
         let deadline = deadline(&request, started);
-        let work = plan_one(self.state.clone(), request.into_inner(), deadline, started);
+        let permit = Admitted::take(request.extensions());
+        let work = plan_one(
+            self.state.clone(),
+            request.into_inner(),
+            deadline,
+            started,
+            permit,
+        );
         // Answer DEADLINE_EXCEEDED ourselves (a margin before the client's timer and tonic's
         // CANCELLED), also when the time runs out during preparation, not only in the queue.
         let resp = match deadline {
@@ -162,8 +177,13 @@ impl PlannerApi for PlannerService {
         request: Request<proto::PlanRequest>,
     ) -> std::result::Result<Response<proto::RenderResponse>, Status> {
         let started = Instant::now();
-        self.state.check_accepting()?;
-        let _permit = self.state.admit()?;
+        let _permit = match Admitted::take(request.extensions()) {
+            Some(p) => p,
+            None => {
+                self.state.check_accepting()?;
+                self.state.admit()?
+            }
+        };
         let req = request.into_inner();
         let span = tracing::info_span!("render", request_id = %req.request_id);
         let st = self.state.clone();
@@ -212,7 +232,7 @@ impl PlannerApi for PlannerService {
         tokio::spawn(async move {
             while let Some(msg) = incoming.next().await {
                 let item = match msg {
-                    Ok(req) => plan_one(state.clone(), req, None, Instant::now())
+                    Ok(req) => plan_one(state.clone(), req, None, Instant::now(), None)
                         .await
                         .map_err(Status::from),
                     Err(status) => Err(status),

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use crate::api::{self, Limits};
 use crate::batcher::{Batcher, BatcherConfig, Priority};
 use crate::error::{Error, Result};
+use crate::planner::pool::ComputePool;
 use crate::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
 use crate::proto;
 use crate::scene::Scene;
@@ -69,13 +70,20 @@ pub struct AppState {
     /// capacity plus one batch, so that overload is refused at the door with
     /// RESOURCE_EXHAUSTED before any decode / PCA / render work is spent on it.
     pub admission: Arc<tokio::sync::Semaphore>,
+    /// Where batches (and the warm-up) run: below the network threads' priority.
+    pub compute: Arc<ComputePool>,
     accepting: AtomicBool,
 }
 
 /// Runs one batch through the planner (on the blocking pool).
-fn run_batch(planner: &dyn Planner, metrics: &Metrics, batch: Vec<Prepared>) -> Vec<Planned> {
+fn run_batch(
+    planner: &dyn Planner,
+    pool: &ComputePool,
+    metrics: &Metrics,
+    batch: Vec<Prepared>,
+) -> Vec<Planned> {
     let t = Instant::now();
-    let outputs = {
+    let outputs = pool.install(|| {
         let inputs: Vec<PlanInput<'_>> = batch
             .iter()
             .map(|p| PlanInput {
@@ -84,7 +92,7 @@ fn run_batch(planner: &dyn Planner, metrics: &Metrics, batch: Vec<Prepared>) -> 
             })
             .collect();
         planner.plan_batch(&inputs)
-    };
+    });
     let plan_ms = t.elapsed().as_secs_f64() * 1e3;
     metrics.stage("plan", plan_ms);
     let mut outputs = outputs.into_iter();
@@ -108,6 +116,7 @@ impl AppState {
         render: RenderConfig,
         limits: Limits,
         batching: BatcherConfig,
+        compute: Arc<ComputePool>,
         metrics: Arc<Metrics>,
     ) -> Self {
         let info = planner.info();
@@ -115,13 +124,15 @@ impl AppState {
         let batcher = {
             let planner = planner.clone();
             let metrics = metrics.clone();
+            let compute = compute.clone();
             Batcher::spawn(batching, metrics.clone(), move |batch| {
-                run_batch(planner.as_ref(), &metrics, batch)
+                run_batch(planner.as_ref(), &compute, &metrics, batch)
             })
         };
         let admission = Arc::new(tokio::sync::Semaphore::new(admitted));
         AppState {
             admission,
+            compute,
             planner,
             info,
             basis,
