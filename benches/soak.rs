@@ -19,12 +19,12 @@
 //! **soak**: `requests` mixed calls (valid; bad dtype; a NaN; short data; a non-unit quaternion;
 //! over `--max-message-bytes`) from 4 concurrent clients on 2 connections. Checks: each kind
 //! gets its expected code (OK / INVALID_ARGUMENT / RESOURCE_EXHAUSTED), none hangs, and the
-//! server's VmRSS at the end is within 10 % of its VmRSS after warm-up (the first 10 %).
-//!
-//! Server RSS grows during the first several thousand requests as glibc's per-thread malloc
-//! arenas fill (the blocking pool runs decode / PCA / render on many threads) and then levels
-//! off; the second-half ratio printed with it separates that from a leak. `MALLOC_ARENA_MAX=2`
-//! in the environment (the server inherits it) shows the effect.
+//! server's VmRSS, read while idle at the end, is within 10 % of its idle VmRSS after warm-up
+//! (the first 10 %; the load pauses there for the reading). It runs twice, on fresh servers:
+//! first with glibc's default malloc settings (`BEVVLM_MALLOC_TUNE=off`, the baseline: RSS
+//! creeps as the dynamic mmap threshold moves request buffers into fragmenting heap arenas),
+//! then with the server's own settings (`src/server/memory.rs`), which is what is checked.
+//! `--tuned-only` skips the baseline.
 //!
 //! Requests are 100 x 100 x 64 f16 synthetic frames (1.3 MB) so that the soak finishes in a few
 //! minutes on 2 cores.
@@ -61,6 +61,8 @@ struct Opts {
     warmup: Option<usize>,
     concurrency: usize,
     seed: u64,
+    /// Skip the glibc-default baseline soak.
+    tuned_only: bool,
 }
 
 fn parse_opts() -> Opts {
@@ -75,6 +77,7 @@ fn parse_opts() -> Opts {
         warmup: None,
         concurrency: 4,
         seed: 1,
+        tuned_only: false,
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -94,6 +97,7 @@ fn parse_opts() -> Opts {
             "--warmup" => o.warmup = Some(num(&a) as usize),
             "--concurrency" => o.concurrency = (num(&a) as usize).max(1),
             "--seed" => o.seed = num(&a) as u64,
+            "--tuned-only" => o.tuned_only = true,
             // cargo bench passes --bench; libtest-style filters are ignored.
             "--bench" => {}
             other if other.starts_with('-') => panic!("unknown option {other}"),
@@ -136,6 +140,10 @@ impl Drop for Server {
 
 impl Server {
     fn spawn(extra: &[&str]) -> Server {
+        Self::spawn_env(extra, &[])
+    }
+
+    fn spawn_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
         let grpc_port = free_port();
         let metrics_port = free_port();
         let log = std::env::temp_dir().join(format!(
@@ -155,6 +163,7 @@ impl Server {
             .arg("--metrics-addr")
             .arg(format!("127.0.0.1:{metrics_port}"))
             .args(extra)
+            .envs(env.iter().copied())
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -606,28 +615,26 @@ fn soak_request(kind: Kind, i: usize, valid: &[PlanRequest], big: &PlanRequest) 
     r
 }
 
-async fn soak(o: &Opts) -> bool {
-    // 4 MiB message limit: the valid frames are 1.3 MB, the oversize ones (256 channels) 5.1 MB.
-    let mut srv = Server::spawn(&[
-        "--max-message-bytes",
-        "4194304",
-        "--queue-capacity",
-        "64",
-        "--max-batch-size",
-        "4",
-    ]);
-    srv.wait_serving().await;
-    MESSAGES.lock().unwrap_or_else(|p| p.into_inner()).clear();
+/// Outcome counts of a run of soak requests.
+type Results = BTreeMap<(Kind, String), u64>;
+
+/// Runs soak requests `range` with `concurrency` clients over `channels`, sampling the server's
+/// RSS every `sample_every` completed requests into `samples`.
+async fn soak_phase(
+    srv: &Server,
+    o: &Opts,
+    channels: &[Channel],
+    range: std::ops::Range<usize>,
+    sample_every: usize,
+    samples: &mut Vec<(usize, u64)>,
+) -> (Results, u64) {
     let valid: Arc<Vec<PlanRequest>> = Arc::new((0..8).map(|i| frame(o.seed + i, 64)).collect());
     let big = Arc::new(frame(o.seed, 256));
-    let n = o.requests;
-    let warmup = o.warmup.unwrap_or(n / 10).clamp(1, n.max(1));
-    let channels: Vec<Channel> = (0..2).map(|_| srv.endpoint().connect_lazy()).collect();
-    let next = Arc::new(AtomicUsize::new(0));
-    let done = Arc::new(AtomicUsize::new(0));
-    let results: Arc<Mutex<BTreeMap<(Kind, String), u64>>> = Arc::default();
+    let end = range.end;
+    let next = Arc::new(AtomicUsize::new(range.start));
+    let done = Arc::new(AtomicUsize::new(range.start));
+    let results: Arc<Mutex<Results>> = Arc::default();
     let hung = Arc::new(AtomicU64::new(0));
-    let t0 = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..o.concurrency {
         let mut c = client(channels[w % channels.len()].clone());
@@ -642,7 +649,7 @@ async fn soak(o: &Opts) -> bool {
         tasks.push(tokio::spawn(async move {
             loop {
                 let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= n {
+                if i >= end {
                     break;
                 }
                 let kind = Kind::of(i);
@@ -664,34 +671,79 @@ async fn soak(o: &Opts) -> bool {
             }
         }));
     }
-    // RSS samples: after warm-up, every 10 %, and at the end.
-    let mut samples: Vec<(usize, u64)> = Vec::new();
-    let mut after_warmup = None;
-    let mut next_sample = warmup;
-    while done.load(Ordering::Relaxed) < n && t0.elapsed() < Duration::from_secs(3600) {
+    let t0 = Instant::now();
+    let mut next_sample = range.start + sample_every;
+    while done.load(Ordering::Relaxed) < end && t0.elapsed() < Duration::from_secs(3600) {
         let d = done.load(Ordering::Relaxed);
         if d >= next_sample {
-            let (rss, _) = srv.rss_kib();
-            samples.push((d, rss));
-            if after_warmup.is_none() {
-                after_warmup = Some(rss);
-            }
-            next_sample += (n / 10).max(1);
+            samples.push((d, srv.rss_kib().0));
+            next_sample += sample_every;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     for t in tasks {
         let _ = t.await;
     }
-    let secs = t0.elapsed().as_secs_f64();
-    let (end_rss, hwm) = srv.rss_kib();
-    samples.push((done.load(Ordering::Relaxed), end_rss));
     let results = results.lock().await.clone();
+    (results, hung.load(Ordering::Relaxed))
+}
+
+/// The server's RSS once it is idle (no request in flight), KiB: readings taken between phases
+/// compare like with like, while samples during load depend on what is in flight.
+async fn idle_rss(srv: &Server) -> u64 {
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    srv.rss_kib().0
+}
+
+struct SoakRun {
+    pass: bool,
+    ratio: f64,
+    warm: u64,
+    end: u64,
+    hwm: u64,
+}
+
+/// One soak against a fresh server; `tuned` = false starts it with glibc's default malloc
+/// settings (`BEVVLM_MALLOC_TUNE=off`), the baseline.
+async fn soak_once(o: &Opts, tuned: bool) -> SoakRun {
+    let label = if tuned { "tuned" } else { "glibc default" };
+    // 4 MiB message limit: the valid frames are 1.3 MB, the oversize ones (256 channels) 5.1 MB.
+    let mut srv = Server::spawn_env(
+        &[
+            "--max-message-bytes",
+            "4194304",
+            "--queue-capacity",
+            "64",
+            "--max-batch-size",
+            "4",
+        ],
+        &[("BEVVLM_MALLOC_TUNE", if tuned { "on" } else { "off" })],
+    );
+    srv.wait_serving().await;
+    MESSAGES.lock().unwrap_or_else(|p| p.into_inner()).clear();
+    let n = o.requests;
+    let warmup = o.warmup.unwrap_or(n / 10).clamp(1, n.max(1));
+    let channels: Vec<Channel> = (0..2).map(|_| srv.endpoint().connect_lazy()).collect();
+    let t0 = Instant::now();
+    let mut samples: Vec<(usize, u64)> = Vec::new();
+    let (mut results, mut hung) =
+        soak_phase(&srv, o, &channels, 0..warmup, usize::MAX, &mut samples).await;
+    let warm = idle_rss(&srv).await;
+    samples.push((warmup, warm));
+    let (r2, h2) = soak_phase(&srv, o, &channels, warmup..n, (n / 10).max(1), &mut samples).await;
+    for (k, v) in r2 {
+        *results.entry(k).or_default() += v;
+    }
+    hung += h2;
+    let secs = t0.elapsed().as_secs_f64();
+    let end_rss = idle_rss(&srv).await;
+    let hwm = srv.rss_kib().1;
+    samples.push((n, end_rss));
     let mut mismatched = 0u64;
+    let total: u64 = results.values().sum();
     println!(
-        "soak: {} requests in {secs:.1} s ({:.1} req/s), {} clients on 2 connections",
-        done.load(Ordering::Relaxed),
-        done.load(Ordering::Relaxed) as f64 / secs,
+        "soak [{label}]: {total} requests in {secs:.1} s ({:.1} req/s), {} clients on 2 connections",
+        total as f64 / secs,
         o.concurrency
     );
     for ((kind, code), count) in &results {
@@ -700,26 +752,16 @@ async fn soak(o: &Opts) -> bool {
             mismatched += count;
         }
         println!(
-            "soak: {kind:?} -> {code}: {count}{}",
+            "soak [{label}]: {kind:?} -> {code}: {count}{}",
             if ok { "" } else { "  (UNEXPECTED)" }
         );
     }
-    println!("soak: first message per code: {}", messages());
-    let warm = after_warmup.unwrap_or(end_rss);
+    println!("soak [{label}]: first message per code: {}", messages());
     let ratio = end_rss as f64 / warm.max(1) as f64;
-    // Growth over the second half alone (a leak keeps growing; allocator warm-up levels off).
-    let half = samples
-        .iter()
-        .find(|(d, _)| *d >= n / 2)
-        .map_or(warm, |&(_, r)| r);
     println!(
-        "soak: second half: VmRSS {half} KiB at {} requests -> {end_rss} KiB, ratio {:.3}",
-        n / 2,
-        end_rss as f64 / half.max(1) as f64
-    );
-    println!(
-        "soak: server VmRSS after warm-up ({warmup} requests) {warm} KiB, at the end {end_rss} \
-         KiB, ratio {ratio:.3}; VmHWM {hwm} KiB; samples (done, KiB) {samples:?}"
+        "soak [{label}]: server VmRSS idle after warm-up ({warmup} requests) {warm} KiB, idle at \
+         the end {end_rss} KiB, ratio {ratio:.3}; VmHWM {hwm} KiB; samples under load (done, \
+         KiB) {samples:?}"
     );
     for l in srv
         .metrics(&[
@@ -728,17 +770,45 @@ async fn soak(o: &Opts) -> bool {
         ])
         .await
     {
-        println!("soak: server {l}");
+        println!("soak [{label}]: server {l}");
     }
     let exited_ok = srv.stop();
-    let hung = hung.load(Ordering::Relaxed);
-    let pass = mismatched == 0 && hung == 0 && ratio <= 1.10 && exited_ok;
+    let pass = mismatched == 0 && hung == 0 && exited_ok && (!tuned || ratio <= 1.10);
     println!(
-        "soak: {} (unexpected codes {mismatched}, hung {hung}, RSS ratio {ratio:.3} <= 1.10, \
+        "soak [{label}]: {} (unexpected codes {mismatched}, hung {hung}, RSS ratio {ratio:.3}{}, \
          clean exit {exited_ok})",
-        if pass { "PASS" } else { "FAIL" }
+        if pass { "PASS" } else { "FAIL" },
+        if tuned {
+            " <= 1.10"
+        } else {
+            ", baseline: not checked"
+        }
     );
-    pass
+    SoakRun {
+        pass,
+        ratio,
+        warm,
+        end: end_rss,
+        hwm,
+    }
+}
+
+/// The soak with the server's malloc tuning (checked) and, unless `--tuned-only`, the same
+/// soak with glibc's defaults first (the baseline, in the same run).
+async fn soak(o: &Opts) -> bool {
+    let base = if o.tuned_only {
+        None
+    } else {
+        Some(soak_once(o, false).await)
+    };
+    let tuned = soak_once(o, true).await;
+    if let Some(b) = &base {
+        println!(
+            "soak summary: idle VmRSS end / after warm-up: tuned {:.3} ({} -> {} KiB, HWM {} KiB) vs glibc default {:.3} ({} -> {} KiB, HWM {} KiB)",
+            tuned.ratio, tuned.warm, tuned.end, tuned.hwm, b.ratio, b.warm, b.end, b.hwm
+        );
+    }
+    tuned.pass && base.is_none_or(|b| b.pass)
 }
 
 fn main() {

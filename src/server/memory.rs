@@ -14,10 +14,17 @@ pub const MMAP_THRESHOLD: usize = 256 * 1024;
 /// Heap arenas (glibc's default is 8 per core).
 pub const ARENA_MAX: usize = 2;
 
+/// Set to `off` to keep glibc's defaults (e.g. to compare: `cargo bench --bench soak`).
+pub const TUNE_ENV: &str = "BEVVLM_MALLOC_TUNE";
+
 /// Applies [`MMAP_THRESHOLD`] and [`ARENA_MAX`] unless the operator set glibc's own
-/// `MALLOC_MMAP_THRESHOLD_` / `MALLOC_ARENA_MAX`, which then win. Call once, early, before the
-/// runtime starts its threads. A no-op where the allocator is not glibc's.
+/// `MALLOC_MMAP_THRESHOLD_` / `MALLOC_ARENA_MAX`, which then win, or [`TUNE_ENV`]`=off`. Call
+/// once, early, before the runtime starts its threads. A no-op where the allocator is not
+/// glibc's.
 pub fn tune_allocator() {
+    if std::env::var(TUNE_ENV).is_ok_and(|v| v == "off" || v == "0") {
+        return;
+    }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         let set = |env: &str, param: libc::c_int, value: usize| {
