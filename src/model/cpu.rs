@@ -176,6 +176,114 @@ pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<O
     }
 }
 
+/// Largest number of query rows per (sequence, kv head) the decode attention kernel takes.
+pub const MAX_QUERY_ROWS: usize = 16;
+
+/// A strided f32 view of a CPU tensor: its storage slice, start offset and strides.
+fn with_strided_f32<R>(t: &Tensor, f: impl FnOnce(&[f32], usize, &[usize]) -> R) -> Option<R> {
+    if t.dtype() != DType::F32 {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        return None;
+    };
+    let data = cpu.as_slice::<f32>().ok()?;
+    Some(f(data, layout.start_offset(), layout.stride()))
+}
+
+/// Attention for decode steps, `softmax(q k^T * scale + mask) v`, without gemm: `q`
+/// `[b, kvh, r, d]` (contiguous, `r` <= [`MAX_QUERY_ROWS`]), `kt` = `k^T` `[b, kvh, d, t]` and
+/// `v` `[b, kvh, t, d]` as strided views (the KV cache, unit stride along `d`), `mask` additive
+/// `[b, 1, r, t]` (contiguous) or none. Returns `[b, kvh, r, d]`, or `None` when the layout does
+/// not fit. A handful of query rows against a few hundred keys is far too small for gemm,
+/// whose per-call overhead dominated batched decoding; this computes every row the same way
+/// whatever the batch.
+pub fn attend_decode(
+    q: &Tensor,
+    kt: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    mask: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    if !matches!(q.device(), Device::Cpu) || !q.is_contiguous() {
+        return Ok(None);
+    }
+    let (Ok((b, kvh, r, d)), Ok((b2, kvh2, d2, t))) = (q.dims4(), kt.dims4()) else {
+        return Ok(None);
+    };
+    if r > MAX_QUERY_ROWS || (b2, kvh2, d2) != (b, kvh, d) || v.dims4().ok() != Some((b, kvh, t, d))
+    {
+        return Ok(None);
+    }
+    if let Some(m) = mask
+        && (m.dims4().ok() != Some((b, 1, r, t)) || !m.is_contiguous() || m.dtype() != DType::F32)
+    {
+        return Ok(None);
+    }
+    let avx2 = has_avx2();
+    let out = cpu_f32_slice(q, |qs| {
+        with_strided_f32(kt, |ks, k0, kst| {
+            with_strided_f32(v, |vs, v0, vst| {
+                // kt strides: [b, h, d, t]; the d stride must be 1 (keys contiguous).
+                if kst[2] != 1 || vst[3] != 1 {
+                    return None;
+                }
+                let mask_data = match mask {
+                    Some(m) => Some(cpu_f32_slice(m, |ms| ms.to_vec())?),
+                    None => None,
+                };
+                let mut out = vec![0f32; b * kvh * r * d];
+                out.par_chunks_mut(r * d).enumerate().for_each(|(bh, o)| {
+                    let (bi, hi) = (bh / kvh, bh % kvh);
+                    let kb = k0 + bi * kst[0] + hi * kst[1];
+                    let vb = v0 + bi * vst[0] + hi * vst[1];
+                    let mut scores = vec![0f32; t];
+                    for row in 0..r {
+                        let qr = &qs[(bh * r + row) * d..(bh * r + row + 1) * d];
+                        for (j, sc) in scores.iter_mut().enumerate() {
+                            let kj = &ks[kb + j * kst[3]..kb + j * kst[3] + d];
+                            *sc = dot(qr, kj, avx2) * scale;
+                        }
+                        if let Some(md) = &mask_data {
+                            let mr = &md[(bi * r + row) * t..(bi * r + row + 1) * t];
+                            for (sc, m) in scores.iter_mut().zip(mr) {
+                                *sc += m;
+                            }
+                        }
+                        let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                        let mut sum = 0f32;
+                        for sc in scores.iter_mut() {
+                            *sc = (*sc - max).exp();
+                            sum += *sc;
+                        }
+                        let or = &mut o[row * d..(row + 1) * d];
+                        or.fill(0.0);
+                        for (j, &p) in scores.iter().enumerate() {
+                            let vj = &vs[vb + j * vst[2]..vb + j * vst[2] + d];
+                            for (acc, &x) in or.iter_mut().zip(vj) {
+                                *acc += p * x;
+                            }
+                        }
+                        let inv = 1.0 / sum;
+                        for acc in or.iter_mut() {
+                            *acc *= inv;
+                        }
+                    }
+                });
+                Some(out)
+            })
+            .flatten()
+        })
+        .flatten()
+    })
+    .flatten();
+    match out {
+        Some(o) => Ok(Some(Tensor::from_vec(o, (b, kvh, r, d), q.device())?)),
+        None => Ok(None),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,5 +311,43 @@ mod tests {
                 .unwrap();
             assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
         }
+    }
+
+    #[test]
+    fn decode_attention_matches_candle() {
+        let dev = Device::Cpu;
+        let (b, kvh, r, d, cap, t) = (3, 2, 2, 16, 40, 29);
+        let q = Tensor::randn(0f32, 1.0, (b, kvh, r, d), &dev).unwrap();
+        // A cache-like view: allocated for `cap` positions, `t` used.
+        let kc = Tensor::randn(0f32, 1.0, (b, kvh, cap, d), &dev).unwrap();
+        let vc = Tensor::randn(0f32, 1.0, (b, kvh, cap, d), &dev).unwrap();
+        let k = kc.narrow(2, 0, t).unwrap();
+        let v = vc.narrow(2, 0, t).unwrap();
+        let mut m = vec![0f32; b * r * t];
+        m[..5].fill(f32::NEG_INFINITY); // padding of the first sequence
+        let mask = Tensor::from_vec(m, (b, 1, r, t), &dev).unwrap();
+        let kt = k.transpose(2, 3).unwrap();
+        let scale = 0.25f32;
+        let got = attend_decode(&q, &kt, &v, scale, Some(&mask))
+            .unwrap()
+            .expect("layout fits");
+        let s = (q.matmul(&kt).unwrap() * scale as f64)
+            .unwrap()
+            .broadcast_add(&mask)
+            .unwrap();
+        let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
+        let want = p.matmul(&v.contiguous().unwrap()).unwrap();
+        let diff = (want - got)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        // Too many query rows: not taken.
+        let q2 = Tensor::randn(0f32, 1.0, (b, kvh, MAX_QUERY_ROWS + 1, d), &dev).unwrap();
+        assert!(attend_decode(&q2, &kt, &v, scale, None).unwrap().is_none());
     }
 }

@@ -498,9 +498,9 @@ impl Qwen25VL {
 
     /// Batched [`generate_prepared`](Self::generate_prepared): one vision pass over all images,
     /// one left-padded prefill (per-sequence M-RoPE positions, padding masked, causal within each
-    /// sequence) and one decoder forward per step for the whole batch, each sequence with its own
-    /// logits processor. Finished sequences stay in the batch (fed a dummy token) but are masked
-    /// out of everything that matters: their outputs are ignored and nobody attends across
+    /// sequence) and one decoder forward per step for the unfinished sequences, each with its own
+    /// logits processor. A sequence that stops is retired at once: its rows leave the KV cache
+    /// and the batch, so later steps cost only what is still generating. Nobody attends across
     /// sequences. `processors` is empty or one per prompt. Timings are those of the whole batch.
     pub fn generate_prepared_batch(
         &self,
@@ -605,18 +605,20 @@ impl Qwen25VL {
         let mut generated: Vec<Vec<u32>> = vec![Vec::new(); b];
         let mut stopped = vec![false; b];
         let mut done = vec![opts.max_new_tokens == 0; b];
+        // Batch row -> sequence index; rows of finished sequences are retired.
+        let mut rows: Vec<usize> = (0..b).collect();
         loop {
-            for s in 0..b {
+            for (ri, &s) in rows.iter().enumerate() {
                 if done[s] {
                     continue;
                 }
                 if opts.return_step_logits {
-                    step_logits[s].push(logits[s].clone());
+                    step_logits[s].push(logits[ri].clone());
                 }
                 if let Some(p) = processors[s].as_deref_mut() {
-                    p.process(&generated[s], &mut logits[s]);
+                    p.process(&generated[s], &mut logits[ri]);
                 }
-                let tok = samplers[s].pick(&logits[s]);
+                let tok = samplers[s].pick(&logits[ri]);
                 generated[s].push(tok);
                 if stops.contains(&tok) {
                     stopped[s] = true;
@@ -628,26 +630,34 @@ impl Qwen25VL {
             if done.iter().all(|&d| d) {
                 break;
             }
+            if rows.iter().any(|&s| done[s]) {
+                let keep: Vec<usize> = (0..rows.len()).filter(|&ri| !done[rows[ri]]).collect();
+                cache.retain_rows(&keep).map_err(cerr)?;
+                rows = keep.iter().map(|&ri| rows[ri]).collect();
+            }
+            let n = rows.len();
             let past = cache.len();
             let total = past + 1;
-            let toks: Vec<u32> = (0..b)
-                .map(|s| generated[s].last().copied().unwrap_or(0))
+            let toks: Vec<u32> = rows
+                .iter()
+                .map(|&s| generated[s].last().copied().unwrap_or(0))
                 .collect();
-            let pos: Vec<i64> = (0..b)
-                .map(|s| (past - pads[s]) as i64 + ris[s].delta)
+            let pos: Vec<i64> = rows
+                .iter()
+                .map(|&s| (past - pads[s]) as i64 + ris[s].delta)
                 .collect();
             let tables = self
                 .text
                 .rope_tables(&[pos.clone(), pos.clone(), pos])
                 .map_err(cerr)?;
-            let mut mask = vec![0f32; b * g * total];
-            for s in 0..b {
+            let mut mask = vec![0f32; n * g * total];
+            for (ri, &s) in rows.iter().enumerate() {
                 for r in 0..g {
-                    let row = &mut mask[(s * g + r) * total..(s * g + r + 1) * total];
+                    let row = &mut mask[(ri * g + r) * total..(ri * g + r + 1) * total];
                     row[..pads[s]].fill(f32::NEG_INFINITY);
                 }
             }
-            let mask = Tensor::from_vec(mask, (b, 1, g, total), &self.device).map_err(cerr)?;
+            let mask = Tensor::from_vec(mask, (n, 1, g, total), &self.device).map_err(cerr)?;
             let x = self
                 .text
                 .embed(&toks)
@@ -662,7 +672,7 @@ impl Qwen25VL {
                 .text
                 .logits(&h)
                 .map_err(cerr)?
-                .reshape((b, self.config.text.vocab_size))
+                .reshape((n, self.config.text.vocab_size))
                 .map_err(cerr)?
                 .to_vec2()
                 .map_err(cerr)?;

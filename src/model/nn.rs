@@ -55,12 +55,18 @@ impl Module for Linear {
         } else {
             x.contiguous()?.reshape((rows, in_dim))?
         };
+        let mut out_dims = dims[..dims.len() - 1].to_vec();
+        out_dims.push(self.out_dim());
+        // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
+        // and computes each row exactly as it would alone, so a sequence's logits do not depend
+        // on the batch it runs in; gemm's small-m path is several times slower here.
+        if let Some(y) = super::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())? {
+            return y.reshape(out_dims);
+        }
         let mut y = x2.matmul(&self.weight.t()?)?;
         if let Some(b) = &self.bias {
             y = y.broadcast_add(b)?;
         }
-        let mut out_dims = dims[..dims.len() - 1].to_vec();
-        out_dims.push(self.out_dim());
         y.reshape(out_dims)
     }
 }
@@ -159,6 +165,9 @@ pub fn attend(
     scale: f64,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
+    if let Some(o) = super::cpu::attend_decode(q, kt, v, scale as f32, mask)? {
+        return Ok(o);
+    }
     let dtype = q.dtype();
     let mut s = (q.matmul(kt)? * scale)?;
     if dtype != DType::F32 {

@@ -1,0 +1,120 @@
+//! The VLM planner alone (no server): one `plan_batch` call of size 1, 2, 4 and 8 on distinct
+//! synthetic frames, per-stage times, and the batch's speed-up over running its items one by
+//! one in the same run.
+//!
+//!     cargo bench --bench vlm_batch [-- --model DIR] [--reps N] [--sizes 1,2,4,8]
+//!
+//! Prints, per batch size, the median wall time of a call (over `--reps`, default 3), its
+//! vision / prefill / decode split (from the planner's own timings), ms per item, and
+//! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use bevvlm::api::{Limits, scene_from_request};
+use bevvlm::planner::pool::ComputePool;
+use bevvlm::planner::vlm::VlmPlanner;
+use bevvlm::planner::{PlanInput, Planner};
+use bevvlm::scene::Extent;
+use bevvlm::scene::pca::PcaBasis;
+use bevvlm::scene::render::{RenderConfig, render_bev_hd};
+use bevvlm::synth::{self, ScenarioKind, SynthConfig};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/models/default"));
+    let mut reps = 3usize;
+    let mut sizes = vec![1usize, 2, 4, 8];
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--model" => model = it.next().expect("--model DIR").into(),
+            "--reps" => reps = it.next().expect("--reps N").parse()?,
+            "--sizes" => {
+                sizes = it
+                    .next()
+                    .expect("--sizes 1,2,4,8")
+                    .split(',')
+                    .map(|v| v.parse())
+                    .collect::<Result<_, _>>()?
+            }
+            _ => {}
+        }
+    }
+    let vlm = VlmPlanner::load(&model, candle_core::DType::F32, &candle_core::Device::Cpu)?;
+    let cfg = vlm.config().clone();
+    let render = RenderConfig {
+        image_size: cfg.image_size,
+        extent: Extent::square(cfg.extent_m),
+    };
+    let basis = vlm
+        .pca_basis_path()
+        .map(|p| PcaBasis::load(&p))
+        .transpose()?;
+    let channels = basis.as_ref().map_or(64, |b| b.channels());
+    let synth_cfg = SynthConfig {
+        channels,
+        ..Default::default()
+    };
+    let scenes: Vec<_> = (0..8)
+        .map(|i| {
+            let kind = ScenarioKind::ALL[i % ScenarioKind::ALL.len()];
+            let rec = synth::generate(kind, 500 + i as u64, &synth_cfg);
+            scene_from_request(rec.request.as_ref().unwrap(), &Limits::default()).unwrap()
+        })
+        .collect();
+    let images: Vec<_> = scenes
+        .iter()
+        .map(|s| render_bev_hd(s, basis.as_ref(), &render).unwrap().image)
+        .collect();
+    let inputs: Vec<PlanInput<'_>> = scenes
+        .iter()
+        .zip(&images)
+        .map(|(scene, image)| PlanInput { scene, image })
+        .collect();
+    let pool = ComputePool::new(0, 0)?;
+    println!(
+        "vlm_batch: {} ({}), {} compute threads, median of {reps}",
+        cfg.model_id,
+        model.display(),
+        pool.threads()
+    );
+    let _ = pool.install(|| vlm.plan_batch(&inputs[..2]));
+    println!(
+        "{:>5} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>9}",
+        "batch", "wall ms", "vision", "prefill", "decode", "ms/item", "tokens", "speed-up"
+    );
+    let mut t1 = None;
+    for bs in sizes.iter().copied().filter(|&b| (1..=8).contains(&b)) {
+        let mut walls = Vec::new();
+        let mut last = Vec::new();
+        for _ in 0..reps {
+            let t = Instant::now();
+            last = pool.install(|| vlm.plan_batch(&inputs[..bs]));
+            walls.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let wall = median(walls);
+        let t1v = *t1.get_or_insert(wall);
+        let outs: Vec<_> = last.into_iter().map(|r| r.unwrap()).collect();
+        let m = |f: fn(&bevvlm::planner::ModelTimings) -> f64| {
+            outs.iter().map(|o| f(&o.timings)).fold(0.0, f64::max)
+        };
+        let tokens: usize = outs.iter().map(|o| o.timings.generated_tokens).sum();
+        println!(
+            "{:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>7} {:>8.2}x",
+            bs,
+            wall,
+            m(|t| t.vision_ms),
+            m(|t| t.prefill_ms),
+            m(|t| t.decode_ms),
+            wall / bs as f64,
+            tokens,
+            bs as f64 * t1v / wall
+        );
+    }
+    Ok(())
+}
