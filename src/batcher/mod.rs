@@ -94,6 +94,11 @@ impl<J, R> Shared<J, R> {
         Duration::from_secs_f64(f64::from_bits(self.service_time.load(Ordering::Relaxed)))
     }
 
+    fn expected_latency(&self, queued: usize) -> Duration {
+        let ahead = queued / self.cfg.max_batch_size.max(1);
+        self.service_time() * (ahead as u32 + 1)
+    }
+
     fn record_service_time(&self, d: Duration) {
         let old = f64::from_bits(self.service_time.load(Ordering::Relaxed));
         let new = if old == 0.0 {
@@ -163,6 +168,13 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         self.shared.service_time()
     }
 
+    /// Expected time from submitting a request now to its result: its own batch plus the full
+    /// batches already queued ahead of it (a running batch's remainder is not counted, so the
+    /// estimate errs on the side of admitting).
+    pub fn expected_latency(&self) -> Duration {
+        self.shared.expected_latency(self.queue_len())
+    }
+
     /// Requests waiting now.
     pub fn queue_len(&self) -> usize {
         self.shared.queue.lock().expect("queue lock").len
@@ -178,20 +190,24 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
     ) -> Result<Done<R>> {
         let sh = &self.shared;
         let now = Instant::now();
-        if let Some(d) = deadline {
-            let need = sh.service_time() + sh.cfg.deadline_margin;
-            if d.saturating_duration_since(now) < need {
-                sh.metrics.rejected.with_label_values(&["deadline"]).inc();
-                return Err(Error::DeadlineExceeded(format!(
-                    "the remaining budget ({:.1} ms) cannot cover the expected service time ({:.1} ms)",
-                    d.saturating_duration_since(now).as_secs_f64() * 1e3,
-                    need.as_secs_f64() * 1e3
-                )));
-            }
-        }
         let (tx, rx) = oneshot::channel();
         {
             let mut q = sh.queue.lock().expect("queue lock");
+            // Under overload a FIFO queue with deadlines otherwise computes requests that are
+            // already doomed and lets the ones behind them expire (goodput collapses): refuse
+            // at once what the queue ahead plus one batch cannot finish in time.
+            if let Some(d) = deadline {
+                let need = sh.expected_latency(q.len) + sh.cfg.deadline_margin;
+                if d.saturating_duration_since(now) < need {
+                    sh.metrics.rejected.with_label_values(&["deadline"]).inc();
+                    return Err(Error::DeadlineExceeded(format!(
+                        "the remaining budget ({:.1} ms) cannot cover the expected queue wait and \
+                         service time ({:.1} ms)",
+                        d.saturating_duration_since(now).as_secs_f64() * 1e3,
+                        need.as_secs_f64() * 1e3
+                    )));
+                }
+            }
             if q.closed {
                 sh.metrics
                     .rejected
@@ -256,12 +272,16 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
 }
 
 /// Removes cancelled and expired entries, answering the expired ones.
-fn prune<J, R>(q: &mut Queue<J, R>, metrics: &Metrics, now: Instant) {
+///
+/// An entry counts as expired once its deadline is nearer than `need` (one batch's expected
+/// service time plus the answer margin): computing it would only produce a late answer, at
+/// the expense of the requests behind it.
+fn prune<J, R>(q: &mut Queue<J, R>, metrics: &Metrics, now: Instant, need: Duration) {
     for level in q.levels.iter_mut() {
         let before = level.len();
         let mut kept = VecDeque::with_capacity(before);
         for e in level.drain(..) {
-            let expired = e.deadline.is_some_and(|d| d <= now);
+            let expired = e.deadline.is_some_and(|d| d <= now + need);
             if expired {
                 metrics.expired.inc();
                 let _ = e.reply.send(Err(Error::DeadlineExceeded(
@@ -315,7 +335,8 @@ where
             let wake_at = {
                 let mut q = shared.queue.lock().expect("queue lock");
                 let now = Instant::now();
-                prune(&mut q, &shared.metrics, now);
+                let need = shared.service_time() + shared.cfg.deadline_margin;
+                prune(&mut q, &shared.metrics, now, need);
                 match oldest(&q) {
                     None if q.closed => {
                         let _ = idle.send(true);
@@ -336,7 +357,8 @@ where
                             .iter()
                             .flat_map(|l| l.iter().filter_map(|e| e.deadline))
                             .min();
-                        Some(first_deadline.map_or(due, |d| d.min(due)))
+                        let first_doomed = first_deadline.map(|d| d.checked_sub(need).unwrap_or(d));
+                        Some(first_doomed.map_or(due, |d| d.min(due)))
                     }
                 }
             };
@@ -521,6 +543,41 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(50)).await;
         assert_eq!(computed.load(Ordering::SeqCst), 1, "the expired job ran");
         assert_eq!(m.expired.get() + m.cancelled.get(), 1);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn deadline_behind_a_long_queue_is_rejected_at_once() {
+        // One batch (of one) takes 200 ms; with three queued ahead a 500 ms budget cannot be
+        // met (4 x 200 ms), while an empty queue would have admitted it.
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let m = Arc::new(Metrics::new());
+        let b = Batcher::spawn(cfg(1, 0, 8), m.clone(), slow_double(200, sizes));
+        b.set_expected_service_time(Duration::from_millis(200));
+        assert_eq!(b.expected_latency(), Duration::from_millis(200));
+        let mut held = Vec::new();
+        for i in 0..4 {
+            let b = b.clone();
+            held.push(tokio::spawn(async move {
+                b.submit(i, Priority::Normal, None).await
+            }));
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert!(b.queue_len() >= 3, "queue {}", b.queue_len());
+        let t = Instant::now();
+        let err = b
+            .submit(
+                9,
+                Priority::Normal,
+                Some(Instant::now() + Duration::from_millis(500)),
+            )
+            .await
+            .unwrap_err();
+        assert!(matches!(err, Error::DeadlineExceeded(_)), "{err}");
+        assert!(t.elapsed() < Duration::from_millis(50), "not at once");
+        assert_eq!(m.rejected.with_label_values(&["deadline"]).get(), 1);
+        for h in held {
+            assert!(h.await.unwrap().is_ok());
+        }
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

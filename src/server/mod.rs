@@ -38,6 +38,13 @@ pub use tls::TlsConfig;
 /// The health-check service name clients probe (besides the whole-server name "").
 pub const HEALTH_SERVICE: &str = "bevvlm.v1.Planner";
 
+/// HTTP/2 flow-control windows (bytes). A Plan request is megabytes; with HTTP/2's default
+/// 64 KiB windows every one of them needs dozens of window updates, one round trip each, and
+/// all calls on a connection share one window, so a large body holds up small calls (and
+/// rejections) behind it. Clients in this crate use the same values.
+pub const STREAM_WINDOW: u32 = 8 << 20;
+pub const CONNECTION_WINDOW: u32 = 32 << 20;
+
 /// Everything the server needs besides the planner.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -155,9 +162,12 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         .set(1);
 
     // TLS is configured before binding so bad key material fails `start`, not the first call.
+    let builder = tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW);
     let grpc_builder = match &cfg.tls {
-        Some(tls) => tls.apply(tonic::transport::Server::builder())?,
-        None => tonic::transport::Server::builder(),
+        Some(tls) => tls.apply(builder)?,
+        None => builder,
     };
 
     let grpc_listener = bind(cfg.grpc_addr).await?;

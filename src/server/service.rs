@@ -91,7 +91,7 @@ async fn plan_one(
         }
     };
     if let Some(d) = deadline
-        && d <= Instant::now() + state.batcher.expected_service_time()
+        && d <= Instant::now() + state.batcher.expected_latency()
     {
         state
             .metrics
@@ -99,7 +99,7 @@ async fn plan_one(
             .with_label_values(&["deadline"])
             .inc();
         return Err(Error::DeadlineExceeded(
-            "the remaining budget cannot cover the expected service time".into(),
+            "the remaining budget cannot cover the expected queue wait and service time".into(),
         ));
     }
     let meta = RequestMeta::of(&req);
