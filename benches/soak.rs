@@ -510,6 +510,27 @@ async fn overload(o: &Opts) -> bool {
     {
         println!("overload: server {l}");
     }
+    // Server-side time to each refusal (receipt to answer), from its histogram.
+    let lines = srv.metrics(&["bevvlm_refusal_duration_seconds"]).await;
+    if let Ok(e) = bevvlm::loadtest::prom::Exposition::parse(&lines.join("\n")) {
+        for code in e
+            .by_label("bevvlm_refusal_duration_seconds_count", "code", &[])
+            .keys()
+        {
+            if let Some(h) = e.histogram("bevvlm_refusal_duration_seconds", &[("code", code)]) {
+                let q = |p: f64| {
+                    h.quantile(p)
+                        .map_or("-".into(), |v| format!("{:.3}", v * 1e3))
+                };
+                println!(
+                    "overload: server-side refusal time {code}: n {} p50 {} p99 {} ms (receipt to answer)",
+                    h.count,
+                    q(0.5),
+                    q(0.99)
+                );
+            }
+        }
+    }
 
     // Still SERVING, and serving.
     let st = health(srv.endpoint().connect_lazy()).await;

@@ -40,6 +40,7 @@ HISTOGRAMS = {
     "bevvlm_stage_duration_seconds": {"stage"},
     "bevvlm_queue_wait_seconds": set(),
     "bevvlm_batch_size": set(),
+    "bevvlm_refusal_duration_seconds": {"code"},
 }
 GAUGES = {
     "bevvlm_queue_depth": set(),

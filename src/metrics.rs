@@ -46,6 +46,10 @@ pub struct Metrics {
     pub expired: IntCounter,
     /// `bevvlm_cancelled_total`: client went away before its batch started.
     pub cancelled: IntCounter,
+    /// `bevvlm_refusal_duration_seconds{code}`: receipt to the answer of a refused Plan call
+    /// (RESOURCE_EXHAUSTED, UNAVAILABLE, DEADLINE_EXCEEDED; the last includes requests that
+    /// expired in the queue), with sub-millisecond buckets: refusals must be fast.
+    pub refusal_duration: HistogramVec,
 }
 
 impl Metrics {
@@ -129,6 +133,18 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid metric");
+        let refusal_duration = HistogramVec::new(
+            HistogramOpts::new(
+                "bevvlm_refusal_duration_seconds",
+                "Receipt to the answer of a refused Plan call, by status code, seconds",
+            )
+            .buckets(vec![
+                0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0,
+                5.0,
+            ]),
+            &["code"],
+        )
+        .expect("valid metric");
         let expired = IntCounter::new(
             "bevvlm_expired_total",
             "Requests whose deadline passed while queued (never computed)",
@@ -154,6 +170,7 @@ impl Metrics {
             Box::new(rejected.clone()),
             Box::new(expired.clone()),
             Box::new(cancelled.clone()),
+            Box::new(refusal_duration.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -173,6 +190,7 @@ impl Metrics {
             rejected,
             expired,
             cancelled,
+            refusal_duration,
         }
     }
 

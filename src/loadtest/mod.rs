@@ -543,6 +543,8 @@ pub struct ServerDelta {
     pub rejected: BTreeMap<String, f64>,
     pub expired: f64,
     pub cancelled: f64,
+    /// Server-side p99 of `bevvlm_refusal_duration_seconds` by code (receipt to refusal), ms.
+    pub refusal_p99_ms: BTreeMap<String, f64>,
     pub queue_depth_after: Option<f64>,
     /// Largest `bevvlm_queue_depth` seen by polling `/metrics` every 0.5 s during the level.
     pub queue_depth_max_sampled: Option<f64>,
@@ -625,6 +627,14 @@ pub fn server_delta(before: &prom::Exposition, after: &prom::Exposition) -> Serv
         ),
         expired: counter("bevvlm_expired_total"),
         cancelled: counter("bevvlm_cancelled_total"),
+        refusal_p99_ms: after
+            .by_label("bevvlm_refusal_duration_seconds_count", "code", &[])
+            .keys()
+            .filter_map(|code| {
+                let h = hist("bevvlm_refusal_duration_seconds", &[("code", code)])?;
+                Some((code.clone(), h.quantile(0.99)? * 1e3))
+            })
+            .collect(),
         queue_depth_after: after.value("bevvlm_queue_depth", &[]),
         queue_depth_max_sampled: None,
         queue_capacity: after.value("bevvlm_queue_capacity", &[]),

@@ -101,6 +101,30 @@ impl Histogram {
         (self.count > 0.0).then(|| self.sum / self.count)
     }
 
+    /// The `q`-quantile (0..1) estimated as Prometheus' `histogram_quantile` does: linear
+    /// interpolation inside the bucket that holds it (from 0 for the first bucket; the last
+    /// finite bound when it falls in `+Inf`). `None` when empty.
+    pub fn quantile(&self, q: f64) -> Option<f64> {
+        if self.count <= 0.0 || self.buckets.is_empty() {
+            return None;
+        }
+        let rank = q.clamp(0.0, 1.0) * self.count;
+        let (mut lo, mut below) = (0.0f64, 0.0f64);
+        for (le, c) in &self.buckets {
+            if *c >= rank && *c > below {
+                if !le.is_finite() {
+                    return Some(lo);
+                }
+                return Some(lo + (le - lo) * (rank - below) / (c - below));
+            }
+            if le.is_finite() {
+                lo = *le;
+            }
+            below = *c;
+        }
+        Some(lo)
+    }
+
     /// The non-cumulative buckets.
     pub fn bucket_counts(&self) -> Vec<Bucket> {
         let mut out = Vec::with_capacity(self.buckets.len());
@@ -449,6 +473,31 @@ nan_metric NaN
         assert_eq!(w.label("b"), Some("2"));
         assert_eq!(w.value, f64::NEG_INFINITY);
         assert!(e.value("nan_metric", &[]).unwrap().is_nan());
+    }
+
+    #[test]
+    fn quantiles_interpolate_like_prometheus() {
+        let h = Histogram {
+            buckets: vec![
+                (0.001, 50.0),
+                (0.005, 90.0),
+                (0.01, 100.0),
+                (f64::INFINITY, 100.0),
+            ],
+            sum: 0.2,
+            count: 100.0,
+        };
+        assert!((h.quantile(0.5).unwrap() - 0.001).abs() < 1e-12);
+        assert!((h.quantile(0.7).unwrap() - 0.003).abs() < 1e-12);
+        assert!((h.quantile(0.99).unwrap() - 0.0095).abs() < 1e-12);
+        assert!((h.quantile(0.25).unwrap() - 0.0005).abs() < 1e-12);
+        assert_eq!(Histogram::default().quantile(0.5), None);
+        let tail = Histogram {
+            buckets: vec![(0.001, 1.0), (f64::INFINITY, 2.0)],
+            sum: 9.0,
+            count: 2.0,
+        };
+        assert_eq!(tail.quantile(0.99), Some(0.001));
     }
 
     #[test]

@@ -21,10 +21,15 @@ impl ComputePool {
     /// Raising the nice value needs no privilege; where the OS has no per-thread nice
     /// (non-Linux) it is ignored.
     pub fn new(threads: usize, nice: i32) -> Result<Self> {
+        Self::named("compute", threads, nice)
+    }
+
+    /// As [`new`](Self::new), with the threads named `bevvlm-<name>-<i>`.
+    pub fn named(name: &'static str, threads: usize, nice: i32) -> Result<Self> {
         let nice = nice.clamp(0, 19);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
-            .thread_name(|i| format!("bevvlm-compute-{i}"))
+            .thread_name(move |i| format!("bevvlm-{name}-{i}"))
             .start_handler(move |_| lower_priority(nice))
             .build()
             .map_err(|e| Error::Internal(format!("compute pool: {e}")))?;
@@ -35,6 +40,11 @@ impl ComputePool {
     /// on the pool's threads.
     pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
         self.pool.install(f)
+    }
+
+    /// Queues `f` on the pool (first in, first out) without waiting for it.
+    pub fn spawn(&self, f: impl FnOnce() + Send + 'static) {
+        self.pool.spawn_fifo(f)
     }
 
     pub fn threads(&self) -> usize {

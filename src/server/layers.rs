@@ -159,10 +159,22 @@ impl Unfinished {
             .requests
             .with_label_values(&[self.method, code])
             .inc();
+        let secs = self.start.elapsed().as_secs_f64();
         self.metrics
             .request_duration
             .with_label_values(&[self.method])
-            .observe(self.start.elapsed().as_secs_f64());
+            .observe(secs);
+        if self.method == "bevvlm.v1.Planner/Plan"
+            && matches!(
+                code,
+                "RESOURCE_EXHAUSTED" | "UNAVAILABLE" | "DEADLINE_EXCEEDED"
+            )
+        {
+            self.metrics
+                .refusal_duration
+                .with_label_values(&[code])
+                .observe(secs);
+        }
     }
 }
 

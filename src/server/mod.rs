@@ -62,10 +62,12 @@ pub struct ServerConfig {
     pub batching: BatcherConfig,
     /// TLS on the gRPC listener (mTLS when it has a client CA); `None` = plaintext.
     pub tls: Option<TlsConfig>,
-    /// Threads of the model's compute pool (0 = one per core).
+    /// Threads of the model's compute pool and of the request-preparation pool (0 = one per
+    /// core).
     pub compute_threads: usize,
     /// `nice` value of the compute threads (0-19; 0 = same priority as the network path),
-    /// so that admission, rejections and health checks stay fast while a batch runs.
+    /// so that admission, rejections and health checks stay fast while a batch runs. The
+    /// preparation threads (decode, PCA, render) run at half of it.
     pub compute_nice: i32,
 }
 
@@ -154,6 +156,11 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         cfg.limits.clone(),
         cfg.batching.clone(),
         Arc::new(ComputePool::new(cfg.compute_threads, cfg.compute_nice)?),
+        Arc::new(ComputePool::named(
+            "prepare",
+            cfg.compute_threads,
+            cfg.compute_nice / 2,
+        )?),
         metrics.clone(),
     ));
     metrics

@@ -1,4 +1,4 @@
-//! The `bevvlm.v1.Planner` gRPC service. Handlers only move data between tokio and the blocking
+//! The `bevvlm.v1.Planner` gRPC service. Handlers only move data between tokio and the prepare
 //! pool; validation lives in [`crate::api`], the work in [`super::state::AppState`].
 
 use std::pin::Pin;
@@ -30,13 +30,6 @@ impl PlannerService {
     pub fn new(state: Arc<AppState>) -> Self {
         PlannerService { state }
     }
-}
-
-/// Runs CPU-bound work on tokio's blocking pool; a panic there becomes INTERNAL, never a crash.
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| Error::Internal(format!("worker task failed: {e}")))?
 }
 
 /// Parses a `grpc-timeout` header value ("<= 8 digits><H|M|S|m|u|n>").
@@ -108,7 +101,7 @@ async fn plan_one(
         let st = state.clone();
         let res = async {
             let prio = priority(req.priority);
-            let prepared = blocking(move || st.prepare(&req)).await?;
+            let prepared = state.on_prepare_pool(move || st.prepare(&req)).await?;
             let (prepared, out, plan_ms, queue_wait) = state.plan(prepared, prio, deadline).await?;
             Ok(state.response(
                 &meta,
@@ -187,29 +180,31 @@ impl PlannerApi for PlannerService {
         let req = request.into_inner();
         let span = tracing::info_span!("render", request_id = %req.request_id);
         let st = self.state.clone();
-        let resp = blocking(move || {
-            let p = st.prepare(&req)?;
-            let png = render::encode_png(&p.rendered.image)?;
-            let frame =
-                crate::scene::geometry::ImageFrame::new(st.render.image_size, st.render.extent);
-            Ok(proto::RenderResponse {
-                request_id: req.request_id.clone(),
-                png,
-                width: p.rendered.image.width(),
-                height: p.rendered.image.height(),
-                metres_per_pixel: frame.metres_per_pixel(),
-                pca: Some(p.pca_proto()),
-                timings: Some(proto::StageTimings {
-                    decode_ms: p.decode_ms,
-                    pca_ms: p.rendered.pca_ms,
-                    render_ms: p.rendered.render_ms,
-                    total_ms: started.elapsed().as_secs_f64() * 1e3,
-                    ..Default::default()
-                }),
+        let resp = self
+            .state
+            .on_prepare_pool(move || {
+                let p = st.prepare(&req)?;
+                let png = render::encode_png(&p.rendered.image)?;
+                let frame =
+                    crate::scene::geometry::ImageFrame::new(st.render.image_size, st.render.extent);
+                Ok(proto::RenderResponse {
+                    request_id: req.request_id.clone(),
+                    png,
+                    width: p.rendered.image.width(),
+                    height: p.rendered.image.height(),
+                    metres_per_pixel: frame.metres_per_pixel(),
+                    pca: Some(p.pca_proto()),
+                    timings: Some(proto::StageTimings {
+                        decode_ms: p.decode_ms,
+                        pca_ms: p.rendered.pca_ms,
+                        render_ms: p.rendered.render_ms,
+                        total_ms: started.elapsed().as_secs_f64() * 1e3,
+                        ..Default::default()
+                    }),
+                })
             })
-        })
-        .instrument(span)
-        .await?;
+            .instrument(span)
+            .await?;
         Ok(Response::new(resp))
     }
 

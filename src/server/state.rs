@@ -72,6 +72,9 @@ pub struct AppState {
     pub admission: Arc<tokio::sync::Semaphore>,
     /// Where batches (and the warm-up) run: below the network threads' priority.
     pub compute: Arc<ComputePool>,
+    /// Where requests are prepared (decode, PCA, render): one thread per core, between the
+    /// network threads and the model in priority, so refusals are never queued behind it.
+    pub prepare_pool: Arc<ComputePool>,
     accepting: AtomicBool,
 }
 
@@ -117,6 +120,7 @@ impl AppState {
         limits: Limits,
         batching: BatcherConfig,
         compute: Arc<ComputePool>,
+        prepare_pool: Arc<ComputePool>,
         metrics: Arc<Metrics>,
     ) -> Self {
         let info = planner.info();
@@ -133,6 +137,7 @@ impl AppState {
         AppState {
             admission,
             compute,
+            prepare_pool,
             planner,
             info,
             basis,
@@ -177,7 +182,22 @@ impl AppState {
         }
     }
 
-    /// Decode + validate, PCA, render (CPU-bound: call from a blocking thread).
+    /// Runs `f` on the prepare pool and waits for it; a panic there becomes INTERNAL.
+    pub async fn on_prepare_pool<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.prepare_pool.spawn(move || {
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))
+                .unwrap_or_else(|_| Err(Error::Internal("request preparation panicked".into())));
+            let _ = tx.send(r);
+        });
+        rx.await
+            .map_err(|_| Error::Internal("the prepare pool dropped a request".into()))?
+    }
+
+    /// Decode + validate, PCA, render (CPU-bound: call from the prepare pool).
     pub fn prepare(&self, req: &proto::PlanRequest) -> Result<Prepared> {
         let t = Instant::now();
         let scene = api::scene_from_request(req, &self.limits)?;
