@@ -155,12 +155,14 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         cfg.render,
         cfg.limits.clone(),
         cfg.batching.clone(),
-        Arc::new(ComputePool::new(cfg.compute_threads, cfg.compute_nice)?),
-        Arc::new(ComputePool::named(
-            "prepare",
-            cfg.compute_threads,
-            cfg.compute_nice / 2,
-        )?),
+        state::Pools {
+            compute: Arc::new(ComputePool::new(cfg.compute_threads, cfg.compute_nice)?),
+            prepare: Arc::new(ComputePool::named(
+                "prepare",
+                cfg.compute_threads,
+                cfg.compute_nice / 2,
+            )?),
+        },
         metrics.clone(),
     ));
     metrics

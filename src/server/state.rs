@@ -78,6 +78,12 @@ pub struct AppState {
     accepting: AtomicBool,
 }
 
+/// The thread pools of a server: model compute, and request preparation.
+pub struct Pools {
+    pub compute: Arc<ComputePool>,
+    pub prepare: Arc<ComputePool>,
+}
+
 /// Runs one batch through the planner (on the blocking pool).
 fn run_batch(
     planner: &dyn Planner,
@@ -119,10 +125,13 @@ impl AppState {
         render: RenderConfig,
         limits: Limits,
         batching: BatcherConfig,
-        compute: Arc<ComputePool>,
-        prepare_pool: Arc<ComputePool>,
+        pools: Pools,
         metrics: Arc<Metrics>,
     ) -> Self {
+        let Pools {
+            compute,
+            prepare: prepare_pool,
+        } = pools;
         let info = planner.info();
         let admitted = batching.queue_capacity + batching.max_batch_size;
         let batcher = {
