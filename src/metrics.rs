@@ -46,9 +46,10 @@ pub struct Metrics {
     pub expired: IntCounter,
     /// `bevvlm_cancelled_total`: client went away before its batch started.
     pub cancelled: IntCounter,
-    /// `bevvlm_refusal_duration_seconds{code}`: receipt to the answer of a refused Plan call
-    /// (RESOURCE_EXHAUSTED, UNAVAILABLE, DEADLINE_EXCEEDED; the last includes requests that
-    /// expired in the queue), with sub-millisecond buckets: refusals must be fast.
+    /// `bevvlm_refusal_duration_seconds{code}`: receipt to the answer of a Plan call refused at
+    /// the door: RESOURCE_EXHAUSTED and UNAVAILABLE (admission, before the body is read) and
+    /// DEADLINE_EXCEEDED decided before preparation. Sub-millisecond buckets: these must be
+    /// fast. Requests that expire later are counted by `bevvlm_expired_total`.
     pub refusal_duration: HistogramVec,
 }
 

@@ -99,6 +99,160 @@ fn dot(a: &[f32], b: &[f32], avx2: bool) -> f32 {
     dot_scalar(a, b)
 }
 
+/// `out[j] = x[j] . w` for `R` activation rows against one weight row: each 8-float chunk of
+/// `w` is loaded once and multiplied into all `R` rows (`R` accumulators in registers), so a
+/// batch of decode steps reads the weights once instead of `R` times from cache.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA; `x` holds `R` rows of `w.len()` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dots_rows_avx2<const R: usize>(x: &[f32], w: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let k = w.len();
+    let (px, pw) = (x.as_ptr(), w.as_ptr());
+    let mut acc = [_mm256_setzero_ps(); R];
+    let mut i = 0;
+    // SAFETY: every load is within `k` floats of `w` and of each of the `R` rows of `x`.
+    unsafe {
+        while i + 8 <= k {
+            let wv = _mm256_loadu_ps(pw.add(i));
+            for (r, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_fmadd_ps(_mm256_loadu_ps(px.add(r * k + i)), wv, *a);
+            }
+            i += 8;
+        }
+        for (r, a) in acc.iter().enumerate() {
+            let hi = _mm256_extractf128_ps(*a, 1);
+            let lo = _mm256_castps256_ps128(*a);
+            let s4 = _mm_add_ps(hi, lo);
+            let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+            let s1 = _mm_add_ss(s2, _mm_shuffle_ps(s2, s2, 1));
+            let mut v = _mm_cvtss_f32(s1);
+            for j in i..k {
+                v += *px.add(r * k + j) * *pw.add(j);
+            }
+            out[r] = v;
+        }
+    }
+}
+
+/// AVX-512 form of [`dots_rows_avx2`] for two weight rows at once (`2 R` accumulators in the
+/// 32 vector registers): per 16 floats, two weight loads and `R` activation loads feed `2 R`
+/// FMAs. `out0` / `out1` get the dots with `w0` / `w1`.
+///
+/// # Safety
+/// The CPU must support AVX-512F; `x` holds `R` rows of `w0.len() == w1.len()` floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn dots_rows2_avx512<const R: usize>(
+    x: &[f32],
+    w0: &[f32],
+    w1: &[f32],
+    out0: &mut [f32],
+    out1: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let k = w0.len();
+    let (px, p0, p1) = (x.as_ptr(), w0.as_ptr(), w1.as_ptr());
+    let mut a0 = [_mm512_setzero_ps(); R];
+    let mut a1 = [_mm512_setzero_ps(); R];
+    let mut i = 0;
+    // SAFETY: every load is within `k` floats of `w0`, `w1` and each of the `R` rows of `x`.
+    unsafe {
+        while i + 16 <= k {
+            let v0 = _mm512_loadu_ps(p0.add(i));
+            let v1 = _mm512_loadu_ps(p1.add(i));
+            for r in 0..R {
+                let xv = _mm512_loadu_ps(px.add(r * k + i));
+                a0[r] = _mm512_fmadd_ps(xv, v0, a0[r]);
+                a1[r] = _mm512_fmadd_ps(xv, v1, a1[r]);
+            }
+            i += 16;
+        }
+        for r in 0..R {
+            let (mut s0, mut s1) = (_mm512_reduce_add_ps(a0[r]), _mm512_reduce_add_ps(a1[r]));
+            for j in i..k {
+                let xv = *px.add(r * k + j);
+                s0 += xv * *p0.add(j);
+                s1 += xv * *p1.add(j);
+            }
+            out0[r] = s0;
+            out1[r] = s1;
+        }
+    }
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| is_x86_feature_detected!("avx512f"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Two weight rows against all `rows` activation rows; `false` when no AVX-512 kernel applies
+/// (the caller then goes row by row).
+#[inline]
+fn dots_rows2(
+    x: &[f32],
+    w0: &[f32],
+    w1: &[f32],
+    rows: usize,
+    out0: &mut [f32],
+    out1: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: AVX-512F is present; `x` has `rows` rows of `w0.len()` floats.
+        unsafe {
+            match rows {
+                1 => dots_rows2_avx512::<1>(x, w0, w1, out0, out1),
+                2 => dots_rows2_avx512::<2>(x, w0, w1, out0, out1),
+                3 => dots_rows2_avx512::<3>(x, w0, w1, out0, out1),
+                4 => dots_rows2_avx512::<4>(x, w0, w1, out0, out1),
+                5 => dots_rows2_avx512::<5>(x, w0, w1, out0, out1),
+                6 => dots_rows2_avx512::<6>(x, w0, w1, out0, out1),
+                7 => dots_rows2_avx512::<7>(x, w0, w1, out0, out1),
+                8 => dots_rows2_avx512::<8>(x, w0, w1, out0, out1),
+                _ => return false,
+            }
+        }
+        return true;
+    }
+    let _ = (x, w0, w1, rows, out0, out1);
+    false
+}
+
+/// `out[j] = x[j] . w` for every row `j` of `x` (`rows` rows of `w.len()` floats).
+#[inline]
+fn dots_rows(x: &[f32], w: &[f32], rows: usize, out: &mut [f32], avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 && rows >= 2 {
+        // SAFETY: AVX2 and FMA are present (`has_avx2`); `x` has `rows` rows of `w.len()`.
+        unsafe {
+            match rows {
+                2 => return dots_rows_avx2::<2>(x, w, out),
+                3 => return dots_rows_avx2::<3>(x, w, out),
+                4 => return dots_rows_avx2::<4>(x, w, out),
+                5 => return dots_rows_avx2::<5>(x, w, out),
+                6 => return dots_rows_avx2::<6>(x, w, out),
+                7 => return dots_rows_avx2::<7>(x, w, out),
+                8 => return dots_rows_avx2::<8>(x, w, out),
+                _ => {}
+            }
+        }
+    }
+    let k = w.len();
+    for (r, o) in out.iter_mut().enumerate().take(rows) {
+        *o = dot(&x[r * k..(r + 1) * k], w, avx2);
+    }
+}
+
 /// `out[r][i] = x[r] . w[i] (+ bias[i])` for `x: [rows, k]`, `w: [n, k]`, row-major.
 pub fn matvec_rows(
     x: &[f32],
@@ -117,13 +271,41 @@ pub fn matvec_rows(
         .enumerate()
         .for_each(|(ci, o)| {
             let i0 = ci * chunk;
-            for (j, oo) in o.chunks_mut(rows).enumerate() {
+            let mut j = 0;
+            let m = o.len() / rows;
+            while j < m {
                 let i = i0 + j;
-                let wr = &w[i * k..(i + 1) * k];
-                let b = bias.map_or(0.0, |b| b[i]);
-                for (r, v) in oo.iter_mut().enumerate() {
-                    *v = dot(&x[r * k..(r + 1) * k], wr, avx2) + b;
+                let done2 = j + 1 < m && {
+                    let (a, b) = o[j * rows..(j + 2) * rows].split_at_mut(rows);
+                    dots_rows2(
+                        x,
+                        &w[i * k..(i + 1) * k],
+                        &w[(i + 1) * k..(i + 2) * k],
+                        rows,
+                        a,
+                        b,
+                    )
+                };
+                let step = if done2 {
+                    2
+                } else {
+                    dots_rows(
+                        x,
+                        &w[i * k..(i + 1) * k],
+                        rows,
+                        &mut o[j * rows..(j + 1) * rows],
+                        avx2,
+                    );
+                    1
+                };
+                if let Some(b) = bias {
+                    for (jj, oo) in o[j * rows..(j + step) * rows].chunks_mut(rows).enumerate() {
+                        for v in oo.iter_mut() {
+                            *v += b[i + jj];
+                        }
+                    }
                 }
+                j += step;
             }
         });
     if rows == 1 {
@@ -291,7 +473,13 @@ mod tests {
     #[test]
     fn matches_candle_matmul() {
         let dev = Device::Cpu;
-        for (rows, k, n) in [(1, 64, 37), (3, 1000, 129), (8, 33, 5)] {
+        for (rows, k, n) in [
+            (1, 64, 37),
+            (3, 1000, 129),
+            (8, 33, 5),
+            (2, 256, 64),
+            (5, 1031, 17),
+        ] {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
             let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();

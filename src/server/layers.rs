@@ -165,10 +165,7 @@ impl Unfinished {
             .with_label_values(&[self.method])
             .observe(secs);
         if self.method == "bevvlm.v1.Planner/Plan"
-            && matches!(
-                code,
-                "RESOURCE_EXHAUSTED" | "UNAVAILABLE" | "DEADLINE_EXCEEDED"
-            )
+            && matches!(code, "RESOURCE_EXHAUSTED" | "UNAVAILABLE")
         {
             self.metrics
                 .refusal_duration

@@ -91,6 +91,11 @@ async fn plan_one(
             .rejected
             .with_label_values(&["deadline"])
             .inc();
+        state
+            .metrics
+            .refusal_duration
+            .with_label_values(&["DEADLINE_EXCEEDED"])
+            .observe(started.elapsed().as_secs_f64());
         return Err(Error::DeadlineExceeded(
             "the remaining budget cannot cover the expected queue wait and service time".into(),
         ));
