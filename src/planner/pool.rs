@@ -90,6 +90,17 @@ mod tests {
         assert!(name.unwrap().starts_with("bevvlm-compute-"));
         #[cfg(target_os = "linux")]
         {
+            // Where a sandbox forbids setpriority (seccomp), the pool still works, unlowered.
+            let allowed = std::thread::spawn(|| unsafe {
+                let tid = libc::gettid() as libc::id_t;
+                let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+                libc::setpriority(libc::PRIO_PROCESS, tid, now.max(0) + 1) == 0
+            })
+            .join()
+            .unwrap();
+            if !allowed {
+                return;
+            }
             let prio = pool.install(|| unsafe {
                 libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t)
             });
