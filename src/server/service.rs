@@ -67,7 +67,7 @@ fn priority(raw: i32) -> Priority {
     }
 }
 
-/// One Plan request end to end (shared by `Plan` and `PlanStream`): prepare on the blocking pool
+/// One Plan request end to end (shared by `Plan` and `PlanStream`): prepare on the prepare pool
 /// (in parallel with the model working on earlier batches), then queue for the planner.
 async fn plan_one(
     state: Arc<AppState>,

@@ -84,7 +84,7 @@ pub struct Pools {
     pub prepare: Arc<ComputePool>,
 }
 
-/// Runs one batch through the planner (on the blocking pool).
+/// Runs one batch through the planner (called on the blocking pool; computes in the compute pool).
 fn run_batch(
     planner: &dyn Planner,
     pool: &ComputePool,
