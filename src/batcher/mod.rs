@@ -99,6 +99,11 @@ impl<J, R> Shared<J, R> {
         self.service_time() * (ahead as u32 + 1)
     }
 
+    /// The budget a request needs behind `queued` others to be answered in time.
+    fn budget_needed(&self, queued: usize) -> Duration {
+        self.expected_latency(queued) + self.cfg.deadline_margin
+    }
+
     fn record_service_time(&self, d: Duration) {
         let old = f64::from_bits(self.service_time.load(Ordering::Relaxed));
         let new = if old == 0.0 {
@@ -197,7 +202,7 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             // already doomed and lets the ones behind them expire (goodput collapses): refuse
             // at once what the queue ahead plus one batch cannot finish in time.
             if let Some(d) = deadline {
-                let need = sh.expected_latency(q.len) + sh.cfg.deadline_margin;
+                let need = sh.budget_needed(q.len);
                 if d.saturating_duration_since(now) < need {
                     sh.metrics.rejected.with_label_values(&["deadline"]).inc();
                     return Err(Error::DeadlineExceeded(format!(
@@ -335,7 +340,7 @@ where
             let wake_at = {
                 let mut q = shared.queue.lock().expect("queue lock");
                 let now = Instant::now();
-                let need = shared.service_time() + shared.cfg.deadline_margin;
+                let need = shared.budget_needed(0);
                 prune(&mut q, &shared.metrics, now, need);
                 match oldest(&q) {
                     None if q.closed => {

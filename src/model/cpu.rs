@@ -319,17 +319,13 @@ pub fn matvec_rows(
     out
 }
 
+/// The f32 data of a contiguous CPU tensor.
 fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
-    if t.dtype() != DType::F32 || !t.is_contiguous() {
+    if !t.is_contiguous() {
         return None;
     }
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else {
-        return None;
-    };
-    let data = cpu.as_slice::<f32>().ok()?;
-    let start = layout.start_offset();
-    Some(f(&data[start..start + t.elem_count()]))
+    let n = t.elem_count();
+    with_strided_f32(t, |data, start, _| f(&data[start..start + n]))
 }
 
 /// `x [rows, k] @ w[n, k]^T + bias` with the fast kernel when it applies (CPU, f32,
@@ -469,6 +465,17 @@ pub fn attend_decode(
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn matches_candle_matmul() {
         let dev = Device::Cpu;
@@ -488,14 +495,7 @@ mod tests {
                 .broadcast_add(&b)
                 .unwrap();
             let got = small_matmul_t(&x, &w, Some(&b)).unwrap().unwrap();
-            let d = (want - got)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_abs_diff(&want, &got);
             assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
         }
     }
@@ -524,14 +524,7 @@ mod tests {
             .unwrap();
         let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
         let want = p.matmul(&v.contiguous().unwrap()).unwrap();
-        let diff = (want - got)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&want, &got);
         assert!(diff < 1e-5, "{diff}");
         // Too many query rows: not taken.
         let q2 = Tensor::randn(0f32, 1.0, (b, kvh, MAX_QUERY_ROWS + 1, d), &dev).unwrap();

@@ -81,11 +81,7 @@ where
 
     fn call(&mut self, mut req: Request<ReqBody>) -> Self::Future {
         if ADMITTED_METHODS.contains(&req.uri().path()) {
-            let admitted = self
-                .state
-                .check_accepting()
-                .and_then(|_| self.state.admit());
-            match admitted {
+            match self.state.enter(None) {
                 Ok(permit) => {
                     req.extensions_mut()
                         .insert(Admitted(Arc::new(Mutex::new(Some(permit)))));

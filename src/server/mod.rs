@@ -229,7 +229,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
             let warm = tokio::task::spawn_blocking(move || -> Result<std::time::Duration> {
                 let p = st.prepare(&req)?;
                 let t = std::time::Instant::now();
-                st.compute.install(|| {
+                st.pools.compute.install(|| {
                     st.planner.warm_up(&PlanInput {
                         scene: &p.scene,
                         image: &p.rendered.image,

@@ -76,13 +76,7 @@ async fn plan_one(
     started: Instant,
     permit: Option<OwnedSemaphorePermit>,
 ) -> Result<proto::PlanResponse> {
-    let _permit = match permit {
-        Some(p) => p,
-        None => {
-            state.check_accepting()?;
-            state.admit()?
-        }
-    };
+    let _permit = state.enter(permit)?;
     if let Some(d) = deadline
         && d <= Instant::now() + state.batcher.expected_latency()
     {
@@ -175,13 +169,7 @@ impl PlannerApi for PlannerService {
         request: Request<proto::PlanRequest>,
     ) -> std::result::Result<Response<proto::RenderResponse>, Status> {
         let started = Instant::now();
-        let _permit = match Admitted::take(request.extensions()) {
-            Some(p) => p,
-            None => {
-                self.state.check_accepting()?;
-                self.state.admit()?
-            }
-        };
+        let _permit = self.state.enter(Admitted::take(request.extensions()))?;
         let req = request.into_inner();
         let span = tracing::info_span!("render", request_id = %req.request_id);
         let st = self.state.clone();

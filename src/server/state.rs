@@ -70,17 +70,16 @@ pub struct AppState {
     /// capacity plus one batch, so that overload is refused at the door with
     /// RESOURCE_EXHAUSTED before any decode / PCA / render work is spent on it.
     pub admission: Arc<tokio::sync::Semaphore>,
+    pub pools: Pools,
+    accepting: AtomicBool,
+}
+
+/// The thread pools of a server.
+pub struct Pools {
     /// Where batches (and the warm-up) run: below the network threads' priority.
     pub compute: Arc<ComputePool>,
     /// Where requests are prepared (decode, PCA, render): one thread per core, between the
     /// network threads and the model in priority, so refusals are never queued behind it.
-    pub prepare_pool: Arc<ComputePool>,
-    accepting: AtomicBool,
-}
-
-/// The thread pools of a server: model compute, and request preparation.
-pub struct Pools {
-    pub compute: Arc<ComputePool>,
     pub prepare: Arc<ComputePool>,
 }
 
@@ -128,16 +127,12 @@ impl AppState {
         pools: Pools,
         metrics: Arc<Metrics>,
     ) -> Self {
-        let Pools {
-            compute,
-            prepare: prepare_pool,
-        } = pools;
         let info = planner.info();
         let admitted = batching.queue_capacity + batching.max_batch_size;
         let batcher = {
             let planner = planner.clone();
             let metrics = metrics.clone();
-            let compute = compute.clone();
+            let compute = pools.compute.clone();
             Batcher::spawn(batching, metrics.clone(), move |batch| {
                 run_batch(planner.as_ref(), &compute, &metrics, batch)
             })
@@ -145,8 +140,7 @@ impl AppState {
         let admission = Arc::new(tokio::sync::Semaphore::new(admitted));
         AppState {
             admission,
-            compute,
-            prepare_pool,
+            pools,
             planner,
             info,
             basis,
@@ -180,6 +174,21 @@ impl AppState {
         })
     }
 
+    /// The admission of one call: the permit the admission layer already took for it, else
+    /// UNAVAILABLE unless the server takes requests, then [`admit`](Self::admit).
+    pub fn enter(
+        &self,
+        admitted: Option<tokio::sync::OwnedSemaphorePermit>,
+    ) -> Result<tokio::sync::OwnedSemaphorePermit> {
+        match admitted {
+            Some(p) => Ok(p),
+            None => {
+                self.check_accepting()?;
+                self.admit()
+            }
+        }
+    }
+
     /// Fails with UNAVAILABLE unless the server takes requests.
     pub fn check_accepting(&self) -> Result<()> {
         if self.accepting() {
@@ -197,7 +206,7 @@ impl AppState {
         f: impl FnOnce() -> Result<T> + Send + 'static,
     ) -> Result<T> {
         let (tx, rx) = tokio::sync::oneshot::channel();
-        self.prepare_pool.spawn(move || {
+        self.pools.prepare.spawn(move || {
             let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))
                 .unwrap_or_else(|_| Err(Error::Internal("request preparation panicked".into())));
             let _ = tx.send(r);
