@@ -183,6 +183,159 @@ unsafe fn dots_rows2_avx512<const R: usize>(
     }
 }
 
+/// `x` re-laid as `[k / 16][rows][16]` (whole 16-float blocks only): the `rows` activation
+/// chunks that meet one weight chunk then sit in consecutive cache lines, so the kernel
+/// addresses them from one pointer with constant offsets (no per-row pointers to spill).
+fn pack_rows16(x: &[f32], rows: usize, k: usize) -> Vec<f32> {
+    let kb = k / 16;
+    let mut p = vec![0f32; kb * rows * 16];
+    for r in 0..rows {
+        for b in 0..kb {
+            let dst = (b * rows + r) * 16;
+            p[dst..dst + 16].copy_from_slice(&x[r * k + b * 16..r * k + b * 16 + 16]);
+        }
+    }
+    p
+}
+
+/// The `x86_64` AVX-512 kernels behind [`dots_packed`], written out per `(R, W)` by a macro
+/// so that every accumulator index is a literal: the compiler then keeps all `W x R`
+/// accumulators in registers (loops over const generics were left partly rolled, spilling).
+#[cfg(target_arch = "x86_64")]
+mod packed {
+    use std::arch::x86_64::*;
+
+    macro_rules! fma_w {
+        ($acc:ident, $wv:ident, $xv:ident, $r:literal, [$($j:literal)+]) => {
+            $( $acc[$j][$r] = _mm512_fmadd_ps($xv, $wv[$j], $acc[$j][$r]); )+
+        };
+    }
+
+    /// Software prefetch distance in floats along each weight row.
+    const PF: usize = 128;
+
+    macro_rules! reduce_w {
+        ($out:ident, $acc:ident, $r:literal, [$($j:literal)+]) => {
+            $( $out[$j][$r] = _mm512_reduce_add_ps($acc[$j][$r]); )+
+        };
+    }
+
+    macro_rules! kernel {
+        ($name:ident, $R:literal, [$($r:literal)+], $W:literal, $ws:tt, [$($j:literal)+]) => {
+            /// `W x R` dot-product accumulators over `kb` packed 16-float blocks.
+            ///
+            /// # Safety
+            /// AVX-512F; `xp` has `kb * R * 16` floats and every `pw[j]` `kb * 16`.
+            #[target_feature(enable = "avx512f,avx512vl")]
+            pub unsafe fn $name(
+                xp: *const f32,
+                kb: usize,
+                pw: [*const f32; $W],
+            ) -> [[f32; $R]; $W] {
+                let mut acc = [[_mm512_setzero_ps(); $R]; $W];
+                // SAFETY: block `b` reads `16 b .. 16 b + 16` of each weight row and
+                // `(b R + r) 16 ..` of `xp`, all in bounds by the contract.
+                unsafe {
+                    for b in 0..kb {
+                        $( _mm_prefetch::<_MM_HINT_T0>(pw[$j].wrapping_add(b * 16 + PF) as *const i8); )+
+                        let wv = [$( _mm512_loadu_ps(pw[$j].add(b * 16)) ),+];
+                        let xb = xp.add(b * $R * 16);
+                        $(
+                            let xv = _mm512_loadu_ps(xb.add($r * 16));
+                            fma_w!(acc, wv, xv, $r, $ws);
+                        )+
+                    }
+                }
+                let mut out = [[0f32; $R]; $W];
+                $( reduce_w!(out, acc, $r, $ws); )+
+                out
+            }
+        };
+    }
+
+    kernel!(k1x1, 1, [0], 1, [0], [0]);
+    kernel!(k1x4, 1, [0], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k2x1, 2, [0 1], 1, [0], [0]);
+    kernel!(k2x4, 2, [0 1], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k3x1, 3, [0 1 2], 1, [0], [0]);
+    kernel!(k3x4, 3, [0 1 2], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k4x1, 4, [0 1 2 3], 1, [0], [0]);
+    kernel!(k4x4, 4, [0 1 2 3], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k5x1, 5, [0 1 2 3 4], 1, [0], [0]);
+    kernel!(k5x4, 5, [0 1 2 3 4], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k6x1, 6, [0 1 2 3 4 5], 1, [0], [0]);
+    kernel!(k6x4, 6, [0 1 2 3 4 5], 4, [0 1 2 3], [0 1 2 3]);
+    kernel!(k7x1, 7, [0 1 2 3 4 5 6], 1, [0], [0]);
+    kernel!(k7x3, 7, [0 1 2 3 4 5 6], 3, [0 1 2], [0 1 2]);
+    kernel!(k8x1, 8, [0 1 2 3 4 5 6 7], 1, [0], [0]);
+    kernel!(k8x3, 8, [0 1 2 3 4 5 6 7], 3, [0 1 2], [0 1 2]);
+}
+
+/// Weight rows per [`dots_packed_avx512`] call for `rows` activation rows: enough FMA chains
+/// to cover the FMA latency, few enough accumulators to stay in the 32 vector registers.
+const fn packed_group(rows: usize) -> usize {
+    match rows {
+        1..=6 => 4,
+        _ => 3,
+    }
+}
+
+/// `out[j * rows + r] = x[r] . w[j]` for the first `g` (1 or [`packed_group`]) rows of `w`
+/// (`g * k` floats), `xp` being `x` packed by [`pack_rows16`]; `false` when no AVX-512
+/// kernel applies.
+#[inline]
+fn dots_packed(
+    xp: &[f32],
+    x: &[f32],
+    w: &[f32],
+    k: usize,
+    rows: usize,
+    g: usize,
+    out: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() && (1..=MAX_ROWS).contains(&rows) && (g == 1 || g == packed_group(rows)) {
+        let kb = k / 16;
+        assert!(xp.len() >= kb * rows * 16 && x.len() >= rows * k && w.len() >= g * k);
+        assert!(out.len() >= g * rows);
+        macro_rules! go {
+            ($f1:ident, $fg:ident, $r:literal) => {{
+                // SAFETY: AVX-512F is present; the asserts above bound every read.
+                if g == 1 {
+                    let a = unsafe { packed::$f1(xp.as_ptr(), kb, [w.as_ptr()]) };
+                    a.iter().flatten().copied().collect::<Vec<f32>>()
+                } else {
+                    let pw = std::array::from_fn(|j| w[j * k..].as_ptr());
+                    let a = unsafe { packed::$fg(xp.as_ptr(), kb, pw) };
+                    a.iter().flatten().copied().collect::<Vec<f32>>()
+                }
+            }};
+        }
+        let sums = match rows {
+            1 => go!(k1x1, k1x4, 1),
+            2 => go!(k2x1, k2x4, 2),
+            3 => go!(k3x1, k3x4, 3),
+            4 => go!(k4x1, k4x4, 4),
+            5 => go!(k5x1, k5x4, 5),
+            6 => go!(k6x1, k6x4, 6),
+            7 => go!(k7x1, k7x3, 7),
+            _ => go!(k8x1, k8x3, 8),
+        };
+        for j in 0..g {
+            for r in 0..rows {
+                let mut s = sums[j * rows + r];
+                for i in kb * 16..k {
+                    s += x[r * k + i] * w[j * k + i];
+                }
+                out[j * rows + r] = s;
+            }
+        }
+        return true;
+    }
+    let _ = (xp, x, w, k, rows, g, out);
+    false
+}
+
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -265,6 +418,42 @@ pub fn matvec_rows(
     let mut out_t = vec![0f32; n * rows]; // [n, rows], transposed back below
     // ~64 KiB of weights per task.
     let chunk = (16384 / k.max(1)).clamp(1, 256);
+    if has_avx512() && (2..=MAX_ROWS).contains(&rows) {
+        let xp = pack_rows16(x, rows, k);
+        let g = packed_group(rows);
+        let chunk = chunk.div_ceil(g) * g;
+        out_t
+            .par_chunks_mut(chunk * rows)
+            .enumerate()
+            .for_each(|(ci, o)| {
+                let i0 = ci * chunk;
+                let m = o.len() / rows;
+                let mut j = 0;
+                while j < m {
+                    let gg = if m - j >= g { g } else { 1 };
+                    let i = i0 + j;
+                    let done = dots_packed(
+                        &xp,
+                        x,
+                        &w[i * k..(i + gg) * k],
+                        k,
+                        rows,
+                        gg,
+                        &mut o[j * rows..(j + gg) * rows],
+                    );
+                    assert!(done, "packed kernel for {rows} rows x {gg}");
+                    j += gg;
+                }
+                if let Some(b) = bias {
+                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
+                        for v in oo.iter_mut() {
+                            *v += b[i0 + jj];
+                        }
+                    }
+                }
+            });
+        return untranspose(out_t, rows, n);
+    }
     out_t
         .par_chunks_mut(chunk * rows)
         .enumerate()
@@ -307,6 +496,11 @@ pub fn matvec_rows(
                 j += step;
             }
         });
+    untranspose(out_t, rows, n)
+}
+
+/// `[n, rows]` -> `[rows, n]`.
+fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
     if rows == 1 {
         return out_t;
     }
@@ -479,13 +673,12 @@ mod tests {
     #[test]
     fn matches_candle_matmul() {
         let dev = Device::Cpu;
-        for (rows, k, n) in [
-            (1, 64, 37),
-            (3, 1000, 129),
-            (8, 33, 5),
-            (2, 256, 64),
-            (5, 1031, 17),
-        ] {
+        // Every row count, weight-row counts that leave a tail after the kernels' groups of
+        // 3 / 4, and `k` with and without a tail after whole 16-float blocks.
+        let shapes = [(1, 64, 37), (3, 1000, 129), (8, 33, 5), (2, 256, 64), (5, 1031, 17)]
+            .into_iter()
+            .chain((1..=MAX_ROWS).flat_map(|r| [(r, 1031, 11), (r, 48, 7), (r, 520, 301)]));
+        for (rows, k, n) in shapes {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
             let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
