@@ -21,7 +21,8 @@
 //! `--level-s` [5] and `--warmup-s` [1] (per closed-loop level), `--overload-s` [4],
 //! `--timeout-ms` [2000] (grpc-timeout of the overload requests), `--queue-capacity` [64],
 //! `--max-queue-delay-ms` [5], `--grid` [100], `--channels` [64], `--scenes` [16],
-//! `--json-out FILE`.
+//! `--json-out FILE`, `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
+//! --cpu-matmul amx-bf16`).
 //!
 //! Printed: per setting and concurrency, throughput (OK/s), p50 and p99 latency of OK
 //! responses, mean batch size and the server's mean queue wait and planner-call time (from its
@@ -145,6 +146,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--timeout-ms" => a.timeout_ms = val()?.parse()?,
             "--queue-capacity" => a.queue_capacity = val()?.parse()?,
             "--max-queue-delay-ms" => a.max_queue_delay_ms = val()?.parse()?,
+            "--amx" => bevvlm::model::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
             "--grid" => a.grid = val()?.parse()?,
             "--channels" => a.channels = val()?.parse()?,
             "--scenes" => a.scenes = val()?.parse()?,

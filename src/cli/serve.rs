@@ -30,6 +30,16 @@ pub enum PlannerKind {
     ConstantVelocity,
 }
 
+/// How the VLM's many-row CPU matmuls (vision tower, prefill) run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CpuMatmul {
+    /// f32 throughout (matches the `transformers` reference to 1e-4).
+    F32,
+    /// Intel AMX bf16 tiles with f32 accumulation (Sapphire Rapids or later); decode steps
+    /// stay f32. An error on CPUs without AMX.
+    AmxBf16,
+}
+
 /// The model directory shipped in the repository (the embedded default model).
 pub const EMBEDDED_MODEL_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/models/default");
 
@@ -99,6 +109,9 @@ pub struct PlannerArgs {
     /// compute, so rejections and health checks stay fast under load; 0 disables.
     #[arg(long, env = "BEVVLM_COMPUTE_NICE", default_value_t = 10)]
     pub compute_nice: i32,
+    /// Vision-tower and prefill matmuls on CPU: f32, or amx-bf16 (2-4x faster on AMX CPUs).
+    #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "f32")]
+    pub cpu_matmul: CpuMatmul,
 }
 
 impl PlannerArgs {
@@ -137,6 +150,9 @@ impl PlannerArgs {
                     .context("--planner vlm needs --model DIR (no embedded model found)")?;
                 let dtype = crate::model::parse_dtype(&self.dtype)?;
                 let device = crate::model::parse_device(&self.device)?;
+                crate::model::amx::set_enabled(self.cpu_matmul == CpuMatmul::AmxBf16)
+                    .map_err(anyhow::Error::msg)
+                    .context("--cpu-matmul amx-bf16")?;
                 let t = std::time::Instant::now();
                 let vlm = VlmPlanner::load(&dir, dtype, &device)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;

@@ -675,9 +675,15 @@ mod tests {
         let dev = Device::Cpu;
         // Every row count, weight-row counts that leave a tail after the kernels' groups of
         // 3 / 4, and `k` with and without a tail after whole 16-float blocks.
-        let shapes = [(1, 64, 37), (3, 1000, 129), (8, 33, 5), (2, 256, 64), (5, 1031, 17)]
-            .into_iter()
-            .chain((1..=MAX_ROWS).flat_map(|r| [(r, 1031, 11), (r, 48, 7), (r, 520, 301)]));
+        let shapes = [
+            (1, 64, 37),
+            (3, 1000, 129),
+            (8, 33, 5),
+            (2, 256, 64),
+            (5, 1031, 17),
+        ]
+        .into_iter()
+        .chain((1..=MAX_ROWS).flat_map(|r| [(r, 1031, 11), (r, 48, 7), (r, 520, 301)]));
         for (rows, k, n) in shapes {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();

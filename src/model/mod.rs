@@ -16,6 +16,7 @@
 //! [`text::RopeTables`] are per-token, so a padded batched prefill only needs per-sequence tables
 //! and a padding mask (not implemented yet).
 
+pub mod amx;
 pub mod cli;
 pub mod config;
 pub mod cpu;

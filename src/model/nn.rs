@@ -2,6 +2,7 @@
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use std::sync::{Arc, OnceLock};
 
 /// A linear layer `y = x W^T + b` that flattens leading dimensions into one matmul.
 #[derive(Debug, Clone)]
@@ -9,9 +10,61 @@ pub struct Linear {
     /// `[out, in]`.
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// The weight in AMX bf16 tile layout, packed on the first many-row call with AMX on.
+    amx: Arc<OnceLock<Option<super::amx::PackedBf16>>>,
 }
 
 impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear {
+            weight,
+            bias,
+            amx: Arc::default(),
+        }
+    }
+
+    /// `x2 [rows, in] W^T + b` on AMX tiles, when enabled and the weight is an f32 CPU tensor.
+    fn forward_amx(&self, x2: &Tensor) -> Result<Option<Tensor>> {
+        if !super::amx::enabled() {
+            return Ok(None);
+        }
+        self.forward_amx_always(x2)
+    }
+
+    /// [`Self::forward_amx`] whatever the process-wide switch says (tests flip no global).
+    fn forward_amx_always(&self, x2: &Tensor) -> Result<Option<Tensor>> {
+        use super::amx;
+        if !amx::available() || self.weight.dtype() != DType::F32 || x2.dtype() != DType::F32 {
+            return Ok(None);
+        }
+        if !matches!(self.weight.device(), Device::Cpu) {
+            return Ok(None);
+        }
+        let packed = self.amx.get_or_init(|| {
+            let (n, k) = self.weight.dims2().ok()?;
+            let w = self
+                .weight
+                .contiguous()
+                .ok()?
+                .flatten_all()
+                .ok()?
+                .to_vec1::<f32>()
+                .ok()?;
+            Some(amx::PackedBf16::pack(&w, n, k))
+        });
+        let Some(p) = packed else { return Ok(None) };
+        let (rows, _) = x2.dims2()?;
+        let xs = x2.flatten_all()?.to_vec1::<f32>()?;
+        let bias = match &self.bias {
+            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => None,
+        };
+        let Some(y) = amx::matmul(&xs, rows, p, bias.as_deref()) else {
+            return Ok(None);
+        };
+        Ok(Some(Tensor::from_vec(y, (rows, p.dims().0), x2.device())?))
+    }
+
     pub fn load(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = if bias {
@@ -19,7 +72,7 @@ impl Linear {
         } else {
             None
         };
-        Ok(Linear { weight, bias })
+        Ok(Linear::new(weight, bias))
     }
 
     /// Several linears with the same input, stacked along the output (e.g. q/k/v, gate/up):
@@ -37,7 +90,7 @@ impl Linear {
         } else {
             None
         };
-        Ok(Linear { weight, bias })
+        Ok(Linear::new(weight, bias))
     }
 
     pub fn out_dim(&self) -> usize {
@@ -61,6 +114,10 @@ impl Module for Linear {
         // and computes each row exactly as it would alone, so a sequence's logits do not depend
         // on the batch it runs in; gemm's small-m path is several times slower here.
         if let Some(y) = super::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())? {
+            return y.reshape(out_dims);
+        }
+        // Prefill and vision rows: AMX bf16 tiles when switched on (see `amx`).
+        if let Some(y) = self.forward_amx(&x2)? {
             return y.reshape(out_dims);
         }
         let mut y = x2.matmul(&self.weight.t()?)?;
@@ -186,4 +243,41 @@ pub fn attend(
 /// Builds a `[rows, cols]` f32 tensor on `device` from row-major data.
 pub fn tensor2(data: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn amx_linear_matches_f32_within_bf16_rounding() {
+        if !super::super::amx::available() {
+            eprintln!("no AMX on this machine: skipped");
+            return;
+        }
+        let dev = Device::Cpu;
+        let (rows, k, n) = (37, 300, 70);
+        let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
+        let w = Tensor::randn(0f32, 0.05, (n, k), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let lin = Linear::new(w, Some(b));
+        let want = lin.forward(&x).unwrap();
+        let got = lin.forward_amx_always(&x).unwrap().expect("AMX path taken");
+        let diff = (&want - &got)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        // bf16 keeps 8 significant bits: |x w| sums of 300 terms of size ~0.05 -> ~1e-2.
+        assert!(diff > 0.0 && diff < 3e-2, "max |diff| {diff}");
+        // And the packed weight is reused: a second call gives the same numbers.
+        let again = lin.forward_amx_always(&x).unwrap().unwrap();
+        assert_eq!(
+            got.to_vec2::<f32>().unwrap(),
+            again.to_vec2::<f32>().unwrap()
+        );
+    }
 }

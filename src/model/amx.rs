@@ -1,0 +1,355 @@
+//! Intel AMX bf16 tile matmul for the many-row linears (vision tower, prefill), opt-in.
+//!
+//! On CPU the vision tower and the prefill are compute-bound f32 gemms (~100 GFLOP/s on two
+//! cores), and they cost the same per image whatever the batch size, so they bound what
+//! batching can win. Sapphire Rapids and later Xeons have AMX: `tdpbf16ps` multiplies a
+//! 16 x 32 bf16 tile by a 32 x 16 one into 16 x 16 f32 accumulators, ~16x the f32 FMA rate.
+//! With it enabled (`set_enabled`, the server's `--cpu-matmul amx-bf16`), a linear with more
+//! than [`super::cpu::MAX_ROWS`] rows rounds its input and weight to bf16 (what a bf16
+//! checkpoint holds anyway) and accumulates in f32; decode steps keep the f32 mat-vec.
+//! Off by default: the parity tests compare f32 against `transformers` at 1e-4.
+//!
+//! The weight is packed once, on first use, into the tile layout `tdpbf16ps` reads (pairs of
+//! consecutive `k` interleaved per output column, one 1 KiB tile per 16 columns x 32 `k`).
+
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rayon::prelude::*;
+
+static ENABLED: AtomicBool = AtomicBool::new(false);
+
+/// Whether this CPU and kernel let the process use AMX bf16 (asked once; the first call
+/// requests the tile-data permission from Linux).
+pub fn available() -> bool {
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(detect)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    // CPUID.(EAX=7,ECX=0):EDX bit 22 = AMX-BF16, bit 24 = AMX-TILE.
+    let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
+    if edx & (1 << 22) == 0 || edx & (1 << 24) == 0 {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: a plain syscall with integer arguments.
+    let r = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        )
+    };
+    r == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+/// Turns the AMX path on or off for the whole process; `Err` when asked on a CPU without it.
+pub fn set_enabled(on: bool) -> Result<(), String> {
+    if on && !available() {
+        return Err("this CPU (or kernel) has no AMX bf16 support".into());
+    }
+    ENABLED.store(on, Ordering::Relaxed);
+    Ok(())
+}
+
+/// Whether many-row linears use AMX now.
+pub fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
+
+/// f32 -> bf16, round to nearest even (inputs here are finite).
+#[inline]
+fn bf16(v: f32) -> u16 {
+    let b = v.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// A `[n, k]` weight in `tdpbf16ps` B-tile layout, zero-padded to whole tiles
+/// (`n` to 32 columns, `k` to 32).
+#[derive(Debug)]
+pub struct PackedBf16 {
+    n: usize,
+    k: usize,
+    np: usize,
+    kp: usize,
+    /// Tile `(nb, kc)` (16 columns, 32 `k`) at `(nb * kp / 32 + kc) * 512`: row `p` holds,
+    /// per column `c`, `w[16 nb + c][32 kc + 2 p]` and `w[..][32 kc + 2 p + 1]`.
+    data: Vec<u16>,
+}
+
+impl PackedBf16 {
+    pub fn pack(w: &[f32], n: usize, k: usize) -> Self {
+        let np = n.div_ceil(32) * 32;
+        let kp = k.div_ceil(32) * 32;
+        let kcs = kp / 32;
+        let mut data = vec![0u16; np * kp];
+        data.par_chunks_mut(kcs * 512)
+            .enumerate()
+            .for_each(|(nb, tiles)| {
+                for c in 0..16 {
+                    let col = nb * 16 + c;
+                    if col >= n {
+                        break;
+                    }
+                    let wr = &w[col * k..(col + 1) * k];
+                    for (kk, &v) in wr.iter().enumerate() {
+                        let (kc, r) = (kk / 32, kk % 32);
+                        tiles[kc * 512 + (r / 2) * 32 + c * 2 + (r % 2)] = bf16(v);
+                    }
+                }
+            });
+        PackedBf16 { n, k, np, kp, data }
+    }
+
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+}
+
+/// The tile configuration: palette 1, tiles 0-7 all 16 rows x 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+const CONFIG: TileConfig = TileConfig {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// One 32 x 32 output block: `c[0..32][0..32] = a[0..32][0..kp] . b-tiles`, tiles 0-3 as
+/// accumulators, 4-5 for the two A row-tiles, 6-7 for the two B column-tiles.
+///
+/// # Safety
+/// AMX is available and permitted (`available()`), the tile config is loaded on this thread;
+/// `a` points at 32 rows of `a_stride` bytes with `kp` bf16 each, `b0` / `b1` at `kp / 32`
+/// consecutive 1 KiB tiles, `c` at 32 rows of `c_stride` bytes with 32 f32 each.
+#[cfg(target_arch = "x86_64")]
+unsafe fn block32(
+    a: *const u16,
+    a_stride: usize,
+    b0: *const u16,
+    b1: *const u16,
+    kp: usize,
+    c: *mut f32,
+    c_stride: usize,
+) {
+    use std::arch::asm;
+    let a1 = a.wrapping_byte_add(16 * a_stride);
+    // SAFETY: by the contract above; the tile registers are not touched by compiled code.
+    unsafe {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack)
+        );
+        for kc in 0..kp / 32 {
+            asm!(
+                "tileloadd tmm4, [{a0} + {sa}*1]",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
+                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a.add(kc * 32),
+                a1 = in(reg) a1.add(kc * 32),
+                b0 = in(reg) b0.add(kc * 512),
+                b1 = in(reg) b1.add(kc * 512),
+                sa = in(reg) a_stride,
+                sb = in(reg) 64usize,
+                options(nostack, readonly),
+            );
+        }
+        let c1 = c.byte_add(16 * c_stride);
+        asm!(
+            "tilestored [{c0} + {sc}*1], tmm0",
+            "tilestored [{c0b} + {sc}*1], tmm1",
+            "tilestored [{c1} + {sc}*1], tmm2",
+            "tilestored [{c1b} + {sc}*1], tmm3",
+            c0 = in(reg) c,
+            c0b = in(reg) c.add(16),
+            c1 = in(reg) c1,
+            c1b = in(reg) c1.add(16),
+            sc = in(reg) c_stride,
+            options(nostack),
+        );
+    }
+}
+
+thread_local! {
+    /// The bf16 copy of the activations, reused across calls on this thread.
+    static A_SCRATCH: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The output buffer, shared by tasks that write disjoint blocks of it.
+struct SendPtr(*mut f32);
+// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
+/// `x [m, k] @ w^T (+ bias)` -> `[m, n]` with AMX; `None` when AMX is unavailable.
+pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Option<Vec<f32>> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !available() {
+            return None;
+        }
+        let (n, k, np, kp) = (w.n, w.k, w.np, w.kp);
+        assert_eq!(x.len(), m * k);
+        let mp = m.div_ceil(32) * 32;
+        let kcs = kp / 32;
+        let mut out = vec![0f32; m * n];
+        A_SCRATCH.with_borrow_mut(|a| {
+            // Activations in bf16, rows padded to 32 and `k` to `kp` with zeros; the buffer is
+            // kept per thread so its pages are not faulted in again for every call.
+            a.clear();
+            a.resize(mp * kp, 0);
+            a.par_chunks_mut(kp)
+                .take(m)
+                .enumerate()
+                .for_each(|(r, row)| {
+                    for (d, &v) in row.iter_mut().zip(&x[r * k..(r + 1) * k]) {
+                        *d = bf16(v);
+                    }
+                });
+            // Tasks of up to MC rows x NC columns, so a task's A rows and B columns stay in
+            // L2 while its 32 x 32 blocks are computed.
+            const MC: usize = 256;
+            const NC: usize = 256;
+            let (mgs, ncs) = (mp.div_ceil(MC), np.div_ceil(NC));
+            let optr = SendPtr(out.as_mut_ptr());
+            let a = &*a;
+            (0..mgs * ncs).into_par_iter().for_each(|t| {
+                let (mg, nc) = (t / ncs, t % ncs);
+                let op = &optr;
+                let mut scratch = [0f32; 32 * 32];
+                // SAFETY: AMX is available (checked above) and the config is loaded on this
+                // thread before any tile instruction. `a` has `mp` rows of `kp`, the packed
+                // weight `np / 16` column tiles of `kcs` tiles each; a whole 32 x 32 block
+                // is stored straight into `out` (`m` rows of `n`) only when it lies inside
+                // it, otherwise into `scratch` and copied. Tasks write disjoint blocks.
+                unsafe {
+                    std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                    for mb in (mg * MC / 32)..((mg + 1) * MC / 32).min(mp / 32) {
+                        let arow = a.as_ptr().add(mb * 32 * kp);
+                        let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
+                        for nb2 in (nc * NC / 32)..((nc + 1) * NC / 32).min(np / 32) {
+                            let b0 = w.data.as_ptr().add((2 * nb2) * kcs * 512);
+                            let b1 = w.data.as_ptr().add((2 * nb2 + 1) * kcs * 512);
+                            let (c0, cv) = (nb2 * 32, 32.min(n.saturating_sub(nb2 * 32)));
+                            if rv == 32 && cv == 32 {
+                                let dst = op.0.add(r0 * n + c0);
+                                block32(arow, kp * 2, b0, b1, kp, dst, n * 4);
+                                if let Some(b) = bias {
+                                    for r in 0..32 {
+                                        let row =
+                                            std::slice::from_raw_parts_mut(dst.add(r * n), 32);
+                                        for (v, &bb) in row.iter_mut().zip(&b[c0..c0 + 32]) {
+                                            *v += bb;
+                                        }
+                                    }
+                                }
+                            } else {
+                                block32(arow, kp * 2, b0, b1, kp, scratch.as_mut_ptr(), 128);
+                                for r in 0..rv {
+                                    let row = std::slice::from_raw_parts_mut(
+                                        op.0.add((r0 + r) * n + c0),
+                                        cv,
+                                    );
+                                    for (j, v) in row.iter_mut().enumerate() {
+                                        *v = scratch[r * 32 + j] + bias.map_or(0.0, |b| b[c0 + j]);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    std::arch::asm!("tilerelease", options(nostack));
+                }
+            });
+        });
+        Some(out)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (x, m, w, bias);
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reference with the same bf16 rounding of both operands, f64 accumulation.
+    fn reference(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+        let r = |v: f32| f32::from_bits((bf16(v) as u32) << 16);
+        let mut out = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0f64;
+                for t in 0..k {
+                    s += r(x[i * k + t]) as f64 * r(w[j * k + t]) as f64;
+                }
+                out[i * n + j] = s as f32;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_a_bf16_reference() {
+        if !available() {
+            eprintln!("no AMX on this machine: skipped");
+            return;
+        }
+        let mut seed = 1u32;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        for (m, n, k) in [
+            (1, 1, 1),
+            (33, 17, 40),
+            (64, 64, 64),
+            (150, 1536, 1024),
+            (9, 70, 531),
+        ] {
+            let x: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+            let w: Vec<f32> = (0..n * k).map(|_| rnd()).collect();
+            let b: Vec<f32> = (0..n).map(|_| rnd()).collect();
+            let p = PackedBf16::pack(&w, n, k);
+            let got = matmul(&x, m, &p, Some(&b)).unwrap();
+            let want = reference(&x, &w, m, n, k);
+            let max = got
+                .iter()
+                .zip(&want)
+                .enumerate()
+                .map(|(i, (g, w))| (g - w - b[i % n]).abs())
+                .fold(0f32, f32::max);
+            // f32 accumulation of exact bf16 products: only summation-order rounding.
+            assert!(
+                max < 1e-4 * (k as f32).sqrt().max(1.0),
+                "{m}x{n}x{k}: {max}"
+            );
+        }
+    }
+}
