@@ -39,7 +39,9 @@ fn main() {
         (2048, 1376, 512),
     ] {
         let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
-        let w: Vec<f32> = (0..n * k).map(|i| ((i % 97) as f32 - 48.0) * 0.001).collect();
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i % 97) as f32 - 48.0) * 0.001)
+            .collect();
         let packed = amx::PackedBf16::pack(&w, n, k);
         let xt = Tensor::from_vec(x.clone(), (m, k), &Device::Cpu).unwrap();
         let wt = Tensor::from_vec(w, (n, k), &Device::Cpu).unwrap();

@@ -286,7 +286,20 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 let _ = sd.wait_for(|s| *s).await;
             }))
         });
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(grpc_listener);
+        // TCP_NODELAY on every accepted connection (tonic sets it only on listeners it binds
+        // itself): with Nagle on, a small answer (a refusal, trailers-only) written while an
+        // earlier segment is unacknowledged waits for the peer's delayed ACK, tens of ms.
+        let incoming = tokio_stream::StreamExt::map(
+            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            |conn| {
+                if let Ok(c) = &conn
+                    && let Err(e) = c.set_nodelay(true)
+                {
+                    tracing::warn!(error = %e, "cannot set TCP_NODELAY");
+                }
+                conn
+            },
+        );
         let server = grpc_builder
             .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
             .layer(admission::AdmissionLayer::new(state.clone()))
