@@ -26,8 +26,13 @@
 //! then with the server's own settings (`src/server/memory.rs`), which is what is checked.
 //! `--tuned-only` skips the baseline.
 //!
+//! Overload options: `--grid N --channels N` (frame size), `--planner NAME` (the server's
+//! planner, e.g. `vlm` for the embedded model), `--pin` (server on CPU 0, this client on CPU 1,
+//! so the client's own work does not queue behind the server's).
+//!
 //! Requests are 100 x 100 x 64 f16 synthetic frames (1.3 MB) so that the soak finishes in a few
-//! minutes on 2 cores.
+//! minutes on 2 cores; `overload --grid N --channels N` changes the overload's frames (small
+//! ones separate the server's refusal time from the client's own encode and upload time).
 
 use std::collections::BTreeMap;
 use std::net::TcpListener;
@@ -63,6 +68,13 @@ struct Opts {
     seed: u64,
     /// Skip the glibc-default baseline soak.
     tuned_only: bool,
+    /// Overload frames: BEV grid side and channel count.
+    grid: usize,
+    channels: usize,
+    /// Overload with the server pinned to CPU 0 and this client to CPU 1.
+    pin: bool,
+    /// Planner of the overload's server (`serve --planner`; default lane-follow).
+    planner: String,
 }
 
 fn parse_opts() -> Opts {
@@ -78,6 +90,10 @@ fn parse_opts() -> Opts {
         concurrency: 4,
         seed: 1,
         tuned_only: false,
+        grid: 100,
+        channels: 64,
+        pin: false,
+        planner: "lane-follow".into(),
     };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -98,6 +114,10 @@ fn parse_opts() -> Opts {
             "--concurrency" => o.concurrency = (num(&a) as usize).max(1),
             "--seed" => o.seed = num(&a) as u64,
             "--tuned-only" => o.tuned_only = true,
+            "--pin" => o.pin = true,
+            "--planner" => o.planner = args.next().expect("--planner NAME"),
+            "--grid" => o.grid = (num(&a) as usize).max(8),
+            "--channels" => o.channels = (num(&a) as usize).max(1),
             // cargo bench passes --bench; libtest-style filters are ignored.
             "--bench" => {}
             other if other.starts_with('-') => panic!("unknown option {other}"),
@@ -112,6 +132,35 @@ fn parse_opts() -> Opts {
 }
 
 // ---- the server ------------------------------------------------------------------------------
+
+/// Pins every thread of this process (the client's runtime) to one CPU.
+fn pin_process_to(cpu: usize) -> std::io::Result<()> {
+    for t in std::fs::read_dir("/proc/self/task")? {
+        let tid: libc::pid_t = t?.file_name().to_string_lossy().parse().unwrap_or(0);
+        // SAFETY: as in `pin_to`, for thread `tid` of this process.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            if libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Pins the calling thread (and the threads it creates later) to one CPU.
+fn pin_to(cpu: usize) -> std::io::Result<()> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}
 
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
@@ -139,25 +188,33 @@ impl Drop for Server {
 }
 
 impl Server {
-    fn spawn(extra: &[&str]) -> Server {
-        Self::spawn_env(extra, &[])
+    fn spawn_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
+        Self::spawn_on(extra, env, None)
     }
 
-    fn spawn_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
+    /// `cpu`: pin the server (all its threads) to that CPU.
+    fn spawn_on(extra: &[&str], env: &[(&str, &str)], cpu: Option<usize>) -> Server {
         let grpc_port = free_port();
         let metrics_port = free_port();
         let log = std::env::temp_dir().join(format!(
             "bevvlm-soak-{}-{grpc_port}.log",
             std::process::id()
         ));
-        let child = Command::new(env!("CARGO_BIN_EXE_bevvlm"))
-            .args([
-                "serve",
-                "--planner",
-                "lane-follow",
-                "--drain-timeout-s",
-                "10",
-            ])
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_bevvlm"));
+        if let Some(c) = cpu {
+            use std::os::unix::process::CommandExt;
+            // SAFETY: only async-signal-safe calls between fork and exec (sched_setaffinity).
+            unsafe {
+                cmd.pre_exec(move || pin_to(c));
+            }
+        }
+        let child = cmd
+            .args(["serve", "--drain-timeout-s", "10"])
+            .args(if extra.contains(&"--planner") {
+                &[][..]
+            } else {
+                &["--planner", "lane-follow"][..]
+            })
             .arg("--grpc-addr")
             .arg(format!("127.0.0.1:{grpc_port}"))
             .arg("--metrics-addr")
@@ -270,9 +327,13 @@ async fn health(ch: Channel) -> Option<i32> {
 // ---- requests --------------------------------------------------------------------------------
 
 fn frame(seed: u64, channels: usize) -> PlanRequest {
+    frame_sized(seed, 100, channels)
+}
+
+fn frame_sized(seed: u64, grid: usize, channels: usize) -> PlanRequest {
     let cfg = bevvlm::synth::SynthConfig {
         channels,
-        grid: 100,
+        grid,
         cell_m: 1.0,
         ..Default::default()
     };
@@ -354,18 +415,35 @@ fn summary(v: &mut [f64]) -> String {
 
 async fn overload(o: &Opts) -> bool {
     let qcap = o.queue_capacity.to_string();
-    let mut srv = Server::spawn(&[
-        "--max-batch-size",
-        "1",
-        "--max-queue-delay-ms",
-        "0",
-        "--queue-capacity",
-        &qcap,
-        "--max-message-bytes",
-        "8388608",
-    ]);
+    if o.pin {
+        println!("overload: server pinned to CPU 0, client to CPU 1");
+    }
+    println!("overload: server planner {}", o.planner);
+    let mut srv = Server::spawn_on(
+        &[
+            "--max-batch-size",
+            "1",
+            "--max-queue-delay-ms",
+            "0",
+            "--queue-capacity",
+            &qcap,
+            "--max-message-bytes",
+            "8388608",
+            "--planner",
+            &o.planner,
+        ],
+        &[],
+        o.pin.then_some(0),
+    );
+    if o.pin {
+        pin_process_to(1).expect("pin the client to CPU 1");
+    }
     srv.wait_serving().await;
-    let reqs: Arc<Vec<PlanRequest>> = Arc::new((0..8).map(|i| frame(o.seed + i, 64)).collect());
+    let reqs: Arc<Vec<PlanRequest>> = Arc::new(
+        (0..8)
+            .map(|i| frame_sized(o.seed + i, o.grid, o.channels))
+            .collect(),
+    );
     let channels: Vec<Channel> = (0..4).map(|_| srv.endpoint().connect_lazy()).collect();
 
     // Sustainable rate: closed loop, 4 in flight, 1 s warm-up then 4 s measured.
