@@ -263,14 +263,7 @@ mod tests {
         let lin = Linear::new(w, Some(b));
         let want = lin.forward(&x).unwrap();
         let got = lin.forward_amx_always(&x).unwrap().expect("AMX path taken");
-        let diff = (&want - &got)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = super::super::cpu::max_abs_diff(&want, &got);
         // bf16 keeps 8 significant bits: |x w| sums of 300 terms of size ~0.05 -> ~1e-2.
         assert!(diff > 0.0 && diff < 3e-2, "max |diff| {diff}");
         // And the packed weight is reused: a second call gives the same numbers.
