@@ -53,7 +53,10 @@ impl Linear {
             Some(amx::PackedBf16::pack(&w, n, k))
         });
         let Some(p) = packed else { return Ok(None) };
-        let (rows, _) = x2.dims2()?;
+        let (rows, in_dim) = x2.dims2()?;
+        if in_dim != p.dims().1 {
+            return Ok(None); // a shape error: candle's matmul reports it
+        }
         let xs = x2.flatten_all()?.to_vec1::<f32>()?;
         let bias = match &self.bias {
             Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
