@@ -218,7 +218,7 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
         let mp = m.div_ceil(32) * 32;
         let kcs = kp / 32;
         let mut out = vec![0f32; m * n];
-        A_SCRATCH.with_borrow_mut(|a| {
+        let mut run = |a: &mut Vec<u16>| {
             // Activations in bf16, rows padded to 32 and `k` to `kp` with zeros; the buffer is
             // kept per thread so its pages are not faulted in again for every call.
             a.clear();
@@ -285,6 +285,12 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
                     std::arch::asm!("tilerelease", options(nostack));
                 }
             });
+        };
+        // A rayon worker waiting inside `run` may pick up another matmul on the same thread;
+        // that one gets a fresh buffer instead of the (borrowed) per-thread one.
+        A_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut a) => run(&mut a),
+            Err(_) => run(&mut Vec::new()),
         });
         Some(out)
     }
@@ -351,5 +357,22 @@ mod tests {
                 "{m}x{n}x{k}: {max}"
             );
         }
+    }
+
+    #[test]
+    fn a_nested_call_on_the_same_thread_uses_its_own_buffer() {
+        if !available() {
+            eprintln!("no AMX on this machine: skipped");
+            return;
+        }
+        let (m, n, k) = (40, 48, 64);
+        let x: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| (i % 5) as f32 * 0.1).collect();
+        let p = PackedBf16::pack(&w, n, k);
+        let alone = matmul(&x, m, &p, None).unwrap();
+        // As when a rayon worker waiting inside one matmul runs another: the per-thread
+        // buffer is borrowed, so the inner call must not panic and must give the same result.
+        let nested = A_SCRATCH.with_borrow_mut(|_| matmul(&x, m, &p, None).unwrap());
+        assert_eq!(alone, nested);
     }
 }

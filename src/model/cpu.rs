@@ -298,29 +298,35 @@ fn dots_packed(
         let kb = k / 16;
         assert!(xp.len() >= kb * rows * 16 && x.len() >= rows * k && w.len() >= g * k);
         assert!(out.len() >= g * rows);
+        // The kernels' `[[f32; R]; W]` sums, flattened (W x R <= 24), without a heap buffer.
+        let mut sums = [0f32; 32];
         macro_rules! go {
-            ($f1:ident, $fg:ident, $r:literal) => {{
+            ($f1:ident, $fg:ident) => {{
                 // SAFETY: AVX-512F is present; the asserts above bound every read.
                 if g == 1 {
                     let a = unsafe { packed::$f1(xp.as_ptr(), kb, [w.as_ptr()]) };
-                    a.iter().flatten().copied().collect::<Vec<f32>>()
+                    for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
+                        *d = *v;
+                    }
                 } else {
                     let pw = std::array::from_fn(|j| w[j * k..].as_ptr());
                     let a = unsafe { packed::$fg(xp.as_ptr(), kb, pw) };
-                    a.iter().flatten().copied().collect::<Vec<f32>>()
+                    for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
+                        *d = *v;
+                    }
                 }
             }};
         }
-        let sums = match rows {
-            1 => go!(k1x1, k1x4, 1),
-            2 => go!(k2x1, k2x4, 2),
-            3 => go!(k3x1, k3x4, 3),
-            4 => go!(k4x1, k4x4, 4),
-            5 => go!(k5x1, k5x4, 5),
-            6 => go!(k6x1, k6x4, 6),
-            7 => go!(k7x1, k7x3, 7),
-            _ => go!(k8x1, k8x3, 8),
-        };
+        match rows {
+            1 => go!(k1x1, k1x4),
+            2 => go!(k2x1, k2x4),
+            3 => go!(k3x1, k3x4),
+            4 => go!(k4x1, k4x4),
+            5 => go!(k5x1, k5x4),
+            6 => go!(k6x1, k6x4),
+            7 => go!(k7x1, k7x3),
+            _ => go!(k8x1, k8x3),
+        }
         for j in 0..g {
             for r in 0..rows {
                 let mut s = sums[j * rows + r];
