@@ -133,31 +133,24 @@ fn parse_opts() -> Opts {
 
 // ---- the server ------------------------------------------------------------------------------
 
-/// Pins every thread of this process (the client's runtime) to one CPU.
-fn pin_process_to(cpu: usize) -> std::io::Result<()> {
-    for t in std::fs::read_dir("/proc/self/task")? {
-        let tid: libc::pid_t = t?.file_name().to_string_lossy().parse().unwrap_or(0);
-        // SAFETY: as in `pin_to`, for thread `tid` of this process.
-        unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(cpu, &mut set);
-            if libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
+/// Pins thread `tid` (0 = the calling thread, and the threads it creates later) to one CPU.
+fn pin_to_tid(tid: libc::pid_t, cpu: usize) -> std::io::Result<()> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(std::io::Error::last_os_error());
         }
     }
     Ok(())
 }
 
-/// Pins the calling thread (and the threads it creates later) to one CPU.
-fn pin_to(cpu: usize) -> std::io::Result<()> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        libc::CPU_SET(cpu, &mut set);
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
+/// Pins every thread of this process (the client's runtime) to one CPU.
+fn pin_process_to(cpu: usize) -> std::io::Result<()> {
+    for t in std::fs::read_dir("/proc/self/task")? {
+        let tid: libc::pid_t = t?.file_name().to_string_lossy().parse().unwrap_or(0);
+        pin_to_tid(tid, cpu)?;
     }
     Ok(())
 }
@@ -205,7 +198,7 @@ impl Server {
             use std::os::unix::process::CommandExt;
             // SAFETY: only async-signal-safe calls between fork and exec (sched_setaffinity).
             unsafe {
-                cmd.pre_exec(move || pin_to(c));
+                cmd.pre_exec(move || pin_to_tid(0, c));
             }
         }
         let child = cmd

@@ -221,16 +221,18 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
         let mut run = |a: &mut Vec<u16>| {
             // Activations in bf16, rows padded to 32 and `k` to `kp` with zeros; the buffer is
             // kept per thread so its pages are not faulted in again for every call.
-            a.clear();
+            // Every element is written below (values or padding zeros), so no zero-fill first.
             a.resize(mp * kp, 0);
-            a.par_chunks_mut(kp)
-                .take(m)
-                .enumerate()
-                .for_each(|(r, row)| {
-                    for (d, &v) in row.iter_mut().zip(&x[r * k..(r + 1) * k]) {
+            a.par_chunks_mut(kp).enumerate().for_each(|(r, row)| {
+                if r < m {
+                    for (d, &v) in row[..k].iter_mut().zip(&x[r * k..(r + 1) * k]) {
                         *d = bf16(v);
                     }
-                });
+                    row[k..].fill(0);
+                } else {
+                    row.fill(0);
+                }
+            });
             // Tasks of up to MC rows x NC columns, so a task's A rows and B columns stay in
             // L2 while its 32 x 32 blocks are computed.
             const MC: usize = 256;

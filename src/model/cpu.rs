@@ -520,7 +520,7 @@ fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
 }
 
 /// The f32 data of a contiguous CPU tensor.
-fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
     if !t.is_contiguous() {
         return None;
     }

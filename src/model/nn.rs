@@ -4,14 +4,22 @@ use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::{Arc, OnceLock};
 
+/// What the AMX path keeps per layer.
+#[derive(Debug)]
+struct AmxWeight {
+    packed: super::amx::PackedBf16,
+    bias: Option<Vec<f32>>,
+}
+
 /// A linear layer `y = x W^T + b` that flattens leading dimensions into one matmul.
 #[derive(Debug, Clone)]
 pub struct Linear {
     /// `[out, in]`.
     pub weight: Tensor,
     pub bias: Option<Tensor>,
-    /// The weight in AMX bf16 tile layout, packed on the first many-row call with AMX on.
-    amx: Arc<OnceLock<Option<super::amx::PackedBf16>>>,
+    /// The weight in AMX bf16 tile layout (and the bias in f32), made on the first many-row
+    /// call with AMX on.
+    amx: Arc<OnceLock<Option<AmxWeight>>>,
 }
 
 impl Linear {
@@ -50,19 +58,23 @@ impl Linear {
                 .ok()?
                 .to_vec1::<f32>()
                 .ok()?;
-            Some(amx::PackedBf16::pack(&w, n, k))
+            let bias = match &self.bias {
+                Some(b) => Some(b.to_dtype(DType::F32).ok()?.to_vec1::<f32>().ok()?),
+                None => None,
+            };
+            Some(AmxWeight {
+                packed: amx::PackedBf16::pack(&w, n, k),
+                bias,
+            })
         });
-        let Some(p) = packed else { return Ok(None) };
+        let Some(aw) = packed else { return Ok(None) };
+        let p = &aw.packed;
         let (rows, in_dim) = x2.dims2()?;
         if in_dim != p.dims().1 {
             return Ok(None); // a shape error: candle's matmul reports it
         }
-        let xs = x2.flatten_all()?.to_vec1::<f32>()?;
-        let bias = match &self.bias {
-            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
-            None => None,
-        };
-        let Some(y) = amx::matmul(&xs, rows, p, bias.as_deref()) else {
+        let y = super::cpu::cpu_f32_slice(x2, |xs| amx::matmul(xs, rows, p, aw.bias.as_deref()));
+        let Some(Some(y)) = y else {
             return Ok(None);
         };
         Ok(Some(Tensor::from_vec(y, (rows, p.dims().0), x2.device())?))
