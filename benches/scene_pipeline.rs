@@ -259,7 +259,7 @@ fn main() {
     println!("PCA (vs naive projection):");
     let s = time(|| pca::project(&g, None).unwrap());
     row(
-        "  per-frame PCA (fit 4096 px + project)",
+        "  per-frame PCA (fit, project, 3x3 re-diagonalise)",
         &s,
         &naive,
         "naive",

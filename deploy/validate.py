@@ -34,6 +34,8 @@ COUNTERS = {
     "bevvlm_cancelled_total": set(),
     "bevvlm_generated_tokens_total": set(),
     "bevvlm_fallback_total": {"reason"},
+    "bevvlm_deadline_cut_total": set(),
+    "bevvlm_upload_timeouts_total": set(),
 }
 HISTOGRAMS = {
     "bevvlm_request_duration_seconds": {"method"},
@@ -46,6 +48,7 @@ GAUGES = {
     "bevvlm_queue_depth": set(),
     "bevvlm_model_info": {"model_id", "planner"},
     "bevvlm_ready": set(),
+    "bevvlm_uploads_in_progress": set(),
 }
 LABEL_VALUES = {
     "stage": {"decode", "pca", "render", "queue", "vision", "prefill", "decode_tokens", "plan"},
@@ -54,7 +57,9 @@ LABEL_VALUES = {
                "bevvlm.v1.Planner/GetModelInfo", "bevvlm.v1.Planner/PlanStream",
                "grpc.health.v1.Health/Check", "grpc.health.v1.Health/Watch", "other"},
 }
-REASON_VALUES = {"bevvlm_rejected_total": {"queue_full", "deadline", "unavailable"}}
+REASON_VALUES = {
+    "bevvlm_rejected_total": {"queue_full", "connection_uploads", "deadline", "unavailable"}
+}
 GRPC_CODES = {
     "OK", "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND",
     "ALREADY_EXISTS", "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED",

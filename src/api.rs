@@ -4,6 +4,7 @@
 //! service answers is produced here or by [`crate::scene::tensor::decode`], with the proto path of
 //! the offending field (e.g. `map_elements[3].points[1].x`).
 
+use crate::batcher::Priority;
 use crate::error::{Error, Result};
 use crate::proto;
 use crate::scene::geometry::{ego_to_global, global_to_ego, quat_norm};
@@ -24,6 +25,9 @@ pub struct Limits {
     pub max_points_per_element: usize,
     pub max_total_points: usize,
 }
+
+/// Longest accepted `request_id`, bytes.
+pub const MAX_REQUEST_ID_BYTES: usize = 256;
 
 impl Default for Limits {
     fn default() -> Self {
@@ -46,6 +50,14 @@ impl Limits {
             max_channels: self.tensor.max_channels as u32,
             max_map_elements: self.max_map_elements as u32,
             max_points_per_element: self.max_points_per_element as u32,
+            max_total_points: self.max_total_points as u32,
+            max_tensor_values: self.tensor.max_values as u64,
+            max_request_id_bytes: MAX_REQUEST_ID_BYTES as u32,
+            max_speed_mps: MAX_SPEED_MPS,
+            max_accel_mps2: MAX_ACCEL_MPS2,
+            max_yaw_rate: MAX_YAW_RATE,
+            max_coordinate_m: MAX_COORD_M,
+            max_quaternion_norm_error: QUAT_NORM_TOL,
         }
     }
 }
@@ -287,11 +299,52 @@ pub fn bev_from_proto(
     tensor::decode(&raw, limits)
 }
 
+/// Checks the client's `request_id`: it is echoed back and written to logs, so it is bounded
+/// and may not hold control or invisible formatting characters (a newline in it would forge a
+/// log line).
+pub fn request_id(id: &str) -> Result<()> {
+    if id.len() > MAX_REQUEST_ID_BYTES {
+        return Err(Error::invalid(
+            "request_id",
+            format!(
+                "{} bytes, longer than {MAX_REQUEST_ID_BYTES} bytes",
+                id.len()
+            ),
+        ));
+    }
+    if let Some((i, ch)) = id
+        .char_indices()
+        .find(|(_, ch)| crate::logsafe::needs_escape(*ch))
+    {
+        return Err(Error::invalid(
+            "request_id",
+            format!(
+                "contains the control or formatting character U+{:04X} at byte {i}; use printable characters",
+                ch as u32
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The queueing priority; unknown values are refused like every other enum (NORMAL is the
+/// proto default, so an unset field is NORMAL).
+pub fn priority(raw: i32) -> Result<Priority> {
+    match proto::Priority::try_from(raw) {
+        Ok(proto::Priority::Normal) => Ok(Priority::Normal),
+        Ok(proto::Priority::High) => Ok(Priority::High),
+        Ok(proto::Priority::Low) => Ok(Priority::Low),
+        Err(_) => Err(Error::invalid(
+            "priority",
+            format!("unknown enum value {raw} (NORMAL = 0, HIGH = 1, LOW = 2)"),
+        )),
+    }
+}
+
 /// Validates a whole request into a [`Scene`]; map elements are brought into the EGO frame.
 pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<Scene> {
-    if req.request_id.len() > 256 {
-        return Err(Error::invalid("request_id", "longer than 256 bytes"));
-    }
+    request_id(&req.request_id)?;
+    priority(req.priority)?;
     let Some(bev) = req.bev.as_ref() else {
         return Err(Error::invalid("bev", "must be set"));
     };

@@ -16,6 +16,7 @@
 //! - [`loadtest`]: the load generator behind `bevvlm loadtest` (closed / open loop, `/metrics` deltas).
 //! - [`model`]: Qwen2.5-VL in candle (vision tower, M-RoPE decoder, generation).
 //! - [`error`]: the error enum and its gRPC mapping.
+//! - [`logsafe`]: client strings escaped and capped on their way into a log line.
 
 pub mod api;
 pub mod batcher;
@@ -23,6 +24,7 @@ pub mod cli;
 pub mod error;
 pub mod eval;
 pub mod loadtest;
+pub mod logsafe;
 pub mod metrics;
 pub mod model;
 pub mod planner;

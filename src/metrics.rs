@@ -44,6 +44,14 @@ pub struct Metrics {
     pub rejected: IntCounterVec,
     /// `bevvlm_expired_total`: deadline passed while queued (answered, never computed).
     pub expired: IntCounter,
+    /// `bevvlm_deadline_cut_total`: calls answered DEADLINE_EXCEEDED by the deadline layer
+    /// because the client's deadline passed mid-call (upload, preparation or compute).
+    pub deadline_cut: IntCounter,
+    /// `bevvlm_upload_timeouts_total`: calls whose request body did not arrive within the
+    /// upload timeout (stalled or too slow uploads), answered DEADLINE_EXCEEDED.
+    pub upload_timeouts: IntCounter,
+    /// `bevvlm_uploads_in_progress`: admitted unary calls whose request body is still arriving.
+    pub uploads_in_progress: IntGauge,
     /// `bevvlm_cancelled_total`: client went away before its batch started.
     pub cancelled: IntCounter,
     /// `bevvlm_refusal_duration_seconds{code}`: receipt to the answer of a Plan call refused at
@@ -129,7 +137,7 @@ impl Metrics {
         let rejected = IntCounterVec::new(
             Opts::new(
                 "bevvlm_rejected_total",
-                "Requests refused at admission, by reason (queue_full, deadline, unavailable)",
+                "Requests refused at admission, by reason (queue_full, connection_uploads, deadline, unavailable)",
             ),
             &["reason"],
         )
@@ -156,6 +164,21 @@ impl Metrics {
             "Requests whose client went away before their batch started",
         )
         .expect("valid metric");
+        let deadline_cut = IntCounter::new(
+            "bevvlm_deadline_cut_total",
+            "Calls answered DEADLINE_EXCEEDED because the client's deadline passed mid-call",
+        )
+        .expect("valid metric");
+        let upload_timeouts = IntCounter::new(
+            "bevvlm_upload_timeouts_total",
+            "Calls whose request body did not arrive within the upload timeout",
+        )
+        .expect("valid metric");
+        let uploads_in_progress = IntGauge::new(
+            "bevvlm_uploads_in_progress",
+            "Admitted unary calls whose request body is still arriving",
+        )
+        .expect("valid metric");
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(request_duration.clone()),
@@ -172,6 +195,9 @@ impl Metrics {
             Box::new(expired.clone()),
             Box::new(cancelled.clone()),
             Box::new(refusal_duration.clone()),
+            Box::new(deadline_cut.clone()),
+            Box::new(upload_timeouts.clone()),
+            Box::new(uploads_in_progress.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -190,6 +216,9 @@ impl Metrics {
             batch_size,
             rejected,
             expired,
+            deadline_cut,
+            upload_timeouts,
+            uploads_in_progress,
             cancelled,
             refusal_duration,
         }

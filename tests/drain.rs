@@ -6,14 +6,16 @@
 //! connection refused after exit); no call hangs; after the signal, health never reports SERVING
 //! again (NOT_SERVING, or the connection is refused).
 
-use std::net::TcpListener;
-use std::process::{Child, Command, Stdio};
+mod common;
+
+use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use bevvlm::proto::PlanRequest;
 use bevvlm::proto::planner_client::PlannerClient;
+use common::ServerProcess;
 use tonic::Code;
 use tonic::transport::{Channel, Endpoint};
 use tonic_health::pb::HealthCheckRequest;
@@ -27,36 +29,8 @@ const CALL_DEADLINE: Duration = Duration::from_secs(10);
 /// Client-side hard bound: a call still running after this counts as hung.
 const HANG_BOUND: Duration = Duration::from_secs(15);
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Kills the server if the test fails before it exits.
-struct ChildGuard(Child);
-
-impl Drop for ChildGuard {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
 fn request(seed: u64) -> PlanRequest {
-    let cfg = bevvlm::synth::SynthConfig {
-        channels: 64,
-        grid: 100,
-        cell_m: 1.0,
-        ..Default::default()
-    };
-    let kind =
-        bevvlm::synth::ScenarioKind::ALL[seed as usize % bevvlm::synth::ScenarioKind::ALL.len()];
-    bevvlm::synth::generate(kind, seed, &cfg).request.unwrap()
+    common::synth_request(seed, 100, 64)
 }
 
 #[derive(Default)]
@@ -69,6 +43,8 @@ struct Counts {
     hung: AtomicU64,
     /// Refusals by code and message.
     refusals: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
+    /// Accepted but not OK, by code and message (with the time since the signal).
+    others: std::sync::Mutex<Vec<String>>,
 }
 
 /// Whether an error means the call was never admitted (so it needs no OK):
@@ -101,26 +77,21 @@ async fn health_status(ch: Channel) -> Result<i32, tonic::Status> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_load_drains_and_exits_zero() {
-    let grpc_port = free_port();
-    let metrics_port = free_port();
-    let log = std::env::temp_dir().join(format!("bevvlm-drain-{}.log", std::process::id()));
-    let mut guard = ChildGuard(
-        Command::new(env!("CARGO_BIN_EXE_bevvlm"))
-            .args(["serve", "--planner", "lane-follow", "--max-batch-size", "1"])
-            .arg("--grpc-addr")
-            .arg(format!("127.0.0.1:{grpc_port}"))
-            .arg("--metrics-addr")
-            .arg(format!("127.0.0.1:{metrics_port}"))
-            .args(["--drain-timeout-s", &DRAIN_TIMEOUT_S.to_string()])
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&log).unwrap())
-            .spawn()
-            .expect("spawn bevvlm serve"),
+    // The server binds port 0 and its log names the ports: no race with another process
+    // taking a port picked here before the server binds it.
+    let mut guard = ServerProcess::spawn(
+        &[
+            "--planner",
+            "lane-follow",
+            "--max-batch-size",
+            "1",
+            "--drain-timeout-s",
+            &DRAIN_TIMEOUT_S.to_string(),
+        ],
+        "warn,bevvlm=info",
     );
-    let pid = guard.0.id();
-    let endpoint = Endpoint::from_shared(format!("http://127.0.0.1:{grpc_port}"))
+    let pid = guard.pid();
+    let endpoint = Endpoint::from_shared(format!("http://{}", guard.grpc))
         .unwrap()
         .connect_timeout(Duration::from_secs(1));
 
@@ -128,9 +99,9 @@ async fn sigterm_under_load_drains_and_exits_zero() {
     let t = Instant::now();
     loop {
         assert!(
-            guard.0.try_wait().unwrap().is_none(),
+            guard.child.try_wait().unwrap().is_none(),
             "server exited early; log: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
+            guard.log_text()
         );
         if let Ok(ch) = endpoint.connect().await
             && health_status(ch).await.ok() == Some(ServingStatus::Serving as i32)
@@ -188,7 +159,14 @@ async fn sigterm_under_load_drains_and_exits_zero() {
                         tokio::time::sleep(Duration::from_millis(20)).await;
                     }
                     Ok(Err(s)) => {
-                        eprintln!("task {task}: not served: {:?}: {}", s.code(), s.message());
+                        let what = format!(
+                            "task {task}: not served: {:?}: {} (signalled: {})",
+                            s.code(),
+                            s.message(),
+                            signalled.load(Ordering::Acquire)
+                        );
+                        eprintln!("{what}");
+                        counts.others.lock().unwrap().push(what);
                         counts.other.fetch_add(1, Ordering::Relaxed);
                     }
                 }
@@ -221,7 +199,7 @@ async fn sigterm_under_load_drains_and_exits_zero() {
     let mut first_not_serving: Option<Duration> = None;
     let mut health_seen = Vec::new();
     let exit = loop {
-        if let Some(st) = guard.0.try_wait().unwrap() {
+        if let Some(st) = guard.child.try_wait().unwrap() {
             break Some(st);
         }
         if t_sig.elapsed() > Duration::from_secs(DRAIN_TIMEOUT_S + 5) {
@@ -280,8 +258,7 @@ async fn sigterm_under_load_drains_and_exits_zero() {
         exit_after.as_secs_f64(),
         DRAIN_TIMEOUT_S,
     );
-    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
-    let _ = std::fs::remove_file(&log);
+    let log_text = guard.log_text();
     let exit = exit.unwrap_or_else(|| panic!("no exit within the drain bound; log:\n{log_text}"));
     assert!(exit.success(), "exit status {exit:?}; log:\n{log_text}");
     assert!(
@@ -289,7 +266,12 @@ async fn sigterm_under_load_drains_and_exits_zero() {
         "exit took {exit_after:?}"
     );
     assert_eq!(c(&counts.hung), 0, "calls hung");
-    assert_eq!(c(&counts.other), 0, "accepted calls not answered OK");
+    assert_eq!(
+        c(&counts.other),
+        0,
+        "accepted calls not answered OK: {:?}; log:\n{log_text}",
+        counts.others.lock().unwrap()
+    );
     assert_eq!(
         c(&counts.unavailable_before_signal),
         0,

@@ -35,6 +35,19 @@ spec:
             summary: bevvlm queue above 80% of capacity
             description: 'Pod {{ $labels.pod }} in {{ $labels.namespace }} has had {{ $value | printf "%.0f" }} requests queued on average (capacity 64). The autoscaler may be at maxReplicas or pods may be slow to start.'
 
+        - alert: BevvlmStalledUploads
+          # Request bodies that did not arrive within BEVVLM_UPLOAD_TIMEOUT_MS: broken or very
+          # slow client links, or a client holding streams open (such clients also show up as
+          # bevvlm_rejected_total{reason="connection_uploads"} once they exceed
+          # BEVVLM_MAX_UPLOADS_PER_CONNECTION).
+          expr: sum by (namespace) (rate(bevvlm_upload_timeouts_total[5m])) > 0.1
+          for: 10m
+          labels:
+            severity: warning
+          annotations:
+            summary: bevvlm clients are stalling uploads
+            description: 'In {{ $labels.namespace }}, {{ $value | printf "%.2f" }} Plan/Render uploads per second timed out over the last 5 minutes.'
+
         - alert: BevvlmQueueFullRejections
           expr: sum by (namespace) (rate(bevvlm_rejected_total{reason="queue_full"}[5m])) > 0
           for: 5m

@@ -109,6 +109,15 @@ pub struct PlannerArgs {
     /// compute, so rejections and health checks stay fast under load; 0 disables.
     #[arg(long, env = "BEVVLM_COMPUTE_NICE", default_value_t = 10)]
     pub compute_nice: i32,
+    /// Longest a Plan / Render request body may take to arrive after its headers,
+    /// milliseconds; a slower or stalled upload is answered DEADLINE_EXCEEDED and counted
+    /// (`bevvlm_upload_timeouts_total`).
+    #[arg(long, env = "BEVVLM_UPLOAD_TIMEOUT_MS", default_value_t = 10_000)]
+    pub upload_timeout_ms: u64,
+    /// Plan / Render request bodies one connection may have arriving at once; more are
+    /// refused with RESOURCE_EXHAUSTED (so stalled uploads cannot hold the server).
+    #[arg(long, env = "BEVVLM_MAX_UPLOADS_PER_CONNECTION", default_value_t = 32)]
+    pub max_uploads_per_connection: usize,
     /// Vision-tower and prefill matmuls on CPU: f32, or amx-bf16 (2-4x faster on AMX CPUs).
     #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "f32")]
     pub cpu_matmul: CpuMatmul,
@@ -207,6 +216,10 @@ impl PlannerArgs {
             },
             compute_threads: self.compute_threads,
             compute_nice: self.compute_nice,
+            uploads: crate::server::admission::UploadPolicy {
+                timeout: Duration::from_millis(self.upload_timeout_ms.max(1)),
+                max_per_connection: self.max_uploads_per_connection.max(1),
+            },
             ..Default::default()
         }
     }

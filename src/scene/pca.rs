@@ -24,10 +24,22 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use super::{AxisDir, BevGrid};
 use crate::error::{Error, Result};
 
-/// Pixels sampled from a frame for a per-frame fit. The covariance costs `samples * C^2 / 2`
-/// multiply-adds; 4096 keeps a 256-channel fit to a few milliseconds while sampling every ~10th
-/// pixel of a 200 x 200 grid.
+/// Fewest pixels a per-frame fit samples (all of them in smaller frames).
 pub const PER_FRAME_SAMPLES: usize = 4096;
+
+/// Multiply-adds (`pixels * C^2`) a per-frame fit's covariance may cost. Frames within it are
+/// fitted on every pixel, so their components are exactly the top eigenvectors of the frame's
+/// covariance (a 200 x 200 frame up to C = 81); larger ones on an evenly strided sample of
+/// `budget / C^2` pixels (at least [`PER_FRAME_SAMPLES`]). The budget is what the 4096-pixel
+/// sample of a 256-channel frame costs: a few milliseconds.
+pub const PER_FRAME_GRAM_BUDGET: usize = PER_FRAME_SAMPLES * 256 * 256;
+
+/// Pixels a per-frame fit of an `n`-pixel, `c`-channel frame uses.
+pub fn per_frame_samples(n: usize, c: usize) -> usize {
+    (PER_FRAME_GRAM_BUDGET / (c * c).max(1))
+        .max(PER_FRAME_SAMPLES)
+        .min(n)
+}
 
 /// Normalisation percentiles: projections are clipped to the 1st..99th percentile before being
 /// scaled to 0..255, so a few extreme cells cannot wash out the whole image.
@@ -347,13 +359,18 @@ impl PcaBasis {
 /// Projects `grid` to RGB.
 ///
 /// With a frozen `basis`, its mean, components and `lo..hi` ranges are used as they are
-/// (`bev.shape` error on a channel-count mismatch). Without one, a basis is fitted on
-/// [`PER_FRAME_SAMPLES`] pixels of this frame and normalised by this frame's percentiles
-/// (`frozen = false`).
+/// (`bev.shape` error on a channel-count mismatch). Without one, a basis is fitted on this
+/// frame (every pixel, or [`per_frame_samples`] of them in a large frame) and normalised by
+/// this frame's percentiles (`frozen = false`); the three components are then re-diagonalised
+/// on every pixel of the frame (Rayleigh-Ritz in their span), so they are ordered by the
+/// variance the image actually shows: per-frame `explained_variance` is always descending, and
+/// where the fit took every pixel the components are the top three eigenvectors of the
+/// frame's covariance.
 ///
 /// `explained_variance[k]` is, in both modes, the variance of this frame's pixels along
 /// component `k` divided by the frame's total variance (sum over channels), i.e. how much of
-/// *this* frame the image shows.
+/// *this* frame the image shows. (With a frozen basis it follows the basis's order, which
+/// need not be this frame's.)
 pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
     check_grid(grid, "bev")?;
     let c = grid.channels;
@@ -373,7 +390,7 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
             (b, true)
         }
         None => {
-            let f = fit_core(&[grid], PER_FRAME_SAMPLES);
+            let f = fit_core(&[grid], per_frame_samples(n, c));
             owned = PcaBasis {
                 mean: f.mean.iter().map(|&v| v as f32).collect(),
                 components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
@@ -387,16 +404,26 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
     let mut proj = vec![0f32; 3 * n];
     let stats = project_all(grid, b, &mut proj);
     let total = stats.total_variance();
-    let mut explained = [0f32; 3];
-    for (k, e) in explained.iter_mut().enumerate() {
-        let m = stats.proj_sum[k] / n as f64;
-        let var = (stats.proj_sq[k] / n as f64 - m * m).max(0.0);
-        *e = if total > 0.0 {
-            (var / total).min(1.0) as f32
+    let cov = stats.covariance();
+    let var = if frozen {
+        [cov[0][0], cov[1][1], cov[2][2]]
+    } else {
+        let (vals, rot) = rayleigh_ritz(&cov, &b.components);
+        for p in proj.chunks_exact_mut(3) {
+            let q = [p[0] as f64, p[1] as f64, p[2] as f64];
+            for (k, out) in p.iter_mut().enumerate() {
+                *out = (rot[0][k] * q[0] + rot[1][k] * q[1] + rot[2][k] * q[2]) as f32;
+            }
+        }
+        vals
+    };
+    let explained = var.map(|v| {
+        if total > 0.0 {
+            (v.max(0.0) / total).min(1.0) as f32
         } else {
             0.0
-        };
-    }
+        }
+    });
 
     let (lo, hi) = if frozen {
         (b.lo, b.hi)
@@ -513,6 +540,8 @@ struct ProjStats {
     /// Per-component sum and sum of squares of the projections.
     proj_sum: [f64; 3],
     proj_sq: [f64; 3],
+    /// Sums of the products of projections 0*1, 0*2, 1*2.
+    proj_cross: [f64; 3],
     /// Sum over pixels of `|x - mean|^2`, and per-channel sums of `x - mean`.
     sq: f64,
     chan_sum: Vec<f64>,
@@ -527,6 +556,102 @@ impl ProjStats {
         let bias: f64 = self.chan_sum.iter().map(|s| (s / n) * (s / n)).sum();
         (self.sq / n - bias).max(0.0)
     }
+
+    /// Covariance of the three projections over the frame's pixels.
+    fn covariance(&self) -> [[f64; 3]; 3] {
+        let n = self.n.max(1) as f64;
+        let m = self.proj_sum.map(|s| s / n);
+        let mut c = [[0f64; 3]; 3];
+        for k in 0..3 {
+            c[k][k] = self.proj_sq[k] / n - m[k] * m[k];
+        }
+        for (x, (i, j)) in [(0, 1), (0, 2), (1, 2)].into_iter().enumerate() {
+            let v = self.proj_cross[x] / n - m[i] * m[j];
+            c[i][j] = v;
+            c[j][i] = v;
+        }
+        c
+    }
+}
+
+/// Rayleigh-Ritz in the span of three components: the eigen-decomposition of the 3 x 3
+/// covariance `cov` of the projections onto `components`. Returns the variances along the new
+/// directions (descending) and the rotation `rot` (new direction `k` = sum over `j` of
+/// `rot[j][k] * components[j]`), each direction signed like [`PcaBasis`] components (largest
+/// |entry| positive).
+fn rayleigh_ritz(cov: &[[f64; 3]; 3], components: &[Vec<f32>; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let (vals, mut rot) = sym3_eigen(*cov);
+    for k in 0..3 {
+        let dir = |i: usize| -> f64 {
+            (0..3)
+                .map(|j| rot[j][k] * components[j].get(i).copied().unwrap_or(0.0) as f64)
+                .sum()
+        };
+        let c = components[0].len();
+        let mut best = 0;
+        let mut best_abs = -1.0;
+        for i in 0..c {
+            let a = dir(i).abs();
+            if a > best_abs {
+                best_abs = a;
+                best = i;
+            }
+        }
+        if c > 0 && dir(best) < 0.0 {
+            for row in rot.iter_mut() {
+                row[k] = -row[k];
+            }
+        }
+    }
+    (vals, rot)
+}
+
+/// Eigenvalues (descending) and eigenvectors (the columns of the returned matrix) of a
+/// symmetric 3 x 3 matrix, by cyclic Jacobi rotations.
+fn sym3_eigen(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..50 {
+        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
+        let scale = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
+        if off <= f64::EPSILON * scale.max(f64::MIN_POSITIVE) {
+            break;
+        }
+        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
+            if a[p][q] == 0.0 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+            let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
+            let t = sign / (theta.abs() + theta.hypot(1.0));
+            let c = 1.0 / t.hypot(1.0);
+            let s = t * c;
+            // A <- J^T A J with J the rotation in the (p, q) plane; V <- V J.
+            for row in a.iter_mut() {
+                let (akp, akq) = (row[p], row[q]);
+                row[p] = c * akp - s * akq;
+                row[q] = s * akp + c * akq;
+            }
+            let (rp, rq) = (a[p], a[q]);
+            a[p] = std::array::from_fn(|k| c * rp[k] - s * rq[k]);
+            a[q] = std::array::from_fn(|k| s * rp[k] + c * rq[k]);
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let d = [a[0][0], a[1][1], a[2][2]];
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&i, &j| d[j].total_cmp(&d[i]));
+    let vals = order.map(|i| d[i]);
+    let mut vecs = [[0f64; 3]; 3];
+    for (k, &i) in order.iter().enumerate() {
+        for r in 0..3 {
+            vecs[r][k] = v[r][i];
+        }
+    }
+    (vals, vecs)
 }
 
 /// Projects every pixel onto the three components (`out`: 3 values per pixel) in one pass over
@@ -538,6 +663,7 @@ fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
     let mut stats = ProjStats {
         proj_sum: [0.0; 3],
         proj_sq: [0.0; 3],
+        proj_cross: [0.0; 3],
         sq: 0.0,
         chan_sum: vec![0.0; c],
         n: grid.rows * grid.cols,
@@ -565,6 +691,10 @@ fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
                 *s += v as f64;
                 *q += (v as f64) * (v as f64);
             }
+            let d = p.map(|v| v as f64);
+            stats.proj_cross[0] += d[0] * d[1];
+            stats.proj_cross[1] += d[0] * d[2];
+            stats.proj_cross[2] += d[1] * d[2];
         }
         stats.sq += row_sq;
         for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
@@ -1145,6 +1275,220 @@ mod tests {
     fn cos(a: &[f32], b: &[f64]) -> f64 {
         let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
         dot64(&a, b) / (dot64(&a, &a) * dot64(b, b)).sqrt()
+    }
+
+    /// The generator of `tools/pca/make_fixtures.py`: counter-based SplitMix64, Box-Muller.
+    mod numpy_ref {
+        const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+        fn mix(seed: u64, i: u64) -> u64 {
+            let mut z = seed.wrapping_add((i + 1).wrapping_mul(GAMMA));
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^ (z >> 31)
+        }
+
+        fn uniform(seed: u64, i: u64) -> f64 {
+            ((mix(seed, i) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+
+        fn gaussian(seed: u64, i: u64) -> f64 {
+            let (u1, u2) = (uniform(seed, 2 * i), uniform(seed, 2 * i + 1));
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+        }
+
+        fn dct(c: usize, k: usize, ch: usize) -> f64 {
+            let v = (std::f64::consts::PI * (ch as f64 + 0.5) * k as f64 / c as f64).cos();
+            v * if k == 0 {
+                (1.0 / c as f64).sqrt()
+            } else {
+                (2.0 / c as f64).sqrt()
+            }
+        }
+
+        /// `n` pixels x `c` channels, as `tensor()` in the script.
+        pub fn tensor(kind: &str, c: usize, n: usize, seed: u64) -> Vec<f32> {
+            let (sd, noise, offset): (Option<[f64; 3]>, f64, f64) = match kind {
+                "random" => (None, 1.0, 0.0),
+                "low_rank" => (Some([4.0, 2.5, 1.5]), 0.1, 0.0),
+                "near_degenerate" => (Some([2.0, 1.995, 1.2]), 0.1, 0.0),
+                "large_offset" => (Some([4.0, 2.5, 1.5]), 0.1, 1000.0),
+                other => panic!("unknown case kind {other}"),
+            };
+            let dirs: Vec<[f64; 3]> = (0..c)
+                .map(|ch| [dct(c, 0, ch), dct(c, 1, ch), dct(c, 2, ch)])
+                .collect();
+            let mut out = Vec::with_capacity(n * c);
+            for p in 0..n {
+                let lat =
+                    sd.map(|sd| [0, 1, 2].map(|j| gaussian(seed + 1, (p * 3 + j) as u64) * sd[j]));
+                for (ch, dir) in dirs.iter().enumerate() {
+                    let mut x = noise * gaussian(seed, (p * c + ch) as u64);
+                    if let Some(l) = lat {
+                        for j in 0..3 {
+                            x += l[j] * dir[j];
+                        }
+                    }
+                    if offset != 0.0 {
+                        x += offset * (1.0 + ch as f64 / c as f64);
+                    }
+                    out.push(x as f32);
+                }
+            }
+            out
+        }
+    }
+
+    /// Components with an eigenvalue separated from its neighbours by at least this fraction
+    /// of the largest are compared by direction; closer ones are only defined as a subspace.
+    const SEPARATED: f64 = 1e-3;
+
+    #[test]
+    fn matches_numpy_eigh() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/pca/eigh.json");
+        let text = std::fs::read_to_string(path).expect("run tools/pca/make_fixtures.py");
+        let fx: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let mut report = Vec::new();
+        for case in fx["cases"].as_array().unwrap() {
+            let kind = case["kind"].as_str().unwrap();
+            let c = case["channels"].as_u64().unwrap() as usize;
+            let rows = case["rows"].as_u64().unwrap() as usize;
+            let cols = case["cols"].as_u64().unwrap() as usize;
+            let seed = case["seed"].as_u64().unwrap();
+            let name = format!("{kind} C={c} {rows}x{cols}");
+            let data = numpy_ref::tensor(kind, c, rows * cols, seed);
+            // The same numbers as numpy's.
+            let sum: f64 = data.iter().map(|&v| v as f64).sum();
+            let want_sum = case["checksum"]["sum"].as_f64().unwrap();
+            let want_sq = case["checksum"]["sum_sq"].as_f64().unwrap();
+            let sq: f64 = data.iter().map(|&v| (v as f64) * (v as f64)).sum();
+            assert!(
+                (sum - want_sum).abs() <= 1e-9 * want_sq.sqrt() * (data.len() as f64).sqrt()
+                    && (sq - want_sq).abs() <= 1e-9 * want_sq,
+                "{name}: tensor differs from numpy's ({sum} vs {want_sum}, {sq} vs {want_sq})"
+            );
+            for (i, f) in case["checksum"]["first"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .enumerate()
+            {
+                assert_eq!(data[i], f.as_f64().unwrap() as f32, "{name}: value {i}");
+            }
+            let ev: Vec<f64> = case["explained"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let comps: Vec<Vec<f64>> = case["components"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| {
+                    v.as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap())
+                        .collect()
+                })
+                .collect();
+            let separated = |k: usize| {
+                let left = k == 0 || ev[k - 1] - ev[k] >= SEPARATED * ev[0];
+                let right = k + 1 >= ev.len() || ev[k] - ev[k + 1] >= SEPARATED * ev[0];
+                left && right
+            };
+            let grid = BevGrid {
+                rows,
+                cols,
+                channels: c,
+                data,
+                frame: GridFrame::forward_up(Extent::default()),
+            };
+
+            // Frozen fit on every pixel: numpy's top three, in order, signed by convention.
+            let (basis, fit_ev) = PcaBasis::fit([&grid], usize::MAX).unwrap();
+            let mut worst_ev = 0f64;
+            let mut worst_cos = 1f64;
+            for k in 0..3.min(c) {
+                let d = (fit_ev[k] as f64 - ev[k]).abs();
+                worst_ev = worst_ev.max(d);
+                assert!(
+                    d <= 1e-4,
+                    "{name}: frozen fit explained[{k}] {} vs numpy {}",
+                    fit_ev[k],
+                    ev[k]
+                );
+                if separated(k) {
+                    let ck = cos(&basis.components[k], &comps[k]);
+                    worst_cos = worst_cos.min(ck);
+                    assert!(ck >= 0.9999, "{name}: frozen fit component {k}: cos {ck}");
+                }
+            }
+            assert!(
+                fit_ev[0] >= fit_ev[1] && fit_ev[1] >= fit_ev[2],
+                "{name}: {fit_ev:?}"
+            );
+
+            // Per-frame: always descending; numpy's values where the fit takes every pixel;
+            // in a large frame (a strided sample) Ritz values, never above numpy's.
+            let img = project(&grid, None).unwrap();
+            let pf = img.explained_variance;
+            assert!(pf[0] >= pf[1] && pf[1] >= pf[2], "{name}: per-frame {pf:?}");
+            let exact = per_frame_samples(rows * cols, c) == rows * cols;
+            let mut worst_pf = 0f64;
+            for k in 0..3.min(c) {
+                let d = pf[k] as f64 - ev[k];
+                worst_pf = worst_pf.max(d.abs());
+                // A strided sample finds a structured spectrum's directions as well (measured:
+                // within 6e-5); an isotropic one's top three are sample noise (4.7e-4 below).
+                if exact || kind != "random" {
+                    assert!(
+                        d.abs() <= 1e-4,
+                        "{name}: per-frame explained[{k}] {} vs {}",
+                        pf[k],
+                        ev[k]
+                    );
+                } else {
+                    assert!(
+                        d <= 1e-5,
+                        "{name}: per-frame explained[{k}] {} above numpy {}",
+                        pf[k],
+                        ev[k]
+                    );
+                }
+            }
+            report.push(format!(
+                "{name:<28} frozen |dEV| {worst_ev:.1e} min cos {worst_cos:.7}  per-frame ({}) |dEV| {worst_pf:.1e}",
+                if exact { "every pixel" } else { "sampled" }
+            ));
+        }
+        println!("{}", report.join("\n"));
+    }
+
+    #[test]
+    fn sym3_eigen_sorts_and_diagonalises() {
+        // Q diag(1, 5, 3) Q^T for a rotation Q: eigenvalues 5, 3, 1 in that order.
+        let (c, s) = (0.6f64, 0.8f64);
+        let q = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        let d = [1.0, 5.0, 3.0];
+        let mut a = [[0f64; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                a[i][j] = (0..3).map(|k| q[i][k] * d[k] * q[j][k]).sum();
+            }
+        }
+        let (vals, vecs) = sym3_eigen(a);
+        for (got, want) in vals.iter().zip([5.0, 3.0, 1.0]) {
+            assert!((got - want).abs() < 1e-12, "{vals:?}");
+        }
+        for k in 0..3 {
+            // A v = lambda v.
+            for i in 0..3 {
+                let av: f64 = (0..3).map(|j| a[i][j] * vecs[j][k]).sum();
+                assert!((av - vals[k] * vecs[i][k]).abs() < 1e-12);
+            }
+        }
     }
 
     #[test]

@@ -7,6 +7,7 @@
 //! then the listeners close.
 
 pub mod admission;
+pub mod deadline;
 pub mod layers;
 pub mod memory;
 pub mod service;
@@ -69,6 +70,8 @@ pub struct ServerConfig {
     /// so that admission, rejections and health checks stay fast while a batch runs. The
     /// preparation threads (decode, PCA, render) run at half of it.
     pub compute_nice: i32,
+    /// How request bodies must arrive (upload timeout, bodies per connection).
+    pub uploads: admission::UploadPolicy,
 }
 
 impl Default for ServerConfig {
@@ -85,6 +88,7 @@ impl Default for ServerConfig {
             tls: None,
             compute_threads: 0,
             compute_nice: 10,
+            uploads: admission::UploadPolicy::default(),
         }
     }
 }
@@ -302,7 +306,8 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         );
         let server = grpc_builder
             .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
-            .layer(admission::AdmissionLayer::new(state.clone()))
+            .layer(deadline::DeadlineLayer::new(metrics.clone()))
+            .layer(admission::AdmissionLayer::new(state.clone(), cfg.uploads))
             .add_service(health_svc)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -3,9 +3,8 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-use tokio::sync::OwnedSemaphorePermit;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
@@ -15,9 +14,11 @@ use crate::proto;
 use crate::proto::planner_server::Planner as PlannerApi;
 use crate::scene::render;
 
-use crate::batcher::Priority;
+use crate::logsafe::LogSafe;
 
-use super::admission::Admitted;
+/// Longest error message written to the log per failed request (messages can quote input).
+const MAX_LOGGED_ERROR_BYTES: usize = 512;
+
 use super::state::{AppState, RequestMeta};
 
 /// The gRPC service; cheap to clone.
@@ -32,39 +33,13 @@ impl PlannerService {
     }
 }
 
-/// Parses a `grpc-timeout` header value ("<= 8 digits><H|M|S|m|u|n>").
-pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
-    if v.len() < 2 || v.len() > 9 {
-        return None;
-    }
-    let (digits, unit) = v.split_at(v.len() - 1);
-    let n: u64 = digits.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n.saturating_mul(3600)),
-        "M" => Duration::from_secs(n.saturating_mul(60)),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
-}
-
 /// The client's deadline, from `grpc-timeout`.
 fn deadline<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
     req.metadata()
         .get("grpc-timeout")
         .and_then(|v| v.to_str().ok())
-        .and_then(parse_grpc_timeout)
+        .and_then(super::deadline::parse_grpc_timeout)
         .map(|d| received + d)
-}
-
-fn priority(raw: i32) -> Priority {
-    match proto::Priority::try_from(raw) {
-        Ok(proto::Priority::High) => Priority::High,
-        Ok(proto::Priority::Low) => Priority::Low,
-        _ => Priority::Normal,
-    }
 }
 
 /// One Plan request end to end (shared by `Plan` and `PlanStream`): prepare on the prepare pool
@@ -74,9 +49,8 @@ async fn plan_one(
     req: proto::PlanRequest,
     deadline: Option<Instant>,
     started: Instant,
-    permit: Option<OwnedSemaphorePermit>,
 ) -> Result<proto::PlanResponse> {
-    let _permit = state.enter(permit)?;
+    let _permit = state.enter()?;
     if let Some(d) = deadline
         && d <= Instant::now() + state.batcher.expected_latency()
     {
@@ -95,11 +69,11 @@ async fn plan_one(
         ));
     }
     let meta = RequestMeta::of(&req);
-    let span = tracing::info_span!("plan", request_id = %meta.request_id);
+    let span = tracing::info_span!("plan", request_id = %LogSafe::new(&meta.request_id));
     async move {
         let st = state.clone();
-        let res = async {
-            let prio = priority(req.priority);
+        let res: Result<proto::PlanResponse> = async {
+            let prio = crate::api::priority(req.priority)?;
             let prepared = state.on_prepare_pool(move || st.prepare(&req)).await?;
             let (prepared, out, plan_ms, queue_wait) = state.plan(prepared, prio, deadline).await?;
             Ok(state.response(
@@ -118,7 +92,10 @@ async fn plan_one(
                 fallback = r.fallback,
                 "planned"
             ),
-            Err(e) => tracing::warn!(error = %e, "plan failed"),
+            Err(e) => {
+                let e = e.to_string();
+                tracing::warn!(error = %LogSafe::capped(&e, MAX_LOGGED_ERROR_BYTES), "plan failed")
+            }
         }
         res
     }
@@ -137,14 +114,7 @@ impl PlannerApi for PlannerService {
     ) -> std::result::Result<Response<proto::PlanResponse>, Status> {
         let started = Instant::now();
         let deadline = deadline(&request, started);
-        let permit = Admitted::take(request.extensions());
-        let work = plan_one(
-            self.state.clone(),
-            request.into_inner(),
-            deadline,
-            started,
-            permit,
-        );
+        let work = plan_one(self.state.clone(), request.into_inner(), deadline, started);
         // Answer DEADLINE_EXCEEDED ourselves (a margin before the client's timer and tonic's
         // CANCELLED), also when the time runs out during preparation, not only in the queue.
         let resp = match deadline {
@@ -169,9 +139,9 @@ impl PlannerApi for PlannerService {
         request: Request<proto::PlanRequest>,
     ) -> std::result::Result<Response<proto::RenderResponse>, Status> {
         let started = Instant::now();
-        let _permit = self.state.enter(Admitted::take(request.extensions()))?;
+        let _permit = self.state.enter()?;
         let req = request.into_inner();
-        let span = tracing::info_span!("render", request_id = %req.request_id);
+        let span = tracing::info_span!("render", request_id = %LogSafe::new(&req.request_id));
         let st = self.state.clone();
         let resp = self
             .state
@@ -220,7 +190,7 @@ impl PlannerApi for PlannerService {
         tokio::spawn(async move {
             while let Some(msg) = incoming.next().await {
                 let item = match msg {
-                    Ok(req) => plan_one(state.clone(), req, None, Instant::now(), None)
+                    Ok(req) => plan_one(state.clone(), req, None, Instant::now())
                         .await
                         .map_err(Status::from),
                     Err(status) => Err(status),
@@ -234,21 +204,5 @@ impl PlannerApi for PlannerService {
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn grpc_timeout_units() {
-        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
-        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
-        assert_eq!(parse_grpc_timeout("1H"), Some(Duration::from_secs(3600)));
-        assert_eq!(parse_grpc_timeout("5u"), Some(Duration::from_micros(5)));
-        assert_eq!(parse_grpc_timeout("m"), None);
-        assert_eq!(parse_grpc_timeout("123456789m"), None);
-        assert_eq!(parse_grpc_timeout("10x"), None);
     }
 }

@@ -174,19 +174,28 @@ impl AppState {
         })
     }
 
-    /// The admission of one call: the permit the admission layer already took for it, else
-    /// UNAVAILABLE unless the server takes requests, then [`admit`](Self::admit).
-    pub fn enter(
-        &self,
-        admitted: Option<tokio::sync::OwnedSemaphorePermit>,
-    ) -> Result<tokio::sync::OwnedSemaphorePermit> {
-        match admitted {
-            Some(p) => Ok(p),
-            None => {
-                self.check_accepting()?;
-                self.admit()
-            }
+    /// The admission of one call whose request has fully arrived: UNAVAILABLE unless the
+    /// server takes requests, then [`admit`](Self::admit).
+    pub fn enter(&self) -> Result<tokio::sync::OwnedSemaphorePermit> {
+        self.check_accepting()?;
+        self.admit()
+    }
+
+    /// The door check of the admission layer, before a call's body is read: UNAVAILABLE
+    /// unless the server takes requests, RESOURCE_EXHAUSTED when no admission permit is free
+    /// (taking none: the permit is taken by [`enter`](Self::enter) once the body arrived).
+    pub fn check_capacity(&self) -> Result<()> {
+        self.check_accepting()?;
+        if self.admission.available_permits() == 0 {
+            self.metrics
+                .rejected
+                .with_label_values(&["queue_full"])
+                .inc();
+            return Err(Error::ResourceExhausted(
+                "too many requests in flight; retry later or on another replica".into(),
+            ));
         }
+        Ok(())
     }
 
     /// Fails with UNAVAILABLE unless the server takes requests.
