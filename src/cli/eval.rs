@@ -8,7 +8,8 @@ use std::time::Instant;
 use anyhow::Context;
 
 use crate::api::{self, Limits};
-use crate::eval::{self, Evaluation, Outcome};
+use crate::eval::ablation::{self, Ablation, MirrorStats};
+use crate::eval::{self, EvalSummary, Evaluation, Outcome};
 use crate::planner::baseline::{ConstantVelocity, LaneFollow};
 use crate::planner::{PlanInput, Planner};
 use crate::proto::{self, SceneRecord};
@@ -39,6 +40,11 @@ pub struct EvalArgs {
     /// Write the summaries as JSON.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
+    /// Also plan every scene with parts of its input removed or replaced (BEV only, HD map
+    /// only, prompt only, another scene's BEV) and mirrored, for the model and the baselines,
+    /// and print the ablation table (in-process planners only).
+    #[arg(long, conflicts_with = "addr")]
+    pub ablations: bool,
     /// Write a PNG grid of example scenes (one per scenario; plan green, ground truth orange).
     #[arg(long, default_value = "out/eval_examples.png")]
     pub grid_out: PathBuf,
@@ -211,6 +217,11 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut base_evals = vec![Evaluation::default(); baselines.len()];
     let mut examples: Vec<(String, image::RgbImage)> = Vec::new();
     let mut seen_scenarios = std::collections::BTreeSet::new();
+    // Ablations: [ablation][planner] (planner 0 = the main one, then the baselines).
+    let n_planners = 1 + baselines.len();
+    let mut abl_evals = vec![vec![Evaluation::default(); n_planners]; Ablation::ALL.len()];
+    let mut mirror_stats = vec![MirrorStats::default(); n_planners];
+    let mut prev_bev: Option<crate::scene::BevGrid> = None;
     for (i, rec) in recs.enumerate() {
         let rec = rec?;
         let req = rec.request.as_ref().context("record without request")?;
@@ -263,9 +274,54 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             examples.push((rec.scenario.clone(), img));
         }
         main_eval.add(&rec, &occ, &outcome)?;
+        let mut full_outcomes = vec![outcome];
         for ((_, b), e) in baselines.iter().zip(base_evals.iter_mut()) {
             let (o, _) = plan_local(b.as_ref(), None, &base_render, &scene);
             e.add(&rec, &occ, &o)?;
+            full_outcomes.push(o);
+        }
+        if args.ablations
+            && let Target::Local {
+                planner,
+                basis,
+                render,
+            } = &target
+        {
+            let mut planners: Vec<(&dyn Planner, Option<&PcaBasis>, &RenderConfig)> =
+                vec![(planner.as_ref(), basis.as_ref(), render)];
+            for (_, b) in &baselines {
+                planners.push((b.as_ref(), None, &base_render));
+            }
+            let mirrored = ablation::mirror(&scene);
+            for (k, (p, b, r)) in planners.iter().enumerate() {
+                for (a, evals) in Ablation::ALL.iter().zip(abl_evals.iter_mut()) {
+                    let o = match a {
+                        // The full input was planned above.
+                        Ablation::Full => full_outcomes[k].clone(),
+                        _ => match a.apply(&scene, prev_bev.as_ref()) {
+                            Some(s) => plan_local(*p, *b, r, &s).0,
+                            None => continue,
+                        },
+                    };
+                    evals[k].add(&rec, &occ, &o)?;
+                }
+                if let (
+                    Some(plan),
+                    (
+                        Outcome {
+                            trajectory: Some(m),
+                            ..
+                        },
+                        _,
+                    ),
+                ) = (
+                    full_outcomes[k].trajectory,
+                    plan_local(*p, *b, r, &mirrored),
+                ) {
+                    mirror_stats[k].add(&plan, &m);
+                }
+            }
+            prev_bev = Some(scene.bev.clone());
         }
         progress.tick(i + 1);
     }
@@ -275,8 +331,45 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         summaries.push(e.summary(name));
     }
     println!("{}", eval::report::markdown(&summaries));
+    let mut ablation_json = serde_json::Value::Null;
+    if args.ablations {
+        let names: Vec<String> = summaries.iter().map(|s| s.planner.clone()).collect();
+        let table: Vec<(Ablation, Vec<EvalSummary>)> = Ablation::ALL
+            .iter()
+            .zip(&abl_evals)
+            .map(|(a, evals)| {
+                (
+                    *a,
+                    evals
+                        .iter()
+                        .zip(&names)
+                        .map(|(e, n)| e.summary(n))
+                        .collect(),
+                )
+            })
+            .collect();
+        let mirror: Vec<(f64, f64)> = mirror_stats.iter().map(|m| m.summary()).collect();
+        println!(
+            "{}",
+            eval::report::ablation_markdown(&names, &table, &mirror)
+        );
+        ablation_json = serde_json::json!({
+            "rows": table.iter().map(|(a, s)| serde_json::json!({
+                "ablation": a.name(),
+                "summaries": s,
+            })).collect::<Vec<_>>(),
+            "mirror": names.iter().zip(&mirror).map(|(n, (mean, max))| serde_json::json!({
+                "planner": n, "mean_change_m": mean, "max_change_m": max,
+            })).collect::<Vec<_>>(),
+        });
+    }
     if let Some(p) = &args.json_out {
-        std::fs::write(p, serde_json::to_string_pretty(&summaries)?)
+        let out = if args.ablations {
+            serde_json::json!({"summaries": summaries, "ablations": ablation_json})
+        } else {
+            serde_json::to_value(&summaries)?
+        };
+        std::fs::write(p, serde_json::to_string_pretty(&out)?)
             .with_context(|| format!("writing {}", p.display()))?;
         eprintln!("wrote {}", p.display());
     }

@@ -2,6 +2,7 @@
 //! conventions, unparseable outputs and fallbacks, latency percentiles, a per-scenario breakdown,
 //! and the named baselines on the same scenes.
 
+pub mod ablation;
 pub mod metrics;
 pub mod report;
 

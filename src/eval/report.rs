@@ -117,3 +117,45 @@ pub fn markdown(summaries: &[EvalSummary]) -> String {
     }
     s
 }
+
+/// The ablation table: one row per input variant, ST-P3 average L2 and collision rate per
+/// planner (`table[row].1[k]` is planner `names[k]`), then mirror consistency per planner.
+pub fn ablation_markdown(
+    names: &[String],
+    table: &[(super::ablation::Ablation, Vec<EvalSummary>)],
+    mirror: &[(f64, f64)],
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "**Input ablations: ST-P3 average L2 (m) / collision rate (%)**\n"
+    );
+    let _ = write!(s, "| input |");
+    for n in names {
+        let _ = write!(s, " {n} |");
+    }
+    let _ = write!(s, "\n|---|");
+    for _ in names {
+        let _ = write!(s, "---|");
+    }
+    let _ = writeln!(s);
+    for (a, sums) in table {
+        let _ = write!(s, "| {} |", a.label());
+        for e in sums {
+            let _ = write!(
+                s,
+                " {:.3} / {:.2} ({} scenes) |",
+                e.overall.l2.stp3[3],
+                e.overall.collision.stp3[3] * 100.0,
+                e.scenes
+            );
+        }
+        let _ = writeln!(s);
+    }
+    let _ = write!(s, "| mirrored: plan change, mean / max (m) |");
+    for (mean, max) in mirror {
+        let _ = write!(s, " {mean:.3} / {max:.2} |");
+    }
+    let _ = writeln!(s);
+    s
+}
