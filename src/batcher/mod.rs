@@ -2,7 +2,9 @@
 //!
 //! One background task owns a bounded, priority-levelled queue (FIFO within a level). It sends a
 //! batch at once when `max_batch_size` requests are waiting, otherwise when the **oldest** has
-//! waited `max_queue_delay`. Admission never waits: a full queue answers `RESOURCE_EXHAUSTED`, a
+//! waited `max_queue_delay` — or, with [`BatcherConfig::eager`], at once when no request is on
+//! its way ([`Batcher::incoming`]: admitted and being prepared), since waiting then only delays
+//! a batch that cannot grow. Admission never waits: a full queue answers `RESOURCE_EXHAUSTED`, a
 //! closed (draining) one `UNAVAILABLE`, and a deadline that cannot cover the expected service
 //! time `DEADLINE_EXCEEDED`. Before each batch the task drops entries whose client went away
 //! (counted as cancelled) and entries whose deadline passed (answered `DEADLINE_EXCEEDED`,
@@ -12,7 +14,7 @@
 //! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -34,6 +36,10 @@ pub struct BatcherConfig {
     /// DEADLINE_EXCEEDED rather than its own timer or tonic's CANCELLED (covers the response's
     /// trip back and the client's scheduling jitter).
     pub deadline_margin: Duration,
+    /// Send a partial batch at once when no request is on its way ([`Batcher::incoming`]):
+    /// the queue delay is only spent while a fuller batch can still form, so a lone request
+    /// never waits for it.
+    pub eager: bool,
 }
 
 impl Default for BatcherConfig {
@@ -43,6 +49,7 @@ impl Default for BatcherConfig {
             max_queue_delay: Duration::from_millis(5),
             queue_capacity: 64,
             deadline_margin: Duration::from_millis(25),
+            eager: true,
         }
     }
 }
@@ -87,6 +94,8 @@ struct Shared<J, R> {
     metrics: Arc<Metrics>,
     /// EWMA of batch compute time, seconds, as f64 bits (0 = not measured yet).
     service_time: AtomicU64,
+    /// Requests on their way ([`Incoming`] guards alive).
+    incoming: AtomicUsize,
 }
 
 impl<J, R> Shared<J, R> {
@@ -112,6 +121,21 @@ impl<J, R> Shared<J, R> {
             0.8 * old + 0.2 * d.as_secs_f64()
         };
         self.service_time.store(new.to_bits(), Ordering::Relaxed);
+    }
+}
+
+/// A request on its way to the batcher (admitted, being prepared): while any is alive an
+/// eager batcher waits (up to the queue delay) for it to fill the batch. Dropped, or handed to
+/// [`Batcher::submit_incoming`], it no longer counts.
+pub struct Incoming<J, R> {
+    shared: Arc<Shared<J, R>>,
+}
+
+impl<J, R> Drop for Incoming<J, R> {
+    fn drop(&mut self) {
+        self.shared.incoming.fetch_sub(1, Ordering::AcqRel);
+        // The queue task may be waiting for this request; let it re-decide.
+        self.shared.notify.notify_one();
     }
 }
 
@@ -149,6 +173,7 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             cfg,
             metrics,
             service_time: AtomicU64::new(0),
+            incoming: AtomicUsize::new(0),
         });
         let (idle_tx, idle_rx) = watch::channel(true);
         tokio::spawn(run_queue(shared.clone(), Arc::new(run), idle_tx));
@@ -185,6 +210,27 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         self.shared.queue.lock().expect("queue lock").len
     }
 
+    /// Announces a request that will be submitted soon (see [`Incoming`]).
+    pub fn incoming(&self) -> Incoming<J, R> {
+        self.shared.incoming.fetch_add(1, Ordering::AcqRel);
+        Incoming {
+            shared: self.shared.clone(),
+        }
+    }
+
+    /// [`submit`](Self::submit) for a request announced by `incoming`: it stops counting as on
+    /// its way once queued (or refused).
+    pub async fn submit_incoming(
+        &self,
+        job: J,
+        priority: Priority,
+        deadline: Option<Instant>,
+        incoming: Incoming<J, R>,
+    ) -> Result<Done<R>> {
+        self.submit_inner(job, priority, deadline, Some(incoming))
+            .await
+    }
+
     /// Queues a job and waits for its result. Fails fast on a full or closed queue and on a
     /// deadline that the expected service time cannot meet.
     pub async fn submit(
@@ -192,6 +238,16 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         job: J,
         priority: Priority,
         deadline: Option<Instant>,
+    ) -> Result<Done<R>> {
+        self.submit_inner(job, priority, deadline, None).await
+    }
+
+    async fn submit_inner(
+        &self,
+        job: J,
+        priority: Priority,
+        deadline: Option<Instant>,
+        incoming: Option<Incoming<J, R>>,
     ) -> Result<Done<R>> {
         let sh = &self.shared;
         let now = Instant::now();
@@ -235,6 +291,9 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             });
             q.len += 1;
             sh.metrics.queue_depth.set(q.len as i64);
+            // Queued: no longer on its way (counted down under the lock, so the queue task
+            // never sees the request both queued and still coming).
+            drop(incoming);
         }
         sh.notify.notify_one();
         let wait = async {
@@ -351,7 +410,9 @@ where
                     None => None,
                     Some(t0) => {
                         let due = t0 + cfg.max_queue_delay;
-                        if q.len >= cfg.max_batch_size || due <= now || q.closed {
+                        let nothing_coming =
+                            cfg.eager && shared.incoming.load(Ordering::Acquire) == 0;
+                        if q.len >= cfg.max_batch_size || due <= now || q.closed || nothing_coming {
                             let b = take(&mut q, cfg.max_batch_size);
                             shared.metrics.queue_depth.set(q.len as i64);
                             break b;
@@ -442,6 +503,7 @@ mod tests {
             max_queue_delay: Duration::from_millis(delay_ms),
             queue_capacity: cap,
             deadline_margin: Duration::from_millis(2),
+            eager: false,
         }
     }
 
@@ -492,6 +554,77 @@ mod tests {
         assert_eq!(d.result, 42);
         assert!(t.elapsed() >= Duration::from_millis(50));
         assert!(d.queue_wait >= Duration::from_millis(45));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn eager_batcher_sends_a_lone_request_at_once() {
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let b = Batcher::spawn(
+            BatcherConfig {
+                eager: true,
+                ..cfg(8, 300, 16)
+            },
+            Arc::new(Metrics::new()),
+            slow_double(0, sizes.clone()),
+        );
+        let t = Instant::now();
+        let d = b.submit(21, Priority::Normal, None).await.unwrap();
+        assert_eq!(d.result, 42);
+        assert!(
+            t.elapsed() < Duration::from_millis(150),
+            "{:?}",
+            t.elapsed()
+        );
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn eager_batcher_waits_for_requests_on_their_way() {
+        let sizes = Arc::new(Mutex::new(Vec::new()));
+        let b = Batcher::spawn(
+            BatcherConfig {
+                eager: true,
+                ..cfg(8, 2_000, 16)
+            },
+            Arc::new(Metrics::new()),
+            slow_double(0, sizes.clone()),
+        );
+        let (ia, ib) = (b.incoming(), b.incoming());
+        let t = Instant::now();
+        let first = {
+            let b = b.clone();
+            tokio::spawn(async move { b.submit_incoming(1, Priority::Normal, None, ia).await })
+        };
+        // The second is still being prepared: the first waits for it ...
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(!first.is_finished(), "sent while a request was on its way");
+        let second = b
+            .submit_incoming(2, Priority::Normal, None, ib)
+            .await
+            .unwrap();
+        // ... and both go together as soon as nothing more is coming, not after 2 s.
+        let first = first.await.unwrap().unwrap();
+        assert_eq!((first.batch_size, second.batch_size), (2, 2));
+        assert!(
+            t.elapsed() < Duration::from_millis(1_000),
+            "{:?}",
+            t.elapsed()
+        );
+        assert_eq!(*sizes.lock().unwrap(), vec![2]);
+        // A request that is announced and then abandoned (failed preparation) stops counting.
+        let gone = b.incoming();
+        let lone = {
+            let b = b.clone();
+            tokio::spawn(async move { b.submit(3, Priority::Normal, None).await })
+        };
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        drop(gone);
+        let t = Instant::now();
+        assert_eq!(lone.await.unwrap().unwrap().batch_size, 1);
+        assert!(
+            t.elapsed() < Duration::from_millis(500),
+            "{:?}",
+            t.elapsed()
+        );
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

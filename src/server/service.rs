@@ -74,8 +74,12 @@ async fn plan_one(
         let st = state.clone();
         let res: Result<proto::PlanResponse> = async {
             let prio = crate::api::priority(req.priority)?;
+            // On its way to the batcher: an eager batcher waits for it rather than sending a
+            // partial batch that it could still join.
+            let incoming = state.batcher.incoming();
             let prepared = state.on_prepare_pool(move || st.prepare(&req)).await?;
-            let (prepared, out, plan_ms, queue_wait) = state.plan(prepared, prio, deadline).await?;
+            let (prepared, out, plan_ms, queue_wait) =
+                state.plan(prepared, prio, deadline, incoming).await?;
             Ok(state.response(
                 &meta,
                 &prepared,

@@ -240,14 +240,19 @@ impl AppState {
         })
     }
 
-    /// Queues a prepared request for the planner and waits for its batch.
+    /// Queues a prepared request for the planner and waits for its batch; `incoming` is the
+    /// announcement taken when the request was admitted (see [`crate::batcher::Incoming`]).
     pub async fn plan(
         &self,
         p: Prepared,
         priority: Priority,
         deadline: Option<Instant>,
+        incoming: crate::batcher::Incoming<Prepared, Planned>,
     ) -> Result<(Prepared, PlanOutput, f64, Duration)> {
-        let done = self.batcher.submit(p, priority, deadline).await?;
+        let done = self
+            .batcher
+            .submit_incoming(p, priority, deadline, incoming)
+            .await?;
         let Planned {
             prepared,
             output,

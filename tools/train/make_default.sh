@@ -29,7 +29,8 @@ cat > "$DATA/cfg/bevvlm.json" <<'EOF'
   "prompt_template": "BEV-HD map, ego at the centre facing right. Speed {speed} m/s, acceleration {accel} m/s2, yaw rate {yaw_rate} rad/s, command: {command}. Plan six (x, y) waypoints, 0.5 s apart.",
   "output": { "decimals": 2, "x_range": [-10.0, 80.0], "y_range": [-40.0, 40.0] },
   "max_new_tokens": 96,
-  "kinematics": { "max_speed_mps": 30.0, "max_accel_mps2": 10.0, "max_lateral_step_m": 4.0 }
+  "kinematics": { "max_speed_mps": 30.0, "max_accel_mps2": 10.0, "max_lateral_step_m": 4.0,
+                  "max_backward_step_m": 0.05 }
 }
 EOF
 

@@ -10,7 +10,8 @@
 //!   "prompt_template": "Speed {speed} m/s, ... command {command}. Plan six waypoints.",
 //!   "output": { "decimals": 2, "x_range": [-10.0, 80.0], "y_range": [-40.0, 40.0] },
 //!   "max_new_tokens": 96,
-//!   "kinematics": { "max_speed_mps": 30.0, "max_accel_mps2": 10.0, "max_lateral_step_m": 4.0 }
+//!   "kinematics": { "max_speed_mps": 30.0, "max_accel_mps2": 10.0, "max_lateral_step_m": 4.0,
+//!                   "max_backward_step_m": 0.05 }
 //! }
 //! ```
 //! Every field but `format` has a default (see [`VlmConfig::default`]); a missing file means all
@@ -61,6 +62,10 @@ pub struct KinematicLimits {
     pub max_accel_mps2: f64,
     /// Largest sideways displacement of one step relative to the previous step's heading, m.
     pub max_lateral_step_m: f64,
+    /// Largest step backwards (against the previous step's heading, or the ego's heading for
+    /// the first step), m, unless the ego is reversing: a forward plan that backs up is not
+    /// drivable. The default tolerates the rounding of two-decimal waypoints.
+    pub max_backward_step_m: f64,
 }
 
 impl Default for KinematicLimits {
@@ -69,6 +74,7 @@ impl Default for KinematicLimits {
             max_speed_mps: 30.0,
             max_accel_mps2: 10.0,
             max_lateral_step_m: 4.0,
+            max_backward_step_m: 0.05,
         }
     }
 }

@@ -13,6 +13,8 @@ pub fn check(
     let mut prev = [0.0f64, 0.0];
     let mut prev_heading: Option<[f64; 2]> = None;
     let mut prev_speed = status.map(|s| s.speed());
+    // A reversing ego (backward velocity) may plan backwards; everything else drives forward.
+    let reversing = status.is_some_and(|s| s.velocity[0] < -0.5);
     for (i, w) in traj.iter().enumerate() {
         let d = [w.x - prev[0], w.y - prev[1]];
         let len = d[0].hypot(d[1]);
@@ -31,6 +33,19 @@ pub fn check(
                     "kinematics: acceleration {a:.1} m/s^2 at step {} exceeds {:.1}",
                     i + 1,
                     lim.max_accel_mps2
+                ));
+            }
+        }
+        if !reversing {
+            let h = prev_heading.unwrap_or([1.0, 0.0]);
+            let along = h[0] * d[0] + h[1] * d[1];
+            if along < -lim.max_backward_step_m {
+                return Err(format!(
+                    "kinematics: backward step of {:.2} m at step {} (the ego drives forward; \
+                     at most {:.2} m)",
+                    -along,
+                    i + 1,
+                    lim.max_backward_step_m
                 ));
             }
         }
@@ -101,6 +116,38 @@ mod tests {
         ]);
         let e = check(&jump, None, &lim()).unwrap_err();
         assert!(e.contains("lateral"), "{e}");
+        // The standstill pattern the embedded model produced (x 0.42, 1.08, 1.01, ...).
+        let back = trajectory_from_xy([
+            [0.42, 0.0],
+            [1.08, 0.0],
+            [1.01, 0.0],
+            [1.09, 0.0],
+            [1.09, 0.0],
+            [1.01, 0.0],
+        ]);
+        let slow = EgoStatus {
+            velocity: [0.3, 0.0],
+            ..Default::default()
+        };
+        let e = check(&back, Some(&slow), &lim()).unwrap_err();
+        assert!(e.contains("backward step of 0.07 m at step 3"), "{e}");
+        // Rounding-size wiggles of a stopped plan, and a reversing ego, pass.
+        let stopped = trajectory_from_xy([
+            [2.0, 0.0],
+            [3.0, 0.0],
+            [3.5, 0.0],
+            [3.49, 0.0],
+            [3.5, 0.0],
+            [3.5, 0.0],
+        ]);
+        assert_eq!(check(&stopped, Some(&slow), &lim()), Ok(()));
+        let rev = trajectory_from_xy(std::array::from_fn(|k| [-0.5 * (k + 1) as f64, 0.0]));
+        let reversing = EgoStatus {
+            velocity: [-1.0, 0.0],
+            ..Default::default()
+        };
+        assert_eq!(check(&rev, Some(&reversing), &lim()), Ok(()));
+        assert!(check(&rev, None, &lim()).unwrap_err().contains("backward"));
         // Launching at 10 m/s from standstill is a 20 m/s^2 acceleration.
         let s = EgoStatus::default();
         let t = trajectory_from_xy(std::array::from_fn(|k| [5.0 * (k + 1) as f64, 0.0]));
