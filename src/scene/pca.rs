@@ -372,6 +372,15 @@ impl PcaBasis {
 /// *this* frame the image shows. (With a frozen basis it follows the basis's order, which
 /// need not be this frame's.)
 pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
+    project_impl(grid, basis).map(|(img, _)| img)
+}
+
+/// [`project`], also returning the per-frame components (after re-diagonalisation; `None`
+/// with a frozen basis).
+fn project_impl(
+    grid: &BevGrid,
+    basis: Option<&PcaBasis>,
+) -> Result<(PcaImage, Option<[Vec<f64>; 3]>)> {
     check_grid(grid, "bev")?;
     let c = grid.channels;
     let n = grid.rows * grid.cols;
@@ -405,10 +414,16 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
     let stats = project_all(grid, b, &mut proj);
     let total = stats.total_variance();
     let cov = stats.covariance();
+    let mut per_frame = None;
     let var = if frozen {
         [cov[0][0], cov[1][1], cov[2][2]]
     } else {
         let (vals, rot) = rayleigh_ritz(&cov, &b.components);
+        per_frame = Some(std::array::from_fn(|k| {
+            (0..c)
+                .map(|i| (0..3).map(|j| rot[j][k] * b.components[j][i] as f64).sum())
+                .collect()
+        }));
         for p in proj.chunks_exact_mut(3) {
             let q = [p[0] as f64, p[1] as f64, p[2] as f64];
             for (k, out) in p.iter_mut().enumerate() {
@@ -454,13 +469,16 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
             })
         })
         .collect();
-    Ok(PcaImage {
-        rows: grid.rows,
-        cols: grid.cols,
-        rgb,
-        explained_variance: explained,
-        frozen,
-    })
+    Ok((
+        PcaImage {
+            rows: grid.rows,
+            cols: grid.cols,
+            rgb,
+            explained_variance: explained,
+            frozen,
+        },
+        per_frame,
+    ))
 }
 
 /// Grids built in code (not through `tensor::decode`) can be inconsistent; never index out of
@@ -1420,7 +1438,7 @@ mod tests {
                     ev[k]
                 );
                 if separated(k) {
-                    let ck = cos(&basis.components[k], &comps[k]);
+                    let ck = cos(&basis.components[k], &comps[k]).abs();
                     worst_cos = worst_cos.min(ck);
                     assert!(ck >= 0.9999, "{name}: frozen fit component {k}: cos {ck}");
                 }
@@ -1432,11 +1450,13 @@ mod tests {
 
             // Per-frame: always descending; numpy's values where the fit takes every pixel;
             // in a large frame (a strided sample) Ritz values, never above numpy's.
-            let img = project(&grid, None).unwrap();
+            let (img, pf_comps) = project_impl(&grid, None).unwrap();
+            let pf_comps = pf_comps.unwrap();
             let pf = img.explained_variance;
             assert!(pf[0] >= pf[1] && pf[1] >= pf[2], "{name}: per-frame {pf:?}");
             let exact = per_frame_samples(rows * cols, c) == rows * cols;
             let mut worst_pf = 0f64;
+            let mut worst_pf_cos = 1f64;
             for k in 0..3.min(c) {
                 let d = pf[k] as f64 - ev[k];
                 worst_pf = worst_pf.max(d.abs());
@@ -1449,6 +1469,20 @@ mod tests {
                         pf[k],
                         ev[k]
                     );
+                    if separated(k) {
+                        let v: Vec<f32> = pf_comps[k].iter().map(|&x| x as f32).collect();
+                        // |cos|: with two entries of (nearly) equal largest magnitude, as DCT
+                        // directions have, the sign convention picks either.
+                        let ck = cos(&v, &comps[k]).abs();
+                        worst_pf_cos = worst_pf_cos.min(ck);
+                        let top = v
+                            .iter()
+                            .copied()
+                            .fold(0f32, |m, x| if x.abs() > m.abs() { x } else { m });
+                        assert!(top > 0.0, "{name}: per-frame component {k} sign convention");
+                        let want = if exact { 0.9999 } else { 0.999 };
+                        assert!(ck >= want, "{name}: per-frame component {k}: cos {ck}");
+                    }
                 } else {
                     assert!(
                         d <= 1e-5,
@@ -1459,7 +1493,7 @@ mod tests {
                 }
             }
             report.push(format!(
-                "{name:<28} frozen |dEV| {worst_ev:.1e} min cos {worst_cos:.7}  per-frame ({}) |dEV| {worst_pf:.1e}",
+                "{name:<28} frozen |dEV| {worst_ev:.1e} min cos {worst_cos:.7}  per-frame ({}) |dEV| {worst_pf:.1e} min cos {worst_pf_cos:.7}",
                 if exact { "every pixel" } else { "sampled" }
             ));
         }
