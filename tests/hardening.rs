@@ -20,14 +20,7 @@ use tonic::transport::Channel;
 const PLAN: &str = "/bevvlm.v1.Planner/Plan";
 
 fn config() -> ServerConfig {
-    let mut cfg = ServerConfig {
-        grpc_addr: ([127, 0, 0, 1], 0).into(),
-        metrics_addr: Some(([127, 0, 0, 1], 0).into()),
-        warmup_channels: 64,
-        ..Default::default()
-    };
-    cfg.limits.max_message_bytes = 8 * 1024 * 1024;
-    cfg
+    common::loopback_config()
 }
 
 async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> ServerHandle {

@@ -1,5 +1,7 @@
 //! The real server on a loopback port, driven by real tonic clients.
 
+mod common;
+
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -7,23 +9,12 @@ use bevvlm::planner::baseline::LaneFollow;
 use bevvlm::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
 use bevvlm::proto::planner_client::PlannerClient;
 use bevvlm::proto::{self, PlanRequest};
-use bevvlm::server::{self, ServerConfig, ServerHandle};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use bevvlm::server::{self, ServerHandle};
+use common::{http_get, loopback_config};
 use tonic::Code;
 use tonic::transport::Channel;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
-
-fn loopback_config() -> ServerConfig {
-    let mut cfg = ServerConfig {
-        grpc_addr: ([127, 0, 0, 1], 0).into(),
-        metrics_addr: Some(([127, 0, 0, 1], 0).into()),
-        warmup_channels: 64,
-        ..Default::default()
-    };
-    cfg.limits.max_message_bytes = 8 * 1024 * 1024;
-    cfg
-}
 
 async fn start(planner: Arc<dyn Planner>) -> ServerHandle {
     let h = server::start(loopback_config(), planner)
@@ -63,16 +54,6 @@ fn request(kind: bevvlm::synth::ScenarioKind, seed: u64) -> PlanRequest {
 
 fn straight() -> PlanRequest {
     request(bevvlm::synth::ScenarioKind::Straight, 3)
-}
-
-async fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(format!("GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").as_bytes())
-        .await
-        .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    out
 }
 
 #[tokio::test]

@@ -13,6 +13,18 @@ use bevvlm::proto::PlanRequest;
 use bytes::Bytes;
 use prost::Message;
 
+/// An in-process server's settings: loopback, port 0 (gRPC and metrics), 8 MiB messages.
+pub fn loopback_config() -> bevvlm::server::ServerConfig {
+    let mut cfg = bevvlm::server::ServerConfig {
+        grpc_addr: ([127, 0, 0, 1], 0).into(),
+        metrics_addr: Some(([127, 0, 0, 1], 0).into()),
+        warmup_channels: 64,
+        ..Default::default()
+    };
+    cfg.limits.max_message_bytes = 8 * 1024 * 1024;
+    cfg
+}
+
 /// A synthetic frame (`grid` x `grid` x `channels`) of scenario `seed % ALL.len()`.
 pub fn synth_request(seed: u64, grid: usize, channels: usize) -> PlanRequest {
     let cfg = bevvlm::synth::SynthConfig {
