@@ -3,7 +3,9 @@
 //! runs at a few GB/s; decoding is bound by reading the weights, so this matters for every
 //! generated token (above all the LM head: vocab x hidden).
 
-use candle_core::{DType, Device, Result, Storage, Tensor};
+#[cfg(test)]
+use candle_core::Device;
+use candle_core::{DType, DeviceLocation, Result, Storage, Tensor};
 use rayon::prelude::*;
 
 /// Largest number of activation rows the small-batch kernel is used for.
@@ -519,6 +521,19 @@ fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
     out
 }
 
+/// Whether the hand-written CPU kernels (the mat-vec, the decode attention, AMX) may take
+/// tensors on `loc` in `dtype`: only f32 data in host memory. Everything else (CUDA; bf16 or
+/// f16) goes to candle's own ops, which on CUDA are cuBLAS and candle's native bf16 kernels.
+pub fn cpu_kernels_apply(loc: DeviceLocation, dtype: DType) -> bool {
+    matches!(loc, DeviceLocation::Cpu) && dtype == DType::F32
+}
+
+/// [`cpu_kernels_apply`] for all of `ts`.
+fn all_cpu_f32(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| cpu_kernels_apply(t.device().location(), t.dtype()))
+}
+
 /// The f32 data of a contiguous CPU tensor.
 pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
     if !t.is_contiguous() {
@@ -532,7 +547,7 @@ pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Optio
 /// contiguous, few rows); `None` otherwise.
 pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
     let (rows, k) = x.dims2()?;
-    if rows > MAX_ROWS || !matches!(x.device(), Device::Cpu) {
+    if rows > MAX_ROWS || !all_cpu_f32(&[x, w]) || bias.is_some_and(|b| !all_cpu_f32(&[b])) {
         return Ok(None);
     }
     let (n, k2) = w.dims2()?;
@@ -583,7 +598,7 @@ pub fn attend_decode(
     scale: f32,
     mask: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    if !matches!(q.device(), Device::Cpu) || !q.is_contiguous() {
+    if !all_cpu_f32(&[q, kt, v]) || !q.is_contiguous() {
         return Ok(None);
     }
     let (Ok((b, kvh, r, d)), Ok((b2, kvh2, d2, t))) = (q.dims4(), kt.dims4()) else {
@@ -677,6 +692,22 @@ pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The CPU kernels take f32 host tensors only; CUDA (and bf16 / f16 anywhere) go to candle.
+    #[test]
+    fn kernels_dispatch_on_device_and_dtype() {
+        let cuda = DeviceLocation::Cuda { gpu_id: 0 };
+        assert!(cpu_kernels_apply(DeviceLocation::Cpu, DType::F32));
+        assert!(!cpu_kernels_apply(DeviceLocation::Cpu, DType::BF16));
+        assert!(!cpu_kernels_apply(DeviceLocation::Cpu, DType::F16));
+        for dt in [DType::F32, DType::BF16, DType::F16] {
+            assert!(!cpu_kernels_apply(cuda, dt));
+        }
+        // bf16 CPU tensors fall back to candle (no error, no kernel).
+        let x = Tensor::ones((2, 8), DType::BF16, &Device::Cpu).unwrap();
+        let w = Tensor::ones((3, 8), DType::BF16, &Device::Cpu).unwrap();
+        assert!(small_matmul_t(&x, &w, None).unwrap().is_none());
+    }
 
     #[test]
     fn matches_candle_matmul() {

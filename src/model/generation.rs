@@ -7,6 +7,26 @@ pub trait LogitsProcessor {
     /// `generated`: the tokens produced so far in this request (not the prompt);
     /// `logits`: the next-token logits (vocab size), changed in place.
     fn process(&mut self, generated: &[u32], logits: &mut [f32]);
+
+    /// The same step as a pure mask, for decoding with the logits on a GPU: the tokens that may
+    /// come next. `Some(Allowed::Only(ids))` promises that [`process`](Self::process) would
+    /// keep exactly these logits and set every other one to `-inf` (a lone allowed token may
+    /// get any finite value); `Some(Allowed::Any)`, that it would change nothing. The decoder
+    /// then gathers only those logits on the device and copies them (a few hundred floats for
+    /// the waypoint grammar) instead of the whole vocabulary row. `None` (the default): not a
+    /// mask; the row is copied to the host and `process` is called.
+    fn allowed(&mut self, _generated: &[u32]) -> Option<Allowed<'_>> {
+        None
+    }
+}
+
+/// What a [`LogitsProcessor`] lets through at one step (see [`LogitsProcessor::allowed`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Allowed<'a> {
+    /// Every token: no constraint at this step.
+    Any,
+    /// Only these ids, strictly increasing (any other order is treated as not a mask).
+    Only(&'a [u32]),
 }
 
 impl<F: FnMut(&[u32], &mut [f32])> LogitsProcessor for F {
@@ -144,6 +164,14 @@ impl Sampler {
         Sampler {
             sampling: sampling.clone(),
             rng: Rng::new(seed),
+        }
+    }
+
+    /// Whether [`pick`](Self::pick) is a plain arg-max (greedy, or a temperature of 0).
+    pub fn is_greedy(&self) -> bool {
+        match self.sampling {
+            Sampling::Greedy => true,
+            Sampling::Sample { temperature, .. } => temperature <= 0.0,
         }
     }
 

@@ -20,6 +20,7 @@ pub mod amx;
 pub mod cli;
 pub mod config;
 pub mod cpu;
+pub mod decode;
 pub mod generation;
 pub mod loader;
 pub mod nn;
@@ -33,7 +34,8 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 
 pub use config::{Config, PreprocessorConfig, TextConfig, VisionConfig};
-pub use generation::{GenerateOptions, Generation, LogitsProcessor, Sampling, Timings};
+pub use decode::PickPath;
+pub use generation::{Allowed, GenerateOptions, Generation, LogitsProcessor, Sampling, Timings};
 pub use processor::{ImageProcessor, ProcessedImage};
 pub use text::{KvCache, RopeIndex};
 
@@ -121,6 +123,8 @@ pub struct Qwen25VL {
     image_token: String,
     device: Device,
     dtype: DType,
+    /// Where decode steps choose their tokens ([`PickPath::for_location`] of `device`).
+    pick_path: PickPath,
 }
 
 impl Qwen25VL {
@@ -179,7 +183,19 @@ impl Qwen25VL {
             image_token,
             device: device.clone(),
             dtype,
+            pick_path: PickPath::for_location(device.location()),
         })
+    }
+
+    /// Where decode steps choose their tokens.
+    pub fn pick_path(&self) -> PickPath {
+        self.pick_path
+    }
+
+    /// Overrides [`pick_path`](Self::pick_path): tests run the device path on the CPU.
+    #[doc(hidden)]
+    pub fn set_pick_path(&mut self, path: PickPath) {
+        self.pick_path = path;
     }
 
     pub fn config(&self) -> &Config {
@@ -402,7 +418,7 @@ impl Qwen25VL {
         &self,
         prepared: &PreparedPrompt,
         opts: &GenerateOptions,
-        mut logits_processor: Option<&mut dyn LogitsProcessor>,
+        logits_processor: Option<&mut dyn LogitsProcessor>,
     ) -> Result<Generation> {
         let ids = &prepared.input_ids;
         let t0 = Instant::now();
@@ -422,32 +438,35 @@ impl Qwen25VL {
             false,
         )?;
         let last = h.narrow(1, ids.len() - 1, 1).map_err(cerr)?;
-        let mut logits: Vec<f32> = self
+        let mut logits = self
             .text
             .logits(&last)
             .map_err(cerr)?
-            .flatten_all()
-            .map_err(cerr)?
-            .to_vec1()
+            .reshape((1, self.config.text.vocab_size))
             .map_err(cerr)?;
+        // The prompt's last row, once per request (not per step).
+        let first_logits: Vec<f32> = logits.get(0).and_then(|l| l.to_vec1()).map_err(cerr)?;
         let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
 
         let t2 = Instant::now();
         let stops: &[u32] = opts.stop_tokens.as_deref().unwrap_or(&self.stop_tokens);
-        let mut sampler = generation::Sampler::new(&opts.sampling);
-        let first_logits = logits.clone();
-        let mut step_logits = Vec::new();
-        let mut generated: Vec<u32> = Vec::new();
+        let mut samplers = [generation::Sampler::new(&opts.sampling)];
+        let mut processors = [logits_processor];
+        let mut step_logits = [Vec::new()];
+        let mut generated: [Vec<u32>; 1] = [Vec::new()];
         let mut stopped = false;
         for step in 0..opts.max_new_tokens {
-            if opts.return_step_logits {
-                step_logits.push(logits.clone());
-            }
-            if let Some(p) = logits_processor.as_deref_mut() {
-                p.process(&generated, &mut logits);
-            }
-            let tok = sampler.pick(&logits);
-            generated.push(tok);
+            let tok = decode::pick_tokens(
+                self.pick_path,
+                &logits,
+                &[0],
+                &generated,
+                &mut processors,
+                &mut samplers,
+                opts.return_step_logits.then_some(&mut step_logits[..]),
+            )
+            .map_err(cerr)?[0];
+            generated[0].push(tok);
             if stops.contains(&tok) {
                 stopped = true;
                 break;
@@ -471,12 +490,12 @@ impl Qwen25VL {
                 .text
                 .logits(&h)
                 .map_err(cerr)?
-                .flatten_all()
-                .map_err(cerr)?
-                .to_vec1()
+                .reshape((1, self.config.text.vocab_size))
                 .map_err(cerr)?;
         }
         let decode_ms = t2.elapsed().as_secs_f64() * 1e3;
+        let [generated] = generated;
+        let [step_logits] = step_logits;
         let text = self
             .tokenizer
             .decode(&generated, true)
@@ -563,11 +582,12 @@ impl Qwen25VL {
         let tables = self.text.rope_tables(&positions).map_err(cerr)?;
         let g = self.text.kv_groups();
         // Prefill mask: a real query i sees pad..=i, a padding query sees 0..=i (never NaN).
-        let mut mask = vec![0f32; b * g * lmax * lmax];
+        // Built once per sequence on the host and repeated for the `g` query heads of a KV
+        // head on the device (the upload is g times smaller than the mask).
+        let mut mask = vec![0f32; b * lmax * lmax];
         for s in 0..b {
-            for r in 0..g * lmax {
-                let i = r % lmax;
-                let row = &mut mask[(s * g * lmax + r) * lmax..(s * g * lmax + r + 1) * lmax];
+            for i in 0..lmax {
+                let row = &mut mask[(s * lmax + i) * lmax..(s * lmax + i + 1) * lmax];
                 for (j, v) in row.iter_mut().enumerate() {
                     let visible = j <= i && (i < pads[s] || j >= pads[s]);
                     if !visible {
@@ -576,7 +596,11 @@ impl Qwen25VL {
                 }
             }
         }
-        let mask = Tensor::from_vec(mask, (b, 1, g * lmax, lmax), &self.device).map_err(cerr)?;
+        let mask = Tensor::from_vec(mask, (b, 1, 1, lmax, lmax), &self.device)
+            .and_then(|m| m.broadcast_as((b, 1, g, lmax, lmax)))
+            .and_then(|m| m.contiguous())
+            .and_then(|m| m.reshape((b, 1, g * lmax, lmax)))
+            .map_err(cerr)?;
         let mut cache = KvCache::new(
             self.config.text.num_hidden_layers,
             lmax + opts.max_new_tokens + 1,
@@ -586,14 +610,14 @@ impl Qwen25VL {
             .forward_batch(&x, &tables, &mask, &mut cache)
             .map_err(cerr)?;
         let last = h.narrow(1, lmax - 1, 1).map_err(cerr)?;
-        let mut logits: Vec<Vec<f32>> = self
+        let mut logits = self
             .text
             .logits(&last)
             .map_err(cerr)?
             .reshape((b, self.config.text.vocab_size))
-            .map_err(cerr)?
-            .to_vec2()
             .map_err(cerr)?;
+        // The prompts' last rows, once per batch (not per step).
+        let first_logits: Vec<Vec<f32>> = logits.to_vec2().map_err(cerr)?;
         let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
 
         let t2 = Instant::now();
@@ -601,25 +625,26 @@ impl Qwen25VL {
         let mut samplers: Vec<generation::Sampler> = (0..b)
             .map(|_| generation::Sampler::new(&opts.sampling))
             .collect();
-        let first_logits = logits.clone();
         let mut step_logits: Vec<Vec<Vec<f32>>> = vec![Vec::new(); b];
         let mut generated: Vec<Vec<u32>> = vec![Vec::new(); b];
         let mut stopped = vec![false; b];
         let mut done = vec![opts.max_new_tokens == 0; b];
         // Batch row -> sequence index; rows of finished sequences are retired.
         let mut rows: Vec<usize> = (0..b).collect();
-        loop {
-            for (ri, &s) in rows.iter().enumerate() {
-                if done[s] {
-                    continue;
-                }
-                if opts.return_step_logits {
-                    step_logits[s].push(logits[ri].clone());
-                }
-                if let Some(p) = processors[s].as_deref_mut() {
-                    p.process(&generated[s], &mut logits[ri]);
-                }
-                let tok = samplers[s].pick(&logits[ri]);
+        // `rows` holds exactly the unfinished sequences (all of them unless max_new_tokens is 0).
+        while !done.iter().all(|&d| d) {
+            let toks = decode::pick_tokens(
+                self.pick_path,
+                &logits,
+                &rows,
+                &generated,
+                &mut processors,
+                &mut samplers,
+                opts.return_step_logits
+                    .then_some(step_logits.as_mut_slice()),
+            )
+            .map_err(cerr)?;
+            for (&s, tok) in rows.iter().zip(toks) {
                 generated[s].push(tok);
                 if stops.contains(&tok) {
                     stopped[s] = true;
@@ -674,8 +699,6 @@ impl Qwen25VL {
                 .logits(&h)
                 .map_err(cerr)?
                 .reshape((n, self.config.text.vocab_size))
-                .map_err(cerr)?
-                .to_vec2()
                 .map_err(cerr)?;
         }
         let decode_ms = t2.elapsed().as_secs_f64() * 1e3;

@@ -42,10 +42,8 @@ impl Linear {
     /// [`Self::forward_amx`] whatever the process-wide switch says (tests flip no global).
     fn forward_amx_always(&self, x2: &Tensor) -> Result<Option<Tensor>> {
         use super::amx;
-        if !amx::available() || self.weight.dtype() != DType::F32 || x2.dtype() != DType::F32 {
-            return Ok(None);
-        }
-        if !matches!(self.weight.device(), Device::Cpu) {
+        let cpu_f32 = |t: &Tensor| super::cpu::cpu_kernels_apply(t.device().location(), t.dtype());
+        if !amx::available() || !cpu_f32(&self.weight) || !cpu_f32(x2) {
             return Ok(None);
         }
         let packed = self.amx.get_or_init(|| {

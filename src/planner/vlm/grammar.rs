@@ -181,6 +181,16 @@ impl GrammarState<'_> {
             .is_some_and(|s| self.grammar.index.is_final_state(&s))
     }
 
+    /// The tokens allowed next, sorted: the state's outgoing tokens, or only the stop token
+    /// once the state has none (after the stop token, or an impossible transition).
+    pub fn allowed_ids(&mut self, generated: &[u32]) -> &[u32] {
+        self.advance(generated);
+        match self.state.and_then(|s| self.grammar.allowed.get(&s)) {
+            Some(ids) => ids,
+            None => std::slice::from_ref(&self.grammar.stop_token),
+        }
+    }
+
     /// Masks `logits` to the tokens allowed next (only the stop token once complete).
     pub fn mask(&mut self, generated: &[u32], logits: &mut [f32]) {
         self.advance(generated);
@@ -210,6 +220,11 @@ impl GrammarState<'_> {
 impl crate::model::LogitsProcessor for GrammarState<'_> {
     fn process(&mut self, generated: &[u32], logits: &mut [f32]) {
         self.mask(generated, logits);
+    }
+
+    /// The grammar is a pure mask: on a GPU only the allowed logits leave the device.
+    fn allowed(&mut self, generated: &[u32]) -> Option<crate::model::Allowed<'_>> {
+        Some(crate::model::Allowed::Only(self.allowed_ids(generated)))
     }
 }
 
@@ -262,6 +277,46 @@ mod tests {
             !regex_matches(&re, &ok.replace("5.00", "5.0")),
             "wrong decimals"
         );
+    }
+
+    /// `allowed_ids` (the device form) lets through exactly the tokens `mask` keeps finite, and
+    /// picking among them gives the token picked from the masked row.
+    #[test]
+    fn allowed_ids_match_the_mask() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied");
+        let tok = tokenizers::Tokenizer::from_file(dir.join("tokenizer.json")).unwrap();
+        let stop = tok.token_to_id("<|im_end|>").unwrap();
+        let vocab = tok.get_vocab_size(true);
+        let fmt = OutputFormat {
+            decimals: 1,
+            x_range: [-5.0, 40.0],
+            y_range: [-20.0, 20.0],
+        };
+        let g = WaypointGrammar::new(&tok, &fmt, stop, vocab).unwrap();
+        let mut rng = crate::model::generation::Rng::new(11);
+        let (mut a, mut b) = (g.start(), g.start());
+        let mut out: Vec<u32> = Vec::new();
+        for _ in 0..120 {
+            let raw: Vec<f32> = (0..vocab).map(|_| rng.next_f64() as f32).collect();
+            let mut masked = raw.clone();
+            a.mask(&out, &mut masked);
+            let ids = b.allowed_ids(&out).to_vec();
+            assert!(ids.windows(2).all(|w| w[0] < w[1]), "sorted, unique");
+            let finite: Vec<u32> = (0..vocab as u32)
+                .filter(|&i| masked[i as usize].is_finite())
+                .collect();
+            assert_eq!(finite, ids);
+            let sub: Vec<f32> = ids.iter().map(|&i| raw[i as usize]).collect();
+            let picked = ids[crate::model::generation::argmax(&sub) as usize];
+            assert_eq!(picked, crate::model::generation::argmax(&masked));
+            out.push(picked);
+            if picked == stop {
+                break;
+            }
+        }
+        assert_eq!(*out.last().unwrap(), stop);
+        // After the stop token: only the stop token.
+        assert_eq!(b.allowed_ids(&out), &[stop]);
     }
 
     /// With arbitrary (seeded random) logits, constrained decoding still always yields a
