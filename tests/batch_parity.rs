@@ -9,9 +9,15 @@ use candle_core::{DType, Device};
 
 const TOL: f32 = 1e-4;
 
+/// `BEVVLM_TEST_DEVICE` (default cpu), as tools/gpu/check.sh runs these tests; always f32.
+fn device() -> Device {
+    let name = std::env::var("BEVVLM_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    bevvlm::model::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
+}
+
 fn model() -> Qwen25VL {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied");
-    Qwen25VL::load(&dir, DType::F32, &Device::Cpu).expect("load")
+    Qwen25VL::load(&dir, DType::F32, &device()).expect("load")
 }
 
 fn image(seed: u32) -> image::RgbImage {
@@ -138,7 +144,7 @@ fn vlm_plan_batch_matches_plan() {
     use bevvlm::planner::vlm::VlmPlanner;
     use bevvlm::planner::{PlanInput, Planner};
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied");
-    let planner = VlmPlanner::load(&dir, DType::F32, &Device::Cpu).expect("load");
+    let planner = VlmPlanner::load(&dir, DType::F32, &device()).expect("load");
     let synth = bevvlm::synth::SynthConfig {
         grid: 100,
         cell_m: 1.0,
@@ -197,7 +203,7 @@ fn batch4_throughput() {
     let dir = std::env::var("QWEN_BENCH_DIR")
         .unwrap_or_else(|_| format!("{}/target/qwen_bench", env!("CARGO_MANIFEST_DIR")));
     let dir = Path::new(&dir);
-    let m = Qwen25VL::load(dir, DType::F32, &Device::Cpu).expect("load");
+    let m = Qwen25VL::load(dir, DType::F32, &device()).expect("load");
     let img = image::open(dir.join("bench.png")).unwrap().to_rgb8();
     let base = std::fs::read_to_string(dir.join("bench_prompt.txt")).unwrap();
     let prepared: Vec<PreparedPrompt> = ["", " Now.", " Carefully, please.", " Go"]

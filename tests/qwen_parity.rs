@@ -3,6 +3,12 @@
 //!
 //! Tolerances: pixel values 1e-5, vision output and logits 1e-4 (max abs diff); token ids and
 //! 3-D position ids exact. Deliberate mistakes (1-D positions, tanh GELU) must exceed them.
+//!
+//! The model runs on `BEVVLM_TEST_DEVICE` (default `cpu`; `cuda` with the `cuda` feature) in
+//! `BEVVLM_TEST_DTYPE` (default `f32`), as tools/gpu/check.sh runs it. In bf16 the `parity_*`
+//! cases check the vision output and the prefill / first logits against the f32 references
+//! within [`BF16_REL`] of the largest reference magnitude, and report (not assert) how many
+//! greedy tokens match: bf16 rounding may flip a near-tie, after which the sequences differ.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -13,6 +19,24 @@ use candle_core::{DType, Device, Tensor};
 
 const PIXEL_TOL: f32 = 1e-5;
 const TOL: f32 = 1e-4;
+/// bf16 bound, relative to the largest |reference value| of the compared tensor.
+const BF16_REL: f32 = 0.05;
+
+/// The device of the model under test (`BEVVLM_TEST_DEVICE`, default cpu).
+fn device() -> Device {
+    let name = std::env::var("BEVVLM_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    bevvlm::model::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
+}
+
+/// The dtype of the model under test (`BEVVLM_TEST_DTYPE`, default f32).
+fn dtype() -> DType {
+    let name = std::env::var("BEVVLM_TEST_DTYPE").unwrap_or_else(|_| "f32".into());
+    bevvlm::model::parse_dtype(&name).expect("BEVVLM_TEST_DTYPE")
+}
+
+fn max_abs_value(rows: &[Vec<f32>]) -> f32 {
+    rows.iter().flatten().fold(0f32, |a, &b| a.max(b.abs()))
+}
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen")
@@ -26,9 +50,7 @@ fn model(name: &str) -> &'static Qwen25VL {
         "untied" => &UNTIED,
         other => panic!("no checkpoint {other}"),
     };
-    cell.get_or_init(|| {
-        Qwen25VL::load(&fixtures().join(name), DType::F32, &Device::Cpu).expect("load")
-    })
+    cell.get_or_init(|| Qwen25VL::load(&fixtures().join(name), dtype(), &device()).expect("load"))
 }
 
 struct Case {
@@ -130,6 +152,8 @@ fn check_case(name: &str) {
     let vis = m
         .encode_images(&[&prepared.image])
         .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap()
         .to_vec2::<f32>()
         .unwrap();
     let vis_diff = max_abs_rows(&vis, &c.f32_rows("vision_output"));
@@ -188,6 +212,26 @@ fn check_case(name: &str) {
     assert!(px_diff <= PIXEL_TOL, "pixel values differ by {px_diff}");
     for d in sum_diff {
         assert!(d <= 1e-3, "pixel checksum differs by {d}");
+    }
+    if m.dtype() != DType::F32 {
+        let rel = |d: f32, scale: f32| d / scale.max(f32::MIN_POSITIVE);
+        let vis_rel = rel(vis_diff, max_abs_value(&c.f32_rows("vision_output")));
+        let logit_rel = rel(logit_diff, max_abs_value(&c.f32_rows("prefill_logits")));
+        eprintln!(
+            "{name} {:?}: vision {vis_rel:.2e}, prefill logits {logit_rel:.2e} of the largest \
+             reference value (bound {BF16_REL:.0e})",
+            m.dtype()
+        );
+        assert!(
+            vis_rel <= BF16_REL,
+            "vision output differs by {vis_rel} (relative)"
+        );
+        assert!(
+            logit_rel <= BF16_REL,
+            "prefill logits differ by {logit_rel} (relative)"
+        );
+        assert!(first_diff <= BF16_REL * max_abs_value(&c.f32_rows("prefill_logits")));
+        return;
     }
     assert!(vis_diff <= TOL, "vision output differs by {vis_diff}");
     assert!(logit_diff <= TOL, "prefill logits differ by {logit_diff}");
@@ -485,7 +529,7 @@ fn half_precision_runs_close_to_f32() {
     let c = case("tied_112x112");
     let reference = c.f32_rows("step_logits");
     for dtype in [DType::BF16, DType::F16] {
-        let m = Qwen25VL::load(&fixtures().join("tied"), dtype, &Device::Cpu).unwrap();
+        let m = Qwen25VL::load(&fixtures().join("tied"), dtype, &device()).unwrap();
         let g = m
             .generate(
                 &c.image,
