@@ -214,9 +214,8 @@ fn write_checkpoint(dir: &Path, arch: &Arch, dtype: DType) -> anyhow::Result<()>
         cfg[k] = v.clone();
         cfg["text_config"][k] = v.clone();
     }
-    for c in [&mut cfg, &mut cfg["text_config"]] {
-        c["rope_scaling"]["mrope_section"] = json!(arch.mrope);
-    }
+    cfg["rope_scaling"]["mrope_section"] = json!(arch.mrope);
+    cfg["text_config"]["rope_scaling"]["mrope_section"] = json!(arch.mrope);
     cfg["text_config"]["layer_types"] = json!(vec!["full_attention"; arch.text_layers]);
     cfg["text_config"]["tie_word_embeddings"] = true.into();
     cfg["dtype"] = if dtype == DType::F32 {

@@ -54,11 +54,11 @@ def peak_mib(p):
 
 # eprintln! lines of tests/qwen_parity.rs and the test harness result lines
 CASE_RE = re.compile(
-    r"^(?P<case>\S+): pixels .*vision (?P<vision>[0-9.e+-]+), prefill logits (?P<prefill>[0-9.e+-]+), "
+    r"(?P<case>[A-Za-z0-9_]+): pixels .*vision (?P<vision>[0-9.e+-]+), prefill logits (?P<prefill>[0-9.e+-]+), "
     r"decode logits (?P<decode>[0-9.e+-]+), tokens (?P<ok>\d+)/(?P<n>\d+)"
 )
 BF16_RE = re.compile(
-    r"^(?P<case>\S+) (?P<dtype>BF16|F16): vision (?P<vision>[0-9.e+-]+), prefill logits (?P<prefill>[0-9.e+-]+)"
+    r"(?P<case>[A-Za-z0-9_]+) (?P<dtype>BF16|F16): vision (?P<vision>[0-9.e+-]+), prefill logits (?P<prefill>[0-9.e+-]+)"
 )
 RESULT_RE = re.compile(r"^test result: (?P<status>\w+)\. (?P<passed>\d+) passed; (?P<failed>\d+) failed")
 
@@ -70,7 +70,7 @@ def parse_parity(log):
     except OSError:
         return None
     for line in text.splitlines():
-        m = CASE_RE.match(line)
+        m = CASE_RE.search(line)
         if m:
             out["cases"][m["case"]] = {
                 "vision_max_abs": float(m["vision"]),
@@ -78,12 +78,12 @@ def parse_parity(log):
                 "decode_logits_max_abs": float(m["decode"]),
                 "tokens_matching": f"{m['ok']}/{m['n']}",
             }
-        m = BF16_RE.match(line)
+        m = BF16_RE.search(line)
         if m:
             c = out["cases"].setdefault(m["case"], {})
             c["vision_rel"] = float(m["vision"])
             c["prefill_logits_rel"] = float(m["prefill"])
-        m = RESULT_RE.match(line)
+        m = RESULT_RE.search(line)
         if m:
             out["passed"] += int(m["passed"])
             out["failed"] += int(m["failed"])
@@ -225,8 +225,9 @@ def markdown(s):
         if not p["cases"]:
             lines.append(f"| {name} | {p['status']} ({p['passed']} passed, {p['failed']} failed) | | | | | |")
         for case, c in p["cases"].items():
-            vis = c.get("vision_max_abs", c.get("vision_rel"))
-            pre = c.get("prefill_logits_max_abs", c.get("prefill_logits_rel"))
+            # bf16: the diffs relative to the largest reference value (what the test bounds)
+            vis = c.get("vision_rel", c.get("vision_max_abs"))
+            pre = c.get("prefill_logits_rel", c.get("prefill_logits_max_abs"))
             dec = c.get("decode_logits_max_abs")
             lines.append(
                 f"| {name} | {p['status']} | {case} | {sci(vis)} | {sci(pre)} | {sci(dec)} | "
@@ -257,6 +258,9 @@ def markdown(s):
         mem = e["gpu_mem_peak_mib"]
         lines.append(f"\nGPU memory peak (MiB): bench {fmt(mem.get('bench'), 0)}, loadtest {fmt(mem.get('loadtest'), 0)}")
     lines += ["", "## Targets", ""]
+    if m.get("device") == "cpu":
+        lines += ["(a dry run on the CPU with a shrunk 3B checkpoint: the speed targets are the GPU's and",
+                  "are not measured here; the parity targets hold as they do on the CPU)", ""]
     if not s["targets"]:
         lines.append("- (none measured)")
     for k, v in s["targets"].items():
