@@ -138,10 +138,20 @@ if [ "$DEVICE" != cpu ] && [ -x "$BIN" ]; then
 fi
 
 # ---- parity on the device -------------------------------------------------------------------
-# `cargo test` reuses the executables built above (same profile, features and env).
+# `cargo test` reuses the executables built above (same profile, features and env); with
+# --no-build the newest test executable is run directly (its fixtures path is the one it was
+# built at: build it at the same path).
 parity() { # dtype test filter
-  BEVVLM_TEST_DEVICE=$DEVICE BEVVLM_TEST_DTYPE=$1 \
-    cargo test --release --locked "${FEATURES[@]}" --test "$2" -- --test-threads 1 --nocapture ${3:+"$3"}
+  local exe
+  if [ "$BUILD" = 1 ]; then
+    BEVVLM_TEST_DEVICE=$DEVICE BEVVLM_TEST_DTYPE=$1 \
+      cargo test --release --locked "${FEATURES[@]}" --test "$2" -- --test-threads 1 --nocapture ${3:+"$3"}
+  else
+    exe=$(find "$CARGO_TARGET_DIR/release/deps" -maxdepth 1 -type f -executable -name "$2-*" \
+      -printf '%T@ %p\n' | sort -n | tail -1 | cut -d' ' -f2-)
+    [ -n "$exe" ] || { echo "no $2 test executable in $CARGO_TARGET_DIR/release/deps"; return 1; }
+    BEVVLM_TEST_DEVICE=$DEVICE BEVVLM_TEST_DTYPE=$1 "$exe" --test-threads 1 --nocapture ${3:+"$3"}
+  fi
 }
 step parity-f32 parity f32 qwen_parity ""
 step batch-parity-f32 parity f32 batch_parity ""
