@@ -252,7 +252,13 @@ async fn run(a: Args) -> anyhow::Result<()> {
     );
 
     let mut settings = Vec::new();
-    for (name, max_batch_size) in [("batching on", 8), ("batching off", 1)] {
+    // "always-wait": batching on with the Triton rule without the eager dispatch (a partial batch waits
+    // the queue delay even when nothing else is coming), the previous default, as a baseline.
+    for (name, max_batch_size, eager) in [
+        ("batching on", 8, true),
+        ("always-wait", 8, false),
+        ("batching off", 1, true),
+    ] {
         let cfg = ServerConfig {
             grpc_addr: ([127, 0, 0, 1], 0).into(),
             metrics_addr: Some(([127, 0, 0, 1], 0).into()),
@@ -263,6 +269,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 max_batch_size,
                 max_queue_delay: Duration::from_millis(a.max_queue_delay_ms),
                 queue_capacity: a.queue_capacity,
+                eager,
                 ..Default::default()
             },
             ..Default::default()
@@ -348,6 +355,24 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 s.c1.latency_ok.p50_ms
             ),
             s.max_batch_size,
+        );
+    }
+    let c1_p50 = |name: &str| {
+        settings
+            .iter()
+            .find(|s| s.name == name)
+            .and_then(|s| s.c1.latency_ok.p50_ms)
+    };
+    if let (Some(on), Some(wait), Some(off)) = (
+        c1_p50("batching on"),
+        c1_p50("always-wait"),
+        c1_p50("batching off"),
+    ) {
+        println!(
+            "c=1 p50 vs batching off: batching on {:.2}x, always-wait {:.2}x (a lone request's \
+             cost of batching)",
+            on / off,
+            wait / off
         );
     }
 
