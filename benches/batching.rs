@@ -41,7 +41,6 @@ use bevvlm::batcher::BatcherConfig;
 use bevvlm::loadtest::{self, LevelConfig, LevelReport, LoadMode, SceneConfig, Target, report};
 use bevvlm::planner::baseline::LaneFollow;
 use bevvlm::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
-use bevvlm::scene::Extent;
 use bevvlm::scene::render::RenderConfig;
 use bevvlm::server::{self, ServerConfig};
 
@@ -176,11 +175,7 @@ fn planner(a: &Args) -> anyhow::Result<(Arc<dyn Planner>, RenderConfig, Option<P
             let device = bevvlm::model::parse_device(&a.device)?;
             let vlm = bevvlm::planner::vlm::VlmPlanner::load(dir, dtype, &device)
                 .with_context(|| format!("loading {}", dir.display()))?;
-            let cfg = vlm.config().clone();
-            let render = RenderConfig {
-                image_size: cfg.image_size,
-                extent: Extent::square(cfg.extent_m),
-            };
+            let render = vlm.render_config();
             let basis = vlm.pca_basis_path();
             Ok((Arc::new(vlm), render, basis))
         }

@@ -16,9 +16,7 @@ use bevvlm::api::{Limits, scene_from_request};
 use bevvlm::planner::pool::ComputePool;
 use bevvlm::planner::vlm::VlmPlanner;
 use bevvlm::planner::{PlanInput, Planner};
-use bevvlm::scene::Extent;
-use bevvlm::scene::pca::PcaBasis;
-use bevvlm::scene::render::{RenderConfig, render_bev_hd};
+use bevvlm::scene::render::render_bev_hd;
 use bevvlm::synth::{self, ScenarioKind, SynthConfig};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -48,15 +46,8 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let vlm = VlmPlanner::load(&model, candle_core::DType::F32, &candle_core::Device::Cpu)?;
-    let cfg = vlm.config().clone();
-    let render = RenderConfig {
-        image_size: cfg.image_size,
-        extent: Extent::square(cfg.extent_m),
-    };
-    let basis = vlm
-        .pca_basis_path()
-        .map(|p| PcaBasis::load(&p))
-        .transpose()?;
+    let render = vlm.render_config();
+    let basis = vlm.load_pca_basis()?;
     let channels = basis.as_ref().map_or(64, |b| b.channels());
     let synth_cfg = SynthConfig {
         channels,
@@ -81,7 +72,7 @@ fn main() -> anyhow::Result<()> {
     let pool = ComputePool::new(0, 0)?;
     println!(
         "vlm_batch: {} ({}), {} compute threads, median of {reps}",
-        cfg.model_id,
+        vlm.config().model_id,
         model.display(),
         pool.threads()
     );

@@ -35,9 +35,7 @@ use bevvlm::api::{Limits, scene_from_request};
 use bevvlm::model::generation::Rng;
 use bevvlm::planner::vlm::VlmPlanner;
 use bevvlm::planner::{PlanInput, Planner};
-use bevvlm::scene::Extent;
-use bevvlm::scene::pca::PcaBasis;
-use bevvlm::scene::render::{RenderConfig, render_bev_hd};
+use bevvlm::scene::render::render_bev_hd;
 use bevvlm::synth::{self, ScenarioKind, SynthConfig};
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
@@ -354,15 +352,8 @@ fn plan_bench(mut args: impl Iterator<Item = String>) -> anyhow::Result<()> {
     let t = Instant::now();
     let vlm = VlmPlanner::load(&model, dt, &dev)?;
     let load_s = t.elapsed().as_secs_f64();
-    let cfg = vlm.config().clone();
-    let render = RenderConfig {
-        image_size: cfg.image_size,
-        extent: Extent::square(cfg.extent_m),
-    };
-    let basis = vlm
-        .pca_basis_path()
-        .map(|p| PcaBasis::load(&p))
-        .transpose()?;
+    let render = vlm.render_config();
+    let basis = vlm.load_pca_basis()?;
     let channels = basis.as_ref().map_or(64, |b| b.channels());
     let synth_cfg = SynthConfig {
         channels,
@@ -421,7 +412,7 @@ fn plan_bench(mut args: impl Iterator<Item = String>) -> anyhow::Result<()> {
         eprintln!("batch {bs}: {wall:.1} ms, {per_s:.2} plans/s, {tokens} tokens");
     }
     let out = json!({
-        "model": model, "model_id": cfg.model_id, "device": device, "dtype": dtype,
+        "model": model, "model_id": vlm.config().model_id, "device": device, "dtype": dtype,
         "pick_path": format!("{:?}", bevvlm::model::PickPath::for_location(dev.location())),
         "load_s": load_s, "warmup_s": warmup_s, "reps": reps, "batches": rows,
     });

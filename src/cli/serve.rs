@@ -170,10 +170,7 @@ impl PlannerArgs {
                     secs = t.elapsed().as_secs_f64(), "model loaded");
                 LoadedPlanner {
                     pca_basis: vlm.pca_basis_path(),
-                    render: Some(RenderConfig {
-                        image_size: cfg.image_size,
-                        extent: Extent::square(cfg.extent_m),
-                    }),
+                    render: Some(vlm.render_config()),
                     planner: Arc::new(vlm),
                 }
             }

@@ -59,6 +59,21 @@ impl VlmPlanner {
         self.cfg.pca_basis_path(&self.dir)
     }
 
+    /// The image the model was trained on: its size and the EGO-frame area it shows.
+    pub fn render_config(&self) -> crate::scene::render::RenderConfig {
+        crate::scene::render::RenderConfig {
+            image_size: self.cfg.image_size,
+            extent: crate::scene::Extent::square(self.cfg.extent_m),
+        }
+    }
+
+    /// The frozen PCA basis the model was trained with, loaded (`None` if it names none).
+    pub fn load_pca_basis(&self) -> Result<Option<crate::scene::pca::PcaBasis>> {
+        self.pca_basis_path()
+            .map(|p| crate::scene::pca::PcaBasis::load(&p))
+            .transpose()
+    }
+
     /// Turns generated text into the answer: parsed and kinematically sane, or the baseline
     /// with the reason.
     fn decide(
