@@ -68,7 +68,7 @@ pub fn outcome_name(o: Outcome) -> String {
 
 /// The upper-snake name of a gRPC code (as in `bevvlm_requests_total{code}`).
 pub fn code_name(c: tonic::Code) -> &'static str {
-    crate::server::layers::code_name(c)
+    crate::error::code_name(c)
 }
 
 /// Latency percentiles of a set of samples, milliseconds (`None` when there are none).
