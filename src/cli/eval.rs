@@ -305,19 +305,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
                     };
                     evals[k].add(&rec, &occ, &o)?;
                 }
-                if let (
-                    Some(plan),
-                    (
-                        Outcome {
-                            trajectory: Some(m),
-                            ..
-                        },
-                        _,
-                    ),
-                ) = (
-                    full_outcomes[k].trajectory,
-                    plan_local(*p, *b, r, &mirrored),
-                ) {
+                let (m, _) = plan_local(*p, *b, r, &mirrored);
+                if let (Some(plan), Some(m)) = (full_outcomes[k].trajectory, m.trajectory) {
                     mirror_stats[k].add(&plan, &m);
                 }
             }

@@ -67,9 +67,7 @@ pub fn outcome_name(o: Outcome) -> String {
 }
 
 /// The upper-snake name of a gRPC code (as in `bevvlm_requests_total{code}`).
-pub fn code_name(c: tonic::Code) -> &'static str {
-    crate::error::code_name(c)
-}
+pub use crate::error::code_name;
 
 /// Latency percentiles of a set of samples, milliseconds (`None` when there are none).
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

@@ -418,12 +418,8 @@ fn project_impl(
     let var = if frozen {
         [cov[0][0], cov[1][1], cov[2][2]]
     } else {
-        let (vals, rot) = rayleigh_ritz(&cov, &b.components);
-        per_frame = Some(std::array::from_fn(|k| {
-            (0..c)
-                .map(|i| (0..3).map(|j| rot[j][k] * b.components[j][i] as f64).sum())
-                .collect()
-        }));
+        let (vals, rot, dirs) = rayleigh_ritz(&cov, &b.components);
+        per_frame = Some(dirs);
         for p in proj.chunks_exact_mut(3) {
             let q = [p[0] as f64, p[1] as f64, p[2] as f64];
             for (k, out) in p.iter_mut().enumerate() {
@@ -592,36 +588,45 @@ impl ProjStats {
     }
 }
 
+/// Applies the sign convention of [`PcaBasis`] components: the entry with the largest
+/// absolute value (first on ties) is made positive. Returns whether `v` was negated.
+fn sign_normalise(v: &mut [f64]) -> bool {
+    let mut best = 0;
+    for (j, x) in v.iter().enumerate() {
+        if x.abs() > v[best].abs() {
+            best = j;
+        }
+    }
+    let flip = v.get(best).is_some_and(|&x| x < 0.0);
+    if flip {
+        v.iter_mut().for_each(|x| *x = -*x);
+    }
+    flip
+}
+
 /// Rayleigh-Ritz in the span of three components: the eigen-decomposition of the 3 x 3
 /// covariance `cov` of the projections onto `components`. Returns the variances along the new
-/// directions (descending) and the rotation `rot` (new direction `k` = sum over `j` of
-/// `rot[j][k] * components[j]`), each direction signed like [`PcaBasis`] components (largest
-/// |entry| positive).
-fn rayleigh_ritz(cov: &[[f64; 3]; 3], components: &[Vec<f32>; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+/// directions (descending), the rotation `rot` (new direction `k` = sum over `j` of
+/// `rot[j][k] * components[j]`) and the new directions themselves, each signed by
+/// [`sign_normalise`] (the matching column of `rot` negated with it).
+fn rayleigh_ritz(
+    cov: &[[f64; 3]; 3],
+    components: &[Vec<f32>; 3],
+) -> ([f64; 3], [[f64; 3]; 3], [Vec<f64>; 3]) {
     let (vals, mut rot) = sym3_eigen(*cov);
-    for k in 0..3 {
-        let dir = |i: usize| -> f64 {
-            (0..3)
-                .map(|j| rot[j][k] * components[j].get(i).copied().unwrap_or(0.0) as f64)
-                .sum()
-        };
-        let c = components[0].len();
-        let mut best = 0;
-        let mut best_abs = -1.0;
-        for i in 0..c {
-            let a = dir(i).abs();
-            if a > best_abs {
-                best_abs = a;
-                best = i;
-            }
-        }
-        if c > 0 && dir(best) < 0.0 {
+    let c = components[0].len();
+    let dirs = std::array::from_fn(|k| {
+        let mut v: Vec<f64> = (0..c)
+            .map(|i| (0..3).map(|j| rot[j][k] * components[j][i] as f64).sum())
+            .collect();
+        if sign_normalise(&mut v) {
             for row in rot.iter_mut() {
                 row[k] = -row[k];
             }
         }
-    }
-    (vals, rot)
+        v
+    });
+    (vals, rot, dirs)
 }
 
 /// Eigenvalues (descending) and eigenvectors (the columns of the returned matrix) of a
@@ -1136,16 +1141,7 @@ fn top3_eigen(a: &[f64], c: usize) -> ([Vec<f64>; 3], [f64; 3]) {
                 v.iter_mut().for_each(|x| *x /= nrm);
             }
             vals[k] = theta[i].max(0.0);
-            // Sign convention: the largest |entry| (first on ties) is positive.
-            let mut best = 0;
-            for (j, x) in v.iter().enumerate() {
-                if x.abs() > v[best].abs() {
-                    best = j;
-                }
-            }
-            if v[best] < 0.0 {
-                v.iter_mut().for_each(|x| *x = -*x);
-            }
+            sign_normalise(&mut v);
         }
         comps[k] = v;
     }

@@ -125,10 +125,9 @@ fn connection_of<B>(req: &Request<B>) -> Option<SocketAddr> {
 /// A request body held to the upload policy (see the module docs).
 struct UploadBody {
     inner: Body,
+    /// `None` once the body has arrived, failed or timed out.
     slot: Option<UploadSlot>,
     deadline: Pin<Box<tokio::time::Sleep>>,
-    timeout: Duration,
-    metrics: Arc<Metrics>,
 }
 
 impl HttpBody for UploadBody {
@@ -140,10 +139,10 @@ impl HttpBody for UploadBody {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, Status>>> {
         let this = self.get_mut();
-        if this.slot.is_none() {
+        let Some(slot) = &this.slot else {
             // Arrived (or failed) already.
             return Pin::new(&mut this.inner).poll_frame(cx);
-        }
+        };
         match Pin::new(&mut this.inner).poll_frame(cx) {
             Poll::Ready(frame) => {
                 let done = match &frame {
@@ -159,13 +158,15 @@ impl HttpBody for UploadBody {
                 if this.deadline.as_mut().poll(cx).is_pending() {
                     return Poll::Pending;
                 }
-                this.slot = None;
-                this.metrics.upload_timeouts.inc();
-                Poll::Ready(Some(Err(Status::deadline_exceeded(format!(
+                let uploads = &slot.uploads;
+                uploads.metrics.upload_timeouts.inc();
+                let status = Status::deadline_exceeded(format!(
                     "the request body did not arrive within the upload timeout ({} ms): \
                      the upload stalled or is too slow",
-                    this.timeout.as_millis()
-                )))))
+                    uploads.policy.timeout.as_millis()
+                ));
+                this.slot = None;
+                Poll::Ready(Some(Err(status)))
             }
         }
     }
@@ -253,14 +254,11 @@ where
                     self.uploads.policy.max_per_connection
                 )));
             };
-            let timeout = self.uploads.policy.timeout;
             let body = std::mem::take(req.body_mut());
             *req.body_mut() = Body::new(UploadBody {
                 inner: body,
                 slot: Some(slot),
-                deadline: Box::pin(tokio::time::sleep(timeout)),
-                timeout,
-                metrics: self.state.metrics.clone(),
+                deadline: Box::pin(tokio::time::sleep(self.uploads.policy.timeout)),
             });
         }
         Box::pin(self.inner.call(req))

@@ -44,8 +44,14 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     })
 }
 
+/// The client's deadline of a call (its `grpc-timeout` from the call's receipt), put into the
+/// request's extensions by [`DeadlineLayer`] so the handler needs no second reading of the
+/// header and counts the upload time too.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClientDeadline(pub Instant);
+
 /// The client's timeout of a request, from its `grpc-timeout` header.
-pub fn request_timeout<B>(req: &Request<B>) -> Option<Duration> {
+fn request_timeout<B>(req: &Request<B>) -> Option<Duration> {
     req.headers()
         .get("grpc-timeout")
         .and_then(|v| v.to_str().ok())
@@ -100,7 +106,7 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, req: Request<ReqBody>) -> Self::Future {
+    fn call(&mut self, mut req: Request<ReqBody>) -> Self::Future {
         let received = Instant::now();
         let Some(timeout) = request_timeout(&req) else {
             return Box::pin(self.inner.call(req));
@@ -110,6 +116,8 @@ where
             let resp = exceeded("the deadline is too short to do anything (grpc-timeout <= 2 ms)");
             return Box::pin(async move { Ok(resp) });
         }
+        req.extensions_mut()
+            .insert(ClientDeadline(received + timeout));
         let answer_by = received + (timeout - ANSWER_MARGIN);
         let fut = self.inner.call(req);
         let metrics = self.metrics.clone();

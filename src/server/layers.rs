@@ -10,6 +10,7 @@ use std::time::Instant;
 use http::{HeaderValue, Request, Response};
 use tower::{Layer, Service};
 
+use crate::error::code_name;
 use crate::metrics::Metrics;
 
 /// Methods counted under their own label; anything else is `other` (bounded cardinality).
@@ -180,8 +181,6 @@ impl Drop for Unfinished {
         self.finish("CANCELLED");
     }
 }
-
-pub use crate::error::code_name;
 
 #[cfg(test)]
 mod tests {

@@ -33,13 +33,11 @@ impl PlannerService {
     }
 }
 
-/// The client's deadline, from `grpc-timeout`.
-fn deadline<T>(req: &Request<T>, received: Instant) -> Option<Instant> {
-    req.metadata()
-        .get("grpc-timeout")
-        .and_then(|v| v.to_str().ok())
-        .and_then(super::deadline::parse_grpc_timeout)
-        .map(|d| received + d)
+/// The client's deadline, as the deadline layer read it from `grpc-timeout` at receipt.
+fn deadline<T>(req: &Request<T>) -> Option<Instant> {
+    req.extensions()
+        .get::<super::deadline::ClientDeadline>()
+        .map(|d| d.0)
 }
 
 /// One Plan request end to end (shared by `Plan` and `PlanStream`): prepare on the prepare pool
@@ -117,7 +115,7 @@ impl PlannerApi for PlannerService {
         request: Request<proto::PlanRequest>,
     ) -> std::result::Result<Response<proto::PlanResponse>, Status> {
         let started = Instant::now();
-        let deadline = deadline(&request, started);
+        let deadline = deadline(&request);
         let work = plan_one(self.state.clone(), request.into_inner(), deadline, started);
         // Answer DEADLINE_EXCEEDED ourselves (a margin before the client's timer and tonic's
         // CANCELLED), also when the time runs out during preparation, not only in the queue.

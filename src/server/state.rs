@@ -163,15 +163,21 @@ impl AppState {
 
     /// Admits one request without waiting, or RESOURCE_EXHAUSTED.
     pub fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit> {
-        self.admission.clone().try_acquire_owned().map_err(|_| {
-            self.metrics
-                .rejected
-                .with_label_values(&["queue_full"])
-                .inc();
-            Error::ResourceExhausted(
-                "too many requests in flight; retry later or on another replica".into(),
-            )
-        })
+        self.admission
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| self.queue_full())
+    }
+
+    /// The refusal when the admission budget is spent (counted).
+    fn queue_full(&self) -> Error {
+        self.metrics
+            .rejected
+            .with_label_values(&["queue_full"])
+            .inc();
+        Error::ResourceExhausted(
+            "too many requests in flight; retry later or on another replica".into(),
+        )
     }
 
     /// The admission of one call whose request has fully arrived: UNAVAILABLE unless the
@@ -187,13 +193,7 @@ impl AppState {
     pub fn check_capacity(&self) -> Result<()> {
         self.check_accepting()?;
         if self.admission.available_permits() == 0 {
-            self.metrics
-                .rejected
-                .with_label_values(&["queue_full"])
-                .inc();
-            return Err(Error::ResourceExhausted(
-                "too many requests in flight; retry later or on another replica".into(),
-            ));
+            return Err(self.queue_full());
         }
         Ok(())
     }
