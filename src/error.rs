@@ -22,6 +22,11 @@ pub enum Error {
     /// The planner or model failed for a reason that is not the request's fault.
     #[error("planner failed: {0}")]
     Planner(String),
+    /// A model, tokenizer, chat template, dataset or configuration file is unusable. Found at
+    /// load time (the CLI reports it), or a server-side fault at request time: never the
+    /// client's fault, so never INVALID_ARGUMENT.
+    #[error("{what}: {reason}")]
+    Config { what: String, reason: String },
     /// Reading or writing a file failed (CLI, model and dataset loading).
     #[error("{context}: {source}")]
     Io {
@@ -46,6 +51,14 @@ impl Error {
         }
     }
 
+    /// Shorthand for [`Error::Config`].
+    pub fn config(what: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::Config {
+            what: what.into(),
+            reason: reason.into(),
+        }
+    }
+
     /// Wraps an I/O error with what was being done.
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io {
@@ -61,7 +74,9 @@ impl Error {
             Error::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
             Error::Unavailable(_) => tonic::Code::Unavailable,
             Error::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
-            Error::Planner(_) | Error::Internal(_) | Error::Io { .. } => tonic::Code::Internal,
+            Error::Planner(_) | Error::Config { .. } | Error::Internal(_) | Error::Io { .. } => {
+                tonic::Code::Internal
+            }
         }
     }
 }
