@@ -2,7 +2,10 @@
 //!
 //! This is the one place where untrusted requests are validated: every `INVALID_ARGUMENT` the
 //! service answers is produced here or by [`crate::scene::tensor::decode`], with the proto path of
-//! the offending field (e.g. `map_elements[3].points[1].x`).
+//! the offending field (e.g. `map_elements[3].points[1].x`). The way back, domain results to
+//! response messages, is [`response`].
+
+pub mod response;
 
 use crate::batcher::Priority;
 use crate::error::{Error, Result};

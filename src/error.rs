@@ -1,7 +1,7 @@
-//! The service's one error type and its mapping to gRPC status codes.
+//! The crate's one error type: domain errors, free of any transport.
 //!
-//! Every failure a request can meet is a variant here; `From<Error> for tonic::Status` is the
-//! only place that decides which status code a client sees.
+//! Every failure a request can meet is a variant here; the server maps them to gRPC status
+//! codes in one place ([`crate::server::status`]).
 
 /// Errors a request can end with.
 #[derive(Debug, thiserror::Error)]
@@ -66,49 +66,6 @@ impl Error {
             source,
         }
     }
-
-    /// The gRPC code this error is answered with.
-    pub fn code(&self) -> tonic::Code {
-        match self {
-            Error::InvalidArgument { .. } => tonic::Code::InvalidArgument,
-            Error::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
-            Error::Unavailable(_) => tonic::Code::Unavailable,
-            Error::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
-            Error::Planner(_) | Error::Config { .. } | Error::Internal(_) | Error::Io { .. } => {
-                tonic::Code::Internal
-            }
-        }
-    }
-}
-
-impl From<Error> for tonic::Status {
-    fn from(e: Error) -> Self {
-        tonic::Status::new(e.code(), e.to_string())
-    }
-}
-
-/// Upper-snake gRPC code names, as in the gRPC spec.
-pub fn code_name(c: tonic::Code) -> &'static str {
-    use tonic::Code::*;
-    match c {
-        Ok => "OK",
-        Cancelled => "CANCELLED",
-        Unknown => "UNKNOWN",
-        InvalidArgument => "INVALID_ARGUMENT",
-        DeadlineExceeded => "DEADLINE_EXCEEDED",
-        NotFound => "NOT_FOUND",
-        AlreadyExists => "ALREADY_EXISTS",
-        PermissionDenied => "PERMISSION_DENIED",
-        ResourceExhausted => "RESOURCE_EXHAUSTED",
-        FailedPrecondition => "FAILED_PRECONDITION",
-        Aborted => "ABORTED",
-        OutOfRange => "OUT_OF_RANGE",
-        Unimplemented => "UNIMPLEMENTED",
-        Internal => "INTERNAL",
-        Unavailable => "UNAVAILABLE",
-        DataLoss => "DATA_LOSS",
-        Unauthenticated => "UNAUTHENTICATED",
-    }
 }
 
 #[cfg(test)]
@@ -117,8 +74,7 @@ mod tests {
 
     #[test]
     fn invalid_argument_names_the_field() {
-        let s: tonic::Status = Error::invalid("bev.shape[1]", "must be > 0").into();
-        assert_eq!(s.code(), tonic::Code::InvalidArgument);
-        assert!(s.message().contains("bev.shape[1]"), "{}", s.message());
+        let e = Error::invalid("bev.shape[1]", "must be > 0");
+        assert!(e.to_string().contains("bev.shape[1]"), "{e}");
     }
 }

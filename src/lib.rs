@@ -10,17 +10,20 @@
 //! - [`scene`]: the scene pipeline (tensor decode, PCA, ego frame, map render).
 //! - [`synth`]: deterministic synthetic driving scenes and the on-disk dataset format.
 //! - [`planner`]: the planner trait, the named baselines.
+//! - [`engine`]: the transport-free core: prepare, admission, the batcher, the planner.
 //! - [`batcher`]: the bounded queue and dynamic batcher in front of the planner.
-//! - [`server`]: tonic service, health, reflection, tower layers.
+//! - [`server`]: the transport: tonic service, health, reflection, tower layers, and the
+//!   mapping of errors to gRPC status codes.
 //! - [`metrics`]: Prometheus metrics and the `/metrics` endpoint.
 //! - [`loadtest`]: the load generator behind `bevvlm loadtest` (closed / open loop, `/metrics` deltas).
 //! - [`model`]: Qwen2.5-VL in candle (vision tower, M-RoPE decoder, generation).
-//! - [`error`]: the error enum and its gRPC mapping.
+//! - [`error`]: the domain error enum.
 //! - [`logsafe`]: client strings escaped and capped on their way into a log line.
 
 pub mod api;
 pub mod batcher;
 pub mod cli;
+pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod loadtest;

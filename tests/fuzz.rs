@@ -151,7 +151,7 @@ impl Stats {
                 }
                 out
             }
-            other => format!("{:?}", other.code()),
+            other => format!("{:?}", bevvlm::server::grpc_code(other)),
         };
         let mut m = self.reasons.lock().unwrap_or_else(|p| p.into_inner());
         *m.entry(field).or_default() += 1;
@@ -178,7 +178,12 @@ fn check_request(req: &PlanRequest, stats: &Stats) -> Result<(), TestCaseError> 
         let scene = match scene_from_request(req, &limits) {
             Ok(s) => s,
             Err(e) => {
-                prop_assert_eq!(e.code(), tonic::Code::InvalidArgument, "{}", e);
+                prop_assert_eq!(
+                    bevvlm::server::grpc_code(&e),
+                    tonic::Code::InvalidArgument,
+                    "{}",
+                    e
+                );
                 stats.rejected(&e);
                 return Ok(());
             }

@@ -4,14 +4,16 @@
 //! batch at once when `max_batch_size` requests are waiting, otherwise when the **oldest** has
 //! waited `max_queue_delay` — or, with [`BatcherConfig::eager`], at once when no request is on
 //! its way ([`Batcher::incoming`]: admitted and being prepared), since waiting then only delays
-//! a batch that cannot grow. Admission never waits: a full queue answers `RESOURCE_EXHAUSTED`, a
-//! closed (draining) one `UNAVAILABLE`, and a deadline that cannot cover the expected service
-//! time `DEADLINE_EXCEEDED`. Before each batch the task drops entries whose client went away
-//! (counted as cancelled) and entries whose deadline passed (answered `DEADLINE_EXCEEDED`,
-//! counted as expired): an expired request is never computed.
+//! a batch that cannot grow. Queueing never waits: a full or closed queue refuses
+//! ([`Refused`]); who may come this far (capacity, state, deadline) is decided before, by the
+//! engine's admission ([`crate::engine::admission`]). Before each batch the task drops entries
+//! whose client went away (counted as cancelled) and entries whose deadline passed or will
+//! pass before one batch could finish (answered `DEADLINE_EXCEEDED`, counted as expired): an
+//! expired request is never computed.
 //!
-//! The batcher is generic over the job and result types; the server plugs in "prepared frame ->
-//! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool.
+//! The batcher is generic over the job and result types; the engine plugs in "prepared frame ->
+//! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool. It
+//! also estimates the service time (an EWMA of batch compute times) that admission uses.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -124,9 +126,43 @@ impl<J, R> Shared<J, R> {
     }
 }
 
+/// Why the queue did not take a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refused {
+    /// [`Batcher::close`] was called (draining).
+    Closed,
+    /// `queue_capacity` jobs are waiting.
+    Full { waiting: usize },
+}
+
+impl From<Refused> for Error {
+    fn from(r: Refused) -> Self {
+        match r {
+            Refused::Closed => Error::Unavailable("the server is draining".into()),
+            Refused::Full { waiting } => Error::ResourceExhausted(format!(
+                "queue full ({waiting} waiting); retry later or on another replica"
+            )),
+        }
+    }
+}
+
+/// A queued job's answer, once its batch ran (or it expired in the queue). Dropping it
+/// withdraws the job: the queue discards it uncomputed (counted as cancelled).
+pub struct Pending<R> {
+    rx: oneshot::Receiver<Result<Done<R>>>,
+}
+
+impl<R> Pending<R> {
+    pub async fn wait(self) -> Result<Done<R>> {
+        self.rx
+            .await
+            .unwrap_or_else(|_| Err(Error::Internal("the batcher stopped".into())))
+    }
+}
+
 /// A request on its way to the batcher (admitted, being prepared): while any is alive an
 /// eager batcher waits (up to the queue delay) for it to fill the batch. Dropped, or handed to
-/// [`Batcher::submit_incoming`], it no longer counts.
+/// [`Batcher::enqueue`], it no longer counts.
 pub struct Incoming<J, R> {
     shared: Arc<Shared<J, R>>,
 }
@@ -218,74 +254,36 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
         }
     }
 
-    /// [`submit`](Self::submit) for a request announced by `incoming`: it stops counting as on
-    /// its way once queued (or refused).
-    pub async fn submit_incoming(
-        &self,
-        job: J,
-        priority: Priority,
-        deadline: Option<Instant>,
-        incoming: Incoming<J, R>,
-    ) -> Result<Done<R>> {
-        self.submit_inner(job, priority, deadline, Some(incoming))
-            .await
+    /// The budget a request queued now needs to be answered in time: the expected wait and
+    /// service time plus the answer margin.
+    pub fn budget_needed(&self) -> Duration {
+        self.shared.budget_needed(self.queue_len())
     }
 
-    /// Queues a job and waits for its result. Fails fast on a full or closed queue and on a
-    /// deadline that the expected service time cannot meet.
-    pub async fn submit(
-        &self,
-        job: J,
-        priority: Priority,
-        deadline: Option<Instant>,
-    ) -> Result<Done<R>> {
-        self.submit_inner(job, priority, deadline, None).await
-    }
-
-    async fn submit_inner(
+    /// Queues a job without waiting; `incoming` (its announcement, if any) stops counting once
+    /// the job is queued or refused. The queue only refuses when it is closed or full: whether
+    /// a request may come this far at all (capacity, deadline) is decided by the caller's
+    /// admission ([`crate::engine::admission`]).
+    pub fn enqueue(
         &self,
         job: J,
         priority: Priority,
         deadline: Option<Instant>,
         incoming: Option<Incoming<J, R>>,
-    ) -> Result<Done<R>> {
+    ) -> std::result::Result<Pending<R>, Refused> {
         let sh = &self.shared;
-        let now = Instant::now();
         let (tx, rx) = oneshot::channel();
         {
             let mut q = sh.queue.lock().expect("queue lock");
-            // Under overload a FIFO queue with deadlines otherwise computes requests that are
-            // already doomed and lets the ones behind them expire (goodput collapses): refuse
-            // at once what the queue ahead plus one batch cannot finish in time.
-            if let Some(d) = deadline {
-                let need = sh.budget_needed(q.len);
-                if d.saturating_duration_since(now) < need {
-                    sh.metrics.rejected.with_label_values(&["deadline"]).inc();
-                    return Err(Error::DeadlineExceeded(format!(
-                        "the remaining budget ({:.1} ms) cannot cover the expected queue wait and \
-                         service time ({:.1} ms)",
-                        d.saturating_duration_since(now).as_secs_f64() * 1e3,
-                        need.as_secs_f64() * 1e3
-                    )));
-                }
-            }
             if q.closed {
-                sh.metrics
-                    .rejected
-                    .with_label_values(&["unavailable"])
-                    .inc();
-                return Err(Error::Unavailable("the server is draining".into()));
+                return Err(Refused::Closed);
             }
             if q.len >= sh.cfg.queue_capacity {
-                sh.metrics.rejected.with_label_values(&["queue_full"]).inc();
-                return Err(Error::ResourceExhausted(format!(
-                    "queue full ({} waiting); retry later or on another replica",
-                    q.len
-                )));
+                return Err(Refused::Full { waiting: q.len });
             }
             q.levels[priority as usize].push_back(Entry {
                 job,
-                enqueued: now,
+                enqueued: Instant::now(),
                 deadline,
                 reply: tx,
             });
@@ -296,22 +294,31 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             drop(incoming);
         }
         sh.notify.notify_one();
-        let wait = async {
-            rx.await
-                .unwrap_or_else(|_| Err(Error::Internal("the batcher stopped".into())))
-        };
+        Ok(Pending { rx })
+    }
+
+    /// [`enqueue`](Self::enqueue) and wait, a refusal as its error; with a deadline the wait
+    /// ends `deadline_margin` before it (DEADLINE_EXCEEDED, the job withdrawn). The engine
+    /// keeps its own timer over the whole request instead.
+    pub async fn submit(
+        &self,
+        job: J,
+        priority: Priority,
+        deadline: Option<Instant>,
+    ) -> Result<Done<R>> {
+        let pending = self.enqueue(job, priority, deadline, None)?;
         match deadline {
-            // Dropping `rx` on timeout tells the queue task to discard the entry uncomputed.
             Some(d) => {
-                let answer_by = d.checked_sub(sh.cfg.deadline_margin).unwrap_or(d);
-                match tokio::time::timeout_at(answer_by.into(), wait).await {
-                    Ok(r) => r,
-                    Err(_) => Err(Error::DeadlineExceeded(
-                        "the deadline passed while the request was queued or running".into(),
-                    )),
-                }
+                let answer_by = d.checked_sub(self.shared.cfg.deadline_margin).unwrap_or(d);
+                tokio::time::timeout_at(answer_by.into(), pending.wait())
+                    .await
+                    .unwrap_or_else(|_| {
+                        Err(Error::DeadlineExceeded(
+                            "the deadline passed while the request was queued or running".into(),
+                        ))
+                    })
             }
-            None => wait.await,
+            None => pending.wait().await,
         }
     }
 
@@ -592,13 +599,20 @@ mod tests {
         let t = Instant::now();
         let first = {
             let b = b.clone();
-            tokio::spawn(async move { b.submit_incoming(1, Priority::Normal, None, ia).await })
+            tokio::spawn(async move {
+                b.enqueue(1, Priority::Normal, None, Some(ia))
+                    .unwrap()
+                    .wait()
+                    .await
+            })
         };
         // The second is still being prepared: the first waits for it ...
         tokio::time::sleep(Duration::from_millis(100)).await;
         assert!(!first.is_finished(), "sent while a request was on its way");
         let second = b
-            .submit_incoming(2, Priority::Normal, None, ib)
+            .enqueue(2, Priority::Normal, None, Some(ib))
+            .unwrap()
+            .wait()
             .await
             .unwrap();
         // ... and both go together as soon as nothing more is coming, not after 2 s.
@@ -645,7 +659,8 @@ mod tests {
         let err = b.submit(9, Priority::Normal, None).await.unwrap_err();
         assert!(matches!(err, Error::ResourceExhausted(_)), "{err}");
         assert!(t.elapsed() < Duration::from_millis(50));
-        assert_eq!(m.rejected.with_label_values(&["queue_full"]).get(), 1);
+        // Refusals are counted by the engine's admission, not here.
+        assert_eq!(m.rejected.with_label_values(&["queue_full"]).get(), 0);
         for h in held {
             h.await.unwrap().unwrap();
         }
@@ -681,56 +696,6 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(50)).await;
         assert_eq!(computed.load(Ordering::SeqCst), 1, "the expired job ran");
         assert_eq!(m.expired.get() + m.cancelled.get(), 1);
-    }
-
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn deadline_behind_a_long_queue_is_rejected_at_once() {
-        // One batch (of one) takes 200 ms; with three queued ahead a 500 ms budget cannot be
-        // met (4 x 200 ms), while an empty queue would have admitted it.
-        let sizes = Arc::new(Mutex::new(Vec::new()));
-        let m = Arc::new(Metrics::new());
-        let b = Batcher::spawn(cfg(1, 0, 8), m.clone(), slow_double(200, sizes));
-        b.set_expected_service_time(Duration::from_millis(200));
-        assert_eq!(b.expected_latency(), Duration::from_millis(200));
-        let mut held = Vec::new();
-        for i in 0..4 {
-            let b = b.clone();
-            held.push(tokio::spawn(async move {
-                b.submit(i, Priority::Normal, None).await
-            }));
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        assert!(b.queue_len() >= 3, "queue {}", b.queue_len());
-        let t = Instant::now();
-        let err = b
-            .submit(
-                9,
-                Priority::Normal,
-                Some(Instant::now() + Duration::from_millis(500)),
-            )
-            .await
-            .unwrap_err();
-        assert!(matches!(err, Error::DeadlineExceeded(_)), "{err}");
-        assert!(t.elapsed() < Duration::from_millis(50), "not at once");
-        assert_eq!(m.rejected.with_label_values(&["deadline"]).get(), 1);
-        for h in held {
-            assert!(h.await.unwrap().is_ok());
-        }
-    }
-
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn hopeless_deadline_is_rejected_up_front() {
-        let b = Batcher::spawn(cfg(1, 0, 8), Arc::new(Metrics::new()), |j: Vec<u32>| j);
-        b.set_expected_service_time(Duration::from_millis(500));
-        let err = b
-            .submit(
-                1,
-                Priority::Normal,
-                Some(Instant::now() + Duration::from_millis(100)),
-            )
-            .await
-            .unwrap_err();
-        assert!(matches!(err, Error::DeadlineExceeded(_)));
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

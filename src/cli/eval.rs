@@ -8,10 +8,10 @@ use std::time::Instant;
 use anyhow::Context;
 
 use crate::api::{self, Limits};
+use crate::engine::{Pipeline, Preparer};
 use crate::eval::ablation::{self, Ablation, MirrorStats};
 use crate::eval::{self, EvalSummary, Evaluation, Outcome};
 use crate::planner::baseline::{ConstantVelocity, LaneFollow};
-use crate::planner::{PlanInput, Planner};
 use crate::proto::{self, SceneRecord};
 use crate::scene::pca::PcaBasis;
 use crate::scene::render::{self, GT_COLOR, PRED_COLOR, RenderConfig};
@@ -54,11 +54,7 @@ pub struct EvalArgs {
 
 /// Where the main planner runs.
 enum Target {
-    Local {
-        planner: std::sync::Arc<dyn Planner>,
-        basis: Option<PcaBasis>,
-        render: RenderConfig,
-    },
+    Local(Pipeline),
     Remote {
         rt: tokio::runtime::Runtime,
         client: super::client::Client,
@@ -116,15 +112,13 @@ fn records(args: &EvalArgs) -> anyhow::Result<(usize, Records)> {
     }
 }
 
-/// Runs `planner` on an already validated scene, timing prepare + plan.
+/// Runs `pipeline` on an already validated scene, timing render + plan.
 fn plan_local(
-    planner: &dyn Planner,
-    basis: Option<&PcaBasis>,
-    cfg: &RenderConfig,
+    pipeline: &Pipeline,
     scene: &crate::scene::Scene,
 ) -> (Outcome, Option<image::RgbImage>) {
     let t = Instant::now();
-    let rendered = match render::render_bev_hd(scene, basis, cfg) {
+    let rendered = match pipeline.preparer().render(scene) {
         Ok(r) => r,
         Err(_) => {
             return (
@@ -138,10 +132,7 @@ fn plan_local(
             );
         }
     };
-    let out = planner.plan(&PlanInput {
-        scene,
-        image: &rendered.image,
-    });
+    let out = pipeline.plan_rendered(scene, &rendered.image);
     let latency_ms = t.elapsed().as_secs_f64() * 1e3;
     let outcome = match out {
         Ok(o) => Outcome {
@@ -177,37 +168,37 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             let cfg = args
                 .planner
                 .config(&loaded, ([127, 0, 0, 1], 0).into(), None);
-            cfg.render.validate()?;
             let basis = cfg.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
-            Target::Local {
-                planner: loaded.planner,
-                basis,
-                render: cfg.render,
-            }
+            let preparer = Preparer::new(Limits::default(), basis, cfg.render)?;
+            Target::Local(Pipeline::new(loaded.planner, preparer))
         }
     };
     let main_name = match &mut target {
-        Target::Local { planner, .. } => planner.info().model_id,
+        Target::Local(p) => p.info().model_id.clone(),
         Target::Remote { rt, client } => {
             rt.block_on(client.get_model_info(proto::GetModelInfoRequest {}))?
                 .into_inner()
                 .model_id
         }
     };
-    let baselines: Vec<(String, Box<dyn Planner>)> = if args.no_baselines {
+    let baselines: Vec<(String, Pipeline)> = if args.no_baselines {
         vec![]
     } else {
-        let all: Vec<(String, Box<dyn Planner>)> = vec![
+        // The baselines read no image: the default preparation is enough.
+        let prep = || Preparer::new(Limits::default(), None, RenderConfig::default());
+        let all: Vec<(String, Pipeline)> = vec![
             (
                 ConstantVelocity::MODEL_ID.into(),
-                Box::new(ConstantVelocity),
+                Pipeline::new(std::sync::Arc::new(ConstantVelocity), prep()?),
             ),
-            (LaneFollow::MODEL_ID.into(), Box::new(LaneFollow)),
+            (
+                LaneFollow::MODEL_ID.into(),
+                Pipeline::new(std::sync::Arc::new(LaneFollow), prep()?),
+            ),
         ];
         // A baseline under evaluation is not repeated as its own comparison.
         all.into_iter().filter(|(n, _)| *n != main_name).collect()
     };
-    let base_render = RenderConfig::default();
     let (total, recs) = records(&args)?;
     let progress = Progress {
         total,
@@ -230,13 +221,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         let occ = eval::occupancy(&rec);
         let want_example = seen_scenarios.insert(rec.scenario.clone());
         let (outcome, image, render_cfg) = match &mut target {
-            Target::Local {
-                planner,
-                basis,
-                render,
-            } => {
-                let (o, img) = plan_local(planner.as_ref(), basis.as_ref(), render, &scene);
-                (o, img, *render)
+            Target::Local(p) => {
+                let (o, img) = plan_local(p, &scene);
+                (o, img, *p.preparer().render_config())
             }
             Target::Remote { rt, client } => {
                 let t = Instant::now();
@@ -276,36 +263,31 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         main_eval.add(&rec, &occ, &outcome)?;
         let mut full_outcomes = vec![outcome];
         for ((_, b), e) in baselines.iter().zip(base_evals.iter_mut()) {
-            let (o, _) = plan_local(b.as_ref(), None, &base_render, &scene);
+            let (o, _) = plan_local(b, &scene);
             e.add(&rec, &occ, &o)?;
             full_outcomes.push(o);
         }
         if args.ablations
-            && let Target::Local {
-                planner,
-                basis,
-                render,
-            } = &target
+            && let Target::Local(main) = &target
         {
-            let mut planners: Vec<(&dyn Planner, Option<&PcaBasis>, &RenderConfig)> =
-                vec![(planner.as_ref(), basis.as_ref(), render)];
+            let mut planners: Vec<&Pipeline> = vec![main];
             for (_, b) in &baselines {
-                planners.push((b.as_ref(), None, &base_render));
+                planners.push(b);
             }
             let mirrored = ablation::mirror(&scene);
-            for (k, (p, b, r)) in planners.iter().enumerate() {
+            for (k, p) in planners.iter().enumerate() {
                 for (a, evals) in Ablation::ALL.iter().zip(abl_evals.iter_mut()) {
                     let o = match a {
                         // The full input was planned above.
                         Ablation::Full => full_outcomes[k].clone(),
                         _ => match a.apply(&scene, prev_bev.as_ref()) {
-                            Some(s) => plan_local(*p, *b, r, &s).0,
+                            Some(s) => plan_local(p, &s).0,
                             None => continue,
                         },
                     };
                     evals[k].add(&rec, &occ, &o)?;
                 }
-                let (m, _) = plan_local(*p, *b, r, &mirrored);
+                let (m, _) = plan_local(p, &mirrored);
                 if let (Some(plan), Some(m)) = (full_outcomes[k].trajectory, m.trajectory) {
                     mirror_stats[k].add(&plan, &m);
                 }

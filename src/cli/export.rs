@@ -2,8 +2,8 @@
 //! fine-tuning set, in the sharegpt `messages` + `images` JSONL format that LLaMA-Factory and
 //! ms-swift read, and that `tools/train/train.py` trains on.
 //!
-//! Every image is rendered by exactly the serving code path (`api::scene_from_request` with the
-//! default limits, `render::render_bev_hd` with the model's frozen PCA basis and image settings,
+//! Every image is prepared by exactly the serving code path ([`crate::engine::Preparer`] with
+//! the default limits and the model's frozen PCA basis and image settings, then
 //! `render::encode_png`), so a model trained on the export sees byte-identical images to what
 //! the server feeds it. Prompts and targets come from `planner::vlm::format` (`render_prompt`,
 //! `format_waypoints`), the same strings the planner uses.
@@ -30,6 +30,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::api::{self, Limits};
+use crate::engine::{Prepared, Preparer};
 use crate::planner::vlm::config::{self as vlm_config, VlmConfig};
 use crate::planner::vlm::format::{format_waypoints, render_prompt};
 use crate::proto::SceneRecord;
@@ -133,8 +134,8 @@ pub struct SftExample {
 #[derive(Debug, Clone)]
 pub struct ExportSettings {
     pub model: VlmConfig,
-    pub render: RenderConfig,
-    pub basis: Option<PcaBasis>,
+    /// The serving preparation with the model's basis and image settings.
+    pub preparer: Preparer,
     pub basis_path: Option<PathBuf>,
 }
 
@@ -168,11 +169,9 @@ impl ExportSettings {
             image_size: model.image_size,
             extent: Extent::square(model.extent_m),
         };
-        render.validate()?;
         Ok(ExportSettings {
             model,
-            render,
-            basis,
+            preparer: Preparer::new(Limits::default(), basis, render)?,
             basis_path,
         })
     }
@@ -215,12 +214,14 @@ pub fn export_record(
         .request
         .as_ref()
         .with_context(|| format!("{}: scene record has no request", rec.scene_id))?;
-    let scene = api::scene_from_request(req, &Limits::default())
-        .with_context(|| format!("{}: invalid request", rec.scene_id))?;
+    let Prepared {
+        scene, rendered, ..
+    } = settings
+        .preparer
+        .prepare(req)
+        .with_context(|| format!("{}: preparing the request", rec.scene_id))?;
     let gt = api::trajectory_from_proto(&rec.ground_truth, "ground_truth")
         .with_context(|| format!("{}: ground truth", rec.scene_id))?;
-    let rendered = render::render_bev_hd(&scene, settings.basis.as_ref(), &settings.render)
-        .with_context(|| format!("{}: rendering", rec.scene_id))?;
     let png = render::encode_png(&rendered.image)?;
     let prompt = render_prompt(&settings.model.prompt_template, &scene);
     let target = format_waypoints(&gt, &settings.model.output);
@@ -416,7 +417,7 @@ fn run(
         "skipped_invalid_ground_truth": summary.skipped_invalid_gt,
         "source": source.describe(),
         "pca_basis": settings.basis_path.as_ref().map(|p| p.display().to_string()),
-        "image_size": settings.render.image_size,
+        "image_size": settings.preparer.render_config().image_size,
         "extent_m": settings.model.extent_m,
         "model_config": settings.model,
         "model_config_format": vlm_config::FORMAT,
@@ -431,7 +432,7 @@ fn run(
 /// The `export-sft` subcommand.
 pub fn export_sft(args: ExportSftArgs) -> anyhow::Result<()> {
     let settings = ExportSettings::load(&args.model_config, args.pca_basis.as_deref())?;
-    if settings.basis.is_none() {
+    if settings.preparer.basis().is_none() {
         eprintln!(
             "export-sft: warning: no PCA basis (neither --pca-basis nor pca_basis in the model config): per-frame PCA"
         );

@@ -1,10 +1,12 @@
-//! Offline tools: `render`, `synth`, `fit-pca`. They use exactly the code the server uses.
+//! Offline tools: `render`, `synth`, `fit-pca`. They use exactly the code the server uses
+//! (`render` prepares through [`crate::engine::Preparer`]).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
 use crate::api::{self, Limits};
+use crate::engine::Preparer;
 use crate::scene::pca::PcaBasis;
 use crate::scene::render::{self, GT_COLOR, RenderConfig};
 use crate::scene::{BevGrid, DType, Extent};
@@ -37,14 +39,14 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
         .request
         .as_ref()
         .context("scene record has no request")?;
-    let scene = api::scene_from_request(req, &Limits::default())?;
     let basis = args.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
     let cfg = RenderConfig {
         image_size: args.image_size,
         extent: Extent::square(args.extent_m),
     };
-    cfg.validate()?;
-    let mut r = render::render_bev_hd(&scene, basis.as_ref(), &cfg)?;
+    let mut r = Preparer::new(Limits::default(), basis, cfg)?
+        .prepare(req)?
+        .rendered;
     if args.gt
         && let Ok(gt) = api::trajectory_from_proto(&rec.ground_truth, "ground_truth")
     {

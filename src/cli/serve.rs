@@ -299,7 +299,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tracing::info!(
             grpc = %handle.grpc_addr,
             metrics = ?handle.metrics_addr,
-            model_id = %handle.state.info.model_id,
+            model_id = %handle.engine.info().model_id,
             "listening (NOT_SERVING until warmed up)"
         );
         shutdown_signal().await;
@@ -341,7 +341,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
                 .metrics_addr
                 .map(|a| a.to_string())
                 .unwrap_or_default(),
-            handle.state.info.model_id
+            handle.engine.info().model_id
         );
         std::fs::create_dir_all(&args.out)
             .with_context(|| format!("creating {}", args.out.display()))?;

@@ -67,7 +67,7 @@ pub fn outcome_name(o: Outcome) -> String {
 }
 
 /// The upper-snake name of a gRPC code (as in `bevvlm_requests_total{code}`).
-pub use crate::error::code_name;
+pub use crate::proto::code_name;
 
 /// Latency percentiles of a set of samples, milliseconds (`None` when there are none).
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]

@@ -8,7 +8,7 @@
 //! call's connection already has [`UploadPolicy::max_per_connection`] bodies arriving.
 //!
 //! An upload is not admission: a call holds an admission permit only once its whole body has
-//! arrived (the handler takes it, [`AppState::enter`]). While the body arrives the call holds
+//! arrived (the handler takes it, [`Engine::admit`]). While the body arrives the call holds
 //! an *upload slot* of its connection and must finish within [`UploadPolicy::timeout`], else
 //! it is answered DEADLINE_EXCEEDED and counted (`bevvlm_upload_timeouts_total`). So a slow or
 //! stalled vehicle link (or a client that announces a message and never sends it) occupies a
@@ -31,7 +31,7 @@ use tonic::body::Body;
 use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
 use tower::{Layer, Service};
 
-use super::state::AppState;
+use crate::engine::{Engine, Refusal};
 use crate::error::Error;
 use crate::metrics::Metrics;
 
@@ -183,18 +183,18 @@ impl HttpBody for UploadBody {
 /// See the module docs.
 #[derive(Clone)]
 pub struct AdmissionLayer {
-    state: Arc<AppState>,
+    engine: Arc<Engine>,
     uploads: Arc<Uploads>,
 }
 
 impl AdmissionLayer {
-    pub fn new(state: Arc<AppState>, policy: UploadPolicy) -> Self {
+    pub fn new(engine: Arc<Engine>, policy: UploadPolicy) -> Self {
         let uploads = Arc::new(Uploads {
             per_conn: Mutex::new(HashMap::new()),
             policy,
-            metrics: state.metrics.clone(),
+            metrics: engine.metrics().clone(),
         });
-        AdmissionLayer { state, uploads }
+        AdmissionLayer { engine, uploads }
     }
 }
 
@@ -203,7 +203,7 @@ impl<S> Layer<S> for AdmissionLayer {
     fn layer(&self, inner: S) -> Self::Service {
         Admission {
             inner,
-            state: self.state.clone(),
+            engine: self.engine.clone(),
             uploads: self.uploads.clone(),
         }
     }
@@ -212,7 +212,7 @@ impl<S> Layer<S> for AdmissionLayer {
 #[derive(Clone)]
 pub struct Admission<S> {
     inner: S,
-    state: Arc<AppState>,
+    engine: Arc<Engine>,
     uploads: Arc<Uploads>,
 }
 
@@ -238,21 +238,14 @@ where
                 let resp = Status::from(e).into_http::<ResBody>();
                 Box::pin(async move { Ok(resp) })
             };
-            if let Err(e) = self.state.check_capacity() {
+            if let Err(e) = self.engine.admission().door() {
                 return refuse(e);
             }
             let conn = connection_of(&req);
             let Some(slot) = self.uploads.begin(conn) else {
-                self.state
-                    .metrics
-                    .rejected
-                    .with_label_values(&["connection_uploads"])
-                    .inc();
-                return refuse(Error::ResourceExhausted(format!(
-                    "{} request bodies are already arriving on this connection (the limit per \
-                     connection); wait for them or use another connection",
-                    self.uploads.policy.max_per_connection
-                )));
+                return refuse(self.engine.admission().refuse(Refusal::ConnectionUploads {
+                    limit: self.uploads.policy.max_per_connection,
+                }));
             };
             let body = std::mem::take(req.body_mut());
             *req.body_mut() = Body::new(UploadBody {

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use http::{Request, Response};
 use tower::{Layer, Service};
 
-use crate::metrics::Metrics;
+use crate::engine::{Engine, Refusal};
 
 /// How long before the client's deadline the answer is sent. tokio timers tick in whole
 /// milliseconds; two keep ours strictly ahead of tonic's timer set from the same header.
@@ -61,12 +61,12 @@ fn request_timeout<B>(req: &Request<B>) -> Option<Duration> {
 /// See the module docs.
 #[derive(Clone)]
 pub struct DeadlineLayer {
-    metrics: Arc<Metrics>,
+    engine: Arc<Engine>,
 }
 
 impl DeadlineLayer {
-    pub fn new(metrics: Arc<Metrics>) -> Self {
-        DeadlineLayer { metrics }
+    pub fn new(engine: Arc<Engine>) -> Self {
+        DeadlineLayer { engine }
     }
 }
 
@@ -75,7 +75,7 @@ impl<S> Layer<S> for DeadlineLayer {
     fn layer(&self, inner: S) -> Self::Service {
         Deadline {
             inner,
-            metrics: self.metrics.clone(),
+            engine: self.engine.clone(),
         }
     }
 }
@@ -83,7 +83,7 @@ impl<S> Layer<S> for DeadlineLayer {
 #[derive(Clone)]
 pub struct Deadline<S> {
     inner: S,
-    metrics: Arc<Metrics>,
+    engine: Arc<Engine>,
 }
 
 type BoxFut<T, E> = Pin<Box<dyn Future<Output = Result<T, E>> + Send>>;
@@ -112,15 +112,15 @@ where
             return Box::pin(self.inner.call(req));
         };
         if timeout <= ANSWER_MARGIN {
-            self.metrics.rejected.with_label_values(&["deadline"]).inc();
-            let resp = exceeded("the deadline is too short to do anything (grpc-timeout <= 2 ms)");
+            let e = self.engine.admission().refuse(Refusal::DeadlineTooShort);
+            let resp = tonic::Status::from(e).into_http::<ResBody>();
             return Box::pin(async move { Ok(resp) });
         }
         req.extensions_mut()
             .insert(ClientDeadline(received + timeout));
         let answer_by = received + (timeout - ANSWER_MARGIN);
         let fut = self.inner.call(req);
-        let metrics = self.metrics.clone();
+        let metrics = self.engine.metrics().clone();
         Box::pin(async move {
             match tokio::time::timeout_at(answer_by.into(), fut).await {
                 Ok(r) => r,

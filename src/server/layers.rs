@@ -10,8 +10,8 @@ use std::time::Instant;
 use http::{HeaderValue, Request, Response};
 use tower::{Layer, Service};
 
-use crate::error::code_name;
 use crate::metrics::Metrics;
+use crate::proto::code_name;
 
 /// Methods counted under their own label; anything else is `other` (bounded cardinality).
 const KNOWN_METHODS: &[&str] = &[

@@ -11,7 +11,7 @@ pub mod deadline;
 pub mod layers;
 pub mod memory;
 pub mod service;
-pub mod state;
+pub mod status;
 pub mod tls;
 
 use std::net::SocketAddr;
@@ -24,16 +24,17 @@ use tonic_health::ServingStatus;
 
 use crate::api::Limits;
 use crate::batcher::BatcherConfig;
+use crate::engine::{Engine, Pipeline, Pools, Preparer};
 use crate::error::{Error, Result};
+use crate::planner::Planner;
 use crate::planner::pool::ComputePool;
-use crate::planner::{PlanInput, Planner};
 use crate::proto::planner_server::PlannerServer;
 use crate::scene::pca::PcaBasis;
 use crate::scene::render::RenderConfig;
 
 pub use crate::metrics::Metrics;
 pub use service::PlannerService;
-pub use state::AppState;
+pub use status::grpc_code;
 pub use tls::TlsConfig;
 
 /// The health-check service name clients probe (besides the whole-server name "").
@@ -97,7 +98,7 @@ impl Default for ServerConfig {
 pub struct ServerHandle {
     pub grpc_addr: SocketAddr,
     pub metrics_addr: Option<SocketAddr>,
-    pub state: Arc<AppState>,
+    pub engine: Arc<Engine>,
     shutdown: watch::Sender<bool>,
     ready: watch::Receiver<bool>,
     join: tokio::task::JoinHandle<Result<()>>,
@@ -150,16 +151,13 @@ fn warmup_request(cfg: &ServerConfig, basis: Option<&PcaBasis>) -> crate::proto:
 
 /// Binds, spawns the server, and warms the planner up in the background.
 pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<ServerHandle> {
-    cfg.render.validate()?;
     let basis = cfg.pca_basis.as_deref().map(PcaBasis::load).transpose()?;
+    let preparer = Preparer::new(cfg.limits.clone(), basis, cfg.render)?;
     let metrics = Arc::new(Metrics::new());
-    let state = Arc::new(AppState::new(
-        planner,
-        basis,
-        cfg.render,
-        cfg.limits.clone(),
+    let engine = Arc::new(Engine::new(
+        Pipeline::new(planner, preparer),
         cfg.batching.clone(),
-        state::Pools {
+        Pools {
             compute: Arc::new(ComputePool::new(cfg.compute_threads, cfg.compute_nice)?),
             prepare: Arc::new(ComputePool::named(
                 "prepare",
@@ -169,9 +167,10 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         },
         metrics.clone(),
     ));
+    let info = engine.info().clone();
     metrics
         .model_info
-        .with_label_values(&[&state.info.model_id, &state.info.kind])
+        .with_label_values(&[&info.model_id, &info.kind])
         .set(1);
 
     // TLS is configured before binding so bad key material fails `start`, not the first call.
@@ -215,7 +214,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         .build_v1alpha()
         .map_err(|e| Error::Internal(format!("reflection: {e}")))?;
 
-    let planner_svc = PlannerServer::new(PlannerService::new(state.clone()))
+    let planner_svc = PlannerServer::new(PlannerService::new(engine.clone()))
         .max_decoding_message_size(cfg.limits.max_message_bytes)
         .max_encoding_message_size(cfg.limits.max_message_bytes);
 
@@ -224,64 +223,53 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
 
     // Warm-up, then SERVING.
     {
-        let state = state.clone();
+        let engine = engine.clone();
         let health = health.clone();
-        let req = warmup_request(&cfg, state.basis.as_ref());
+        let req = warmup_request(&cfg, engine.preparer().basis());
         let shutdown_rx = shutdown_rx.clone();
         tokio::spawn(async move {
-            let st = state.clone();
-            let warm = tokio::task::spawn_blocking(move || -> Result<std::time::Duration> {
-                let p = st.prepare(&req)?;
-                let t = std::time::Instant::now();
-                st.pools.compute.install(|| {
-                    st.planner.warm_up(&PlanInput {
-                        scene: &p.scene,
-                        image: &p.rendered.image,
-                    })
-                })?;
-                Ok(t.elapsed())
-            })
-            .await;
-            match warm {
-                Ok(Ok(took)) if !*shutdown_rx.borrow() => {
-                    state.batcher.set_expected_service_time(took);
-                    state.set_accepting(true);
-                    state.metrics.ready.set(1);
+            if *shutdown_rx.borrow() {
+                return;
+            }
+            match engine.warm_up(req).await {
+                Ok(_) if *shutdown_rx.borrow() => engine.admission().set_accepting(false),
+                Ok(_) => {
+                    engine.metrics().ready.set(1);
                     health.set_service_status("", ServingStatus::Serving).await;
                     health
                         .set_service_status(HEALTH_SERVICE, ServingStatus::Serving)
                         .await;
                     let _ = ready_tx.send(true);
-                    tracing::info!(model_id = %state.info.model_id, "planner warmed up: SERVING");
+                    tracing::info!(model_id = %engine.info().model_id, "planner warmed up: SERVING");
                 }
-                Ok(Ok(_)) => {}
-                Ok(Err(e)) => tracing::error!(error = %e, "warm-up failed: staying NOT_SERVING"),
-                Err(e) => tracing::error!(error = %e, "warm-up panicked: staying NOT_SERVING"),
+                Err(e) => tracing::error!(error = %e, "warm-up failed: staying NOT_SERVING"),
             }
         });
     }
 
     let drain_timeout = cfg.drain_timeout;
-    let handle_state = state.clone();
+    let handle_engine = engine.clone();
     let join = tokio::spawn(async move {
         let mut sd = shutdown_rx.clone();
         let grpc_shutdown = {
-            let state = state.clone();
+            let engine = engine.clone();
             let health = health.clone();
             async move {
                 let _ = sd.wait_for(|s| *s).await;
                 tracing::info!("shutdown requested: NOT_SERVING, draining");
-                state.set_accepting(false);
-                state.metrics.ready.set(0);
+                engine.admission().set_accepting(false);
+                engine.metrics().ready.set(0);
                 health
                     .set_service_status("", ServingStatus::NotServing)
                     .await;
                 health
                     .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
                     .await;
-                // Everything accepted is answered: admission is closed above (new calls get
-                // UNAVAILABLE), and tonic's graceful shutdown waits for every running handler,
-                // including those still preparing or queued, bounded by the drain timeout.
+                // Everything accepted is answered: new calls get UNAVAILABLE from here on,
+                // and the engine resolves once every admitted request (preparing, queued or
+                // planned) has been answered; tonic's graceful shutdown then waits for the
+                // handlers to send those answers. Bounded by the drain timeout below.
+                engine.drain().await;
             }
         };
         let metrics_task = metrics_listener.map(|l| {
@@ -306,8 +294,8 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
         );
         let server = grpc_builder
             .layer(layers::GrpcMetricsLayer::new(metrics.clone()))
-            .layer(deadline::DeadlineLayer::new(metrics.clone()))
-            .layer(admission::AdmissionLayer::new(state.clone(), cfg.uploads))
+            .layer(deadline::DeadlineLayer::new(engine.clone()))
+            .layer(admission::AdmissionLayer::new(engine.clone(), cfg.uploads))
             .add_service(health_svc)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
@@ -335,7 +323,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
     Ok(ServerHandle {
         grpc_addr,
         metrics_addr,
-        state: handle_state,
+        engine: handle_engine,
         shutdown: shutdown_tx,
         ready: ready_rx,
         join,
