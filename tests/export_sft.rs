@@ -3,10 +3,11 @@
 //! same model settings, the prompts must be the planner's prompts, and the targets must parse
 //! back to the ground truth.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
-use std::time::Duration;
 
 use bevvlm::api::{self, Limits};
 use bevvlm::planner::baseline::LaneFollow;
@@ -17,7 +18,7 @@ use bevvlm::proto::planner_client::PlannerClient;
 use bevvlm::scene::Extent;
 use bevvlm::scene::pca::PcaBasis;
 use bevvlm::scene::render::RenderConfig;
-use bevvlm::server::{self, ServerConfig};
+use bevvlm::server::ServerConfig;
 use bevvlm::synth::{self, SynthConfig};
 
 fn tmp_dir(name: &str) -> PathBuf {
@@ -118,25 +119,20 @@ async fn exported_images_match_the_server_and_targets_parse_to_the_ground_truth(
     );
 
     // The server with the same image settings and basis.
-    let h = server::start(
+    let h = common::start_ready(
         ServerConfig {
-            grpc_addr: ([127, 0, 0, 1], 0).into(),
             metrics_addr: None,
             render: RenderConfig {
                 image_size: 224,
                 extent: Extent::square(50.0),
             },
             pca_basis: Some(basis_path.clone()),
-            ..Default::default()
+            limits: Limits::default(),
+            ..common::loopback_config()
         },
         Arc::new(LaneFollow),
     )
-    .await
-    .expect("server starts");
-    tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
-        .await
-        .expect("ready in time")
-        .expect("ready");
+    .await;
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr))
         .unwrap()
         .connect()

@@ -12,7 +12,7 @@ use bevvlm::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
 use bevvlm::proto::planner_client::PlannerClient;
 use bevvlm::proto::{self, PlanRequest};
 use bevvlm::server::admission::UploadPolicy;
-use bevvlm::server::{self, ServerConfig, ServerHandle};
+use bevvlm::server::{ServerConfig, ServerHandle};
 use common::{ServerProcess, http_get, metric, raw, synth_request};
 use tonic::Code;
 use tonic::transport::Channel;
@@ -24,12 +24,7 @@ fn config() -> ServerConfig {
 }
 
 async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> ServerHandle {
-    let h = server::start(cfg, planner).await.expect("server starts");
-    tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
-        .await
-        .expect("ready in time")
-        .expect("ready");
-    h
+    common::start_ready(cfg, planner).await
 }
 
 async fn client(addr: std::net::SocketAddr) -> PlannerClient<Channel> {

@@ -2,13 +2,15 @@
 //! overloaded queue shows up as RESOURCE_EXHAUSTED / DEADLINE_EXCEEDED, and the `/metrics`
 //! deltas agree with what the client counted.
 
+mod common;
+
 use std::sync::Arc;
 use std::time::Duration;
 
 use bevvlm::loadtest::{self, LevelConfig, LoadMode, SceneConfig, Target};
 use bevvlm::planner::baseline::LaneFollow;
 use bevvlm::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
-use bevvlm::server::{self, ServerConfig, ServerHandle};
+use bevvlm::server::ServerHandle;
 
 /// The lane-follow baseline plus a fixed sleep per planner call, so that a small queue really
 /// fills up under load (the baseline alone takes microseconds).
@@ -31,25 +33,13 @@ impl Planner for SlowLaneFollow {
 }
 
 async fn start(queue_capacity: usize, max_batch_size: usize, per_call: Duration) -> ServerHandle {
-    let mut cfg = ServerConfig {
-        grpc_addr: ([127, 0, 0, 1], 0).into(),
-        metrics_addr: Some(([127, 0, 0, 1], 0).into()),
-        ..Default::default()
-    };
-    cfg.limits.max_message_bytes = 8 * 1024 * 1024;
+    let mut cfg = common::loopback_config();
     // A small image and grid keep the per-request CPU work (PCA, render) far below the
     // planner's simulated cost, so the queue and not the CPU is what saturates.
     cfg.render.image_size = 112;
     cfg.batching.queue_capacity = queue_capacity;
     cfg.batching.max_batch_size = max_batch_size;
-    let h = server::start(cfg, Arc::new(SlowLaneFollow { per_call }))
-        .await
-        .expect("server starts");
-    tokio::time::timeout(Duration::from_secs(30), h.wait_ready())
-        .await
-        .expect("ready in time")
-        .expect("ready");
-    h
+    common::start_ready(cfg, Arc::new(SlowLaneFollow { per_call })).await
 }
 
 async fn target(h: &ServerHandle, connections: usize) -> Target {

@@ -17,14 +17,7 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
 async fn start(planner: Arc<dyn Planner>) -> ServerHandle {
-    let h = server::start(loopback_config(), planner)
-        .await
-        .expect("server starts");
-    tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
-        .await
-        .expect("ready in time")
-        .expect("ready");
-    h
+    common::start_ready(loopback_config(), planner).await
 }
 
 async fn channel(h: &ServerHandle) -> Channel {

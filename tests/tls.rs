@@ -3,6 +3,8 @@
 //! unrelated one. Every connection attempt is bounded, and a refusal must be a fast failure, not
 //! a timeout.
 
+mod common;
+
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -73,22 +75,12 @@ fn client_cert(ca: &Ca, cn: &str) -> Pem {
 }
 
 async fn start(tls: TlsConfig) -> ServerHandle {
-    let mut cfg = ServerConfig {
-        grpc_addr: ([127, 0, 0, 1], 0).into(),
+    let cfg = ServerConfig {
         metrics_addr: None,
-        warmup_channels: 64,
         tls: Some(tls),
-        ..Default::default()
+        ..common::loopback_config()
     };
-    cfg.limits.max_message_bytes = 8 * 1024 * 1024;
-    let h = server::start(cfg, Arc::new(LaneFollow))
-        .await
-        .expect("server starts");
-    tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
-        .await
-        .expect("ready in time")
-        .expect("ready");
-    h
+    common::start_ready(cfg, Arc::new(LaneFollow)).await
 }
 
 /// A small complete frame (100 x 100 x 64).

@@ -3,6 +3,8 @@
 //! generated text always parses (grammar-constrained decoding), and a kinematically impossible
 //! output falls back to the baseline with the reason.
 
+mod common;
+
 use std::path::Path;
 use std::sync::Arc;
 
@@ -10,7 +12,7 @@ use bevvlm::planner::Planner;
 use bevvlm::planner::vlm::VlmPlanner;
 use bevvlm::planner::vlm::format::parse_waypoints;
 use bevvlm::proto::planner_client::PlannerClient;
-use bevvlm::server::{self, ServerConfig};
+use bevvlm::server::ServerConfig;
 
 fn fixture() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied")
@@ -26,13 +28,11 @@ async fn vlm_planner_serves_grammar_valid_plans() {
     .expect("fixture loads");
     assert_eq!(planner.info().kind, "qwen2_5_vl");
     let mut cfg = ServerConfig {
-        grpc_addr: ([127, 0, 0, 1], 0).into(),
         metrics_addr: None,
-        ..Default::default()
+        ..common::loopback_config()
     };
     cfg.render.image_size = planner.config().image_size;
-    let h = server::start(cfg, Arc::new(planner)).await.unwrap();
-    h.wait_ready().await.unwrap();
+    let h = common::start_ready(cfg, Arc::new(planner)).await;
     let mut c = PlannerClient::connect(format!("http://{}", h.grpc_addr))
         .await
         .unwrap()

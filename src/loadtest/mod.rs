@@ -198,8 +198,8 @@ impl Target {
                 .with_context(|| format!("bad address {addr}"))?
                 .connect_timeout(Duration::from_secs(5))
                 .tcp_nodelay(true)
-                .initial_stream_window_size(crate::server::STREAM_WINDOW)
-                .initial_connection_window_size(crate::server::CONNECTION_WINDOW)
+                .initial_stream_window_size(crate::proto::STREAM_WINDOW)
+                .initial_connection_window_size(crate::proto::CONNECTION_WINDOW)
                 .connect()
                 .await
                 .with_context(|| format!("connecting to {addr}"))?;

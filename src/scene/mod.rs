@@ -221,6 +221,13 @@ pub struct Waypoint {
 
 /// Number of waypoints a planner returns.
 pub const NUM_WAYPOINTS: usize = 6;
+
+/// The ego vehicle's footprint (the nuScenes ego, as in the ST-P3 collision metric): length
+/// and width in metres, its centre this far ahead of the ego origin (the rear axle). One
+/// definition for the image, the collision metric and the scene generator.
+pub const EGO_LENGTH_M: f64 = 4.084;
+pub const EGO_WIDTH_M: f64 = 1.85;
+pub const EGO_CENTRE_AHEAD_M: f64 = 0.5;
 /// Seconds between waypoints.
 pub const WAYPOINT_DT: f64 = 0.5;
 

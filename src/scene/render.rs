@@ -18,7 +18,9 @@ use tiny_skia::{FillRule, LineCap, LineJoin, Paint, Path, PathBuilder, Pixmap, S
 use super::geometry::{ImageFrame, ego_to_grid};
 use super::pca::{self, PcaBasis, PcaImage};
 use super::tensor::validate_extent;
-use super::{Extent, GridFrame, MapClass, Scene, Waypoint};
+use super::{
+    EGO_CENTRE_AHEAD_M, EGO_LENGTH_M, EGO_WIDTH_M, Extent, GridFrame, MapClass, Scene, Waypoint,
+};
 use crate::error::{Error, Result};
 
 /// Predicted trajectory colour (green, as in the paper's figures).
@@ -30,12 +32,6 @@ pub const GT_COLOR: [u8; 3] = [255, 150, 20];
 pub const MAX_IMAGE_SIZE: u32 = 2016;
 /// Qwen2.5-VL merges 2 x 2 patches of 14 px into one token: sides must be multiples of 28.
 pub const PATCH: u32 = 28;
-
-/// Ego footprint drawn at the centre (nuScenes ego, as in the collision metric): length and
-/// width in metres, centred this far ahead of the ego origin (the rear axle).
-const EGO_LENGTH_M: f64 = 4.084;
-const EGO_WIDTH_M: f64 = 1.85;
-const EGO_CENTRE_AHEAD_M: f64 = 0.5;
 
 /// What image the planner sees.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -40,12 +40,8 @@ pub use tls::TlsConfig;
 /// The health-check service name clients probe (besides the whole-server name "").
 pub const HEALTH_SERVICE: &str = "bevvlm.v1.Planner";
 
-/// HTTP/2 flow-control windows (bytes). A Plan request is megabytes; with HTTP/2's default
-/// 64 KiB windows every one of them needs dozens of window updates, one round trip each, and
-/// all calls on a connection share one window, so a large body holds up small calls (and
-/// rejections) behind it. Clients in this crate use the same values.
-pub const STREAM_WINDOW: u32 = 8 << 20;
-pub const CONNECTION_WINDOW: u32 = 32 << 20;
+/// HTTP/2 flow-control windows (shared with the clients: [`crate::proto`]).
+pub use crate::proto::{CONNECTION_WINDOW, STREAM_WINDOW};
 
 /// Everything the server needs besides the planner.
 #[derive(Debug, Clone)]
@@ -139,6 +135,13 @@ async fn bind(addr: SocketAddr) -> Result<tokio::net::TcpListener> {
         .map_err(|e| Error::io(format!("binding {addr}"), e))
 }
 
+/// Sets the whole server's ("") and the planner service's health.
+async fn set_health(health: &tonic_health::server::HealthReporter, status: ServingStatus) {
+    for name in ["", HEALTH_SERVICE] {
+        health.set_service_status(name, status).await;
+    }
+}
+
 /// A representative frame used to warm the planner up before reporting SERVING.
 fn warmup_request(cfg: &ServerConfig, basis: Option<&PcaBasis>) -> crate::proto::PlanRequest {
     let synth = crate::synth::SynthConfig {
@@ -196,12 +199,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
     }
 
     let (health, health_svc) = tonic_health::server::health_reporter();
-    health
-        .set_service_status("", ServingStatus::NotServing)
-        .await;
-    health
-        .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
-        .await;
+    set_health(&health, ServingStatus::NotServing).await;
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -235,10 +233,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 Ok(_) if *shutdown_rx.borrow() => engine.admission().set_accepting(false),
                 Ok(_) => {
                     engine.metrics().ready.set(1);
-                    health.set_service_status("", ServingStatus::Serving).await;
-                    health
-                        .set_service_status(HEALTH_SERVICE, ServingStatus::Serving)
-                        .await;
+                    set_health(&health, ServingStatus::Serving).await;
                     let _ = ready_tx.send(true);
                     tracing::info!(model_id = %engine.info().model_id, "planner warmed up: SERVING");
                 }
@@ -259,12 +254,7 @@ pub async fn start(cfg: ServerConfig, planner: Arc<dyn Planner>) -> Result<Serve
                 tracing::info!("shutdown requested: NOT_SERVING, draining");
                 engine.admission().set_accepting(false);
                 engine.metrics().ready.set(0);
-                health
-                    .set_service_status("", ServingStatus::NotServing)
-                    .await;
-                health
-                    .set_service_status(HEALTH_SERVICE, ServingStatus::NotServing)
-                    .await;
+                set_health(&health, ServingStatus::NotServing).await;
                 // Everything accepted is answered: new calls get UNAVAILABLE from here on,
                 // and the engine resolves once every admitted request (preparing, queued or
                 // planned) has been answered; tonic's graceful shutdown then waits for the

@@ -25,6 +25,21 @@ pub fn loopback_config() -> bevvlm::server::ServerConfig {
     cfg
 }
 
+/// Starts an in-process server and waits (up to a minute) until it is warmed up and SERVING.
+pub async fn start_ready(
+    cfg: bevvlm::server::ServerConfig,
+    planner: std::sync::Arc<dyn bevvlm::planner::Planner>,
+) -> bevvlm::server::ServerHandle {
+    let h = bevvlm::server::start(cfg, planner)
+        .await
+        .expect("server starts");
+    tokio::time::timeout(Duration::from_secs(60), h.wait_ready())
+        .await
+        .expect("ready in time")
+        .expect("ready");
+    h
+}
+
 /// A synthetic frame (`grid` x `grid` x `channels`) of scenario `seed % ALL.len()`.
 pub fn synth_request(seed: u64, grid: usize, channels: usize) -> PlanRequest {
     let cfg = bevvlm::synth::SynthConfig {
