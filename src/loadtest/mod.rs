@@ -23,27 +23,30 @@
 //! timeout); the open loop keeps at most `max_in_flight` calls outstanding (arrivals beyond it are
 //! reported as not sent).
 
+pub mod delta;
 pub mod plot;
 pub mod prom;
 pub mod report;
+pub mod scenes;
 pub mod stats;
+pub mod target;
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use serde::Serialize;
 use tonic::Code;
-use tonic::transport::Channel;
 
-use crate::proto::planner_client::PlannerClient;
 use crate::proto::{self, PlanRequest};
-use crate::synth::{self, ScenarioKind, SynthConfig};
+use crate::synth;
 use stats::{LatencySummary, LevelStats, Outcome};
 
-pub type Client = PlannerClient<Channel>;
+pub use delta::{BatchBucket, ServerDelta, server_delta};
+pub use plot::latency_chart;
+pub use scenes::{SceneConfig, generate_scenes};
+pub use target::{Client, Target, default_metrics_url};
 
 /// The gRPC method the load test drives, as labelled in `bevvlm_requests_total{method}`.
 pub const PLAN_METHOD: &str = "bevvlm.v1.Planner/Plan";
@@ -173,156 +176,6 @@ impl Live {
             self.err.load(Ordering::Relaxed),
         )
     }
-}
-
-/// `connections` HTTP/2 channels to one server; requests use them round-robin. Cheap to clone.
-#[derive(Clone)]
-pub struct Target {
-    clients: Arc<Vec<Client>>,
-    next: Arc<AtomicUsize>,
-    /// Where the server's Prometheus metrics are read; `None` = no server-side numbers.
-    pub metrics_url: Option<String>,
-}
-
-impl Target {
-    /// Opens `connections` (at least 1) separate connections to `addr` (`http://host:port`).
-    pub async fn connect(
-        addr: &str,
-        connections: usize,
-        metrics_url: Option<String>,
-    ) -> anyhow::Result<Target> {
-        let mut clients = Vec::new();
-        for _ in 0..connections.max(1) {
-            // One `Endpoint::connect` is one HTTP/2 connection.
-            let ch = tonic::transport::Endpoint::from_shared(addr.to_string())
-                .with_context(|| format!("bad address {addr}"))?
-                .connect_timeout(Duration::from_secs(5))
-                .tcp_nodelay(true)
-                .initial_stream_window_size(crate::proto::STREAM_WINDOW)
-                .initial_connection_window_size(crate::proto::CONNECTION_WINDOW)
-                .connect()
-                .await
-                .with_context(|| format!("connecting to {addr}"))?;
-            clients.push(
-                PlannerClient::new(ch)
-                    .max_decoding_message_size(256 << 20)
-                    .max_encoding_message_size(256 << 20),
-            );
-        }
-        Ok(Target {
-            clients: Arc::new(clients),
-            next: Arc::new(AtomicUsize::new(0)),
-            metrics_url,
-        })
-    }
-
-    /// The same connections, with server metrics read from `url`.
-    pub fn with_metrics_url(self, url: Option<String>) -> Target {
-        Target {
-            metrics_url: url,
-            ..self
-        }
-    }
-
-    pub fn connections(&self) -> usize {
-        self.clients.len()
-    }
-
-    /// The next channel, round-robin.
-    pub fn client(&self) -> Client {
-        let i = self.next.fetch_add(1, Ordering::Relaxed) % self.clients.len();
-        self.clients[i].clone()
-    }
-
-    pub async fn model_info(&self) -> anyhow::Result<proto::ModelInfo> {
-        Ok(self
-            .client()
-            .get_model_info(proto::GetModelInfoRequest {})
-            .await
-            .context("GetModelInfo")?
-            .into_inner())
-    }
-}
-
-/// The default metrics URL for a gRPC address: `http://HOST:9090/metrics`.
-pub fn default_metrics_url(grpc_addr: &str) -> Option<String> {
-    let rest = grpc_addr
-        .strip_prefix("http://")
-        .or_else(|| grpc_addr.strip_prefix("https://"))
-        .unwrap_or(grpc_addr);
-    let authority = rest.split('/').next()?;
-    let host = match authority.strip_prefix('[') {
-        Some(v6) => format!("[{}]", v6.split(']').next()?),
-        None => authority
-            .rsplit_once(':')
-            .map_or(authority, |(h, _)| h)
-            .to_string(),
-    };
-    (!host.is_empty()).then(|| format!("http://{host}:9090/metrics"))
-}
-
-/// The synthetic requests a load test cycles through.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct SceneConfig {
-    /// Distinct requests (scenario kinds alternate, seeds differ).
-    pub count: usize,
-    /// BEV channels (64..=512).
-    pub channels: usize,
-    /// Grid cells per side; the grid always covers +-50 m.
-    pub grid: usize,
-    pub seed: u64,
-}
-
-impl Default for SceneConfig {
-    fn default() -> Self {
-        SceneConfig {
-            count: 16,
-            channels: 64,
-            grid: 200,
-            seed: 0,
-        }
-    }
-}
-
-impl SceneConfig {
-    pub fn synth_config(&self) -> SynthConfig {
-        SynthConfig {
-            channels: self.channels,
-            grid: self.grid,
-            cell_m: 100.0 / self.grid as f64,
-            ..Default::default()
-        }
-    }
-}
-
-/// Generates `cfg.count` requests up front (scenario `i % 8`, seed `cfg.seed + i`), in
-/// parallel on the available cores.
-pub fn generate_scenes(cfg: &SceneConfig) -> anyhow::Result<Arc<[PlanRequest]>> {
-    let synth = cfg.synth_config();
-    synth.validate()?;
-    let n = cfg.count.max(1);
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(n);
-    let mut out: Vec<Option<PlanRequest>> = vec![None; n];
-    std::thread::scope(|s| {
-        for (t, chunk) in out.chunks_mut(n.div_ceil(threads)).enumerate() {
-            let synth = &synth;
-            let base = t * n.div_ceil(threads);
-            s.spawn(move || {
-                for (j, slot) in chunk.iter_mut().enumerate() {
-                    let i = base + j;
-                    let kind = ScenarioKind::ALL[i % ScenarioKind::ALL.len()];
-                    let mut rec = synth::generate(kind, cfg.seed + i as u64, synth);
-                    *slot = rec.request.take();
-                }
-            });
-        }
-    });
-    out.into_iter()
-        .map(|r| r.context("a synthetic scene without a request"))
-        .collect::<anyhow::Result<Vec<_>>>()
-        .map(Arc::from)
 }
 
 /// Sends one Plan call and classifies how it ended.
@@ -509,135 +362,6 @@ impl PhaseCtx<'_> {
         }
         ph.elapsed = start.elapsed();
         ph
-    }
-}
-
-/// Batches whose size fell in one `bevvlm_batch_size` bucket.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct BatchBucket {
-    /// The sizes the bucket holds: `"3"`, `"5-6"`, `">64"`.
-    pub sizes: String,
-    pub batches: f64,
-}
-
-/// Server-side numbers of one level: differences of two `/metrics` snapshots.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct ServerDelta {
-    /// `bevvlm_requests_total{method="bevvlm.v1.Planner/Plan"}` by code.
-    pub plan_requests: BTreeMap<String, f64>,
-    pub plan_requests_total: f64,
-    /// Mean of `bevvlm_queue_wait_seconds` (admission to batch start), ms.
-    pub queue_wait_mean_ms: Option<f64>,
-    pub queue_wait_count: f64,
-    /// Mean of `bevvlm_stage_duration_seconds{stage="plan"}`: one planner call (a whole batch), ms.
-    pub plan_mean_ms: Option<f64>,
-    /// Planner calls (batches).
-    pub batches: f64,
-    /// Mean of every stage with observations, ms (decode, pca, render, queue, plan, ...).
-    pub stage_mean_ms: BTreeMap<String, f64>,
-    /// Mean requests per batch (`bevvlm_batch_size`).
-    pub batch_size_mean: Option<f64>,
-    /// Batches per batch-size bucket, non-cumulative; only buckets with batches.
-    pub batch_size: Vec<BatchBucket>,
-    /// `bevvlm_rejected_total` by reason.
-    pub rejected: BTreeMap<String, f64>,
-    pub expired: f64,
-    pub cancelled: f64,
-    /// Server-side p99 of `bevvlm_refusal_duration_seconds` by code (receipt to refusal), ms.
-    pub refusal_p99_ms: BTreeMap<String, f64>,
-    pub queue_depth_after: Option<f64>,
-    /// Largest `bevvlm_queue_depth` seen by polling `/metrics` every 0.5 s during the level.
-    pub queue_depth_max_sampled: Option<f64>,
-    pub queue_capacity: Option<f64>,
-}
-
-fn delta_map(a: BTreeMap<String, f64>, b: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
-    let mut out: BTreeMap<String, f64> = a
-        .into_iter()
-        .map(|(k, v)| {
-            let d = v - b.get(&k).copied().unwrap_or(0.0);
-            (k, d)
-        })
-        .collect();
-    out.retain(|_, v| *v != 0.0);
-    out
-}
-
-/// Label of a batch-size bucket `(lo, hi]` for integer sizes: `"3"`, `"5-6"`, `">64"`.
-fn size_label(lo: Option<f64>, hi: Option<f64>) -> String {
-    // Batch sizes are at least 1.
-    let first = lo.map_or(1.0, |l| l.floor() + 1.0);
-    match hi {
-        None => format!(">{}", report::fmt_num(first - 1.0)),
-        Some(h) if h.floor() <= first => report::fmt_num(h.floor()),
-        Some(h) => format!("{}-{}", report::fmt_num(first), report::fmt_num(h.floor())),
-    }
-}
-
-/// The server-side differences between two snapshots.
-pub fn server_delta(before: &prom::Exposition, after: &prom::Exposition) -> ServerDelta {
-    let plan = [("method", PLAN_METHOD)];
-    let plan_requests = delta_map(
-        after.by_label("bevvlm_requests_total", "code", &plan),
-        &before.by_label("bevvlm_requests_total", "code", &plan),
-    );
-    let hist = |name: &str, filter: &[(&str, &str)]| {
-        let a = after.histogram(name, filter)?;
-        Some(match before.histogram(name, filter) {
-            Some(b) => a.delta(&b),
-            None => a,
-        })
-    };
-    let queue = hist("bevvlm_queue_wait_seconds", &[]).unwrap_or_default();
-    let plan_h = hist("bevvlm_stage_duration_seconds", &[("stage", "plan")]).unwrap_or_default();
-    let mut stage_mean_ms = BTreeMap::new();
-    for stage in after
-        .by_label("bevvlm_stage_duration_seconds_count", "stage", &[])
-        .keys()
-    {
-        if let Some(m) =
-            hist("bevvlm_stage_duration_seconds", &[("stage", stage)]).and_then(|h| h.mean())
-        {
-            stage_mean_ms.insert(stage.clone(), m * 1e3);
-        }
-    }
-    let batch = hist("bevvlm_batch_size", &[]).unwrap_or_default();
-    let counter = |name: &str| after.sum(name, &[]) - before.sum(name, &[]);
-    ServerDelta {
-        plan_requests_total: plan_requests.values().sum(),
-        plan_requests,
-        queue_wait_mean_ms: queue.mean().map(|m| m * 1e3),
-        queue_wait_count: queue.count,
-        plan_mean_ms: plan_h.mean().map(|m| m * 1e3),
-        batches: plan_h.count,
-        stage_mean_ms,
-        batch_size_mean: batch.mean(),
-        batch_size: batch
-            .bucket_counts()
-            .into_iter()
-            .filter(|b| b.count != 0.0)
-            .map(|b| BatchBucket {
-                sizes: size_label(b.lo, b.hi),
-                batches: b.count,
-            })
-            .collect(),
-        rejected: delta_map(
-            after.by_label("bevvlm_rejected_total", "reason", &[]),
-            &before.by_label("bevvlm_rejected_total", "reason", &[]),
-        ),
-        expired: counter("bevvlm_expired_total"),
-        cancelled: counter("bevvlm_cancelled_total"),
-        refusal_p99_ms: after
-            .by_label("bevvlm_refusal_duration_seconds_count", "code", &[])
-            .keys()
-            .filter_map(|code| {
-                let h = hist("bevvlm_refusal_duration_seconds", &[("code", code)])?;
-                Some((code.clone(), h.quantile(0.99)? * 1e3))
-            })
-            .collect(),
-        queue_depth_after: after.value("bevvlm_queue_depth", &[]),
-        queue_depth_max_sampled: None,
-        queue_capacity: after.value("bevvlm_queue_capacity", &[]),
     }
 }
 
@@ -1000,84 +724,15 @@ pub async fn run(
     Ok(out)
 }
 
-/// The latency-throughput chart of a sweep: p50 and p99 of OK responses, and p99 of all
-/// responses, against achieved OK throughput; one point per level.
-pub fn latency_chart(levels: &[LevelReport], subtitle: &str) -> plot::Chart {
-    let series = |name: &str,
-                  color: [u8; 3],
-                  dashed: bool,
-                  labels: bool,
-                  f: fn(&LevelReport) -> Option<f64>| plot::Series {
-        name: name.into(),
-        color,
-        dashed,
-        show_labels: labels,
-        points: levels
-            .iter()
-            .filter_map(|l| {
-                f(l).map(|y| plot::Point {
-                    x: l.achieved_ok_rps,
-                    y,
-                    label: l.label.clone(),
-                    group: match l.config.mode {
-                        LoadMode::Closed { .. } => 0,
-                        LoadMode::Open { .. } => 1,
-                    },
-                })
-            })
-            .collect(),
-    };
-    plot::Chart {
-        title: "Plan latency vs achieved throughput".into(),
-        subtitle: subtitle.into(),
-        x_label: "achieved throughput (OK responses / s)".into(),
-        y_label: "latency (ms)".into(),
-        y_scale: plot::YScale::Auto,
-        series: vec![
-            series("p50 of OK", [31, 119, 180], false, false, |l| {
-                l.latency_ok.p50_ms
-            }),
-            series("p99 of OK", [214, 39, 40], false, true, |l| {
-                l.latency_ok.p99_ms
-            }),
-            series("p99 of all", [255, 127, 14], true, false, |l| {
-                l.latency_all.p99_ms
-            }),
-        ],
-        notes: vec![
-            "circles: closed loop".into(),
-            "  (c = concurrency)".into(),
-            "squares: open loop".into(),
-            "  (r = requests/s)".into(),
-        ],
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn labels_and_default_metrics_url() {
+    fn level_labels() {
         assert_eq!(LoadMode::Closed { concurrency: 4 }.label(), "c=4");
         assert_eq!(LoadMode::Open { rate: 2.5 }.label(), "r=2.5/s");
         assert_eq!(LoadMode::Open { rate: 10.0 }.label(), "r=10/s");
-        assert_eq!(
-            default_metrics_url("http://127.0.0.1:50071").as_deref(),
-            Some("http://127.0.0.1:9090/metrics")
-        );
-        assert_eq!(
-            default_metrics_url("http://planner.svc:50051/").as_deref(),
-            Some("http://planner.svc:9090/metrics")
-        );
-        assert_eq!(
-            default_metrics_url("http://[::1]:50051").as_deref(),
-            Some("http://[::1]:9090/metrics")
-        );
-        assert_eq!(size_label(None, Some(1.0)), "1");
-        assert_eq!(size_label(Some(4.0), Some(6.0)), "5-6");
-        assert_eq!(size_label(Some(2.0), Some(3.0)), "3");
-        assert_eq!(size_label(Some(64.0), None), ">64");
     }
 
     #[test]
@@ -1087,70 +742,5 @@ mod tests {
         let n = 20_000;
         let mean = (0..n).map(|_| -(1.0 - rng.f64()).ln() / rate).sum::<f64>() / n as f64;
         assert!((mean - 1.0 / rate).abs() < 0.05 / rate, "mean {mean}");
-    }
-
-    #[test]
-    fn scenes_mix_kinds_and_are_valid_requests() {
-        let cfg = SceneConfig {
-            count: 3,
-            channels: 64,
-            grid: 32,
-            seed: 5,
-        };
-        let s = generate_scenes(&cfg).unwrap();
-        assert_eq!(s.len(), 3);
-        let ids: Vec<&str> = s.iter().map(|r| r.request_id.as_str()).collect();
-        assert_eq!(
-            ids,
-            ["synth-straight-5", "synth-curve-6", "synth-turn_left-7"]
-        );
-        let bev = s[0].bev.as_ref().unwrap();
-        assert_eq!(bev.shape.iter().product::<u32>(), 32 * 32 * 64);
-    }
-
-    #[test]
-    fn deltas_of_two_snapshots() {
-        let m = crate::metrics::Metrics::new();
-        m.requests.with_label_values(&[PLAN_METHOD, "OK"]).inc_by(5);
-        m.batch_size.observe(2.0);
-        m.stage("plan", 10.0);
-        m.queue_wait.observe(0.002);
-        let before = prom::Exposition::parse(&m.render()).unwrap();
-        m.requests.with_label_values(&[PLAN_METHOD, "OK"]).inc_by(3);
-        m.requests
-            .with_label_values(&[PLAN_METHOD, "RESOURCE_EXHAUSTED"])
-            .inc_by(2);
-        m.requests
-            .with_label_values(&["bevvlm.v1.Planner/GetModelInfo", "OK"])
-            .inc();
-        m.rejected.with_label_values(&["queue_full"]).inc_by(2);
-        for b in [1.0, 3.0, 3.0, 5.0] {
-            m.batch_size.observe(b);
-        }
-        m.stage("plan", 30.0);
-        m.stage("plan", 50.0);
-        m.queue_wait.observe(0.004);
-        m.queue_wait.observe(0.008);
-        m.expired.inc();
-        let after = prom::Exposition::parse(&m.render()).unwrap();
-        let d = server_delta(&before, &after);
-        assert_eq!(d.plan_requests_total, 5.0);
-        assert_eq!(d.plan_requests["OK"], 3.0);
-        assert_eq!(d.plan_requests["RESOURCE_EXHAUSTED"], 2.0);
-        assert_eq!(d.rejected["queue_full"], 2.0);
-        assert_eq!(d.expired, 1.0);
-        assert_eq!(d.cancelled, 0.0);
-        assert_eq!(d.batches, 2.0);
-        assert!((d.plan_mean_ms.unwrap() - 40.0).abs() < 1e-9);
-        assert!((d.queue_wait_mean_ms.unwrap() - 6.0).abs() < 1e-9);
-        assert_eq!(d.queue_wait_count, 2.0);
-        assert!((d.batch_size_mean.unwrap() - 3.0).abs() < 1e-9);
-        let sizes: Vec<(&str, f64)> = d
-            .batch_size
-            .iter()
-            .map(|b| (b.sizes.as_str(), b.batches))
-            .collect();
-        assert_eq!(sizes, vec![("1", 1.0), ("3", 2.0), ("5-6", 1.0)]);
-        assert!((d.stage_mean_ms["plan"] - 40.0).abs() < 1e-9);
     }
 }

@@ -4,6 +4,8 @@
 
 use std::path::Path;
 
+use super::{LevelReport, LoadMode};
+
 use anyhow::Context;
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect, Stroke, StrokeDash, Transform};
 
@@ -547,6 +549,59 @@ pub fn save_png(chart: &Chart, path: &Path) -> anyhow::Result<()> {
     render(chart)?
         .save_with_format(path, image::ImageFormat::Png)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The latency-throughput chart of a sweep: p50 and p99 of OK responses, and p99 of all
+/// responses, against achieved OK throughput; one point per level.
+pub fn latency_chart(levels: &[LevelReport], subtitle: &str) -> Chart {
+    let series = |name: &str,
+                  color: [u8; 3],
+                  dashed: bool,
+                  labels: bool,
+                  f: fn(&LevelReport) -> Option<f64>| Series {
+        name: name.into(),
+        color,
+        dashed,
+        show_labels: labels,
+        points: levels
+            .iter()
+            .filter_map(|l| {
+                f(l).map(|y| Point {
+                    x: l.achieved_ok_rps,
+                    y,
+                    label: l.label.clone(),
+                    group: match l.config.mode {
+                        LoadMode::Closed { .. } => 0,
+                        LoadMode::Open { .. } => 1,
+                    },
+                })
+            })
+            .collect(),
+    };
+    Chart {
+        title: "Plan latency vs achieved throughput".into(),
+        subtitle: subtitle.into(),
+        x_label: "achieved throughput (OK responses / s)".into(),
+        y_label: "latency (ms)".into(),
+        y_scale: YScale::Auto,
+        series: vec![
+            series("p50 of OK", [31, 119, 180], false, false, |l| {
+                l.latency_ok.p50_ms
+            }),
+            series("p99 of OK", [214, 39, 40], false, true, |l| {
+                l.latency_ok.p99_ms
+            }),
+            series("p99 of all", [255, 127, 14], true, false, |l| {
+                l.latency_all.p99_ms
+            }),
+        ],
+        notes: vec![
+            "circles: closed loop".into(),
+            "  (c = concurrency)".into(),
+            "squares: open loop".into(),
+            "  (r = requests/s)".into(),
+        ],
+    }
 }
 
 #[cfg(test)]
