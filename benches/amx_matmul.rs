@@ -1,4 +1,4 @@
-//! AMX bf16 tile matmul (`bevvlm::model::amx`) against candle's f32 gemm on the medium model's
+//! AMX bf16 tile matmul (`bevvlm::kernels::amx`) against candle's f32 gemm on the medium model's
 //! vision and prefill shapes, in the same run.
 //!
 //!     cargo bench --bench amx_matmul [-- --reps N]
@@ -8,7 +8,7 @@
 
 use std::time::Instant;
 
-use bevvlm::model::amx;
+use bevvlm::kernels::amx;
 use candle_core::{Device, Tensor};
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -145,7 +145,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--timeout-ms" => a.timeout_ms = val()?.parse()?,
             "--queue-capacity" => a.queue_capacity = val()?.parse()?,
             "--max-queue-delay-ms" => a.max_queue_delay_ms = val()?.parse()?,
-            "--amx" => bevvlm::model::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
+            "--amx" => bevvlm::kernels::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
             "--grid" => a.grid = val()?.parse()?,
             "--channels" => a.channels = val()?.parse()?,
             "--scenes" => a.scenes = val()?.parse()?,
@@ -171,8 +171,8 @@ fn planner(a: &Args) -> anyhow::Result<(Arc<dyn Planner>, RenderConfig, Option<P
             None,
         )),
         Some(dir) => {
-            let dtype = bevvlm::model::parse_dtype(&a.dtype)?;
-            let device = bevvlm::model::parse_device(&a.device)?;
+            let dtype = bevvlm::runtime::parse_dtype(&a.dtype)?;
+            let device = bevvlm::runtime::parse_device(&a.device)?;
             let vlm = bevvlm::planner::vlm::VlmPlanner::load(dir, dtype, &device)
                 .with_context(|| format!("loading {}", dir.display()))?;
             let render = vlm.render_config();

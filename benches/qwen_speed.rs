@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use bevvlm::model::{GenerateOptions, Qwen25VL, parse_dtype};
+use bevvlm::runtime::{GenerateOptions, Qwen25VL, parse_dtype};
 use candle_core::Device;
 
 const NEW_TOKENS: usize = 17;

@@ -7,7 +7,7 @@
 //! Prints, per batch size, the median wall time of a call (over `--reps`, default 3), its
 //! vision / prefill / decode split (from the planner's own timings), ms per item, and
 //! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
-//! `--amx` runs the many-row linears on AMX bf16 tiles (`bevvlm::model::amx`).
+//! `--amx` runs the many-row linears on AMX bf16 tiles (`bevvlm::kernels::amx`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -32,7 +32,7 @@ fn main() -> anyhow::Result<()> {
     while let Some(a) = it.next() {
         match a.as_str() {
             "--model" => model = it.next().expect("--model DIR").into(),
-            "--amx" => bevvlm::model::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
+            "--amx" => bevvlm::kernels::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
             "--reps" => reps = it.next().expect("--reps N").parse()?,
             "--sizes" => {
                 sizes = it

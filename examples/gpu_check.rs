@@ -32,9 +32,9 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use bevvlm::api::{Limits, scene_from_request};
-use bevvlm::model::generation::Rng;
 use bevvlm::planner::vlm::VlmPlanner;
 use bevvlm::planner::{PlanInput, Planner};
+use bevvlm::runtime::generation::Rng;
 use bevvlm::scene::render::render_bev_hd;
 use bevvlm::synth::{self, ScenarioKind, SynthConfig};
 use candle_core::{DType, Device, Tensor};
@@ -139,7 +139,7 @@ fn make_random(mut args: impl Iterator<Item = String>) -> anyhow::Result<()> {
                     other => bail!("unknown --arch {other} (medium, 3b)"),
                 })
             }
-            "--dtype" => dtype = bevvlm::model::parse_dtype(&arg_value(&mut args, "--dtype")?)?,
+            "--dtype" => dtype = bevvlm::runtime::parse_dtype(&arg_value(&mut args, "--dtype")?)?,
             "--text-layers" => text_layers = Some(arg_value(&mut args, &a)?.parse()?),
             "--vision-depth" => vision_depth = Some(arg_value(&mut args, &a)?.parse()?),
             "--vocab" => vocab = Some(arg_value(&mut args, &a)?.parse()?),
@@ -347,8 +347,8 @@ fn plan_bench(mut args: impl Iterator<Item = String>) -> anyhow::Result<()> {
         }
     }
     let model = model.context("--model DIR")?;
-    let dev = bevvlm::model::parse_device(&device)?;
-    let dt = bevvlm::model::parse_dtype(&dtype)?;
+    let dev = bevvlm::runtime::parse_device(&device)?;
+    let dt = bevvlm::runtime::parse_dtype(&dtype)?;
     let t = Instant::now();
     let vlm = VlmPlanner::load(&model, dt, &dev)?;
     let load_s = t.elapsed().as_secs_f64();
@@ -413,7 +413,7 @@ fn plan_bench(mut args: impl Iterator<Item = String>) -> anyhow::Result<()> {
     }
     let out = json!({
         "model": model, "model_id": vlm.config().model_id, "device": device, "dtype": dtype,
-        "pick_path": format!("{:?}", bevvlm::model::PickPath::for_location(dev.location())),
+        "pick_path": format!("{:?}", bevvlm::runtime::PickPath::for_location(dev.location())),
         "load_s": load_s, "warmup_s": warmup_s, "reps": reps, "batches": rows,
     });
     let s = serde_json::to_string(&out)?;

@@ -14,7 +14,11 @@
 //! - [`server`]: tonic service, health, reflection, tower layers.
 //! - [`metrics`]: Prometheus metrics and the `/metrics` endpoint.
 //! - [`loadtest`]: the load generator behind `bevvlm loadtest` (closed / open loop, `/metrics` deltas).
-//! - [`model`]: Qwen2.5-VL in candle (vision tower, M-RoPE decoder, generation).
+//! - [`model`]: the Qwen2.5-VL network in candle (config, vision tower, M-RoPE decoder, layers).
+//! - [`runtime`]: around the network: checkpoint loader, image processor, tokenizer, chat
+//!   template, the generation loop, the `generate` subcommand.
+//! - [`kernels`]: the hand-written SIMD / AMX CPU kernels (all their `unsafe`) behind safe
+//!   functions: decode mat-vec and attention, AMX bf16 matmul, PCA projection.
 //! - [`error`]: the error enum and its gRPC mapping.
 //! - [`logsafe`]: client strings escaped and capped on their way into a log line.
 
@@ -23,12 +27,14 @@ pub mod batcher;
 pub mod cli;
 pub mod error;
 pub mod eval;
+pub mod kernels;
 pub mod loadtest;
 pub mod logsafe;
 pub mod metrics;
 pub mod model;
 pub mod planner;
 pub mod proto;
+pub mod runtime;
 pub mod scene;
 pub mod server;
 pub mod synth;

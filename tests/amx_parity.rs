@@ -8,7 +8,9 @@
 
 use std::path::{Path, PathBuf};
 
-use bevvlm::model::{DebugFlags, Qwen25VL, amx};
+use bevvlm::kernels::amx;
+use bevvlm::runtime::Qwen25VL;
+use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
 use candle_core::{DType, Device, Tensor};
 
 fn fixtures() -> PathBuf {

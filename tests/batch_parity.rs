@@ -1,10 +1,10 @@
-//! Batched generation (`Qwen25VL::generate_prepared_batch`) against one-by-one generation on the
+//! Batched generation (`bevvlm::runtime::Qwen25VL::generate_prepared_batch`) against one-by-one generation on the
 //! tiny tied checkpoint: identical tokens, first-step logits within 1e-4 (max abs diff), with
 //! prompts of different lengths, per-sequence logits processors and sequences that stop early.
 
 use std::path::Path;
 
-use bevvlm::model::{GenerateOptions, Generation, LogitsProcessor, PreparedPrompt, Qwen25VL};
+use bevvlm::runtime::{GenerateOptions, Generation, LogitsProcessor, PreparedPrompt, Qwen25VL};
 use candle_core::{DType, Device};
 
 const TOL: f32 = 1e-4;
@@ -12,7 +12,7 @@ const TOL: f32 = 1e-4;
 /// `BEVVLM_TEST_DEVICE` (default cpu), as tools/gpu/check.sh runs these tests; always f32.
 fn device() -> Device {
     let name = std::env::var("BEVVLM_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
-    bevvlm::model::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
+    bevvlm::runtime::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
 }
 
 fn model() -> Qwen25VL {

@@ -14,7 +14,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use bevvlm::model::{Config, DebugFlags, GenerateOptions, Qwen25VL, Sampling};
+use bevvlm::model::Config;
+use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
+use bevvlm::runtime::{GenerateOptions, Qwen25VL, Sampling};
 use candle_core::{DType, Device, Tensor};
 
 const PIXEL_TOL: f32 = 1e-5;
@@ -25,13 +27,13 @@ const BF16_REL: f32 = 0.05;
 /// The device of the model under test (`BEVVLM_TEST_DEVICE`, default cpu).
 fn device() -> Device {
     let name = std::env::var("BEVVLM_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
-    bevvlm::model::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
+    bevvlm::runtime::parse_device(&name).expect("BEVVLM_TEST_DEVICE")
 }
 
 /// The dtype of the model under test (`BEVVLM_TEST_DTYPE`, default f32).
 fn dtype() -> DType {
     let name = std::env::var("BEVVLM_TEST_DTYPE").unwrap_or_else(|_| "f32".into());
-    bevvlm::model::parse_dtype(&name).expect("BEVVLM_TEST_DTYPE")
+    bevvlm::runtime::parse_dtype(&name).expect("BEVVLM_TEST_DTYPE")
 }
 
 fn max_abs_value(rows: &[Vec<f32>]) -> f32 {
@@ -274,7 +276,7 @@ fn loader_handles_both_naming_schemes() {
     );
     assert_eq!(
         t.template_source(),
-        bevvlm::model::loader::TemplateSource::ChatTemplateJinja
+        bevvlm::runtime::loader::TemplateSource::ChatTemplateJinja
     );
     let u = model("untied");
     assert!(!u.is_tied());
@@ -285,7 +287,7 @@ fn loader_handles_both_naming_schemes() {
     );
     assert_eq!(
         u.template_source(),
-        bevvlm::model::loader::TemplateSource::ChatTemplateJson
+        bevvlm::runtime::loader::TemplateSource::ChatTemplateJson
     );
     assert_eq!(u.stop_tokens(), &[992, 990]);
 }
@@ -505,7 +507,7 @@ fn cli_json_has_the_documented_fields() {
     let g = m
         .generate(&c.image, c.prompt(), &GenerateOptions::greedy(3))
         .unwrap();
-    let v = bevvlm::model::cli::generation_json(&g);
+    let v = bevvlm::runtime::cli::generation_json(&g);
     for k in [
         "token_ids",
         "text",

@@ -61,7 +61,7 @@ enum Command {
     /// against the baselines on the same scenes.
     Eval(eval::EvalArgs),
     /// Run a Qwen2.5-VL checkpoint on one image and prompt (greedy), e.g. to check parity.
-    Generate(crate::model::cli::GenerateArgs),
+    Generate(crate::runtime::cli::GenerateArgs),
 }
 
 /// Logs go to stderr; `RUST_LOG` overrides `default_level`.
@@ -104,7 +104,7 @@ pub fn main() -> ExitCode {
         Command::ExportSft(a) => export::export_sft(a),
         Command::Loadtest(a) => loadtest::loadtest(a),
         Command::Eval(a) => eval::eval(a),
-        Command::Generate(a) => crate::model::cli::run_generate(a),
+        Command::Generate(a) => crate::runtime::cli::run_generate(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -157,9 +157,9 @@ impl PlannerArgs {
                 let dir = self
                     .model_dir()
                     .context("--planner vlm needs --model DIR (no embedded model found)")?;
-                let dtype = crate::model::parse_dtype(&self.dtype)?;
-                let device = crate::model::parse_device(&self.device)?;
-                crate::model::amx::set_enabled(self.cpu_matmul == CpuMatmul::AmxBf16)
+                let dtype = crate::runtime::parse_dtype(&self.dtype)?;
+                let device = crate::runtime::parse_device(&self.device)?;
+                crate::kernels::amx::set_enabled(self.cpu_matmul == CpuMatmul::AmxBf16)
                     .map_err(anyhow::Error::msg)
                     .context("--cpu-matmul amx-bf16")?;
                 let t = std::time::Instant::now();

@@ -1,4 +1,5 @@
-//! `config.json` and `preprocessor_config.json` of a Qwen2.5-VL checkpoint.
+//! `config.json` of a Qwen2.5-VL checkpoint (`preprocessor_config.json` is the runtime's:
+//! [`crate::runtime::processor::PreprocessorConfig`]).
 //!
 //! `config.json` comes in three layouts, all accepted:
 //! - (a) flat text fields, `rope_scaling = {"type": "mrope", "mrope_section": [...]}` (the official
@@ -13,7 +14,6 @@
 
 use std::path::Path;
 
-use serde::Deserialize;
 use serde_json::Value;
 
 use crate::{Error, Result};
@@ -76,7 +76,7 @@ fn get_usize(v: &Value, key: &str, default: usize) -> Result<usize> {
     match get(v, key) {
         None => Ok(default),
         Some(x) => x.as_u64().map(|n| n as usize).ok_or_else(|| {
-            Error::invalid(
+            Error::config(
                 format!("config.{key}"),
                 format!("expected an unsigned integer, got {x}"),
             )
@@ -88,7 +88,7 @@ fn get_f64(v: &Value, key: &str, default: f64) -> Result<f64> {
     match get(v, key) {
         None => Ok(default),
         Some(x) => x.as_f64().ok_or_else(|| {
-            Error::invalid(
+            Error::config(
                 format!("config.{key}"),
                 format!("expected a number, got {x}"),
             )
@@ -124,7 +124,7 @@ impl TextConfig {
         let hidden_size = get_usize(text, "hidden_size", 8192)?;
         let num_attention_heads = get_usize(text, "num_attention_heads", 64)?;
         if num_attention_heads == 0 || hidden_size % num_attention_heads != 0 {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.num_attention_heads",
                 format!(
                     "hidden_size {hidden_size} is not divisible by {num_attention_heads} heads"
@@ -133,7 +133,7 @@ impl TextConfig {
         }
         let num_key_value_heads = get_usize(text, "num_key_value_heads", num_attention_heads)?;
         if num_key_value_heads == 0 || num_attention_heads % num_key_value_heads != 0 {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.num_key_value_heads",
                 format!(
                     "{num_attention_heads} heads are not a multiple of {num_key_value_heads} kv heads"
@@ -158,7 +158,7 @@ impl TextConfig {
                 let mut s = [0usize; 3];
                 for (i, x) in a.iter().enumerate() {
                     s[i] = x.as_u64().ok_or_else(|| {
-                        Error::invalid(
+                        Error::config(
                             "config.rope_scaling.mrope_section",
                             "expected three integers",
                         )
@@ -167,20 +167,20 @@ impl TextConfig {
                 s
             }
             Some(x) => {
-                return Err(Error::invalid(
+                return Err(Error::config(
                     "config.rope_scaling.mrope_section",
                     format!("expected three integers, got {x}"),
                 ));
             }
             None => {
-                return Err(Error::invalid(
+                return Err(Error::config(
                     "config.rope_scaling.mrope_section",
                     "missing: neither rope_scaling nor rope_parameters has mrope_section",
                 ));
             }
         };
         if mrope_section.iter().sum::<usize>() * 2 != head_dim {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.rope_scaling.mrope_section",
                 format!(
                     "{mrope_section:?} must sum to head_dim / 2 = {}",
@@ -197,7 +197,7 @@ impl TextConfig {
                 && ty != "default"
                 && ty != "mrope"
             {
-                return Err(Error::invalid(
+                return Err(Error::config(
                     "config.rope_scaling.type",
                     format!("rope type {ty:?} is not supported (only default / mrope)"),
                 ));
@@ -234,13 +234,13 @@ impl VisionConfig {
                 .map(|x| x.as_u64().map(|n| n as usize))
                 .collect::<Option<Vec<_>>>()
                 .ok_or_else(|| {
-                    Error::invalid(
+                    Error::config(
                         "config.vision_config.fullatt_block_indexes",
                         "expected integers",
                     )
                 })?,
             Some(x) => {
-                return Err(Error::invalid(
+                return Err(Error::config(
                     "config.vision_config.fullatt_block_indexes",
                     format!("expected a list, got {x}"),
                 ));
@@ -269,7 +269,7 @@ impl VisionConfig {
             || !c.hidden_size.is_multiple_of(c.num_heads)
             || !(c.hidden_size / c.num_heads).is_multiple_of(4)
         {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.vision_config.num_heads",
                 format!(
                     "hidden_size {} / {} heads must give a head_dim divisible by 4",
@@ -283,7 +283,7 @@ impl VisionConfig {
                 .window_size
                 .is_multiple_of(c.spatial_merge_size * c.patch_size)
         {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.vision_config.window_size",
                 "window_size must be a multiple of patch_size * spatial_merge_size",
             ));
@@ -306,21 +306,21 @@ impl Config {
     /// Parses the text of a `config.json`.
     pub fn from_json_str(s: &str) -> Result<Self> {
         let top: Value = serde_json::from_str(s)
-            .map_err(|e| Error::invalid("config.json", format!("not valid JSON: {e}")))?;
+            .map_err(|e| Error::config("config.json", format!("not valid JSON: {e}")))?;
         Self::from_value(&top)
     }
 
     /// Parses a parsed `config.json`.
     pub fn from_value(top: &Value) -> Result<Self> {
         if !top.is_object() {
-            return Err(Error::invalid("config.json", "expected a JSON object"));
+            return Err(Error::config("config.json", "expected a JSON object"));
         }
         let text_v = get(top, "text_config").unwrap_or(top);
         let text = TextConfig::from_value(text_v, top)?;
         let empty = Value::Object(Default::default());
         let vision = VisionConfig::from_value(get(top, "vision_config").unwrap_or(&empty))?;
         if vision.out_hidden_size != text.hidden_size {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "config.vision_config.out_hidden_size",
                 format!(
                     "{} differs from the text hidden_size {}",
@@ -351,116 +351,6 @@ impl Config {
     }
 
     /// Reads `config.json` from a file.
-    pub fn from_file(path: &Path) -> Result<Self> {
-        let s = std::fs::read_to_string(path)
-            .map_err(|e| Error::io(format!("reading {}", path.display()), e))?;
-        Self::from_json_str(&s)
-    }
-}
-
-/// `preprocessor_config.json`: what the image processor does.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PreprocessorConfig {
-    pub min_pixels: usize,
-    pub max_pixels: usize,
-    pub patch_size: usize,
-    pub temporal_patch_size: usize,
-    pub merge_size: usize,
-    pub image_mean: [f32; 3],
-    pub image_std: [f32; 3],
-    pub rescale_factor: f64,
-    pub do_resize: bool,
-    pub do_rescale: bool,
-    pub do_normalize: bool,
-}
-
-impl Default for PreprocessorConfig {
-    /// transformers' `Qwen2VLImageProcessor` defaults (the real checkpoints' values, except
-    /// max_pixels which the Hub files raise to 12845056).
-    fn default() -> Self {
-        PreprocessorConfig {
-            min_pixels: 56 * 56,
-            max_pixels: 28 * 28 * 1280,
-            patch_size: 14,
-            temporal_patch_size: 2,
-            merge_size: 2,
-            image_mean: [0.481_454_66, 0.457_827_5, 0.408_210_73],
-            #[allow(clippy::excessive_precision)] // transformers' constants, verbatim
-            image_std: [0.268_629_54, 0.261_302_58, 0.275_777_11],
-            rescale_factor: 1.0 / 255.0,
-            do_resize: true,
-            do_rescale: true,
-            do_normalize: true,
-        }
-    }
-}
-
-#[derive(Deserialize, Default)]
-struct RawPreprocessor {
-    min_pixels: Option<usize>,
-    max_pixels: Option<usize>,
-    size: Option<RawSize>,
-    patch_size: Option<usize>,
-    temporal_patch_size: Option<usize>,
-    merge_size: Option<usize>,
-    image_mean: Option<Vec<f32>>,
-    image_std: Option<Vec<f32>>,
-    rescale_factor: Option<f64>,
-    do_resize: Option<bool>,
-    do_rescale: Option<bool>,
-    do_normalize: Option<bool>,
-}
-
-#[derive(Deserialize, Default)]
-struct RawSize {
-    shortest_edge: Option<usize>,
-    longest_edge: Option<usize>,
-}
-
-impl PreprocessorConfig {
-    /// Parses the text of a `preprocessor_config.json`. As in transformers, `min_pixels` /
-    /// `max_pixels` win over `size.shortest_edge` / `size.longest_edge`.
-    pub fn from_json_str(s: &str) -> Result<Self> {
-        let raw: RawPreprocessor = serde_json::from_str(s)
-            .map_err(|e| Error::invalid("preprocessor_config.json", format!("not valid: {e}")))?;
-        let d = PreprocessorConfig::default();
-        let size = raw.size.unwrap_or_default();
-        let three = |v: Option<Vec<f32>>, d: [f32; 3], field: &str| -> Result<[f32; 3]> {
-            match v {
-                None => Ok(d),
-                Some(v) if v.len() == 3 => Ok([v[0], v[1], v[2]]),
-                Some(v) => Err(Error::invalid(
-                    format!("preprocessor_config.{field}"),
-                    format!("expected 3 values, got {}", v.len()),
-                )),
-            }
-        };
-        let c = PreprocessorConfig {
-            min_pixels: raw
-                .min_pixels
-                .or(size.shortest_edge)
-                .unwrap_or(d.min_pixels),
-            max_pixels: raw.max_pixels.or(size.longest_edge).unwrap_or(d.max_pixels),
-            patch_size: raw.patch_size.unwrap_or(d.patch_size),
-            temporal_patch_size: raw.temporal_patch_size.unwrap_or(d.temporal_patch_size),
-            merge_size: raw.merge_size.unwrap_or(d.merge_size),
-            image_mean: three(raw.image_mean, d.image_mean, "image_mean")?,
-            image_std: three(raw.image_std, d.image_std, "image_std")?,
-            rescale_factor: raw.rescale_factor.unwrap_or(d.rescale_factor),
-            do_resize: raw.do_resize.unwrap_or(true),
-            do_rescale: raw.do_rescale.unwrap_or(true),
-            do_normalize: raw.do_normalize.unwrap_or(true),
-        };
-        if c.patch_size == 0 || c.merge_size == 0 || c.temporal_patch_size == 0 {
-            return Err(Error::invalid(
-                "preprocessor_config.patch_size",
-                "sizes must be > 0",
-            ));
-        }
-        Ok(c)
-    }
-
-    /// Reads `preprocessor_config.json`.
     pub fn from_file(path: &Path) -> Result<Self> {
         let s = std::fs::read_to_string(path)
             .map_err(|e| Error::io(format!("reading {}", path.display()), e))?;
@@ -500,19 +390,5 @@ mod tests {
                 "rope_scaling": {"type": "yarn", "mrope_section": [2, 3, 3]}}"#,
         );
         assert!(e.is_err());
-    }
-
-    #[test]
-    fn preprocessor_min_max_win_over_size() {
-        let p = PreprocessorConfig::from_json_str(
-            r#"{"min_pixels": 3136, "max_pixels": 12845056, "size": {"shortest_edge": 1, "longest_edge": 2}}"#,
-        )
-        .unwrap();
-        assert_eq!((p.min_pixels, p.max_pixels), (3136, 12845056));
-        let p = PreprocessorConfig::from_json_str(
-            r#"{"size": {"shortest_edge": 10, "longest_edge": 20}}"#,
-        )
-        .unwrap();
-        assert_eq!((p.min_pixels, p.max_pixels), (10, 20));
     }
 }

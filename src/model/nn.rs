@@ -7,7 +7,7 @@ use std::sync::{Arc, OnceLock};
 /// What the AMX path keeps per layer.
 #[derive(Debug)]
 struct AmxWeight {
-    packed: super::amx::PackedBf16,
+    packed: crate::kernels::amx::PackedBf16,
     bias: Option<Vec<f32>>,
 }
 
@@ -33,7 +33,7 @@ impl Linear {
 
     /// `x2 [rows, in] W^T + b` on AMX tiles, when enabled and the weight is an f32 CPU tensor.
     fn forward_amx(&self, x2: &Tensor) -> Result<Option<Tensor>> {
-        if !super::amx::enabled() {
+        if !crate::kernels::amx::enabled() {
             return Ok(None);
         }
         self.forward_amx_always(x2)
@@ -41,8 +41,9 @@ impl Linear {
 
     /// [`Self::forward_amx`] whatever the process-wide switch says (tests flip no global).
     fn forward_amx_always(&self, x2: &Tensor) -> Result<Option<Tensor>> {
-        use super::amx;
-        let cpu_f32 = |t: &Tensor| super::cpu::cpu_kernels_apply(t.device().location(), t.dtype());
+        use crate::kernels::amx;
+        let cpu_f32 =
+            |t: &Tensor| crate::kernels::cpu::cpu_kernels_apply(t.device().location(), t.dtype());
         if !amx::available() || !cpu_f32(&self.weight) || !cpu_f32(x2) {
             return Ok(None);
         }
@@ -71,7 +72,9 @@ impl Linear {
         if in_dim != p.dims().1 {
             return Ok(None); // a shape error: candle's matmul reports it
         }
-        let y = super::cpu::cpu_f32_slice(x2, |xs| amx::matmul(xs, rows, p, aw.bias.as_deref()));
+        let y = crate::kernels::cpu::cpu_f32_slice(x2, |xs| {
+            amx::matmul(xs, rows, p, aw.bias.as_deref())
+        });
         let Some(Some(y)) = y else {
             return Ok(None);
         };
@@ -126,7 +129,8 @@ impl Module for Linear {
         // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
         // and computes each row exactly as it would alone, so a sequence's logits do not depend
         // on the batch it runs in; gemm's small-m path is several times slower here.
-        if let Some(y) = super::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())? {
+        if let Some(y) = crate::kernels::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())?
+        {
             return y.reshape(out_dims);
         }
         // Prefill and vision rows: AMX bf16 tiles when switched on (see `amx`).
@@ -235,7 +239,7 @@ pub fn attend(
     scale: f64,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
-    if let Some(o) = super::cpu::attend_decode(q, kt, v, scale as f32, mask)? {
+    if let Some(o) = crate::kernels::cpu::attend_decode(q, kt, v, scale as f32, mask)? {
         return Ok(o);
     }
     let dtype = q.dtype();
@@ -264,7 +268,7 @@ mod tests {
 
     #[test]
     fn amx_linear_matches_f32_within_bf16_rounding() {
-        if !super::super::amx::available() {
+        if !crate::kernels::amx::available() {
             eprintln!("no AMX on this machine: skipped");
             return;
         }
@@ -276,7 +280,7 @@ mod tests {
         let lin = Linear::new(w, Some(b));
         let want = lin.forward(&x).unwrap();
         let got = lin.forward_amx_always(&x).unwrap().expect("AMX path taken");
-        let diff = super::super::cpu::max_abs_diff(&want, &got);
+        let diff = crate::kernels::cpu::max_abs_diff(&want, &got);
         // bf16 keeps 8 significant bits: |x w| sums of 300 terms of size ~0.05 -> ~1e-2.
         assert!(diff > 0.0 && diff < 3e-2, "max |diff| {diff}");
         // And the packed weight is reused: a second call gives the same numbers.

@@ -112,7 +112,7 @@ pub fn get_rope_index(ids: &[u32], grids: &[[usize; 3]], cfg: &Config) -> Result
 struct Attention {
     /// q, k and v projections stacked: `[(heads + 2 kv_heads) * head_dim, hidden]`.
     qkv: Linear,
-    o: Linear,
+    o_proj: Linear,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -121,15 +121,15 @@ struct Attention {
 struct Mlp {
     /// gate and up projections stacked: `[2 * intermediate, hidden]`.
     gate_up: Linear,
-    down: Linear,
+    down_proj: Linear,
     intermediate: usize,
     act: String,
 }
 
 struct DecoderLayer {
-    input_norm: RmsNorm,
-    post_norm: RmsNorm,
-    attn: Attention,
+    input_layernorm: RmsNorm,
+    post_attention_layernorm: RmsNorm,
+    self_attn: Attention,
     mlp: Mlp,
 }
 
@@ -211,9 +211,13 @@ impl TextModel {
             let a = l.pp("self_attn");
             let m = l.pp("mlp");
             layers.push(DecoderLayer {
-                input_norm: RmsNorm::load(&l.pp("input_layernorm"), hs, cfg.rms_norm_eps)?,
-                post_norm: RmsNorm::load(&l.pp("post_attention_layernorm"), hs, cfg.rms_norm_eps)?,
-                attn: Attention {
+                input_layernorm: RmsNorm::load(&l.pp("input_layernorm"), hs, cfg.rms_norm_eps)?,
+                post_attention_layernorm: RmsNorm::load(
+                    &l.pp("post_attention_layernorm"),
+                    hs,
+                    cfg.rms_norm_eps,
+                )?,
+                self_attn: Attention {
                     qkv: Linear::load_fused(
                         &[
                             (a.pp("q_proj"), cfg.num_attention_heads * hd),
@@ -223,7 +227,7 @@ impl TextModel {
                         hs,
                         true,
                     )?,
-                    o: Linear::load(&a.pp("o_proj"), cfg.num_attention_heads * hd, hs, false)?,
+                    o_proj: Linear::load(&a.pp("o_proj"), cfg.num_attention_heads * hd, hs, false)?,
                     heads: cfg.num_attention_heads,
                     kv_heads: cfg.num_key_value_heads,
                     head_dim: hd,
@@ -237,7 +241,7 @@ impl TextModel {
                         hs,
                         false,
                     )?,
-                    down: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, false)?,
+                    down_proj: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, false)?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
                 },
@@ -317,60 +321,77 @@ impl TextModel {
         })
     }
 
-    /// Runs the decoder on `x` (`[1, len, hidden]`), appending to `cache`; returns the final-norm
-    /// hidden states `[1, len, hidden]`. Attention is causal over cache + new tokens.
-    pub fn forward(&self, x: &Tensor, rope: &RopeTables, cache: &mut KvCache) -> Result<Tensor> {
-        let (_b, len, _) = x.dims3()?;
-        let past = cache.len;
-        let mask = if len > 1 {
-            let g = self.cfg.num_attention_heads / self.cfg.num_key_value_heads;
-            let total = past + len;
-            let mut m = vec![0f32; g * len * total];
-            for r in 0..g * len {
-                let i = r % len;
-                for j in past + i + 1..total {
-                    m[r * total + j] = f32::NEG_INFINITY;
-                }
-            }
-            Some(Tensor::from_vec(m, (g * len, total), &self.device)?)
-        } else {
-            None
-        };
-        let mut x = x.to_dtype(self.dtype)?;
-        for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
-            let h = layer.input_norm.forward(&x)?;
-            let a = layer.attn.forward(&h, rope, kv, mask.as_ref())?;
-            x = (x + a)?;
-            let h = layer.post_norm.forward(&x)?;
-            x = (x + layer.mlp.forward(&h)?)?;
-        }
-        cache.len += len;
-        self.norm.forward(&x)
-    }
-
     /// Query heads per key/value head.
     pub fn kv_groups(&self) -> usize {
         self.cfg.num_attention_heads / self.cfg.num_key_value_heads
     }
 
-    /// Batched decoder pass: `x` is `[b, len, hidden]`, `rope` holds `b * len` rows (sequence
-    /// after sequence), `mask` is an additive f32 mask `[b, 1, g * len, past + len]`
-    /// (`g` = [`kv_groups`](Self::kv_groups); row `r` is query `r % len`). `cache` is one cache
-    /// of batch `b` (all sequences padded to the same length). Returns `[b, len, hidden]`.
-    pub fn forward_batch(
+    /// The additive f32 attention mask of `len` new tokens per sequence after `past` cached
+    /// ones, for left-padded sequences with `pads[s]` padding tokens each:
+    /// `[b, 1, g * len, past + len]` (`g` = [`kv_groups`](Self::kv_groups); row `r` is query
+    /// `r % len`). A real token at absolute position `a` sees `pads[s]..=a` (causal, padding
+    /// hidden); a padding token sees `0..=a` (never an all-`-inf` row). `None` when nothing
+    /// needs masking: one new token per sequence and no padding.
+    pub fn attention_mask(
+        &self,
+        pads: &[usize],
+        len: usize,
+        past: usize,
+    ) -> Result<Option<Tensor>> {
+        let b = pads.len();
+        let g = self.kv_groups();
+        let total = past + len;
+        if len == 1 && pads.iter().all(|&p| p == 0) {
+            return Ok(None);
+        }
+        let fill = |row: &mut [f32], s: usize, i: usize| {
+            let a = past + i;
+            for (j, v) in row.iter_mut().enumerate() {
+                let visible = j <= a && (a < pads[s] || j >= pads[s]);
+                if !visible {
+                    *v = f32::NEG_INFINITY;
+                }
+            }
+        };
+        if len == 1 {
+            // A decode step: the `g` rows of a sequence are built on the host (tiny).
+            let mut m = vec![0f32; b * g * total];
+            for (k, row) in m.chunks_exact_mut(total).enumerate() {
+                fill(row, k / g, 0);
+            }
+            return Ok(Some(Tensor::from_vec(m, (b, 1, g, total), &self.device)?));
+        }
+        // A prefill: built once per sequence on the host and repeated for the `g` query heads
+        // of a KV head on the device (the upload is `g` times smaller than the mask).
+        let mut m = vec![0f32; b * len * total];
+        for (k, row) in m.chunks_exact_mut(total).enumerate() {
+            fill(row, k / len, k % len);
+        }
+        Tensor::from_vec(m, (b, 1, 1, len, total), &self.device)?
+            .broadcast_as((b, 1, g, len, total))?
+            .contiguous()?
+            .reshape((b, 1, g * len, total))
+            .map(Some)
+    }
+
+    /// The decoder: `x` is `[b, len, hidden]` (sequences padded to one length), `rope` holds
+    /// `b * len` rows (sequence after sequence), `mask` is [`attention_mask`](Self::attention_mask)'s
+    /// (`None`: every new token sees the whole cache and itself). Appends to `cache` (of batch
+    /// `b`) and returns the final-norm hidden states `[b, len, hidden]`.
+    pub fn forward(
         &self,
         x: &Tensor,
         rope: &RopeTables,
-        mask: &Tensor,
+        mask: Option<&Tensor>,
         cache: &mut KvCache,
     ) -> Result<Tensor> {
         let (_b, len, _) = x.dims3()?;
         let mut x = x.to_dtype(self.dtype)?;
         for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
-            let h = layer.input_norm.forward(&x)?;
-            let a = layer.attn.forward_batch(&h, rope, kv, mask)?;
+            let h = layer.input_layernorm.forward(&x)?;
+            let a = layer.self_attn.forward(&h, rope, kv, mask)?;
             x = (x + a)?;
-            let h = layer.post_norm.forward(&x)?;
+            let h = layer.post_attention_layernorm.forward(&x)?;
             x = (x + layer.mlp.forward(&h)?)?;
         }
         cache.len += len;
@@ -383,7 +404,7 @@ impl TextModel {
         let hs = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let h2 = h.contiguous()?.reshape((rows, hs))?;
-        let l = match super::cpu::small_matmul_t(&h2, &self.lm_head, None)? {
+        let l = match crate::kernels::cpu::small_matmul_t(&h2, &self.lm_head, None)? {
             Some(l) => l,
             None => h2.matmul(&self.lm_head.t()?)?.to_dtype(DType::F32)?,
         };
@@ -399,39 +420,12 @@ impl Mlp {
         let i = self.intermediate;
         let last = gu.rank() - 1;
         let g = activation(&self.act, &gu.narrow(last, 0, i)?)?;
-        self.down.forward(&(g * gu.narrow(last, i, i)?)?)
+        self.down_proj.forward(&(g * gu.narrow(last, i, i)?)?)
     }
 }
 
 impl Attention {
-    /// As `forward` for a batch whose rope tables hold `b * len` rows (per-sequence positions).
-    fn forward_batch(
-        &self,
-        x: &Tensor,
-        rope: &RopeTables,
-        cache: &mut candle_nn::kv_cache::KvCache,
-        mask: &Tensor,
-    ) -> Result<Tensor> {
-        let (b, len, _) = x.dims3()?;
-        let (h, kvh, d) = (self.heads, self.kv_heads, self.head_dim);
-        let qkv = self.qkv.forward(x)?.reshape((b, len, h + 2 * kvh, d))?;
-        let q = qkv.narrow(2, 0, h)?.transpose(1, 2)?.contiguous()?;
-        let k = qkv.narrow(2, h, kvh)?.transpose(1, 2)?.contiguous()?;
-        let v = qkv.narrow(2, h + kvh, kvh)?.transpose(1, 2)?.contiguous()?;
-        let q = rope_flat(&q, rope)?;
-        let k = rope_flat(&k, rope)?;
-        let (k, v) = cache.append(&k, &v)?;
-        let g = h / kvh;
-        let q = q.reshape((b, kvh, g * len, d))?;
-        let scale = 1.0 / (d as f64).sqrt();
-        let o = attend(&q, &k.transpose(2, 3)?, &v, scale, Some(mask))?;
-        let o = o
-            .reshape((b, h, len, d))?
-            .transpose(1, 2)?
-            .reshape((b, len, h * d))?;
-        self.o.forward(&o)
-    }
-
+    /// `x` `[b, len, hidden]`; `rope` holds `b * len` rows (per-sequence positions).
     fn forward(
         &self,
         x: &Tensor,
@@ -445,8 +439,8 @@ impl Attention {
         let q = qkv.narrow(2, 0, h)?.transpose(1, 2)?.contiguous()?;
         let k = qkv.narrow(2, h, kvh)?.transpose(1, 2)?.contiguous()?;
         let v = qkv.narrow(2, h + kvh, kvh)?.transpose(1, 2)?.contiguous()?;
-        let q = apply_rope(&q, &rope.cos, &rope.sin)?;
-        let k = apply_rope(&k, &rope.cos, &rope.sin)?;
+        let q = rope_flat(&q, rope)?;
+        let k = rope_flat(&k, rope)?;
         let (k, v) = cache.append(&k, &v)?;
         // GQA without copies: q heads [kv0: h0..h(g-1), kv1: ...] -> [b, kvh, g * len, d].
         let g = h / kvh;
@@ -457,7 +451,7 @@ impl Attention {
             .reshape((b, h, len, d))?
             .transpose(1, 2)?
             .reshape((b, len, h * d))?;
-        self.o.forward(&o)
+        self.o_proj.forward(&o)
     }
 }
 

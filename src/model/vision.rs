@@ -121,7 +121,7 @@ struct VisionAttention {
 struct VisionMlp {
     /// gate and up stacked: `[2 * intermediate, hidden]`.
     gate_up: Linear,
-    down: Linear,
+    down_proj: Linear,
     intermediate: usize,
     act: String,
 }
@@ -143,8 +143,9 @@ struct Merger {
 /// The vision tower.
 pub struct VisionModel {
     cfg: VisionConfig,
-    /// Patch embedding as a `[hidden, patch_dim]` matrix (the Conv3d kernel flattened).
-    patch_w: Tensor,
+    /// `patch_embed.proj.weight` as a `[hidden, patch_dim]` matrix (the Conv3d kernel
+    /// flattened).
+    patch_embed: Tensor,
     blocks: Vec<VisionBlock>,
     merger: Merger,
     inv_freq: Vec<f32>,
@@ -246,7 +247,7 @@ impl VisionModel {
                         hs,
                         true,
                     )?,
-                    down: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, true)?,
+                    down_proj: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, true)?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
                 },
@@ -267,7 +268,7 @@ impl VisionModel {
             .collect();
         Ok(VisionModel {
             cfg: cfg.clone(),
-            patch_w,
+            patch_embed: patch_w,
             blocks,
             merger,
             inv_freq,
@@ -306,7 +307,7 @@ impl VisionModel {
         let unit = self.merger.unit;
         let x = pixel_values
             .to_dtype(self.dtype)?
-            .matmul(&self.patch_w.t()?)?;
+            .matmul(&self.patch_embed.t()?)?;
         // Window reordering of the rows, in groups of `unit` (one merged token).
         let widx: Vec<u32> = layout.window_index.iter().map(|&i| i as u32).collect();
         let widx_t = Tensor::new(widx.as_slice(), &self.device)?;
@@ -344,7 +345,7 @@ impl VisionModel {
             let gu = blk.mlp.gate_up.forward(&h)?;
             let i = blk.mlp.intermediate;
             let g = activation(&blk.mlp.act, &gu.narrow(1, 0, i)?)?;
-            x = (x + blk.mlp.down.forward(&(g * gu.narrow(1, i, i)?)?)?)?;
+            x = (x + blk.mlp.down_proj.forward(&(g * gu.narrow(1, i, i)?)?)?)?;
         }
         let h = self
             .merger

@@ -14,7 +14,8 @@
 //! Lanczos iteration with full re-orthogonalisation on the `C x C` covariance (`C` up to 1024)
 //! and an implicit-QL solve of the small tridiagonal matrix, with a residual-based convergence
 //! check. Everything is deterministic: fixed sampling, a fixed pseudo-random start vector, a
-//! fixed sign convention, and SSE2-only kernels (the same rounding on every x86_64 host).
+//! fixed sign convention, and SSE2-only kernels ([`crate::kernels::pca`]: the same rounding on every
+//! x86_64 host).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -23,6 +24,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::{AxisDir, BevGrid};
 use crate::error::{Error, Result};
+use crate::kernels::pca as kernels;
 
 /// Fewest pixels a per-frame fit samples (all of them in smaller frames).
 pub const PER_FRAME_SAMPLES: usize = 4096;
@@ -747,11 +749,11 @@ impl Fitted {
     }
 }
 
-/// Samples per Gram block: products are summed in `f32` over one block (64 terms, so the
-/// rounding error stays at the `f32` level of one short sum) and the block sums are accumulated
-/// in `f64`. Blocking turns `samples` passes over the `C x C` matrix into `samples / 64`, which
-/// is what makes `C = 512` affordable.
-const GRAM_BLOCK: usize = 64;
+// Samples per Gram block: products are summed in `f32` over one block (64 terms, so the
+// rounding error stays at the `f32` level of one short sum) and the block sums are accumulated
+// in `f64`. Blocking turns `samples` passes over the `C x C` matrix into `samples / 64`, which
+// is what makes `C = 512` affordable. (The kernel that sums one block lives with it.)
+use crate::kernels::pca::GRAM_BLOCK;
 /// Pixels averaged for the Gram pass's shift (see `fit_core`).
 const SHIFT_SAMPLES: usize = 256;
 
@@ -862,145 +864,6 @@ fn gram_block(block: &[[f32; GRAM_BLOCK]], gram: &mut [f64], dsum: &mut [f64]) {
             j += 4;
         }
         i += 2;
-    }
-}
-
-/// The two hot loops, vectorised by hand.
-///
-/// LLVM scalarises multi-accumulator reductions written with `[f32; N]` lane arrays and then
-/// re-packs them with shuffles (measured: 4-8x slower than the intrinsics below), so on x86_64
-/// these use SSE2 intrinsics, which every x86_64 CPU has (no runtime detection, and identical
-/// rounding on every host: no FMA). Other targets get the portable lane-array version.
-mod kernels {
-    use super::GRAM_BLOCK;
-
-    /// `[w0 . d, w1 . d, w2 . d, d . d]` with `d = x - m`, summed in 4 lanes then pairwise;
-    /// also adds `d` to `dsum` (channel sums for the total variance).
-    #[cfg(target_arch = "x86_64")]
-    pub fn pixel(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
-        use std::arch::x86_64::*;
-        let c = x.len();
-        assert!(m.len() == c && dsum.len() == c && w.iter().all(|v| v.len() == c));
-        let n = c / 4 * 4;
-        // SAFETY: every load / store touches 4 floats at offset i with i + 4 <= n <= c, and all
-        // six slices have length c (asserted above). SSE2 is part of the x86_64 baseline.
-        let (mut out, h) = unsafe {
-            let mut s0 = _mm_setzero_ps();
-            let mut s1 = _mm_setzero_ps();
-            let mut s2 = _mm_setzero_ps();
-            let mut sq = _mm_setzero_ps();
-            let mut i = 0;
-            while i < n {
-                let d = _mm_sub_ps(
-                    _mm_loadu_ps(x.as_ptr().add(i)),
-                    _mm_loadu_ps(m.as_ptr().add(i)),
-                );
-                s0 = _mm_add_ps(s0, _mm_mul_ps(d, _mm_loadu_ps(w[0].as_ptr().add(i))));
-                s1 = _mm_add_ps(s1, _mm_mul_ps(d, _mm_loadu_ps(w[1].as_ptr().add(i))));
-                s2 = _mm_add_ps(s2, _mm_mul_ps(d, _mm_loadu_ps(w[2].as_ptr().add(i))));
-                sq = _mm_add_ps(sq, _mm_mul_ps(d, d));
-                let ds = dsum.as_mut_ptr().add(i);
-                _mm_storeu_ps(ds, _mm_add_ps(_mm_loadu_ps(ds), d));
-                i += 4;
-            }
-            let mut lanes = [[0f32; 4]; 4];
-            for (l, v) in lanes.iter_mut().zip([s0, s1, s2, sq]) {
-                _mm_storeu_ps(l.as_mut_ptr(), v);
-            }
-            (lanes.map(hsum), n)
-        };
-        for j in h..c {
-            let d = x[j] - m[j];
-            out[0] += d * w[0][j];
-            out[1] += d * w[1][j];
-            out[2] += d * w[2][j];
-            out[3] += d * d;
-            dsum[j] += d;
-        }
-        out
-    }
-
-    #[cfg(not(target_arch = "x86_64"))]
-    pub fn pixel(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
-        let mut acc = [[0f32; 4]; 4];
-        let n = x.len() / 4 * 4;
-        for i in (0..n).step_by(4) {
-            for l in 0..4 {
-                let d = x[i + l] - m[i + l];
-                acc[0][l] += d * w[0][i + l];
-                acc[1][l] += d * w[1][i + l];
-                acc[2][l] += d * w[2][i + l];
-                acc[3][l] += d * d;
-                dsum[i + l] += d;
-            }
-        }
-        let mut out = acc.map(hsum);
-        for j in n..x.len() {
-            let d = x[j] - m[j];
-            out[0] += d * w[0][j];
-            out[1] += d * w[1][j];
-            out[2] += d * w[2][j];
-            out[3] += d * d;
-            dsum[j] += d;
-        }
-        out
-    }
-
-    fn hsum(a: [f32; 4]) -> f32 {
-        (a[0] + a[1]) + (a[2] + a[3])
-    }
-
-    /// Dot products of rows `a0` and `a1` with four columns `b` over one Gram block:
-    /// `[[a0 . b[k]], [a1 . b[k]]]`. Eight accumulators share each load.
-    #[cfg(target_arch = "x86_64")]
-    pub fn dot2x4(
-        a0: &[f32; GRAM_BLOCK],
-        a1: &[f32; GRAM_BLOCK],
-        b: [&[f32; GRAM_BLOCK]; 4],
-    ) -> [[f32; 4]; 2] {
-        use std::arch::x86_64::*;
-        // SAFETY: all arrays hold GRAM_BLOCK floats (a multiple of 4); each load reads 4 floats
-        // at offset i with i + 4 <= GRAM_BLOCK.
-        unsafe {
-            let mut s0 = [_mm_setzero_ps(); 4];
-            let mut s1 = [_mm_setzero_ps(); 4];
-            let mut i = 0;
-            while i < GRAM_BLOCK {
-                let x0 = _mm_loadu_ps(a0.as_ptr().add(i));
-                let x1 = _mm_loadu_ps(a1.as_ptr().add(i));
-                for k in 0..4 {
-                    let y = _mm_loadu_ps(b[k].as_ptr().add(i));
-                    s0[k] = _mm_add_ps(s0[k], _mm_mul_ps(x0, y));
-                    s1[k] = _mm_add_ps(s1[k], _mm_mul_ps(x1, y));
-                }
-                i += 4;
-            }
-            let mut lanes = [[[0f32; 4]; 4]; 2];
-            for (l, s) in lanes.iter_mut().zip([s0, s1]) {
-                for (lk, v) in l.iter_mut().zip(s) {
-                    _mm_storeu_ps(lk.as_mut_ptr(), v);
-                }
-            }
-            lanes.map(|l| l.map(hsum))
-        }
-    }
-
-    #[cfg(not(target_arch = "x86_64"))]
-    pub fn dot2x4(
-        a0: &[f32; GRAM_BLOCK],
-        a1: &[f32; GRAM_BLOCK],
-        b: [&[f32; GRAM_BLOCK]; 4],
-    ) -> [[f32; 4]; 2] {
-        let mut acc = [[[0f32; 4]; 4]; 2];
-        for i in (0..GRAM_BLOCK).step_by(4) {
-            for (k, bk) in b.iter().enumerate() {
-                for l in 0..4 {
-                    acc[0][k][l] += a0[i + l] * bk[i + l];
-                    acc[1][k][l] += a1[i + l] * bk[i + l];
-                }
-            }
-        }
-        acc.map(|r| r.map(hsum))
     }
 }
 

@@ -217,14 +217,14 @@ impl GrammarState<'_> {
     }
 }
 
-impl crate::model::LogitsProcessor for GrammarState<'_> {
+impl crate::runtime::LogitsProcessor for GrammarState<'_> {
     fn process(&mut self, generated: &[u32], logits: &mut [f32]) {
         self.mask(generated, logits);
     }
 
     /// The grammar is a pure mask: on a GPU only the allowed logits leave the device.
-    fn allowed(&mut self, generated: &[u32]) -> Option<crate::model::Allowed<'_>> {
-        Some(crate::model::Allowed::Only(self.allowed_ids(generated)))
+    fn allowed(&mut self, generated: &[u32]) -> Option<crate::runtime::Allowed<'_>> {
+        Some(crate::runtime::Allowed::Only(self.allowed_ids(generated)))
     }
 }
 
@@ -293,7 +293,7 @@ mod tests {
             y_range: [-20.0, 20.0],
         };
         let g = WaypointGrammar::new(&tok, &fmt, stop, vocab).unwrap();
-        let mut rng = crate::model::generation::Rng::new(11);
+        let mut rng = crate::runtime::generation::Rng::new(11);
         let (mut a, mut b) = (g.start(), g.start());
         let mut out: Vec<u32> = Vec::new();
         for _ in 0..120 {
@@ -307,8 +307,8 @@ mod tests {
                 .collect();
             assert_eq!(finite, ids);
             let sub: Vec<f32> = ids.iter().map(|&i| raw[i as usize]).collect();
-            let picked = ids[crate::model::generation::argmax(&sub) as usize];
-            assert_eq!(picked, crate::model::generation::argmax(&masked));
+            let picked = ids[crate::runtime::generation::argmax(&sub) as usize];
+            assert_eq!(picked, crate::runtime::generation::argmax(&masked));
             out.push(picked);
             if picked == stop {
                 break;
@@ -335,14 +335,14 @@ mod tests {
         let t = std::time::Instant::now();
         let g = WaypointGrammar::new(&tok, &fmt, stop, vocab).unwrap();
         eprintln!("index: {} states in {:?}", g.num_states(), t.elapsed());
-        let mut rng = crate::model::generation::Rng::new(7);
+        let mut rng = crate::runtime::generation::Rng::new(7);
         for _ in 0..50 {
             let mut st = g.start();
             let mut out: Vec<u32> = Vec::new();
             for _ in 0..200 {
                 let mut logits: Vec<f32> = (0..vocab).map(|_| rng.next_f64() as f32).collect();
                 st.mask(&out, &mut logits);
-                let next = crate::model::generation::argmax(&logits);
+                let next = crate::runtime::generation::argmax(&logits);
                 out.push(next);
                 if next == stop {
                     break;

@@ -12,9 +12,9 @@ pub mod kinematics;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::model::{GenerateOptions, Qwen25VL};
 use crate::planner::baseline::LaneFollow;
 use crate::planner::{ModelTimings, PlanInput, PlanOutput, Planner, PlannerInfo};
+use crate::runtime::{GenerateOptions, Generation, LogitsProcessor, PreparedPrompt, Qwen25VL};
 
 use config::VlmConfig;
 use grammar::WaypointGrammar;
@@ -74,21 +74,47 @@ impl VlmPlanner {
             .transpose()
     }
 
-    /// Turns generated text into the answer: parsed and kinematically sane, or the baseline
-    /// with the reason.
-    fn decide(
+    /// Turns a generation into the answer: parsed and kinematically sane, or the baseline
+    /// with the reason. The timings include the prompt's preparation.
+    fn output(
         &self,
         input: &PlanInput<'_>,
-        text: &str,
-    ) -> (crate::scene::Trajectory, Option<String>) {
-        match format::parse_waypoints(text) {
+        prepared: &PreparedPrompt,
+        g: Generation,
+    ) -> PlanOutput {
+        let mut t = g.timings;
+        prepared.add_timings_to(&mut t);
+        let (trajectory, fallback) = match format::parse_waypoints(&g.text) {
             Ok(t) => match kinematics::check(&t, input.scene.status.as_ref(), &self.cfg.kinematics)
             {
                 Ok(()) => (t, None),
                 Err(reason) => (LaneFollow::trajectory(input.scene), Some(reason)),
             },
             Err(e) => (LaneFollow::trajectory(input.scene), Some(e.to_string())),
+        };
+        PlanOutput {
+            trajectory,
+            text: Some(g.text),
+            fallback,
+            timings: ModelTimings {
+                vision_ms: t.vision_ms,
+                prefill_ms: t.prefill_ms,
+                decode_ms: t.decode_ms,
+                generated_tokens: g.token_ids.len(),
+            },
         }
+    }
+
+    /// Generates for `prepared` in one batch (one vision pass, one padded prefill, one decoder
+    /// step for all unfinished sequences), each with its own grammar state.
+    fn generate(&self, prepared: &[&PreparedPrompt]) -> Result<Vec<Generation>> {
+        let mut states: Vec<_> = prepared.iter().map(|_| self.grammar.start()).collect();
+        let procs: Vec<Option<&mut dyn LogitsProcessor>> = states
+            .iter_mut()
+            .map(|s| Some(s as &mut dyn LogitsProcessor))
+            .collect();
+        let opts = GenerateOptions::greedy(self.cfg.max_new_tokens);
+        self.model.generate_prepared_batch(prepared, &opts, procs)
     }
 }
 
@@ -105,35 +131,16 @@ impl Planner for VlmPlanner {
     }
 
     fn plan(&self, input: &PlanInput<'_>) -> Result<PlanOutput> {
-        let prompt = format::render_prompt(&self.cfg.prompt_template, input.scene);
-        let mut state = self.grammar.start();
-        let g = self.model.generate_with(
-            input.image,
-            &prompt,
-            &GenerateOptions::greedy(self.cfg.max_new_tokens),
-            Some(&mut state),
-        )?;
-        let (trajectory, fallback) = self.decide(input, &g.text);
-        Ok(PlanOutput {
-            trajectory,
-            text: Some(g.text),
-            fallback,
-            timings: ModelTimings {
-                vision_ms: g.timings.vision_ms,
-                prefill_ms: g.timings.prefill_ms,
-                decode_ms: g.timings.decode_ms,
-                generated_tokens: g.token_ids.len(),
-            },
-        })
+        let mut out = self.plan_batch(std::slice::from_ref(input));
+        out.pop()
+            .unwrap_or_else(|| Err(Error::Internal("plan_batch returned nothing".into())))
     }
 
-    /// Several frames in one batched forward (one vision pass, one padded prefill, one decoder
-    /// step for all unfinished sequences), each with its own grammar state. A batch of one, or
-    /// one whose batched run fails, goes through [`plan`](Planner::plan) item by item.
+    /// Several frames through one batched generation ([`plan`](Planner::plan) is the batch of
+    /// one). A frame whose prompt cannot be prepared fails alone. If the batched run itself
+    /// fails, the failure is logged and the frames are retried one by one, so that one bad
+    /// frame (or a batch too large for the device) does not fail the others.
     fn plan_batch(&self, inputs: &[PlanInput<'_>]) -> Vec<Result<PlanOutput>> {
-        if inputs.len() <= 1 {
-            return inputs.iter().map(|i| self.plan(i)).collect();
-        }
         let mut out: Vec<Option<Result<PlanOutput>>> = (0..inputs.len()).map(|_| None).collect();
         let mut idx = Vec::new();
         let mut prepared = Vec::new();
@@ -147,34 +154,39 @@ impl Planner for VlmPlanner {
                 Err(e) => out[k] = Some(Err(e)),
             }
         }
-        if prepared.len() >= 2 {
-            let mut states: Vec<_> = prepared.iter().map(|_| self.grammar.start()).collect();
-            let procs: Vec<Option<&mut dyn crate::model::LogitsProcessor>> = states
-                .iter_mut()
-                .map(|s| Some(s as &mut dyn crate::model::LogitsProcessor))
-                .collect();
-            let refs: Vec<&crate::model::PreparedPrompt> = prepared.iter().collect();
-            let opts = GenerateOptions::greedy(self.cfg.max_new_tokens);
-            if let Ok(gens) = self.model.generate_prepared_batch(&refs, &opts, procs) {
-                for (&k, g) in idx.iter().zip(gens) {
-                    let (trajectory, fallback) = self.decide(&inputs[k], &g.text);
-                    out[k] = Some(Ok(PlanOutput {
-                        trajectory,
-                        text: Some(g.text),
-                        fallback,
-                        timings: ModelTimings {
-                            vision_ms: g.timings.vision_ms,
-                            prefill_ms: g.timings.prefill_ms,
-                            decode_ms: g.timings.decode_ms,
-                            generated_tokens: g.token_ids.len(),
-                        },
-                    }));
+        let refs: Vec<&PreparedPrompt> = prepared.iter().collect();
+        match self.generate(&refs) {
+            Ok(gens) => {
+                for ((&k, p), g) in idx.iter().zip(&prepared).zip(gens) {
+                    out[k] = Some(Ok(self.output(&inputs[k], p, g)));
+                }
+            }
+            Err(e) if refs.len() > 1 => {
+                tracing::warn!(
+                    batch = refs.len(),
+                    error = %e,
+                    "batched generation failed; retrying its frames one by one"
+                );
+                for (&k, p) in idx.iter().zip(&prepared) {
+                    out[k] = Some(
+                        self.generate(&[p])
+                            .and_then(|mut g| {
+                                g.pop().ok_or_else(|| {
+                                    Error::Internal("a batch of one generated nothing".into())
+                                })
+                            })
+                            .map(|g| self.output(&inputs[k], p, g)),
+                    );
+                }
+            }
+            Err(e) => {
+                if let Some(&k) = idx.first() {
+                    out[k] = Some(Err(e));
                 }
             }
         }
         out.into_iter()
-            .zip(inputs)
-            .map(|(o, i)| o.unwrap_or_else(|| self.plan(i)))
+            .map(|o| o.unwrap_or_else(|| Err(Error::Internal("frame not planned".into()))))
             .collect()
     }
 }

@@ -182,7 +182,7 @@ pub fn pick_tokens(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::generation::{Rng, Sampling};
+    use crate::runtime::generation::{Rng, Sampling};
     use candle_core::Device;
 
     #[test]
@@ -305,9 +305,10 @@ mod tests {
     /// processor, none, and seeded sampling.
     #[test]
     fn generations_match_across_paths() {
-        use crate::model::{GenerateOptions, PreparedPrompt, Qwen25VL};
         use crate::planner::vlm::config::OutputFormat;
         use crate::planner::vlm::grammar::WaypointGrammar;
+        use crate::runtime::testing::TestingHooks;
+        use crate::runtime::{GenerateOptions, PreparedPrompt, Qwen25VL};
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied");
         let mut m = Qwen25VL::load(&dir, DType::F32, &Device::Cpu).unwrap();
         assert_eq!(m.pick_path(), PickPath::Host);

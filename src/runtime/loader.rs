@@ -10,15 +10,22 @@ use serde_json::Value;
 
 use crate::{Error, Result};
 
+/// A candle error while running the network: a runtime model failure.
 pub(crate) fn cerr(e: candle_core::Error) -> Error {
-    Error::Internal(format!("model: {e}"))
+    Error::Planner(format!("model: {e}"))
+}
+
+/// A candle error while building the network from the checkpoint `what`: an unusable file.
+pub(crate) fn load_err(what: impl Into<String>) -> impl FnOnce(candle_core::Error) -> Error {
+    let what = what.into();
+    move |e| Error::config(what, e.to_string())
 }
 
 fn read_json(path: &Path) -> Result<Value> {
     let s = std::fs::read_to_string(path)
         .map_err(|e| Error::io(format!("reading {}", path.display()), e))?;
     serde_json::from_str(&s)
-        .map_err(|e| Error::invalid(path.display().to_string(), format!("not valid JSON: {e}")))
+        .map_err(|e| Error::config(path.display().to_string(), format!("not valid JSON: {e}")))
 }
 
 /// The safetensors files of a checkpoint directory: `model.safetensors.index.json`'s shards, or
@@ -30,7 +37,7 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
         let map = v
             .get("weight_map")
             .and_then(|m| m.as_object())
-            .ok_or_else(|| Error::invalid(index.display().to_string(), "no weight_map"))?;
+            .ok_or_else(|| Error::config(index.display().to_string(), "no weight_map"))?;
         let mut files: Vec<String> = map
             .values()
             .filter_map(|f| f.as_str().map(String::from))
@@ -40,7 +47,7 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
         let files: Vec<PathBuf> = files.into_iter().map(|f| dir.join(f)).collect();
         for f in &files {
             if !f.exists() {
-                return Err(Error::invalid(
+                return Err(Error::config(
                     index.display().to_string(),
                     format!("shard {} is missing", f.display()),
                 ));
@@ -59,7 +66,7 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::invalid(
+        return Err(Error::config(
             dir.display().to_string(),
             "no .safetensors files in the model directory",
         ));
@@ -84,7 +91,7 @@ pub fn detect_prefixes(names: &HashSet<String>) -> Result<TensorPrefixes> {
     let text = ["model.language_model", "language_model.model", "model"]
         .into_iter()
         .find(|p| has(&format!("{p}.embed_tokens.weight")))
-        .ok_or_else(|| Error::invalid("model", "no embed_tokens.weight under a known prefix"))?;
+        .ok_or_else(|| Error::config("model", "no embed_tokens.weight under a known prefix"))?;
     let vision = [
         "model.visual",
         "visual",
@@ -93,7 +100,7 @@ pub fn detect_prefixes(names: &HashSet<String>) -> Result<TensorPrefixes> {
     ]
     .into_iter()
     .find(|p| has(&format!("{p}.patch_embed.proj.weight")))
-    .ok_or_else(|| Error::invalid("model", "no patch_embed.proj.weight under a known prefix"))?;
+    .ok_or_else(|| Error::config("model", "no patch_embed.proj.weight under a known prefix"))?;
     let lm_head = ["lm_head", "language_model.lm_head", "model.lm_head"]
         .into_iter()
         .find(|p| has(&format!("{p}.weight")))
@@ -114,7 +121,8 @@ pub fn mmap_var_builder(
 ) -> Result<(VarBuilder<'static>, HashSet<String>)> {
     let files = safetensors_files(dir)?;
     // SAFETY: the files are memory-mapped read-only; they must not change while the model lives.
-    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files) }.map_err(cerr)?;
+    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files) }
+        .map_err(load_err(dir.display().to_string()))?;
     let names: HashSet<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
     let vb = VarBuilder::from_backend(Box::new(st), dtype, device.clone());
     Ok((vb, names))
@@ -205,7 +213,7 @@ impl ChatTemplate {
             },
         );
         env.add_template_owned("chat", template)
-            .map_err(|e| Error::invalid("chat_template", format!("does not compile: {e}")))?;
+            .map_err(|e| Error::config("chat_template", format!("does not compile: {e}")))?;
         Ok(ChatTemplate { env, source })
     }
 
@@ -239,7 +247,7 @@ impl ChatTemplate {
             .get_template("chat")
             .map_err(|e| Error::Internal(format!("chat template: {e}")))?;
         t.render(ctx)
-            .map_err(|e| Error::invalid("chat_template", format!("rendering failed: {e}")))
+            .map_err(|e| Error::config("chat_template", format!("rendering failed: {e}")))
     }
 }
 
@@ -274,13 +282,13 @@ pub fn stop_tokens(
 pub fn load_tokenizer(dir: &Path) -> Result<tokenizers::Tokenizer> {
     let p = dir.join("tokenizer.json");
     if !p.exists() {
-        return Err(Error::invalid(
+        return Err(Error::config(
             dir.display().to_string(),
             "tokenizer.json is missing",
         ));
     }
     tokenizers::Tokenizer::from_file(&p)
-        .map_err(|e| Error::invalid(p.display().to_string(), format!("{e}")))
+        .map_err(|e| Error::config(p.display().to_string(), format!("{e}")))
 }
 
 #[cfg(test)]

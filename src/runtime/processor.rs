@@ -3,12 +3,125 @@
 //! Steps: `smart_resize` (factor patch x merge = 28, round-half-to-even), a PIL-exact bicubic
 //! resize when the size changes, x * rescale_factor (in f64, then f32), `(x - mean) / std` in f32,
 //! the still image repeated to `temporal_patch_size` frames, and patch rows emitted in 2x2-merge
-//! order, each row `[channel][time][y][x]`.
+//! order, each row `[channel][time][y][x]`. Also `preprocessor_config.json`
+//! ([`PreprocessorConfig`]).
+
+use std::path::Path;
 
 use image::RgbImage;
+use serde::Deserialize;
 
-use super::config::PreprocessorConfig;
 use crate::{Error, Result};
+
+/// `preprocessor_config.json`: what the image processor does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreprocessorConfig {
+    pub min_pixels: usize,
+    pub max_pixels: usize,
+    pub patch_size: usize,
+    pub temporal_patch_size: usize,
+    pub merge_size: usize,
+    pub image_mean: [f32; 3],
+    pub image_std: [f32; 3],
+    pub rescale_factor: f64,
+    pub do_resize: bool,
+    pub do_rescale: bool,
+    pub do_normalize: bool,
+}
+
+impl Default for PreprocessorConfig {
+    /// transformers' `Qwen2VLImageProcessor` defaults (the real checkpoints' values, except
+    /// max_pixels which the Hub files raise to 12845056).
+    fn default() -> Self {
+        PreprocessorConfig {
+            min_pixels: 56 * 56,
+            max_pixels: 28 * 28 * 1280,
+            patch_size: 14,
+            temporal_patch_size: 2,
+            merge_size: 2,
+            image_mean: [0.481_454_66, 0.457_827_5, 0.408_210_73],
+            #[allow(clippy::excessive_precision)] // transformers' constants, verbatim
+            image_std: [0.268_629_54, 0.261_302_58, 0.275_777_11],
+            rescale_factor: 1.0 / 255.0,
+            do_resize: true,
+            do_rescale: true,
+            do_normalize: true,
+        }
+    }
+}
+
+#[derive(Deserialize, Default)]
+struct RawPreprocessor {
+    min_pixels: Option<usize>,
+    max_pixels: Option<usize>,
+    size: Option<RawSize>,
+    patch_size: Option<usize>,
+    temporal_patch_size: Option<usize>,
+    merge_size: Option<usize>,
+    image_mean: Option<Vec<f32>>,
+    image_std: Option<Vec<f32>>,
+    rescale_factor: Option<f64>,
+    do_resize: Option<bool>,
+    do_rescale: Option<bool>,
+    do_normalize: Option<bool>,
+}
+
+#[derive(Deserialize, Default)]
+struct RawSize {
+    shortest_edge: Option<usize>,
+    longest_edge: Option<usize>,
+}
+
+impl PreprocessorConfig {
+    /// Parses the text of a `preprocessor_config.json`. As in transformers, `min_pixels` /
+    /// `max_pixels` win over `size.shortest_edge` / `size.longest_edge`.
+    pub fn from_json_str(s: &str) -> Result<Self> {
+        let raw: RawPreprocessor = serde_json::from_str(s)
+            .map_err(|e| Error::config("preprocessor_config.json", format!("not valid: {e}")))?;
+        let d = PreprocessorConfig::default();
+        let size = raw.size.unwrap_or_default();
+        let three = |v: Option<Vec<f32>>, d: [f32; 3], field: &str| -> Result<[f32; 3]> {
+            match v {
+                None => Ok(d),
+                Some(v) if v.len() == 3 => Ok([v[0], v[1], v[2]]),
+                Some(v) => Err(Error::config(
+                    format!("preprocessor_config.{field}"),
+                    format!("expected 3 values, got {}", v.len()),
+                )),
+            }
+        };
+        let c = PreprocessorConfig {
+            min_pixels: raw
+                .min_pixels
+                .or(size.shortest_edge)
+                .unwrap_or(d.min_pixels),
+            max_pixels: raw.max_pixels.or(size.longest_edge).unwrap_or(d.max_pixels),
+            patch_size: raw.patch_size.unwrap_or(d.patch_size),
+            temporal_patch_size: raw.temporal_patch_size.unwrap_or(d.temporal_patch_size),
+            merge_size: raw.merge_size.unwrap_or(d.merge_size),
+            image_mean: three(raw.image_mean, d.image_mean, "image_mean")?,
+            image_std: three(raw.image_std, d.image_std, "image_std")?,
+            rescale_factor: raw.rescale_factor.unwrap_or(d.rescale_factor),
+            do_resize: raw.do_resize.unwrap_or(true),
+            do_rescale: raw.do_rescale.unwrap_or(true),
+            do_normalize: raw.do_normalize.unwrap_or(true),
+        };
+        if c.patch_size == 0 || c.merge_size == 0 || c.temporal_patch_size == 0 {
+            return Err(Error::config(
+                "preprocessor_config.patch_size",
+                "sizes must be > 0",
+            ));
+        }
+        Ok(c)
+    }
+
+    /// Reads `preprocessor_config.json`.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let s = std::fs::read_to_string(path)
+            .map_err(|e| Error::io(format!("reading {}", path.display()), e))?;
+        Self::from_json_str(&s)
+    }
+}
 
 /// One preprocessed image.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,20 +158,16 @@ pub fn smart_resize(
     max_pixels: usize,
 ) -> Result<(usize, usize)> {
     if height == 0 || width == 0 {
-        return Err(Error::invalid(
-            "image",
-            format!("empty image {width}x{height}"),
-        ));
+        return Err(Error::Planner(format!(
+            "image: empty image {width}x{height}"
+        )));
     }
     let (h, w, f) = (height as f64, width as f64, factor as f64);
     if h.max(w) / h.min(w) > 200.0 {
-        return Err(Error::invalid(
-            "image",
-            format!(
-                "absolute aspect ratio must be smaller than 200, got {}",
-                h.max(w) / h.min(w)
-            ),
-        ));
+        return Err(Error::Planner(format!(
+            "image: absolute aspect ratio must be smaller than 200, got {}",
+            h.max(w) / h.min(w)
+        )));
     }
     let mut h_bar = (h / f).round_ties_even() * f;
     let mut w_bar = (w / f).round_ties_even() * f;
@@ -220,10 +329,9 @@ impl ImageProcessor {
         if !c.do_resize {
             let f = c.patch_size * c.merge_size;
             if !height.is_multiple_of(f) || !width.is_multiple_of(f) {
-                return Err(Error::invalid(
-                    "image",
-                    format!("{width}x{height} is not a multiple of {f} and do_resize is off"),
-                ));
+                return Err(Error::Planner(format!(
+                    "image: {width}x{height} is not a multiple of {f} and do_resize is off"
+                )));
             }
             return Ok((height, width));
         }
@@ -356,5 +464,19 @@ mod tests {
         assert_eq!(resize_bicubic_pil(&img, 30, 20), img);
         let up = resize_bicubic_pil(&img, 60, 40);
         assert_eq!(up.dimensions(), (60, 40));
+    }
+
+    #[test]
+    fn preprocessor_min_max_win_over_size() {
+        let p = PreprocessorConfig::from_json_str(
+            r#"{"min_pixels": 3136, "max_pixels": 12845056, "size": {"shortest_edge": 1, "longest_edge": 2}}"#,
+        )
+        .unwrap();
+        assert_eq!((p.min_pixels, p.max_pixels), (3136, 12845056));
+        let p = PreprocessorConfig::from_json_str(
+            r#"{"size": {"shortest_edge": 10, "longest_edge": 20}}"#,
+        )
+        .unwrap();
+        assert_eq!((p.min_pixels, p.max_pixels), (10, 20));
     }
 }

@@ -1,0 +1,14 @@
+//! Hand-written CPU kernels: every `unsafe` SIMD / AMX block of the crate, behind safe functions
+//! that detect the CPU's features at run time (or need none: SSE2 is the x86_64 baseline) and
+//! fall back to portable code.
+//!
+//! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
+//!   attention (candle tensors in, `None` when a layout does not fit);
+//! - [`amx`]: the opt-in Intel AMX bf16 tile matmul of the many-row linears;
+//! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2).
+//!
+//! Callers outside this module contain no `unsafe` for these kernels.
+
+pub mod amx;
+pub mod cpu;
+pub mod pca;
