@@ -245,7 +245,7 @@ impl ChatTemplate {
         let t = self
             .env
             .get_template("chat")
-            .map_err(|e| Error::Internal(format!("chat template: {e}")))?;
+            .map_err(|e| Error::config("chat_template", e.to_string()))?;
         t.render(ctx)
             .map_err(|e| Error::config("chat_template", format!("rendering failed: {e}")))
     }

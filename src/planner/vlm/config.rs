@@ -125,12 +125,12 @@ impl VlmConfig {
         let path = dir.join(FILE_NAME);
         let cfg: VlmConfig = match std::fs::read_to_string(&path) {
             Ok(s) => serde_json::from_str(&s)
-                .map_err(|e| Error::Internal(format!("{}: {e}", path.display())))?,
+                .map_err(|e| Error::config(path.display().to_string(), e.to_string()))?,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => VlmConfig::default(),
             Err(e) => return Err(Error::io(format!("reading {}", path.display()), e)),
         };
         cfg.validate()
-            .map_err(|e| Error::Internal(format!("{}: {e}", path.display())))?;
+            .map_err(|e| Error::config(path.display().to_string(), e.to_string()))?;
         Ok(cfg)
     }
 

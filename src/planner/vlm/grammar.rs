@@ -114,13 +114,14 @@ impl WaypointGrammar {
             }
             vocab
                 .try_insert(text.into_bytes(), id)
-                .map_err(|e| Error::Internal(format!("grammar vocabulary: {e}")))?;
+                .map_err(|e| Error::config("tokenizer.json", format!("grammar vocabulary: {e}")))?;
         }
         let regex = waypoint_regex(fmt);
         let index = Index::new(&regex, &vocab).map_err(|e| {
-            Error::Internal(format!(
-                "the tokenizer cannot express the waypoint grammar {regex}: {e}"
-            ))
+            Error::config(
+                "tokenizer.json",
+                format!("the tokenizer cannot express the waypoint grammar {regex}: {e}"),
+            )
         })?;
         let allowed = index
             .transitions()

@@ -40,7 +40,9 @@ impl VlmPlanner {
         let stop = tok
             .token_to_id("<|im_end|>")
             .or_else(|| model.stop_tokens().first().copied())
-            .ok_or_else(|| Error::Internal(format!("{}: no stop token", dir.display())))?;
+            .ok_or_else(|| {
+                Error::config(dir.display().to_string(), "the tokenizer has no stop token")
+            })?;
         let grammar = WaypointGrammar::new(tok, &cfg.output, stop, model.config().text.vocab_size)?;
         Ok(VlmPlanner {
             model,
