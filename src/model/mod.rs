@@ -15,6 +15,8 @@
 //! - [`text`]: the language model, `get_rope_index`, the attention mask, KV cache;
 //! - [`nn`]: linear (mat-vec / AMX fast paths), RMSNorm, activations, attention.
 
+#![deny(unsafe_code)]
+
 pub mod config;
 pub mod nn;
 pub mod text;

@@ -114,6 +114,7 @@ pub fn detect_prefixes(names: &HashSet<String>) -> Result<TensorPrefixes> {
 
 /// Memory-maps the checkpoint's safetensors and returns the var builder (tensors converted to
 /// `dtype` on `device` as they are read) and the set of tensor names.
+#[allow(unsafe_code)]
 pub fn mmap_var_builder(
     dir: &Path,
     dtype: DType,

@@ -15,6 +15,8 @@
 //! Errors: an unusable checkpoint, config, tokenizer or chat template is [`Error::Config`];
 //! a failure while running the network is [`Error::Planner`]. Neither is the client's fault.
 
+#![deny(unsafe_code)] // but for the checkpoint's memory map (`loader::mmap_var_builder`)
+
 pub mod cli;
 pub mod decode;
 mod generate;

@@ -17,6 +17,8 @@
 //! fixed sign convention, and SSE2-only kernels ([`crate::kernels::pca`]: the same rounding on every
 //! x86_64 host).
 
+#![deny(unsafe_code)] // the SIMD loops are in `crate::kernels::pca`
+
 use std::collections::HashMap;
 use std::path::Path;
 
