@@ -338,40 +338,7 @@ impl TextModel {
         len: usize,
         past: usize,
     ) -> Result<Option<Tensor>> {
-        let b = pads.len();
-        let g = self.kv_groups();
-        let total = past + len;
-        if len == 1 && pads.iter().all(|&p| p == 0) {
-            return Ok(None);
-        }
-        let fill = |row: &mut [f32], s: usize, i: usize| {
-            let a = past + i;
-            for (j, v) in row.iter_mut().enumerate() {
-                let visible = j <= a && (a < pads[s] || j >= pads[s]);
-                if !visible {
-                    *v = f32::NEG_INFINITY;
-                }
-            }
-        };
-        if len == 1 {
-            // A decode step: the `g` rows of a sequence are built on the host (tiny).
-            let mut m = vec![0f32; b * g * total];
-            for (k, row) in m.chunks_exact_mut(total).enumerate() {
-                fill(row, k / g, 0);
-            }
-            return Ok(Some(Tensor::from_vec(m, (b, 1, g, total), &self.device)?));
-        }
-        // A prefill: built once per sequence on the host and repeated for the `g` query heads
-        // of a KV head on the device (the upload is `g` times smaller than the mask).
-        let mut m = vec![0f32; b * len * total];
-        for (k, row) in m.chunks_exact_mut(total).enumerate() {
-            fill(row, k / len, k % len);
-        }
-        Tensor::from_vec(m, (b, 1, 1, len, total), &self.device)?
-            .broadcast_as((b, 1, g, len, total))?
-            .contiguous()?
-            .reshape((b, 1, g * len, total))
-            .map(Some)
+        attention_mask(pads, len, past, self.kv_groups(), &self.device)
     }
 
     /// The decoder: `x` is `[b, len, hidden]` (sequences padded to one length), `rope` holds
@@ -455,6 +422,49 @@ impl Attention {
     }
 }
 
+/// [`TextModel::attention_mask`] for `g` query heads per key/value head on `device`.
+pub fn attention_mask(
+    pads: &[usize],
+    len: usize,
+    past: usize,
+    g: usize,
+    device: &Device,
+) -> Result<Option<Tensor>> {
+    let b = pads.len();
+    let total = past + len;
+    if len == 1 && pads.iter().all(|&p| p == 0) {
+        return Ok(None);
+    }
+    let fill = |row: &mut [f32], s: usize, i: usize| {
+        let a = past + i;
+        for (j, v) in row.iter_mut().enumerate() {
+            let visible = j <= a && (a < pads[s] || j >= pads[s]);
+            if !visible {
+                *v = f32::NEG_INFINITY;
+            }
+        }
+    };
+    if len == 1 {
+        // A decode step: the `g` rows of a sequence are built on the host (tiny).
+        let mut m = vec![0f32; b * g * total];
+        for (k, row) in m.chunks_exact_mut(total).enumerate() {
+            fill(row, k / g, 0);
+        }
+        return Ok(Some(Tensor::from_vec(m, (b, 1, g, total), device)?));
+    }
+    // A prefill: built once per sequence on the host and repeated for the `g` query heads
+    // of a KV head on the device (the upload is `g` times smaller than the mask).
+    let mut m = vec![0f32; b * len * total];
+    for (k, row) in m.chunks_exact_mut(total).enumerate() {
+        fill(row, k / len, k % len);
+    }
+    Tensor::from_vec(m, (b, 1, 1, len, total), device)?
+        .broadcast_as((b, 1, g, len, total))?
+        .contiguous()?
+        .reshape((b, 1, g * len, total))
+        .map(Some)
+}
+
 /// Rotary embedding of `x` `[b, heads, len, d]` with `b * len` rows of tables: the batch is
 /// folded into the time axis (`[1, heads, b * len, d]`).
 fn rope_flat(x: &Tensor, rope: &RopeTables) -> Result<Tensor> {
@@ -468,4 +478,49 @@ fn rope_flat(x: &Tensor, rope: &RopeTables) -> Result<Tensor> {
         .reshape((1, h, b * len, d))?;
     let y = apply_rope(&xf, &rope.cos, &rope.sin)?;
     y.reshape((h, b, len, d))?.transpose(0, 1)?.contiguous()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(m: &Tensor) -> Vec<Vec<f32>> {
+        let (b, _, r, t) = m.dims4().unwrap();
+        m.reshape((b * r, t)).unwrap().to_vec2().unwrap()
+    }
+
+    #[test]
+    fn masks_are_causal_and_hide_padding() {
+        let dev = Device::Cpu;
+        let inf = f32::NEG_INFINITY;
+        // One new token per sequence without padding: nothing to mask (every decode step of a
+        // batch of one).
+        assert!(attention_mask(&[0], 1, 7, 2, &dev).unwrap().is_none());
+        assert!(attention_mask(&[0, 0], 1, 7, 2, &dev).unwrap().is_none());
+        // A prefill of 3 for sequences padded by 0 and 1, two query heads per kv head.
+        let m = attention_mask(&[0, 1], 3, 0, 2, &dev).unwrap().unwrap();
+        assert_eq!(m.dims4().unwrap(), (2, 1, 6, 3));
+        let r = rows(&m);
+        let causal = [
+            vec![0.0, inf, inf],
+            vec![0.0, 0.0, inf],
+            vec![0.0, 0.0, 0.0],
+        ];
+        assert_eq!(r[..3], causal);
+        assert_eq!(r[3..6], causal, "the second query head repeats the first");
+        // The padding row sees itself; real rows do not see the padding.
+        let padded = [
+            vec![0.0, inf, inf],
+            vec![inf, 0.0, inf],
+            vec![inf, 0.0, 0.0],
+        ];
+        assert_eq!(r[6..9], padded);
+        // A decode step after 3 cached tokens: only the padding is hidden.
+        let m = attention_mask(&[0, 1], 1, 3, 2, &dev).unwrap().unwrap();
+        assert_eq!(m.dims4().unwrap(), (2, 1, 2, 4));
+        let r = rows(&m);
+        assert_eq!(r[0], vec![0.0; 4]);
+        assert_eq!(r[2], vec![inf, 0.0, 0.0, 0.0]);
+        assert_eq!(r[3], vec![inf, 0.0, 0.0, 0.0]);
+    }
 }

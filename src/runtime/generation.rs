@@ -82,7 +82,9 @@ impl GenerateOptions {
     }
 }
 
-/// Wall-clock milliseconds per stage of one request.
+/// Wall-clock milliseconds per stage of one request (of its whole batch when batched). The
+/// preparation ([`PreparedPrompt`](super::PreparedPrompt)) is included where the same call
+/// prepared the prompt (`generate`, `generate_with`, the VLM planner), else 0.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
     /// Preprocessing + vision tower.
