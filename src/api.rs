@@ -345,6 +345,18 @@ pub fn priority(raw: i32) -> Result<Priority> {
 }
 
 /// Validates a whole request into a [`Scene`]; map elements are brought into the EGO frame.
+/// The request's tensor must have the channels the frozen PCA basis was fitted on.
+pub fn check_bev_channels(scene: &Scene, expected: usize) -> Result<()> {
+    let c = scene.bev.channels;
+    if c != expected {
+        return Err(Error::invalid(
+            "bev.shape",
+            format!("tensor has {c} channels but the frozen PCA basis expects {expected} channels"),
+        ));
+    }
+    Ok(())
+}
+
 pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<Scene> {
     request_id(&req.request_id)?;
     priority(req.priority)?;

@@ -389,11 +389,15 @@ mod tests {
         }
     }
 
-    /// One synthetic frame, generated once (slow without optimisations).
+    /// One small synthetic frame (40 x 40 cells: prepared in far less time than a batch
+    /// takes), generated once.
     fn request() -> proto::PlanRequest {
         static REQ: std::sync::OnceLock<proto::PlanRequest> = std::sync::OnceLock::new();
         REQ.get_or_init(|| {
-            let cfg = crate::synth::SynthConfig::default();
+            let cfg = crate::synth::SynthConfig {
+                grid: 40,
+                ..Default::default()
+            };
             crate::synth::generate(crate::synth::ScenarioKind::Straight, 0, &cfg)
                 .request
                 .unwrap()

@@ -62,6 +62,9 @@ impl Preparer {
     pub fn prepare(&self, req: &proto::PlanRequest) -> Result<Prepared> {
         let t = Instant::now();
         let scene = api::scene_from_request(req, &self.limits)?;
+        if let Some(b) = &self.basis {
+            api::check_bev_channels(&scene, b.channels())?;
+        }
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
         let rendered = self.render(&scene)?;
         Ok(Prepared {
@@ -74,5 +77,57 @@ impl Preparer {
     /// PCA and render of an already validated scene (`eval`'s ablated and mirrored scenes).
     pub fn render(&self, scene: &Scene) -> Result<Rendered> {
         render::render_bev_hd(scene, self.basis.as_ref(), &self.render)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::Error;
+    use crate::synth::{self, ScenarioKind, SynthConfig};
+
+    fn request(channels: usize) -> proto::PlanRequest {
+        let cfg = SynthConfig {
+            channels,
+            grid: 40,
+            ..Default::default()
+        };
+        synth::generate(ScenarioKind::Straight, 3, &cfg)
+            .request
+            .unwrap()
+    }
+
+    #[test]
+    fn a_tensor_the_basis_was_not_fitted_for_is_invalid_argument_naming_bev_shape() {
+        let fit_on = request(64);
+        let grid = api::bev_from_proto(fit_on.bev.as_ref().unwrap(), &Default::default()).unwrap();
+        let (basis, _) = PcaBasis::fit([&grid], 1024).unwrap();
+        let render = RenderConfig {
+            image_size: 112,
+            ..Default::default()
+        };
+        let p = Preparer::new(Limits::default(), Some(basis), render).unwrap();
+        let ok = p.prepare(&fit_on).unwrap();
+        assert!(ok.rendered.frozen_pca);
+        match p.prepare(&request(65)) {
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert_eq!(field, "bev.shape");
+                assert!(reason.contains("65 channels"), "{reason}");
+            }
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("accepted"),
+        }
+    }
+
+    #[test]
+    fn bad_render_settings_are_a_configuration_error() {
+        let render = RenderConfig {
+            image_size: 100,
+            ..Default::default()
+        };
+        let e = Preparer::new(Limits::default(), None, render)
+            .err()
+            .unwrap();
+        assert!(matches!(e, Error::Config { .. }), "{e}");
     }
 }

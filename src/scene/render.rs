@@ -58,12 +58,16 @@ impl RenderConfig {
     pub fn validate(&self) -> Result<()> {
         let s = self.image_size;
         if s == 0 || !s.is_multiple_of(PATCH) || s > MAX_IMAGE_SIZE {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "image_size",
                 format!("{s} must be a positive multiple of {PATCH} up to {MAX_IMAGE_SIZE}"),
             ));
         }
-        validate_extent(&self.extent, "image_extent")
+        // A server setting, not a request field.
+        validate_extent(&self.extent, "image_extent").map_err(|e| match e {
+            Error::InvalidArgument { field, reason } => Error::config(field, reason),
+            e => e,
+        })
     }
 
     /// The pixel frame of images rendered with this configuration.
