@@ -27,24 +27,19 @@ const CHANNELS: usize = 256;
 const RUNS: usize = 30;
 const WARMUP: usize = 3;
 
-/// SplitMix64 in `[-1, 1)`: deterministic data without a dependency.
-struct Rng(u64);
+/// The crate's SplitMix64 in `[-1, 1)`: deterministic data.
+struct Rng(bevvlm::rng::SplitMix64);
 
 impl Rng {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        ((z >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        self.0.next_signed() as f32
     }
 }
 
 /// Smooth blobs mixed into the channels plus noise: a spectrum with a few strong components,
 /// like real BEV features.
 fn grid(seed: u64) -> BevGrid {
-    let mut rng = Rng(seed);
+    let mut rng = Rng(bevvlm::rng::SplitMix64::new(seed));
     let blobs: Vec<([f32; 2], f32)> = (0..12)
         .map(|_| {
             (

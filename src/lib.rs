@@ -22,6 +22,7 @@
 //! - [`kernels`]: the hand-written SIMD / AMX CPU kernels (all their `unsafe`) behind safe
 //!   functions: decode mat-vec and attention, AMX bf16 matmul, PCA projection.
 //! - [`error`]: the domain error enum.
+//! - [`rng`]: the deterministic PRNGs (SplitMix64, xoshiro256**) every part of the crate uses.
 //! - [`logsafe`]: client strings escaped and capped on their way into a log line.
 
 pub mod api;
@@ -37,6 +38,7 @@ pub mod metrics;
 pub mod model;
 pub mod planner;
 pub mod proto;
+pub mod rng;
 pub mod runtime;
 pub mod scene;
 pub mod server;

@@ -325,15 +325,9 @@ fn gaussian_request(rows: u32, cols: u32, sd: &[f32], seed: u64) -> PlanRequest 
     let mut req = synth_request(seed, 100, 64);
     let bev = req.bev.as_mut().unwrap();
     let c = sd.len();
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut uniform = || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    };
+    let mut rng = bevvlm::rng::SplitMix64::new(seed);
+    // In (0, 1): never 0, so ln is finite.
+    let mut uniform = || 1.0 - rng.next_f64();
     let mut data = Vec::with_capacity(rows as usize * cols as usize * c * 4);
     for _ in 0..rows as usize * cols as usize {
         for s in sd {

@@ -23,60 +23,12 @@ pub const GRID: usize = 200;
 pub const CELL_M: f64 = 0.5;
 /// Centre of cell 0, metres (ST-P3's `bx`).
 const ORIGIN_M: f64 = -50.0 + CELL_M / 2.0;
-/// Ego length and width, metres (nuScenes ego, as ST-P3 / UniAD / VAD use).
-pub const EGO_LENGTH_M: f64 = 4.084;
-pub const EGO_WIDTH_M: f64 = 1.85;
-/// Footprint centre ahead of the waypoint, metres.
-pub const EGO_FORWARD_OFFSET_M: f64 = 0.5;
+/// The ego footprint (nuScenes ego, as ST-P3 / UniAD / VAD use): one definition, in
+/// [`crate::scene`]; its centre is `EGO_FORWARD_OFFSET_M` ahead of the waypoint.
+pub use crate::scene::{EGO_CENTRE_AHEAD_M as EGO_FORWARD_OFFSET_M, EGO_LENGTH_M, EGO_WIDTH_M};
 
-/// An oriented box in the EGO frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct OrientedBox {
-    pub x: f64,
-    pub y: f64,
-    pub yaw: f64,
-    pub length: f64,
-    pub width: f64,
-}
-
-impl OrientedBox {
-    fn corners(&self) -> [[f64; 2]; 4] {
-        let (s, c) = self.yaw.sin_cos();
-        let (hl, hw) = (self.length / 2.0, self.width / 2.0);
-        [[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]
-            .map(|[a, b]| [self.x + a * c - b * s, self.y + a * s + b * c])
-    }
-
-    fn contains(&self, p: [f64; 2]) -> bool {
-        let (s, c) = self.yaw.sin_cos();
-        let (dx, dy) = (p[0] - self.x, p[1] - self.y);
-        let a = dx * c + dy * s;
-        let b = -dx * s + dy * c;
-        a.abs() <= self.length / 2.0 && b.abs() <= self.width / 2.0
-    }
-
-    /// Separating-axis test for two oriented rectangles.
-    pub fn overlaps(&self, other: &OrientedBox) -> bool {
-        let (a, b) = (self.corners(), other.corners());
-        for yaw in [self.yaw, other.yaw] {
-            for axis in [[yaw.cos(), yaw.sin()], [-yaw.sin(), yaw.cos()]] {
-                let proj = |pts: &[[f64; 2]; 4]| {
-                    let v = pts.map(|p| p[0] * axis[0] + p[1] * axis[1]);
-                    (
-                        v.iter().copied().fold(f64::INFINITY, f64::min),
-                        v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-                    )
-                };
-                let (amin, amax) = proj(&a);
-                let (bmin, bmax) = proj(&b);
-                if amax < bmin || bmax < amin {
-                    return false;
-                }
-            }
-        }
-        true
-    }
-}
+/// An oriented box in the EGO frame (the crate's one oriented-box type).
+pub use crate::scene::geometry::OBox as OrientedBox;
 
 /// Per-step occupancy grids from the agents' future boxes; index `[step][row * GRID + col]`,
 /// rows along EGO x, columns along EGO y.
@@ -103,11 +55,12 @@ impl Occupancy {
                     let hi = |c: f64| {
                         (((c + r - ORIGIN_M) / CELL_M).ceil().max(0.0) as usize).min(GRID - 1)
                     };
-                    if b.x + r < -50.0 || b.x - r > 50.0 || b.y + r < -50.0 || b.y - r > 50.0 {
+                    let [x, y] = b.c;
+                    if x + r < -50.0 || x - r > 50.0 || y + r < -50.0 || y - r > 50.0 {
                         continue;
                     }
-                    for i in lo(b.x)..=hi(b.x) {
-                        for j in lo(b.y)..=hi(b.y) {
+                    for i in lo(x)..=hi(x) {
+                        for j in lo(y)..=hi(y) {
                             if b.contains([cell_centre(i), cell_centre(j)]) {
                                 g[i * GRID + j] = true;
                             }
@@ -179,8 +132,10 @@ pub fn collisions_oriented(traj: &Trajectory, occ: &Occupancy) -> [bool; NUM_WAY
             0.0
         };
         let ego = OrientedBox {
-            x: traj[t].x + EGO_FORWARD_OFFSET_M * yaw.cos(),
-            y: traj[t].y + EGO_FORWARD_OFFSET_M * yaw.sin(),
+            c: [
+                traj[t].x + EGO_FORWARD_OFFSET_M * yaw.cos(),
+                traj[t].y + EGO_FORWARD_OFFSET_M * yaw.sin(),
+            ],
             yaw,
             length: EGO_LENGTH_M,
             width: EGO_WIDTH_M,
@@ -292,8 +247,7 @@ mod tests {
 
     fn obstacle() -> Occupancy {
         let b = OrientedBox {
-            x: 13.0,
-            y: 2.2,
+            c: [13.0, 2.2],
             yaw: 0.0,
             length: 4.0,
             width: 2.0,
@@ -342,22 +296,21 @@ mod tests {
     #[test]
     fn oriented_boxes_overlap_test() {
         let a = OrientedBox {
-            x: 0.0,
-            y: 0.0,
+            c: [0.0, 0.0],
             yaw: 0.0,
             length: 4.0,
             width: 2.0,
         };
         let mut b = a;
-        b.x = 3.9;
+        b.c[0] = 3.9;
         assert!(a.overlaps(&b));
-        b.x = 4.1;
+        b.c[0] = 4.1;
         assert!(!a.overlaps(&b));
         // Rotated 45 degrees: its corner reaches further.
         b.yaw = std::f64::consts::FRAC_PI_4;
-        b.x = 4.0;
+        b.c[0] = 4.0;
         assert!(a.overlaps(&b));
-        b.x = 5.5;
+        b.c[0] = 5.5;
         assert!(!a.overlaps(&b));
     }
 

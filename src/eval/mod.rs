@@ -20,8 +20,7 @@ pub fn occupancy(rec: &SceneRecord) -> Occupancy {
     for track in &rec.agents {
         for (k, b) in track.boxes.iter().take(NUM_WAYPOINTS).enumerate() {
             steps[k].push(OrientedBox {
-                x: b.x,
-                y: b.y,
+                c: [b.x, b.y],
                 yaw: b.yaw,
                 length: b.length,
                 width: b.width,

@@ -40,7 +40,7 @@ use serde::Serialize;
 use tonic::Code;
 
 use crate::proto::{self, PlanRequest};
-use crate::synth;
+
 use stats::{LatencySummary, LevelStats, Outcome};
 
 pub use delta::{BatchBucket, ServerDelta, server_delta};
@@ -297,7 +297,7 @@ impl PhaseCtx<'_> {
     }
 
     async fn open(&self, rate: f64, duration: Duration, seed: u64) -> Phase {
-        let mut rng = synth::rng::Rng::new(seed);
+        let mut rng = crate::rng::Rng::new(seed);
         let start = Instant::now();
         let horizon = duration.as_secs_f64();
         let in_flight = Arc::new(AtomicUsize::new(0));
@@ -453,7 +453,7 @@ pub async fn run_level(
         cfg,
         live,
     };
-    let seed = synth::rng::derive(cfg.seed, index as u64);
+    let seed = crate::rng::derive(cfg.seed, index as u64);
     let mut warm = Phase::default();
     if cfg.warmup_s > 0.0 {
         if let Some(l) = live {
@@ -462,7 +462,7 @@ pub async fn run_level(
         warm = ctx
             .run(
                 Duration::from_secs_f64(cfg.warmup_s),
-                synth::rng::derive(seed, 1),
+                crate::rng::derive(seed, 1),
             )
             .await;
     }
@@ -512,7 +512,7 @@ pub async fn run_level(
     let ph = ctx
         .run(
             Duration::from_secs_f64(cfg.duration_s),
-            synth::rng::derive(seed, 2),
+            crate::rng::derive(seed, 2),
         )
         .await;
     let _ = stop_tx.send(true);
@@ -737,7 +737,7 @@ mod tests {
 
     #[test]
     fn poisson_inter_arrivals_have_the_right_mean() {
-        let mut rng = synth::rng::Rng::new(7);
+        let mut rng = crate::rng::Rng::new(7);
         let rate = 20.0;
         let n = 20_000;
         let mean = (0..n).map(|_| -(1.0 - rng.f64()).ln() / rate).sum::<f64>() / n as f64;

@@ -1,7 +1,28 @@
-//! Frames and transforms: GLOBAL <-> EGO with the ego pose, EGO <-> BEV grid cells, and
-//! EGO <-> image pixels of the ego-centric BEV-HD map (ego at the centre, heading right, left up).
+//! The crate's one geometry module. Frames and transforms: GLOBAL <-> EGO with the ego pose,
+//! EGO <-> BEV grid cells, and EGO <-> image pixels of the ego-centric BEV-HD map (ego at the
+//! centre, heading right, left up); 2-D primitives shared by the renderer, the metrics and the
+//! scene generator: points, oriented boxes and their overlap test, segment / polyline clipping.
 
 use super::{AxisDir, Extent, GridFrame, Pose};
+
+/// A 2-D point or vector, metres.
+pub type P2 = [f64; 2];
+
+pub fn sub(a: P2, b: P2) -> P2 {
+    [a[0] - b[0], a[1] - b[1]]
+}
+
+pub fn dot(a: P2, b: P2) -> f64 {
+    a[0] * b[0] + a[1] * b[1]
+}
+
+pub fn dist(a: P2, b: P2) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+pub fn lerp(a: P2, b: P2, f: f64) -> P2 {
+    [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]
+}
 
 /// Norm of a quaternion `[w, x, y, z]`.
 pub fn quat_norm(q: [f64; 4]) -> f64 {
@@ -153,6 +174,144 @@ impl ImageFrame {
             e.y_max - uv[1] / self.height as f64 * (e.y_max - e.y_min),
         ]
     }
+}
+
+/// Splits a polyline into the runs that lie inside the square `|x|, |y| <= half`, cutting each
+/// crossing segment exactly at the square's edge (Liang-Barsky). Runs with fewer than 2 points
+/// are dropped.
+pub fn clip_polyline(pts: &[P2], half: f64) -> Vec<Vec<P2>> {
+    let mut runs: Vec<Vec<P2>> = Vec::new();
+    let mut cur: Vec<P2> = Vec::new();
+    for w in pts.windows(2) {
+        match clip_segment(w[0], w[1], [-half, -half, half, half]) {
+            Some((t0, t1)) => {
+                let (a, b) = (lerp(w[0], w[1], t0), lerp(w[0], w[1], t1));
+                let (cut_start, cut_end) = (t0 > 0.0, t1 < 1.0);
+                if cut_start || cur.is_empty() {
+                    if cur.len() >= 2 {
+                        runs.push(std::mem::take(&mut cur));
+                    }
+                    cur.clear();
+                    cur.push(a);
+                }
+                cur.push(b);
+                if cut_end {
+                    runs.push(std::mem::take(&mut cur));
+                }
+            }
+            None => {
+                if cur.len() >= 2 {
+                    runs.push(std::mem::take(&mut cur));
+                }
+                cur.clear();
+            }
+        }
+    }
+    if cur.len() >= 2 {
+        runs.push(cur);
+    }
+    runs.retain(|r| r.len() >= 2 && dist(r[0], r[r.len() - 1]) > 1e-6);
+    runs
+}
+
+/// Liang-Barsky: the parameter range `[t0, t1]` of segment `a -> b` inside `rect`
+/// (`[x0, y0, x1, y1]`), if any. The one clipping routine of the renderer and the generator.
+pub fn clip_segment(a: P2, b: P2, rect: [f64; 4]) -> Option<(f64, f64)> {
+    let d = sub(b, a);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-d[0], a[0] - rect[0]),
+        (d[0], rect[2] - a[0]),
+        (-d[1], a[1] - rect[1]),
+        (d[1], rect[3] - a[1]),
+    ] {
+        if p.abs() < 1e-15 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// An oriented rectangle: centre, heading, length (along heading), width.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OBox {
+    pub c: P2,
+    pub yaw: f64,
+    pub length: f64,
+    pub width: f64,
+}
+
+impl OBox {
+    /// Corners, counter-clockwise starting front-left.
+    pub fn corners(&self) -> [P2; 4] {
+        let (s, c) = self.yaw.sin_cos();
+        let (hl, hw) = (self.length / 2.0, self.width / 2.0);
+        let f = [c * hl, s * hl];
+        let l = [-s * hw, c * hw];
+        let p = self.c;
+        [
+            [p[0] + f[0] + l[0], p[1] + f[1] + l[1]],
+            [p[0] - f[0] + l[0], p[1] - f[1] + l[1]],
+            [p[0] - f[0] - l[0], p[1] - f[1] - l[1]],
+            [p[0] + f[0] - l[0], p[1] + f[1] - l[1]],
+        ]
+    }
+
+    /// The box grown by `m` metres on every side.
+    pub fn inflate(&self, m: f64) -> OBox {
+        OBox {
+            length: self.length + 2.0 * m,
+            width: self.width + 2.0 * m,
+            ..*self
+        }
+    }
+
+    /// Whether `p` lies inside (or on the edge of) the box.
+    pub fn contains(&self, p: P2) -> bool {
+        let (s, c) = self.yaw.sin_cos();
+        let (dx, dy) = (p[0] - self.c[0], p[1] - self.c[1]);
+        let a = dx * c + dy * s;
+        let b = -dx * s + dy * c;
+        a.abs() <= self.length / 2.0 && b.abs() <= self.width / 2.0
+    }
+
+    /// Separating-axis test for two oriented rectangles (touching counts as overlap).
+    pub fn overlaps(&self, o: &OBox) -> bool {
+        if dist(self.c, o.c) > 0.5 * (self.length.hypot(self.width) + o.length.hypot(o.width)) {
+            return false;
+        }
+        let (a, b) = (self.corners(), o.corners());
+        for yaw in [self.yaw, o.yaw] {
+            for axis in [[yaw.cos(), yaw.sin()], [-yaw.sin(), yaw.cos()]] {
+                let (amin, amax) = project(&a, axis);
+                let (bmin, bmax) = project(&b, axis);
+                if amax < bmin || bmax < amin {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+}
+
+fn project(c: &[P2; 4], axis: P2) -> (f64, f64) {
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for p in c {
+        let v = dot(*p, axis);
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    (lo, hi)
 }
 
 #[cfg(test)]

@@ -27,6 +27,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use super::{AxisDir, BevGrid};
 use crate::error::{Error, Result};
 use crate::kernels::pca as kernels;
+use crate::rng::SplitMix64 as SplitMix;
 
 /// Fewest pixels a per-frame fit samples (all of them in smaller frames).
 pub const PER_FRAME_SAMPLES: usize = 4096;
@@ -866,20 +867,6 @@ fn gram_block(block: &[[f32; GRAM_BLOCK]], gram: &mut [f64], dsum: &mut [f64]) {
     }
 }
 
-/// Deterministic pseudo-random numbers in `[-1, 1)` (SplitMix64), for Lanczos start vectors.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
-    }
-}
-
 fn dot64(a: &[f64], b: &[f64]) -> f64 {
     let mut acc = [0f64; 4];
     let split = a.len() / 4 * 4;
@@ -923,12 +910,12 @@ const LANCZOS_TOL: f64 = 1e-9;
 /// convention of [`PcaBasis`].
 fn top3_eigen(a: &[f64], c: usize) -> ([Vec<f64>; 3], [f64; 3]) {
     let kmax = c.min(KRYLOV_MAX);
-    let mut rng = SplitMix(0x5EED_BE57_0000_0001);
+    let mut rng = SplitMix::new(0x5EED_BE57_0000_0001);
     let anorm = (0..c).map(|i| a[i * c + i].abs()).fold(0.0, f64::max);
     let fresh = |rng: &mut SplitMix, q: &[Vec<f64>]| -> Option<Vec<f64>> {
         // A new direction orthogonal to the basis; a few tries cover unlucky draws.
         for _ in 0..4 {
-            let mut v: Vec<f64> = (0..c).map(|_| rng.next()).collect();
+            let mut v: Vec<f64> = (0..c).map(|_| rng.next_signed()).collect();
             reorthogonalise(&mut v, q);
             let nrm = dot64(&v, &v).sqrt();
             if nrm > 1e-8 {
@@ -1106,7 +1093,7 @@ mod tests {
     fn orthonormal(rng: &mut SplitMix, k: usize, c: usize) -> Vec<Vec<f64>> {
         let mut q: Vec<Vec<f64>> = Vec::new();
         for _ in 0..k {
-            let mut v: Vec<f64> = (0..c).map(|_| rng.next()).collect();
+            let mut v: Vec<f64> = (0..c).map(|_| rng.next_signed()).collect();
             reorthogonalise(&mut v, &q);
             unit(&mut v);
             q.push(v);
@@ -1116,15 +1103,15 @@ mod tests {
 
     /// Approximately Gaussian (sum of 4 uniforms, unit variance).
     fn gauss(rng: &mut SplitMix) -> f64 {
-        (0..4).map(|_| rng.next()).sum::<f64>() * (3.0f64 / 4.0).sqrt()
+        (0..4).map(|_| rng.next_signed()).sum::<f64>() * (3.0f64 / 4.0).sqrt()
     }
 
     /// A 64 x 64 grid of `c` channels: offset + coefficients with standard deviations `sd` along
     /// a random orthonormal basis, plus isotropic noise. Returns the grid and the basis.
     fn planted(c: usize, sd: [f64; 3], noise: f64, seed: u64) -> (BevGrid, Vec<Vec<f64>>) {
-        let mut rng = SplitMix(seed);
+        let mut rng = SplitMix::new(seed);
         let u = orthonormal(&mut rng, 3, c);
-        let offset: Vec<f64> = (0..c).map(|_| 10.0 * rng.next()).collect();
+        let offset: Vec<f64> = (0..c).map(|_| 10.0 * rng.next_signed()).collect();
         let (rows, cols) = (64, 64);
         let mut data = Vec::with_capacity(rows * cols * c);
         for _ in 0..rows * cols {
@@ -1155,13 +1142,10 @@ mod tests {
 
     /// The generator of `tools/pca/make_fixtures.py`: counter-based SplitMix64, Box-Muller.
     mod numpy_ref {
-        const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+        use crate::rng::{GAMMA, mix64};
 
         fn mix(seed: u64, i: u64) -> u64 {
-            let mut z = seed.wrapping_add((i + 1).wrapping_mul(GAMMA));
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
+            mix64(seed.wrapping_add(i.wrapping_mul(GAMMA)))
         }
 
         fn uniform(seed: u64, i: u64) -> f64 {
@@ -1520,7 +1504,7 @@ mod tests {
     #[test]
     fn lanczos_matches_a_known_spectrum() {
         let c = 50;
-        let mut rng = SplitMix(3);
+        let mut rng = SplitMix::new(3);
         let q = orthonormal(&mut rng, c, c);
         let lambda: Vec<f64> = (0..c)
             .map(|i| match i {
@@ -1593,13 +1577,14 @@ mod tests {
 
     #[test]
     fn frozen_basis_rejects_a_channel_mismatch() {
+        // Requests are refused earlier (`api::check_bev_channels`, INVALID_ARGUMENT); here a
+        // mismatch is a caller bug and must still not project garbage.
         let (g, _) = planted(16, [3.0, 2.0, 1.0], 0.1, 1);
         let (b, _) = PcaBasis::fit([&g], 256).unwrap();
         let (g8, _) = planted(8, [3.0, 2.0, 1.0], 0.1, 1);
         match project(&g8, Some(&b)) {
-            Err(Error::InvalidArgument { field, reason }) => {
-                assert_eq!(field, "bev.shape");
-                assert!(reason.contains("expects 16 channels"), "{reason}");
+            Err(Error::Internal(msg)) => {
+                assert!(msg.contains("expects 16 channels"), "{msg}");
             }
             other => panic!("{other:?}"),
         }

@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use tiny_skia::{FillRule, LineCap, LineJoin, Paint, Path, PathBuilder, Pixmap, Stroke, Transform};
 
-use super::geometry::{ImageFrame, ego_to_grid};
+use super::geometry::{ImageFrame, clip_segment, ego_to_grid};
 use super::pca::{self, PcaBasis, PcaImage};
 use super::tensor::validate_extent;
 use super::{
@@ -470,33 +470,6 @@ fn path_of(pts: &[[f64; 2]], close: bool) -> Option<Path> {
         pb.close();
     }
     pb.finish()
-}
-
-/// Liang-Barsky: the parameter range `[t0, t1]` of segment `a -> b` inside `rect`
-/// (`[x0, y0, x1, y1]`), if any.
-fn clip_segment(a: [f64; 2], b: [f64; 2], rect: [f64; 4]) -> Option<(f64, f64)> {
-    let d = [b[0] - a[0], b[1] - a[1]];
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [
-        (-d[0], a[0] - rect[0]),
-        (d[0], rect[2] - a[0]),
-        (-d[1], a[1] - rect[1]),
-        (d[1], rect[3] - a[1]),
-    ] {
-        if p == 0.0 {
-            if q < 0.0 {
-                return None;
-            }
-        } else {
-            let r = q / p;
-            if p < 0.0 {
-                t0 = t0.max(r);
-            } else {
-                t1 = t1.min(r);
-            }
-        }
-    }
-    (t0 <= t1).then_some((t0, t1))
 }
 
 /// Sutherland-Hodgman: `poly` (closed, implicit last edge) clipped to `rect`.

@@ -47,7 +47,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{ScenarioKind, SynthConfig, SynthLayout, dtype_name, generate, parse_dtype};
 use crate::proto::SceneRecord;
-use crate::synth::rng::derive;
+use crate::rng::derive;
 use crate::{Error, Result};
 
 /// The `format` string of this version.

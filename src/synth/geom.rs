@@ -1,10 +1,10 @@
-//! 2-D geometry for the generator: arc-length paths, polyline resampling and clipping, oriented
-//! boxes and their overlap test.
+//! 2-D geometry for the generator: arc-length paths and polyline resampling. The primitives
+//! shared with the renderer and the metrics (points, oriented boxes, clipping) live in
+//! [`crate::scene::geometry`].
 
 use std::f64::consts::PI;
 
-/// A 2-D point or vector, metres.
-pub type P2 = [f64; 2];
+pub use crate::scene::geometry::{OBox, P2, clip_polyline, dist, dot, lerp, sub};
 
 /// Wraps an angle to `(-pi, pi]`.
 pub fn wrap_angle(a: f64) -> f64 {
@@ -228,22 +228,6 @@ impl Path {
     }
 }
 
-pub fn sub(a: P2, b: P2) -> P2 {
-    [a[0] - b[0], a[1] - b[1]]
-}
-
-pub fn dot(a: P2, b: P2) -> f64 {
-    a[0] * b[0] + a[1] * b[1]
-}
-
-pub fn dist(a: P2, b: P2) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
-}
-
-pub fn lerp(a: P2, b: P2, f: f64) -> P2 {
-    [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]
-}
-
 /// Resamples an open polyline at uniform arc-length `spacing` (both end points kept; a tail
 /// shorter than a quarter spacing is merged into the end point). Interior vertices are not kept,
 /// which is what we want for the dense (0.25 m) curves the generator produces; a sharp corner
@@ -292,136 +276,6 @@ pub fn subdivide_closed(poly: &[P2], spacing: f64) -> Vec<P2> {
         }
     }
     out
-}
-
-/// Splits a polyline into the runs that lie inside the square `|x|, |y| <= half`, cutting each
-/// crossing segment exactly at the square's edge (Liang-Barsky). Runs with fewer than 2 points
-/// are dropped.
-pub fn clip_polyline(pts: &[P2], half: f64) -> Vec<Vec<P2>> {
-    let mut runs: Vec<Vec<P2>> = Vec::new();
-    let mut cur: Vec<P2> = Vec::new();
-    for w in pts.windows(2) {
-        match clip_segment(w[0], w[1], half) {
-            Some((a, b, cut_start, cut_end)) => {
-                if cut_start || cur.is_empty() {
-                    if cur.len() >= 2 {
-                        runs.push(std::mem::take(&mut cur));
-                    }
-                    cur.clear();
-                    cur.push(a);
-                }
-                cur.push(b);
-                if cut_end {
-                    runs.push(std::mem::take(&mut cur));
-                }
-            }
-            None => {
-                if cur.len() >= 2 {
-                    runs.push(std::mem::take(&mut cur));
-                }
-                cur.clear();
-            }
-        }
-    }
-    if cur.len() >= 2 {
-        runs.push(cur);
-    }
-    runs.retain(|r| r.len() >= 2 && dist(r[0], r[r.len() - 1]) > 1e-6);
-    runs
-}
-
-/// Clips segment `a-b` to the square; returns the clipped end points and whether each end was
-/// moved (i.e. the segment crossed the edge there).
-fn clip_segment(a: P2, b: P2, half: f64) -> Option<(P2, P2, bool, bool)> {
-    let d = sub(b, a);
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [
-        (-d[0], a[0] + half),
-        (d[0], half - a[0]),
-        (-d[1], a[1] + half),
-        (d[1], half - a[1]),
-    ] {
-        if p.abs() < 1e-15 {
-            if q < 0.0 {
-                return None;
-            }
-        } else {
-            let r = q / p;
-            if p < 0.0 {
-                t0 = t0.max(r);
-            } else {
-                t1 = t1.min(r);
-            }
-        }
-    }
-    if t0 > t1 {
-        return None;
-    }
-    Some((lerp(a, b, t0), lerp(a, b, t1), t0 > 0.0, t1 < 1.0))
-}
-
-/// An oriented rectangle: centre, heading, length (along heading), width.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct OBox {
-    pub c: P2,
-    pub yaw: f64,
-    pub length: f64,
-    pub width: f64,
-}
-
-impl OBox {
-    /// Corners, counter-clockwise starting front-left.
-    pub fn corners(&self) -> [P2; 4] {
-        let (s, c) = self.yaw.sin_cos();
-        let (hl, hw) = (self.length / 2.0, self.width / 2.0);
-        let f = [c * hl, s * hl];
-        let l = [-s * hw, c * hw];
-        let p = self.c;
-        [
-            [p[0] + f[0] + l[0], p[1] + f[1] + l[1]],
-            [p[0] - f[0] + l[0], p[1] - f[1] + l[1]],
-            [p[0] - f[0] - l[0], p[1] - f[1] - l[1]],
-            [p[0] + f[0] - l[0], p[1] + f[1] - l[1]],
-        ]
-    }
-
-    /// The box grown by `m` metres on every side.
-    pub fn inflate(&self, m: f64) -> OBox {
-        OBox {
-            length: self.length + 2.0 * m,
-            width: self.width + 2.0 * m,
-            ..*self
-        }
-    }
-
-    /// Separating-axis test for two oriented rectangles (touching counts as overlap).
-    pub fn overlaps(&self, o: &OBox) -> bool {
-        if dist(self.c, o.c) > 0.5 * (self.length.hypot(self.width) + o.length.hypot(o.width)) {
-            return false;
-        }
-        let (a, b) = (self.corners(), o.corners());
-        for yaw in [self.yaw, o.yaw] {
-            for axis in [[yaw.cos(), yaw.sin()], [-yaw.sin(), yaw.cos()]] {
-                let (amin, amax) = project(&a, axis);
-                let (bmin, bmax) = project(&b, axis);
-                if amax < bmin || bmax < amin {
-                    return false;
-                }
-            }
-        }
-        true
-    }
-}
-
-fn project(c: &[P2; 4], axis: P2) -> (f64, f64) {
-    let mut lo = f64::INFINITY;
-    let mut hi = f64::NEG_INFINITY;
-    for p in c {
-        let v = dot(*p, axis);
-        lo = lo.min(v);
-        hi = hi.max(v);
-    }
-    (lo, hi)
 }
 
 #[cfg(test)]

@@ -31,7 +31,8 @@
 pub mod dataset;
 mod geom;
 mod raster;
-pub mod rng;
+/// The generator's PRNG lives in [`crate::rng`] (re-exported here for dataset tools).
+pub use crate::rng;
 mod scenario;
 #[cfg(test)]
 mod tests;
@@ -44,10 +45,10 @@ pub use dataset::{
 use std::str::FromStr;
 
 use crate::proto;
+use crate::rng::{Rng, derive, mix64};
 use crate::scene::geometry::{ego_to_global, quat_from_yaw};
 use crate::scene::{DType, Extent, GridFrame, Pose};
 use crate::{Error, Result};
-use rng::{Rng, derive, mix64};
 
 /// Half-side (m) of the square around the ego that map elements are clipped to.
 pub const MAP_HALF_M: f64 = 60.0;

@@ -30,12 +30,11 @@ use super::geom::{OBox, P2, Path, Rigid, dist, wrap_angle};
 use super::rng::Rng;
 use crate::proto::{AgentKind, DrivingCommand, MapClass};
 
-/// Ego footprint used by the nuScenes collision metric (ST-P3 / UniAD / VAD).
-pub const EGO_LENGTH: f64 = 4.084;
-pub const EGO_WIDTH: f64 = 1.85;
-/// The footprint's centre sits this far ahead of the waypoint (waypoints are the ego reference
-/// point, nuScenes' rear-axle centre).
-pub const EGO_BOX_AHEAD: f64 = 0.5;
+/// The ego footprint of the collision metric (one definition, [`crate::scene`]); its centre
+/// sits `EGO_BOX_AHEAD` ahead of the waypoint (nuScenes' rear-axle centre).
+pub use crate::scene::{
+    EGO_CENTRE_AHEAD_M as EGO_BOX_AHEAD, EGO_LENGTH_M as EGO_LENGTH, EGO_WIDTH_M as EGO_WIDTH,
+};
 /// Front bumper distance ahead of the ego reference point.
 const EGO_FRONT: f64 = EGO_BOX_AHEAD + EGO_LENGTH / 2.0;
 

@@ -1,4 +1,6 @@
-//! A small deterministic PRNG: xoshiro256** seeded through SplitMix64.
+//! The crate's deterministic pseudo-random numbers (one implementation for the scene
+//! generator, seeded sampling, PCA start vectors and test data): SplitMix64 ([`mix64`],
+//! [`SplitMix64`]) and xoshiro256** ([`Rng`], seeded through SplitMix64).
 //!
 //! Why not the `rand` crate: a synthetic dataset is identified by `(scenario, seed, config)`, and a
 //! record must be reproducible from those years later (the manifest and every `SceneRecord.seed`
@@ -16,13 +18,46 @@
 //! -> same bytes" is the guarantee we rely on; the integer stream (and so every discrete choice:
 //! lane counts, which agents exist) is the same everywhere.
 
-/// SplitMix64's output function: a bijective 64-bit mixer. Used to expand seeds and to derive
-/// independent sub-seeds from `(seed, tag)` pairs.
+/// SplitMix64's increment (the golden-ratio "gamma").
+pub const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// SplitMix64's output function applied to `z + GAMMA`: a bijective 64-bit mixer. Used to
+/// expand seeds, to derive independent sub-seeds from `(seed, tag)` pairs, and as a
+/// counter-based generator (`mix64(seed + i * GAMMA)` is the `i`-th output of the stream
+/// seeded with `seed`).
 pub fn mix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(GAMMA);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+/// The SplitMix64 stream: small, fast, fine for sampling and test data (not for the scene
+/// generator's many independent draws, which use [`Rng`]).
+#[derive(Debug, Clone)]
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    pub fn new(seed: u64) -> Self {
+        SplitMix64(seed)
+    }
+
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        let z = mix64(self.0);
+        self.0 = self.0.wrapping_add(GAMMA);
+        z
+    }
+
+    /// Uniform in `[0, 1)` with 53 random bits.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform in `[-1, 1)` with 53 random bits.
+    pub fn next_signed(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
 }
 
 /// Derives a sub-seed from a seed and a tag, so that independent parts of a scene (geometry,
@@ -41,15 +76,8 @@ impl Rng {
     /// Seeds the state with four SplitMix64 outputs, as the xoshiro authors recommend (this can
     /// never produce the forbidden all-zero state in practice).
     pub fn new(seed: u64) -> Self {
-        let mut x = seed;
-        let mut next = || {
-            x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = x;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        };
-        let s = [next(), next(), next(), next()];
+        let mut x = SplitMix64::new(seed);
+        let s = [x.next_u64(), x.next_u64(), x.next_u64(), x.next_u64()];
         Rng { s }
     }
 
@@ -151,6 +179,22 @@ mod tests {
 
     /// First xoshiro256** output for seed 0 with SplitMix64 seeding.
     const PINNED_FIRST: u64 = 0x99EC_5F36_CB75_F2B4;
+
+    #[test]
+    fn splitmix_stream_is_the_counter_based_mixer() {
+        let mut r = SplitMix64::new(42);
+        for i in 0..4u64 {
+            assert_eq!(
+                r.next_u64(),
+                mix64(42u64.wrapping_add(i.wrapping_mul(GAMMA)))
+            );
+        }
+        let mut r = SplitMix64::new(5);
+        for _ in 0..1000 {
+            let (u, s) = (r.next_f64(), r.next_signed());
+            assert!((0.0..1.0).contains(&u) && (-1.0..1.0).contains(&s));
+        }
+    }
 
     #[test]
     fn uniform_and_normal_moments() {
