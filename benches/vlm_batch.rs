@@ -8,6 +8,10 @@
 //! vision / prefill / decode split (from the planner's own timings), ms per item, and
 //! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
 //! `--amx` runs the many-row linears on AMX bf16 tiles (`bevvlm::kernels::amx`).
+//!
+//! Then jump-forward decoding against plain decoding, batch 1, on each of the 8 frames:
+//! `--reps` alternating rounds (jump, plain); the median time per plan of each, decoder
+//! forwards per plan, the ratio, and whether every plan came out the same.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -109,5 +113,38 @@ fn main() -> anyhow::Result<()> {
             bs as f64 * t1v / wall
         );
     }
+
+    let mut plain = VlmPlanner::load(&model, candle_core::DType::F32, &candle_core::Device::Cpu)?;
+    plain.set_jump_forward(false);
+    let (mut t_jump, mut t_plain) = (Vec::new(), Vec::new());
+    let (mut steps_jump, mut steps_plain, mut tokens, mut same) = (0, 0, 0, true);
+    for round in 0..reps {
+        for input in &inputs {
+            let t = Instant::now();
+            let a = pool.install(|| vlm.plan(input))?;
+            t_jump.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            let b = pool.install(|| plain.plan(input))?;
+            t_plain.push(t.elapsed().as_secs_f64() * 1e3);
+            same &= a.text == b.text && a.trajectory == b.trajectory;
+            if round == 0 {
+                steps_jump += a.timings.decode_steps;
+                steps_plain += b.timings.decode_steps;
+                tokens += a.timings.generated_tokens;
+            }
+        }
+    }
+    let n = inputs.len();
+    let (mj, mp) = (median(t_jump), median(t_plain));
+    println!(
+        "jump-forward (batch 1, {n} frames x {reps} rounds, alternating): {mj:.1} ms vs plain \
+         {mp:.1} ms per plan = {:.2}x; decoder forwards per plan {:.1} vs {:.1} ({:.1} tokens); \
+         same plans: {}",
+        mj / mp,
+        steps_jump as f64 / n as f64,
+        steps_plain as f64 / n as f64,
+        tokens as f64 / n as f64,
+        if same { "yes" } else { "NO" }
+    );
     Ok(())
 }

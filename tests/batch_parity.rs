@@ -192,6 +192,48 @@ fn vlm_plan_batch_matches_plan() {
     }
 }
 
+/// Jump-forward decoding on the embedded model: the same plans as plain decoding, with fewer
+/// decoder forwards (the grammar forces the punctuation between numbers).
+#[test]
+fn vlm_jump_forward_plans_match_plain_decoding() {
+    use bevvlm::planner::vlm::VlmPlanner;
+    use bevvlm::planner::{PlanInput, Planner};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let jump = VlmPlanner::load(&dir, DType::F32, &device()).expect("load");
+    let mut plain = VlmPlanner::load(&dir, DType::F32, &device()).expect("load");
+    plain.set_jump_forward(false);
+    let rcfg = jump.render_config();
+    let basis = jump.load_pca_basis().unwrap();
+    let synth = bevvlm::synth::SynthConfig {
+        channels: basis.as_ref().map_or(64, |b| b.channels()),
+        ..Default::default()
+    };
+    for (i, kind) in bevvlm::synth::ScenarioKind::ALL.iter().enumerate() {
+        let req = bevvlm::synth::generate(*kind, 700 + i as u64, &synth)
+            .request
+            .unwrap();
+        let scene = bevvlm::api::scene_from_request(&req, &Default::default()).unwrap();
+        let image = bevvlm::scene::render::render_bev_hd(&scene, basis.as_ref(), &rcfg)
+            .unwrap()
+            .image;
+        let input = PlanInput {
+            scene: &scene,
+            image: &image,
+        };
+        let (a, b) = (jump.plan(&input).unwrap(), plain.plan(&input).unwrap());
+        assert_eq!(a.text, b.text, "{kind:?}");
+        assert_eq!(a.trajectory, b.trajectory, "{kind:?}");
+        let tokens = b.timings.generated_tokens;
+        assert_eq!(b.timings.decode_steps, tokens - 1, "{kind:?}");
+        assert!(
+            a.timings.decode_steps * 10 < b.timings.decode_steps * 9,
+            "{kind:?}: {} forwards with jump-forward vs {}",
+            a.timings.decode_steps,
+            b.timings.decode_steps
+        );
+    }
+}
+
 /// Throughput of one batch of 4 against 4 sequential calls on the medium bench checkpoint
 /// (`tools/qwen/bench_torch.py make target/qwen_bench`):
 ///

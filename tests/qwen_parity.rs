@@ -16,7 +16,7 @@ use std::sync::OnceLock;
 
 use bevvlm::model::Config;
 use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
-use bevvlm::runtime::{GenerateOptions, Qwen25VL, Sampling};
+use bevvlm::runtime::{GenerateOptions, LogitsProcessor, Qwen25VL, Sampling};
 use candle_core::{DType, Device, Tensor};
 
 const PIXEL_TOL: f32 = 1e-5;
@@ -184,6 +184,7 @@ fn check_case(name: &str) {
         sampling: Sampling::Greedy,
         stop_tokens: Some(vec![]),
         return_step_logits: true,
+        ..Default::default()
     };
     let g = m.generate(&c.image, c.prompt(), &opts).unwrap();
     let ref_tokens: Vec<u32> = c
@@ -415,6 +416,7 @@ fn seeded_sampling_is_reproducible_and_logits_hook_applies() {
         },
         stop_tokens: Some(vec![]),
         return_step_logits: false,
+        ..Default::default()
     };
     let a = m.generate(&c.image, c.prompt(), &opts).unwrap();
     let b = m.generate(&c.image, c.prompt(), &opts).unwrap();
@@ -548,4 +550,57 @@ fn half_precision_runs_close_to_f32() {
         assert!(d < 0.1 * scale, "{dtype:?}: {d}");
         assert_eq!(g.token_ids.len(), 2);
     }
+}
+
+/// Forces one token at every third step (the model chooses freely at the others), like the
+/// waypoint grammar forcing punctuation.
+struct EveryThird(u32);
+
+impl LogitsProcessor for EveryThird {
+    fn process(&mut self, generated: &[u32], logits: &mut [f32]) {
+        if generated.len() % 3 == 2 {
+            for (i, l) in logits.iter_mut().enumerate() {
+                if i as u32 != self.0 {
+                    *l = f32::NEG_INFINITY;
+                }
+            }
+        }
+    }
+
+    fn allowed(&mut self, generated: &[u32]) -> Option<bevvlm::runtime::Allowed<'_>> {
+        Some(if generated.len() % 3 == 2 {
+            bevvlm::runtime::Allowed::Only(std::slice::from_ref(&self.0))
+        } else {
+            bevvlm::runtime::Allowed::Any
+        })
+    }
+}
+
+#[test]
+fn jump_forward_gives_the_same_tokens_in_fewer_decoder_steps() {
+    let c = case("tied_112x112");
+    let m = model("tied");
+    let forced = m.tokenizer().token_to_id("7").unwrap();
+    let run = |jump_forward: bool| {
+        let opts = GenerateOptions {
+            max_new_tokens: 12,
+            stop_tokens: Some(vec![]),
+            jump_forward,
+            ..Default::default()
+        };
+        let mut p = EveryThird(forced);
+        m.generate_with(&c.image, c.prompt(), &opts, Some(&mut p))
+            .unwrap()
+    };
+    let (plain, jumped) = (run(false), run(true));
+    assert_eq!(plain.token_ids, jumped.token_ids);
+    assert_eq!(plain.token_ids.len(), 12);
+    for k in [2usize, 5, 8, 11] {
+        assert_eq!(plain.token_ids[k], forced, "step {k}");
+    }
+    assert_eq!((plain.decode_steps, plain.forced_tokens), (11, 0));
+    // The forced tokens ride along with the token before them: 4 fewer forwards (the last
+    // forced token ends generation and needs none).
+    assert_eq!(jumped.forced_tokens, 4);
+    assert_eq!(jumped.decode_steps, 7);
 }

@@ -24,6 +24,8 @@ pub struct ModelTimings {
     pub prefill_ms: f64,
     pub decode_ms: f64,
     pub generated_tokens: usize,
+    /// Decoder forwards after the prefill (fewer than the tokens with jump-forward).
+    pub decode_steps: usize,
 }
 
 /// A planner's answer for one frame.

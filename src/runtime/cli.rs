@@ -85,6 +85,8 @@ pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
         sampling,
         stop_tokens: if args.ignore_eos { Some(vec![]) } else { None },
         return_step_logits: false,
+        // No logits processor here, so nothing is ever forced.
+        jump_forward: false,
     };
     let g = model.generate(&image, &args.prompt, &opts)?;
     if args.json {

@@ -7,7 +7,7 @@ use std::time::Instant;
 use candle_core::Tensor;
 
 use super::decode;
-use super::generation::{Generation, LogitsProcessor, Sampler, Timings};
+use super::generation::{Allowed, Generation, LogitsProcessor, Sampler, Sampling, Timings};
 use super::loader::cerr;
 use super::{GenerateOptions, PreparedPrompt, ProcessedImage, Qwen25VL};
 use crate::{Error, Result};
@@ -103,6 +103,14 @@ impl Qwen25VL {
         let mut generated: Vec<Vec<u32>> = vec![Vec::new(); b];
         let mut stopped = vec![false; b];
         let mut done = vec![opts.max_new_tokens == 0; b];
+        let mut decode_steps = vec![0usize; b];
+        let mut forced_tokens = vec![0usize; b];
+        let jump = opts.jump_forward
+            && matches!(opts.sampling, Sampling::Greedy)
+            && !opts.return_step_logits;
+        // The tokens each live row feeds the next forward: its picked token, then (with
+        // jump-forward) the forced ones after it.
+        let mut feed: Vec<u32> = Vec::new();
         // Batch row -> sequence index: exactly the unfinished sequences (all of them unless
         // max_new_tokens is 0); rows of finished sequences are retired.
         let mut rows: Vec<usize> = (0..b).collect();
@@ -120,11 +128,24 @@ impl Qwen25VL {
             .map_err(cerr)?;
             for (&s, tok) in rows.iter().zip(toks) {
                 generated[s].push(tok);
-                if stops.contains(&tok) {
-                    stopped[s] = true;
-                    done[s] = true;
-                } else if generated[s].len() >= opts.max_new_tokens {
-                    done[s] = true;
+                (done[s], stopped[s]) = ends(&generated[s], stops, opts.max_new_tokens);
+            }
+            feed.clear();
+            if jump && rows.len() == 1 {
+                let s = rows[0];
+                feed.push(generated[s].last().copied().unwrap_or(0));
+                while !done[s] {
+                    let Some(p) = processors[s].as_mut() else {
+                        break;
+                    };
+                    let forced = match p.allowed(&generated[s]) {
+                        Some(Allowed::Only(&[t])) => t,
+                        _ => break,
+                    };
+                    generated[s].push(forced);
+                    forced_tokens[s] += 1;
+                    feed.push(forced);
+                    (done[s], stopped[s]) = ends(&generated[s], stops, opts.max_new_tokens);
                 }
             }
             if done.iter().all(|&d| d) {
@@ -137,31 +158,44 @@ impl Qwen25VL {
             }
             let n = rows.len();
             let past = cache.len();
-            let toks: Vec<u32> = rows
-                .iter()
-                .map(|&s| generated[s].last().copied().unwrap_or(0))
-                .collect();
+            // One token per row, or (one row, jump-forward) its picked and forced tokens.
+            let toks: Vec<u32> = if feed.is_empty() {
+                rows.iter()
+                    .map(|&s| generated[s].last().copied().unwrap_or(0))
+                    .collect()
+            } else {
+                feed.clone()
+            };
+            let len = toks.len() / n;
             let pos: Vec<i64> = rows
                 .iter()
-                .map(|&s| (past - pads[s]) as i64 + ris[s].delta)
+                .flat_map(|&s| {
+                    let p0 = (past - pads[s]) as i64 + ris[s].delta;
+                    (0..len as i64).map(move |i| p0 + i)
+                })
                 .collect();
             let tables = text
                 .rope_tables(&[pos.clone(), pos.clone(), pos])
                 .map_err(cerr)?;
             let row_pads: Vec<usize> = rows.iter().map(|&s| pads[s]).collect();
-            // None without padding (always for a batch of one): the step sees the whole cache.
-            let mask = text.attention_mask(&row_pads, 1, past).map_err(cerr)?;
+            // None for one token per row without padding (always for a batch of one): the
+            // step sees the whole cache; several tokens get the causal mask.
+            let mask = text.attention_mask(&row_pads, len, past).map_err(cerr)?;
             let x = text
                 .embed(&toks)
-                .and_then(|e| e.unsqueeze(1))
+                .and_then(|e| e.reshape((n, len, e.dim(1)?)))
                 .map_err(cerr)?;
             let h = net
                 .forward(&x, &tables, mask.as_ref(), &mut cache)
                 .map_err(cerr)?;
+            let last = h.narrow(1, len - 1, 1).map_err(cerr)?;
             logits = net
-                .logits(&h)
+                .logits(&last)
                 .and_then(|l| l.reshape((n, vocab)))
                 .map_err(cerr)?;
+            for &s in &rows {
+                decode_steps[s] += 1;
+            }
         }
         let decode_ms = t2.elapsed().as_secs_f64() * 1e3;
         let mut out = Vec::with_capacity(b);
@@ -177,6 +211,8 @@ impl Qwen25VL {
                 first_logits: std::mem::take(&mut first_logits[s]),
                 step_logits: std::mem::take(&mut step_logits[s]),
                 stopped: stopped[s],
+                decode_steps: decode_steps[s],
+                forced_tokens: forced_tokens[s],
                 timings: Timings {
                     vision_ms,
                     prefill_ms,
@@ -187,4 +223,11 @@ impl Qwen25VL {
         }
         Ok(out)
     }
+}
+
+/// Whether a sequence that just produced its last token in `generated` is done, and whether a
+/// stop token ended it.
+fn ends(generated: &[u32], stops: &[u32], max_new_tokens: usize) -> (bool, bool) {
+    let stopped = generated.last().is_some_and(|t| stops.contains(t));
+    (stopped || generated.len() >= max_new_tokens, stopped)
 }

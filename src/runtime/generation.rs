@@ -59,6 +59,13 @@ pub struct GenerateOptions {
     pub stop_tokens: Option<Vec<u32>>,
     /// Also return the logits of every step (`Generation::step_logits`); for tests.
     pub return_step_logits: bool,
+    /// Jump-forward decoding: a token the logits processor allows alone
+    /// ([`LogitsProcessor::allowed`] = one id) is appended without a sampling step and goes
+    /// through the decoder together with the token before it, one forward for several tokens.
+    /// The same tokens as without it (a forced token is the only one the step could choose);
+    /// applied while one sequence is generating, under greedy decoding, without
+    /// `return_step_logits`.
+    pub jump_forward: bool,
 }
 
 impl Default for GenerateOptions {
@@ -68,6 +75,7 @@ impl Default for GenerateOptions {
             sampling: Sampling::Greedy,
             stop_tokens: None,
             return_step_logits: false,
+            jump_forward: false,
         }
     }
 }
@@ -112,6 +120,11 @@ pub struct Generation {
     pub step_logits: Vec<Vec<f32>>,
     /// Whether a stop token ended generation (else `max_new_tokens` did).
     pub stopped: bool,
+    /// Decoder forwards after the prefill that computed this sequence (with jump-forward
+    /// fewer than `token_ids.len() - 1`).
+    pub decode_steps: usize,
+    /// Tokens appended by jump-forward (without a sampling step).
+    pub forced_tokens: usize,
     pub timings: Timings,
 }
 

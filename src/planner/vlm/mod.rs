@@ -25,6 +25,7 @@ pub struct VlmPlanner {
     cfg: VlmConfig,
     grammar: WaypointGrammar,
     dir: PathBuf,
+    jump_forward: bool,
 }
 
 impl VlmPlanner {
@@ -49,7 +50,14 @@ impl VlmPlanner {
             cfg,
             grammar,
             dir: dir.to_path_buf(),
+            jump_forward: true,
         })
+    }
+
+    /// Jump-forward decoding (on by default): tokens the grammar forces skip their own decoder
+    /// step. Off only to measure it (`cargo bench --bench vlm_batch`): the plans are the same.
+    pub fn set_jump_forward(&mut self, on: bool) {
+        self.jump_forward = on;
     }
 
     pub fn config(&self) -> &VlmConfig {
@@ -103,6 +111,7 @@ impl VlmPlanner {
                 prefill_ms: t.prefill_ms,
                 decode_ms: t.decode_ms,
                 generated_tokens: g.token_ids.len(),
+                decode_steps: g.decode_steps,
             },
         }
     }
@@ -115,7 +124,12 @@ impl VlmPlanner {
             .iter_mut()
             .map(|s| Some(s as &mut dyn LogitsProcessor))
             .collect();
-        let opts = GenerateOptions::greedy(self.cfg.max_new_tokens);
+        // Jump-forward: the grammar forces about a fifth of the plan's tokens (the `,` after
+        // an x, the `)` after a y, the `(` of the next waypoint, the closing `]`).
+        let opts = GenerateOptions {
+            jump_forward: self.jump_forward,
+            ..GenerateOptions::greedy(self.cfg.max_new_tokens)
+        };
         self.model.generate_prepared_batch(prepared, &opts, procs)
     }
 }
