@@ -50,8 +50,12 @@ use crate::proto::SceneRecord;
 use crate::synth::rng::derive;
 use crate::{Error, Result};
 
-/// The `format` string of this version.
-pub const FORMAT: &str = "bevvlm-scenes/v1";
+/// The `format` string of this version: v2 adds the `generator` object (the scene
+/// distribution, [`super::generator_description`]) and marks the v2 generator (ego status
+/// without the future, route commands, the agent-motion BEV plane). v1 manifests still read.
+pub const FORMAT: &str = "bevvlm-scenes/v2";
+/// The previous version, still accepted by [`read_manifest`].
+pub const FORMAT_V1: &str = "bevvlm-scenes/v1";
 /// Name of the manifest file inside a dataset directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 
@@ -71,6 +75,8 @@ pub struct Manifest {
     pub count: usize,
     pub config: SynthConfig,
     pub scenes: Vec<ManifestEntry>,
+    /// v2: the generator's scene distribution (absent in v1 and for non-synthetic sources).
+    pub generator: Option<serde_json::Value>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -88,6 +94,8 @@ struct ManifestJson {
     format: String,
     count: usize,
     config: ConfigJson,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    generator: Option<serde_json::Value>,
     scenes: Vec<ManifestEntry>,
 }
 
@@ -105,6 +113,7 @@ impl Manifest {
                 dtype: dtype_name(c.dtype).to_string(),
                 noise_std: c.noise_std,
             },
+            generator: self.generator.clone(),
             scenes: self.scenes.clone(),
         }
     }
@@ -119,10 +128,10 @@ impl Manifest {
                 },
             )
         };
-        if j.format != FORMAT {
+        if j.format != FORMAT && j.format != FORMAT_V1 {
             return Err(Error::invalid(
                 format!("{}: format", path.display()),
-                format!("{:?} is not {FORMAT:?}", j.format),
+                format!("{:?} is not {FORMAT:?} (or {FORMAT_V1:?})", j.format),
             ));
         }
         if j.count != j.scenes.len() {
@@ -151,6 +160,7 @@ impl Manifest {
             count: j.count,
             config,
             scenes: j.scenes,
+            generator: j.generator,
         })
     }
 }
@@ -188,8 +198,11 @@ where
     std::fs::create_dir_all(dir).map_err(|e| io_err("creating dataset directory", dir, e))?;
     let mut scenes: Vec<ManifestEntry> = Vec::new();
     let mut seen = std::collections::HashSet::new();
+    let mut all_synth = true;
     for rec in records {
         let rec = rec.borrow();
+        all_synth &=
+            rec.scenario.parse::<ScenarioKind>().is_ok() && rec.scene_id.starts_with("synth-");
         check_file_name(&rec.scene_id).map_err(|e| match e {
             Error::InvalidArgument { reason, .. } => Error::invalid(
                 format!("{}: scenes[{}].scene_id", dir.display(), scenes.len()),
@@ -217,6 +230,7 @@ where
         format: FORMAT.to_string(),
         count: scenes.len(),
         config: cfg.clone(),
+        generator: (all_synth && !scenes.is_empty()).then(super::generator_description),
         scenes,
     };
     let json = serde_json::to_vec_pretty(&manifest.to_json())

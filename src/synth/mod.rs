@@ -49,6 +49,45 @@ use crate::scene::{DType, Extent, GridFrame, Pose};
 use crate::{Error, Result};
 use rng::{Rng, derive, mix64};
 
+/// Version of the scene generator (written into v2 manifests).
+pub const GENERATOR_VERSION: u32 = 2;
+
+/// The scene distribution of this generator, as written into `manifest.json` (`generator`).
+pub fn generator_description() -> serde_json::Value {
+    serde_json::json!({
+        "version": GENERATOR_VERSION,
+        "scenarios": ScenarioKind::ALL.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
+        "scenario_mix": "round robin over the eight kinds (generate_split)",
+        "ego_status_at_t0": "cruise state only: speed, the free-road acceleration toward the \
+            ego's own desired speed (never the braking for a lead, an obstacle, a crossing or a \
+            curve, which starts after t = 0, jerk-limited 8 m/s^3), yaw rate 0 (the ego is on a \
+            straight segment at t = 0 in every scenario)",
+        "command": "route command: left / right at a junction turn, straight everywhere else \
+            (through a junction, along curves, lane changes, stops); it never encodes the final \
+            lateral offset of a curve or a lane change",
+        "ego_speed_mps": {"straight": [0.0, 25.0], "curve": "3 .. min(sqrt(3 R) + 1, 25)",
+            "follow": [4.0, 25.0], "stop_obstacle": [0.0, 16.0], "stop_pedestrian": [0.0, 16.0],
+            "lane_change": [4.0, 15.0], "junction_through": [3.0, 15.0],
+            "turns": "1 .. min(sqrt(3 R) + 4, 12)"},
+        "curve": {"radius_m": [30.0, 300.0], "angle_deg": [30.0, 90.0], "direction": "left / right 50 %",
+            "start_ahead_m": [2.0, 30.0]},
+        "follow": {"lead_speed": "0.3 .. 1.0 x ego speed", "lead_accel_mps2": [-1.0, 0.4],
+            "gap_m": "gap_min .. max(gap_min, 42), gap_min = jam + 0.5 v + dv^2 / 6"},
+        "lane_change": {"direction": "left / right 50 %", "reason": "stopped vehicle (30 %: two) in \
+            the ego lane, rear 0.8 x manoeuvre length + 1-5 m ahead; a car beside the ego in the \
+            other neighbouring lane when there is one", "length_m": "max(16, 2.8-3.4 x speed)",
+            "start_ahead_m": [0.0, 6.0]},
+        "junction": {"crossing_lanes_each_way": [1, 3], "approach_lanes": [1, 3],
+            "turn": "from the inner (left) / outer (right) lane, radius from the corner geometry",
+            "through": "40 % of straight scenes"},
+        "stops": "stopped vehicle or zebra crossing with a walking pedestrian, 2-43 m ahead",
+        "pose": "translation uniform +-3000 m, yaw uniform",
+        "bev_planes": ["drivable", "divider", "boundary", "vehicle", "pedestrian",
+            "crossing_and_stop_line", "agent_motion"],
+        "bev": "each channel a fixed random linear mixture of the planes + N(0, noise_std^2)",
+    })
+}
+
 /// Half-side (m) of the square around the ego that map elements are clipped to.
 pub const MAP_HALF_M: f64 = 60.0;
 /// Spacing (m) map polylines are resampled at.

@@ -24,7 +24,7 @@ use crate::scene::{AxisDir, DType};
 use proto::MapClass;
 
 /// Number of semantic planes.
-pub const K: usize = 6;
+pub const K: usize = 7;
 /// Plane indices.
 pub const DRIVABLE: usize = 0;
 pub const DIVIDER: usize = 1;
@@ -33,6 +33,15 @@ pub const VEHICLE: usize = 3;
 pub const PEDESTRIAN: usize = 4;
 /// Pedestrian crossings (filled) and stop lines (thin).
 pub const CROSSING: usize = 5;
+/// Agent motion (v2), as a detection head's velocity output would carry it: inside every
+/// agent's box, `0.1 + 0.45 (1 + clamp(vx / 15 m/s, -1, 1))` with `vx` its EGO-frame forward
+/// velocity (0.55 standing, 1.0 at +15 m/s, 0.1 oncoming at 15 m/s); 0 elsewhere.
+pub const MOTION: usize = 6;
+
+/// The [`MOTION`] plane's value for an agent moving `vx` m/s along the ego's +x.
+pub fn motion_value(vx: f64) -> f32 {
+    (0.1 + 0.45 * (1.0 + (vx / 15.0).clamp(-1.0, 1.0))) as f32
+}
 
 /// Seed of the fixed mixing matrix (changing it changes every dataset's features).
 const MIX_SEED: u64 = 0xB5E7_5EED_0000_0001;
@@ -161,6 +170,8 @@ pub fn rasterize(b: &Built, n: usize, cell: f64) -> Planes {
     }
     for a in &b.agents {
         let bx = a.boxes[0];
+        let vx = (a.boxes[1].c[0] - bx.c[0]) / super::scenario::DT_WAYPOINT;
+        pl.fill_polygon(MOTION, &bx.corners(), motion_value(vx));
         match a.kind {
             proto::AgentKind::Pedestrian => {
                 // At least two cells across so a 0.6 m pedestrian is never lost between centres.

@@ -54,6 +54,10 @@ pub const A_LON_MAX: f64 = 4.0;
 pub const A_BRAKE: f64 = -4.0;
 pub const A_BRAKE_STOP: f64 = -6.0;
 const JERK: f64 = 8.0;
+/// Ego speed range of v2 scenes (m/s), and the cap in the stop scenarios (so the stopping
+/// target stays inside the +-50 m picture).
+pub const V_MAX: f64 = 25.0;
+pub const V_MAX_STOP: f64 = 16.0;
 const SIM_DT: f64 = 0.05;
 /// Extra clearance in the GT-vs-agent check: a rotated ego box grown by this much, and an
 /// axis-aligned ego box (what the occupancy-grid metric uses) grown by [`MARGIN_AXIS`], so that
@@ -185,9 +189,13 @@ struct World {
     ego: Rc<Path>,
     s_now: f64,
     plan: SpeedPlan,
-    /// The command the scenario is meant to show (turns, lane changes); attempts whose GT ends
-    /// with another command are re-drawn so that e.g. every `turn_left` record really turns.
+    /// The lateral outcome the scenario is meant to show (turns): attempts whose GT does not end
+    /// with this offset class ([`command_of`]) are re-drawn so that every `turn_left` turns.
     expect: Option<DrivingCommand>,
+    /// The route command the record carries (v2): the route's choice at a junction (left /
+    /// right / straight through), `Straight` ("follow the road") everywhere else, so that it
+    /// never encodes a curve's or a lane change's lateral offset.
+    command: DrivingCommand,
 }
 
 impl World {
@@ -201,6 +209,7 @@ impl World {
             s_now,
             plan,
             expect: None,
+            command: DrivingCommand::Straight,
         }
     }
 
@@ -322,10 +331,10 @@ fn finish(w: World, lenient: bool) -> Option<Built> {
     let gt: [P2; STEPS] = std::array::from_fn(|k| to_ego.apply(w.ego.point_at(sim.s[k + 1])));
     let gt_heading: [f64; STEPS] =
         std::array::from_fn(|k| wrap_angle(w.ego.heading_at(sim.s[k + 1]) - h_now));
-    let command = command_of(gt[STEPS - 1][1]);
-    if !lenient && w.expect.is_some_and(|c| c != command) {
+    if !lenient && w.expect.is_some_and(|c| c != command_of(gt[STEPS - 1][1])) {
         return None;
     }
+    let command = w.command;
 
     // Agents: critical ones first, so that ordinary traffic yields to them in the overlap pass.
     let mut order: Vec<usize> = (0..w.agents.len()).collect();
@@ -466,12 +475,28 @@ fn simulate(path: &Path, s_now: f64, plan: &SpeedPlan) -> Sim {
         a.clamp(plan.a_min, A_LON_MAX)
     };
 
+    // The ego status at t = 0 carries no future (v2): the ego is cruising, its acceleration
+    // is the free-road term toward its own desired speed only. Leads, stopping targets and the
+    // curvature envelope act from the first step on (jerk-limited), i.e. after t = 0.
+    let cruise = |v: f64| -> f64 {
+        let vt = plan.v_des;
+        let a = if v <= vt {
+            if vt < 1e-3 {
+                0.0
+            } else {
+                plan.a_idm * (1.0 - (v / vt).powi(4))
+            }
+        } else {
+            (-1.2 * (v - vt)).max(-3.0)
+        };
+        a.clamp(plan.a_min, A_LON_MAX)
+    };
     let mut s = s_now;
     let mut v = plan.v0;
     let a0 = if v < 1e-6 {
-        accel(s, v, 0.0).max(0.0)
+        cruise(v).max(0.0)
     } else {
-        accel(s, v, 0.0)
+        cruise(v)
     };
     let mut a_prev = a0;
     let mut out = [s_now; STEPS + 1];
@@ -694,7 +719,7 @@ fn curve_kappa(s: f64, start: f64, ramp: f64, hold: f64, r: f64, sign: f64) -> f
 /// The single-road scenarios: straight, curve, lane change, follow, stop for an obstacle or a
 /// pedestrian crossing.
 fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
-    let lanes = Lanes::draw(
+    let mut lanes = Lanes::draw(
         rng,
         if kind == ScenarioKind::LaneChange {
             2
@@ -702,19 +727,30 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
             1
         },
     );
-    let mut v0 = rng.range(0.0, 15.0);
+    // Lane changes (v2): left or right with equal probability, the ego in a lane that has a
+    // neighbour on that side; the reason (a blocked lane) is placed below.
+    let lc_left = kind == ScenarioKind::LaneChange && rng.chance(0.5);
+    if kind == ScenarioKind::LaneChange {
+        lanes.i_e = if lc_left {
+            rng.int(1, lanes.n_f - 1)
+        } else {
+            rng.int(0, lanes.n_f - 2)
+        };
+    }
+    let mut v0 = rng.range(0.0, V_MAX);
 
     // Reference path: the centre of the ego's (original) lane, scenario frame.
     let centre = match kind {
         ScenarioKind::Curve => {
-            let r = rng.range(30.0, 200.0);
+            let r = rng.range(30.0, 300.0);
             let sign = rng.sign();
             let theta = rng.range(PI / 6.0, FRAC_PI_2);
             let ramp = rng.range(10.0, 30.0).min(0.4 * theta * r);
             let hold = theta * r - ramp;
-            // The ego may already be in the curve: start from 60 % of the way in to 35 m ahead.
-            let start = rng.range(-0.6 * (hold + 2.0 * ramp), 35.0);
-            v0 = rng.range(3.0, ((A_LAT_DESIGN * r).sqrt() + 2.0).min(15.0));
+            // v2: the ego is still on the straight approach (yaw rate 0 at t = 0); the curve
+            // starts 2-30 m ahead, inside the picture.
+            let start = rng.range(2.0, 30.0);
+            v0 = rng.range(3.0, ((A_LAT_DESIGN * r).sqrt() + 1.0).min(V_MAX));
             Path::integrate(-X, X, 0.25, [-X, 0.0], 0.0, |s| {
                 curve_kappa(s, start, ramp, hold, r, sign)
             })
@@ -723,7 +759,7 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
             // Gentle curve, so these are not all on straight roads.
             let r = rng.range(120.0, 300.0);
             let sign = rng.sign();
-            let start = rng.range(-60.0, 30.0);
+            let start = rng.range(0.0, 30.0);
             Path::integrate(-X, X, 0.25, [-X, 0.0], 0.0, |s| {
                 curve_kappa(s, start, 20.0, 60.0, r, sign)
             })
@@ -736,27 +772,25 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
         ScenarioKind::StopObstacle | ScenarioKind::StopPedestrian
     ) {
         // The ego wants to keep going; only the target makes it stop.
-        (v0 + rng.range(0.0, 2.0)).clamp(2.0, 15.0)
+        v0 = rng.range(0.0, V_MAX_STOP);
+        (v0 + rng.range(0.0, 2.0)).clamp(2.0, V_MAX_STOP)
     } else {
-        (v0 + rng.range(-2.0, 2.0)).clamp(2.0, 15.0)
+        (v0 + rng.range(-2.0, 2.0)).clamp(2.0, V_MAX)
     };
     let mut plan = SpeedPlan::cruise(v0, v_des, rng);
 
     // Ego path and "now".
-    let (ego, s_now, expect) = if kind == ScenarioKind::LaneChange {
-        v0 = rng.range(5.0, 15.0);
+    // Lane change (v2): forced by a stopped vehicle in the ego lane whose rear is `lc_block`
+    // metres ahead; the manoeuvre has not started at t = 0 and is 80 % across at the blocker.
+    let mut lc_block = 0.0;
+    let (ego, s_now) = if kind == ScenarioKind::LaneChange {
+        v0 = rng.range(4.0, 15.0);
         plan.v0 = v0;
-        plan.v_des = (v0 + rng.range(-1.0, 2.0)).clamp(5.0, 15.0);
-        let left = if lanes.i_e == 0 {
-            false
-        } else if lanes.i_e == lanes.n_f - 1 {
-            true
-        } else {
-            rng.chance(0.5)
-        };
-        let sign = if left { 1.0 } else { -1.0 };
-        let len = (v0 * rng.range(3.0, 5.0)).max(25.0);
-        let start = rng.range(-0.4 * len, 0.1 * len + 3.0);
+        plan.v_des = (v0 + rng.range(-1.0, 1.5)).clamp(4.0, 15.0);
+        let sign = if lc_left { 1.0 } else { -1.0 };
+        let len = (v0 * rng.range(2.8, 3.4)).max(16.0);
+        let start = rng.range(0.0, 6.0);
+        lc_block = start + 0.8 * len + rng.range(1.0, 5.0);
         let pts: Vec<P2> = (0..=(2.0 * X / 0.5) as usize)
             .map(|i| {
                 let x = -X + 0.5 * i as f64;
@@ -764,22 +798,16 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
             })
             .collect();
         let p = Path::from_points(pts, -X);
-        let s_now = p.project([0.0, sign * lanes.w * smootherstep(-start / len)]);
-        let cmd = if left {
-            DrivingCommand::Left
-        } else {
-            DrivingCommand::Right
-        };
-        (p, s_now, Some(cmd))
+        let s_now = p.project([0.0, 0.0]);
+        (p, s_now)
     } else {
-        ((*centre).clone(), 0.0, None)
+        ((*centre).clone(), 0.0)
     };
     plan.v0 = v0;
     if kind == ScenarioKind::Curve {
-        plan.v_des = (v0 + rng.range(-1.0, 3.0)).clamp(3.0, 15.0);
+        plan.v_des = (v0 + rng.range(-1.0, 3.0)).clamp(3.0, V_MAX);
     }
     let mut w = World::new(ego, s_now, plan);
-    w.expect = expect;
 
     // Road: lanes, dividers, boundaries, drivable area.
     let fwd: Vec<Rc<Path>> = (0..lanes.n_f)
@@ -822,18 +850,19 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
     let mut crossing_x: Option<(f64, f64)> = None;
     match kind {
         ScenarioKind::Follow => {
-            v0 = rng.range(4.0, 15.0);
+            v0 = rng.range(4.0, V_MAX);
             w.plan.v0 = v0;
-            w.plan.v_des = (v0 + rng.range(0.0, 3.0)).min(15.0);
+            w.plan.v_des = (v0 + rng.range(0.0, 3.0)).min(V_MAX);
             w.plan.time_gap = rng.range(1.0, 2.0);
+            w.plan.a_min = A_BRAKE_STOP;
             let (length, width) = vehicle_dims(rng);
-            let v_l = v0 * rng.range(0.55, 1.0);
-            let a_l = rng.range(-0.8, 0.4);
-            // Start near the IDM's desired gap s* so the ego follows rather than panics.
+            // v2: lead speeds from 30 % of the ego's to as fast, at gaps from just enough to
+            // brake in (the ego is still cruising at t = 0) to the edge of the picture.
+            let v_l = v0 * rng.range(0.3, 1.0);
+            let a_l = rng.range(-1.0, 0.4);
             let p = &w.plan;
-            let s_star =
-                p.jam_gap + v0 * p.time_gap + v0 * (v0 - v_l) / (2.0 * (p.a_idm * p.b_idm).sqrt());
-            let gap = (s_star * rng.range(0.85, 1.4)).clamp(5.0, 45.0);
+            let gap_min = (p.jam_gap + 0.5 * v0 + (v0 - v_l).powi(2) / (2.0 * 3.0)).max(5.0);
+            let gap = rng.range(gap_min, gap_min.max(42.0));
             let s_l = s_now + EGO_FRONT + gap + 0.5 * length;
             w.plan.lead = Some(Lead {
                 s0: s_l,
@@ -863,7 +892,8 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
             // the +-50 m BEV grid.
             let b_lo = (v0 * v0 / (2.0 * (34.0 - jam))).max(1.0);
             let b_req = rng.range(b_lo, 3.5_f64.max(b_lo + 0.1));
-            let gap = jam + v0 * v0 / (2.0 * b_req) + rng.range(0.0, 6.0);
+            // v2: the ego is cruising at t = 0, braking ramps in after it (jerk-limited).
+            let gap = jam + v0 * v0 / (2.0 * b_req) + 0.4 * v0 + rng.range(0.0, 6.0);
             let (length, width) = vehicle_dims(rng);
             let s_o = s_now + EGO_FRONT + gap + 0.5 * length;
             w.plan.jam_gap = jam;
@@ -895,7 +925,8 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
             let margin = rng.range(1.0, 2.5);
             let b_lo = (v0 * v0 / (2.0 * 35.0)).max(1.0);
             let b_req = rng.range(b_lo, 3.5_f64.max(b_lo + 0.1));
-            let d_edge = EGO_FRONT + 0.5 + margin + v0 * v0 / (2.0 * b_req) + rng.range(0.0, 6.0);
+            let d_edge =
+                EGO_FRONT + 0.5 + margin + v0 * v0 / (2.0 * b_req) + 0.4 * v0 + rng.range(0.0, 6.0);
             let d_edge = d_edge.max(EGO_FRONT + margin + 1.0);
             let cw = rng.range(3.0, 5.0);
             // Straight road: the crossing is a rectangle across all lanes at x in [d, d + cw].
@@ -933,11 +964,38 @@ fn single_road(rng: &mut Rng, kind: ScenarioKind) -> World {
         }
         _ => {}
     }
-    if kind == ScenarioKind::LaneChange && rng.chance(0.5) {
-        // A slower car ahead in the original lane: the reason for the lane change.
-        let s_l = s_now + rng.range(18.0, 35.0);
-        let a = vehicle_on(&fwd[lanes.i_e], s_l, 1.0, v0 * rng.range(0.4, 0.8), rng);
+    if kind == ScenarioKind::LaneChange {
+        // The reason for the lane change, visible only in the BEV: a stopped vehicle (sometimes
+        // two) in the ego lane; when the ego lane has a neighbour on the other side too, a car
+        // beside the ego occupies it, so the free side is readable from the picture.
+        let mut a = vehicle_on(&fwd[lanes.i_e], 0.0, 1.0, 0.0, rng);
+        let rear = lc_block;
+        if let Motion::Path { s0, lat, .. } = &mut a.motion {
+            *s0 = rear + 0.5 * a.length;
+            *lat = rng.range(-0.3, 0.3);
+        }
+        a.critical = true;
+        let front = rear + a.length;
         w.agents.push(a);
+        if rng.chance(0.3) {
+            let mut b = vehicle_on(&fwd[lanes.i_e], 0.0, 1.0, 0.0, rng);
+            if let Motion::Path { s0, .. } = &mut b.motion {
+                *s0 = front + rng.range(1.5, 4.0) + 0.5 * b.length;
+            }
+            w.agents.push(b);
+        }
+        // Forward lane indices grow to the right: the other neighbour of a left change is i + 1.
+        let other = if lc_left {
+            Some(lanes.i_e + 1).filter(|&i| i < lanes.n_f)
+        } else {
+            lanes.i_e.checked_sub(1)
+        };
+        if let Some(o) = other {
+            let s_o = s_now + rng.range(-6.0, 10.0);
+            let mut c = vehicle_on(&fwd[o], s_o, 1.0, v0 * rng.range(0.9, 1.1), rng);
+            c.critical = true;
+            w.agents.push(c);
+        }
     }
 
     // Ordinary traffic.
@@ -1127,11 +1185,8 @@ fn junction(rng: &mut Rng, mv: Movement) -> World {
         // Far enough to slow down to the turn speed at the planner's 2 m/s^2 envelope, close
         // enough that most of the turn happens within the 3 s horizon.
         let d_min = ((v0 * v0 - v_turn * v_turn) / (2.0 * 2.0)).max(0.0);
-        let d = if v0 <= v_turn && rng.chance(0.3) {
-            -rng.range(0.0, 0.35 * turn_len(r_turn)) // already turning
-        } else {
-            d_min + rng.range(0.0, 1.0 + v0 * 0.8)
-        };
+        // v2: always on the straight approach at t = 0 (yaw rate 0); the turn starts ahead.
+        let d = d_min + 0.3 * v0 + rng.range(0.5, 1.5 + v0 * 0.8);
         (v0, x_ts - d, (v0 + rng.range(0.0, 4.0)).clamp(4.0, 12.0))
     };
     let plan = SpeedPlan::cruise(v0, v_des, rng);
@@ -1141,6 +1196,9 @@ fn junction(rng: &mut Rng, mv: Movement) -> World {
         Movement::Right => Some(DrivingCommand::Right),
         Movement::Through => None,
     };
+    // The route's choice at the junction; which exit lane it means and how far it is, only
+    // the map shows.
+    wd.command = wd.expect.unwrap_or(DrivingCommand::Straight);
 
     // Lane centre lines (straight through the box) and turn connectors.
     let main_f: Vec<Rc<Path>> = (0..lanes.n_f)

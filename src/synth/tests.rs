@@ -125,17 +125,19 @@ fn every_kind_generates_a_complete_record() {
 fn ground_truth_is_kinematically_consistent() {
     for rec in all_small() {
         let st = rec.request.as_ref().unwrap().ego_status.unwrap();
-        let stop = rec.scenario.starts_with("stop_");
+        let stop = rec.scenario.starts_with("stop_") || rec.scenario == "follow";
         let brake = if stop { -6.0 } else { -4.0 };
         let tol = 0.3;
         let id = &rec.scene_id;
-        assert!((0.0..=15.0 + 1e-9).contains(&st.velocity_x), "{id}: v0");
+        assert!((0.0..=25.0 + 1e-9).contains(&st.velocity_x), "{id}: v0");
         assert_eq!(st.velocity_y, 0.0);
+        // v2: the status is the cruise state (free-road term, >= -3 m/s^2), yaw rate ~0.
         assert!(
-            (brake - 1e-9..=4.0 + 1e-9).contains(&st.acceleration_x),
+            (-3.0 - 1e-9..=4.0 + 1e-9).contains(&st.acceleration_x),
             "{id}: a0 {}",
             st.acceleration_x
         );
+        assert!(st.yaw_rate.abs() < 0.01, "{id}: yaw rate {}", st.yaw_rate);
         assert!(st.acceleration_y.abs() <= 4.0, "{id}: lateral a0");
         if st.velocity_x > 0.1 {
             assert!((st.acceleration_y - st.yaw_rate * st.velocity_x).abs() < 1e-9);
@@ -154,7 +156,7 @@ fn ground_truth_is_kinematically_consistent() {
             "{id}: a from status {a_first}, v {v:?}"
         );
         for k in 0..5 {
-            assert!(v[k] <= 16.0, "{id}: speed {v:?}");
+            assert!(v[k] <= 26.0, "{id}: speed {v:?}");
             let a = (v[k + 1] - v[k]) / 0.5;
             assert!(
                 (brake - tol..=4.0 + tol).contains(&a),
@@ -273,29 +275,69 @@ fn ground_truth_is_clear_on_the_metric_grid() {
     }
 }
 
+/// v2: the command is the route's (left / right only for junction turns, which really turn),
+/// so it does not give away the lateral offset of curves and lane changes, which go both ways.
 #[test]
-fn command_matches_final_lateral_offset() {
+fn command_is_the_route_not_the_final_offset() {
     let mut seen = std::collections::HashSet::new();
+    let (mut left_straight, mut right_straight) = (0, 0);
     for rec in all_small() {
         let y = rec.ground_truth[5].y;
-        let want = if y > 2.0 {
-            DrivingCommand::Left
-        } else if y < -2.0 {
-            DrivingCommand::Right
-        } else {
-            DrivingCommand::Straight
-        };
         let cmd = rec.request.as_ref().unwrap().command;
-        assert_eq!(cmd, want as i32, "{}: y {y}", rec.scene_id);
         seen.insert(cmd);
-        // The turn scenarios really turn.
         match rec.scenario.as_str() {
-            "turn_left" => assert_eq!(cmd, DrivingCommand::Left as i32, "{}", rec.scene_id),
-            "turn_right" => assert_eq!(cmd, DrivingCommand::Right as i32, "{}", rec.scene_id),
-            _ => {}
+            "turn_left" => {
+                assert_eq!(cmd, DrivingCommand::Left as i32, "{}", rec.scene_id);
+                assert!(y > 2.0, "{}: y {y}", rec.scene_id);
+            }
+            "turn_right" => {
+                assert_eq!(cmd, DrivingCommand::Right as i32, "{}", rec.scene_id);
+                assert!(y < -2.0, "{}: y {y}", rec.scene_id);
+            }
+            _ => {
+                assert_eq!(cmd, DrivingCommand::Straight as i32, "{}", rec.scene_id);
+                left_straight += (y > 2.0) as usize;
+                right_straight += (y < -2.0) as usize;
+            }
         }
     }
     assert_eq!(seen.len(), 3, "all three commands occur");
+    // Both directions occur under the same command, in similar numbers.
+    assert!(
+        left_straight >= 10 && right_straight >= 10,
+        "{left_straight} {right_straight}"
+    );
+    let ratio = left_straight as f64 / right_straight as f64;
+    assert!(
+        (0.5..2.0).contains(&ratio),
+        "{left_straight} {right_straight}"
+    );
+}
+
+/// v2: the ego status at t = 0 carries no future: in the stop scenarios the ego is not yet
+/// braking (its desired speed is at least its speed), yet most GTs slow down a lot.
+#[test]
+fn stops_start_after_t0() {
+    let (mut n, mut slowed) = (0, 0);
+    for rec in all_small() {
+        if !rec.scenario.starts_with("stop_") {
+            continue;
+        }
+        let st = rec.request.as_ref().unwrap().ego_status.unwrap();
+        assert!(
+            st.acceleration_x >= -1e-9,
+            "{}: a0 {}",
+            rec.scene_id,
+            st.acceleration_x
+        );
+        let g = &rec.ground_truth;
+        let v_end = (g[5].x - g[4].x).hypot(g[5].y - g[4].y) / 0.5;
+        n += 1;
+        if st.velocity_x > 3.0 && v_end < 0.6 * st.velocity_x {
+            slowed += 1;
+        }
+    }
+    assert!(slowed * 2 > n, "{slowed} of {n} stop scenes slow down");
 }
 
 #[test]
@@ -314,7 +356,8 @@ fn scenes_rarely_need_retries_and_never_the_lenient_fallback() {
                 "{kind} seed {seed} fell back to lenient mode"
             );
             // The ego stands on the drivable area and so do all its waypoints.
-            let pl = raster::rasterize(&b, 200, 0.5);
+            // +-100 m: at 25 m/s the 3 s GT reaches 75 m ahead.
+            let pl = raster::rasterize(&b, 400, 0.5);
             for p in std::iter::once([0.0, 0.0]).chain(b.gt) {
                 let v = pl.at(p).unwrap()[raster::DRIVABLE];
                 assert_eq!(v, 1.0, "{kind} seed {seed}: {p:?} off the road");
@@ -557,7 +600,9 @@ fn dataset_round_trip() {
     assert_eq!(m.scenes[8].scenario, "straight");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    assert_eq!(json["format"], "bevvlm-scenes/v1");
+    assert_eq!(json["format"], "bevvlm-scenes/v2");
+    assert_eq!(json["generator"]["version"], 2);
+    assert!(m.generator.is_some());
     assert_eq!(json["config"]["layout"], "bevfusion");
     assert_eq!(json["config"]["dtype"], "f16");
     assert_eq!(
