@@ -82,6 +82,8 @@ pub fn generator_description() -> serde_json::Value {
             "through": "40 % of straight scenes"},
         "stops": "stopped vehicle or zebra crossing with a walking pedestrian, 2-43 m ahead",
         "pose": "translation uniform +-3000 m, yaw uniform",
+        "traffic_side": "right-hand 50 %, left-hand 50 % (the right-hand scene of the mirror \
+            movement, mirrored left-right; turn_left / turn_right keep their movement)",
         "bev_planes": ["drivable", "divider", "boundary", "vehicle", "pedestrian",
             "crossing_and_stop_line", "agent_motion"],
         "bev": "each channel a fixed random linear mixture of the planes + N(0, noise_std^2)",
@@ -326,6 +328,13 @@ pub fn scene_id(kind: ScenarioKind, seed: u64) -> String {
 const TAG_GEOMETRY: u64 = 1;
 const TAG_POSE: u64 = 2;
 const TAG_NOISE: u64 = 3;
+const TAG_TRAFFIC_SIDE: u64 = 4;
+
+/// Whether scene `(kind, seed)` is a left-hand-traffic scene (v2: half of them, like nuScenes'
+/// Boston / Singapore mix). Drawn from its own stream, so the rest of the scene is unaffected.
+pub fn left_hand_traffic(kind: ScenarioKind, seed: u64) -> bool {
+    Rng::new(derive(derive(seed, kind.tag()), TAG_TRAFFIC_SIDE)).chance(0.5)
+}
 
 /// Builds one scene. Deterministic: the same `(kind, seed, cfg)` always gives the same record,
 /// byte for byte (on the same platform family, see [`rng`]).
@@ -337,9 +346,20 @@ pub fn generate(kind: ScenarioKind, seed: u64, cfg: &SynthConfig) -> proto::Scen
         panic!("invalid SynthConfig: {e}");
     }
     let base = derive(seed, kind.tag());
-    let built = scenario::build(kind, |attempt| {
+    // Left-hand traffic: the right-hand scene of the mirror movement (a left turn is the mirror
+    // of a right turn: the short turn from the kerb-side lane), mirrored left-right.
+    let lht = left_hand_traffic(kind, seed);
+    let build_kind = match (lht, kind) {
+        (true, ScenarioKind::TurnLeft) => ScenarioKind::TurnRight,
+        (true, ScenarioKind::TurnRight) => ScenarioKind::TurnLeft,
+        _ => kind,
+    };
+    let mut built = scenario::build(build_kind, |attempt| {
         Rng::new(derive(derive(base, TAG_GEOMETRY), attempt as u64))
     });
+    if lht {
+        built.mirror();
+    }
 
     // Global pose: a few km from the map origin, any heading.
     let mut prng = Rng::new(derive(base, TAG_POSE));

@@ -243,6 +243,33 @@ pub struct Built {
     pub attempts: u32,
 }
 
+impl Built {
+    /// Mirrors the scene left-right (EGO y -> -y): the same scene in left-hand traffic.
+    /// Polyline order (driving direction) is kept; headings and curvature change sign.
+    pub fn mirror(&mut self) {
+        let flip = |p: &mut P2| p[1] = -p[1];
+        for (_, pts) in &mut self.lines {
+            pts.iter_mut().for_each(flip);
+        }
+        for poly in self.crossings.iter_mut().chain(self.drivable.iter_mut()) {
+            poly.iter_mut().for_each(flip);
+        }
+        self.gt.iter_mut().for_each(flip);
+        for a in &mut self.agents {
+            for b in &mut a.boxes {
+                b.c[1] = -b.c[1];
+                b.yaw = wrap_angle(-b.yaw);
+            }
+        }
+        self.kappa0 = -self.kappa0;
+        self.command = match self.command {
+            DrivingCommand::Left => DrivingCommand::Right,
+            DrivingCommand::Right => DrivingCommand::Left,
+            c => c,
+        };
+    }
+}
+
 /// Command from the GT's final lateral offset (nuScenes codebases: > 2 m left, < -2 m right).
 pub fn command_of(final_y: f64) -> DrivingCommand {
     if final_y > 2.0 {
