@@ -118,6 +118,9 @@ def parse_args():
     ap.add_argument("--eval-every", type=int, default=0, help="0: only at the end")
     ap.add_argument("--eval-count", type=int, default=50)
     ap.add_argument("--save-every", type=int, default=250)
+    ap.add_argument("--snapshot-every", type=int, default=0,
+                    help="also write a complete model directory to <out>/latest every N steps "
+                         "(0: never), so a stopped run leaves a servable model")
     ap.add_argument("--max-time-min", type=float, default=0,
                     help="stop (and save) after this many minutes even if --steps is not reached")
     ap.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint")
@@ -631,6 +634,11 @@ def main():
                         "aux": aux.state_dict() if aux is not None else None,
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
+        if args.snapshot_every and step % args.snapshot_every == 0 and step != args.steps:
+            save_model_dir(model, tokenizer, image_processor, ids, args, out / "latest",
+                           {"steps": step, "wall_s": time.time() - t_start, "params": n_params,
+                            "train_examples": len(train), "batch_size": args.batch_size,
+                            "snapshot": True})
         if timeout:
             print(f"stopping at step {step}: --max-time-min reached", flush=True)
             break

@@ -11,7 +11,8 @@
 //!   "output": { "decimals": 2, "x_range": [-10.0, 80.0], "y_range": [-40.0, 40.0] },
 //!   "max_new_tokens": 96,
 //!   "kinematics": { "max_speed_mps": 30.0, "max_accel_mps2": 10.0, "max_lateral_step_m": 4.0,
-//!                   "max_backward_step_m": 0.05 }
+//!                   "max_backward_step_m": 0.05, "max_lateral_accel_mps2": 6.0,
+//!                   "max_jerk_mps3": 15.0 }
 //! }
 //! ```
 //! Every field but `format` has a default (see [`VlmConfig::default`]); a missing file means all
@@ -66,6 +67,14 @@ pub struct KinematicLimits {
     /// the first step), m, unless the ego is reversing: a forward plan that backs up is not
     /// drivable. The default tolerates the rounding of two-decimal waypoints.
     pub max_backward_step_m: f64,
+    /// Largest lateral acceleration, m/s^2: mean speed of two consecutive steps times their
+    /// heading change over one step (steps shorter than 0.5 m are skipped: their heading is
+    /// rounding noise). The synthetic ground truth stays below 4.
+    pub max_lateral_accel_mps2: f64,
+    /// Largest change of the per-step acceleration between consecutive steps, m/s^3 (the
+    /// waypoints only: the status's acceleration is an instantaneous value). The synthetic
+    /// ground truth is jerk-limited to 8 m/s^3 at 20 Hz; two-decimal rounding adds up to ~0.7.
+    pub max_jerk_mps3: f64,
 }
 
 impl Default for KinematicLimits {
@@ -75,6 +84,8 @@ impl Default for KinematicLimits {
             max_accel_mps2: 10.0,
             max_lateral_step_m: 4.0,
             max_backward_step_m: 0.05,
+            max_lateral_accel_mps2: 6.0,
+            max_jerk_mps3: 15.0,
         }
     }
 }

@@ -13,6 +13,11 @@ pub fn check(
     let mut prev = [0.0f64, 0.0];
     let mut prev_heading: Option<[f64; 2]> = None;
     let mut prev_speed = status.map(|s| s.speed());
+    // Per-step acceleration of the previous step pair (waypoints only) for the jerk check.
+    let mut prev_step_speed: Option<f64> = None;
+    let mut prev_accel: Option<f64> = None;
+    // Heading and length of the previous step, for the lateral-acceleration check.
+    let mut prev_step: Option<([f64; 2], f64)> = None;
     // A reversing ego (backward velocity) may plan backwards; everything else drives forward.
     let reversing = status.is_some_and(|s| s.velocity[0] < -0.5);
     for (i, w) in traj.iter().enumerate() {
@@ -59,6 +64,40 @@ pub fn check(
                 ));
             }
         }
+        if let Some(v_prev) = prev_step_speed {
+            let a = (speed - v_prev) / WAYPOINT_DT;
+            if let Some(a_prev) = prev_accel {
+                let jerk = (a - a_prev) / WAYPOINT_DT;
+                if jerk.abs() > lim.max_jerk_mps3 {
+                    return Err(format!(
+                        "kinematics: jerk {jerk:.1} m/s^3 at step {} exceeds {:.1}",
+                        i + 1,
+                        lim.max_jerk_mps3
+                    ));
+                }
+            }
+            prev_accel = Some(a);
+        }
+        prev_step_speed = Some(speed);
+        if len >= 0.5 {
+            let h = [d[0] / len, d[1] / len];
+            if let Some((hp, len_p)) = prev_step {
+                let dh = (hp[0] * h[1] - hp[1] * h[0]).atan2(hp[0] * h[0] + hp[1] * h[1]);
+                let v_mean = 0.5 * (len + len_p) / WAYPOINT_DT;
+                let a_lat = v_mean * dh.abs() / WAYPOINT_DT;
+                if a_lat > lim.max_lateral_accel_mps2 {
+                    return Err(format!(
+                        "kinematics: lateral acceleration {a_lat:.1} m/s^2 at step {} exceeds \
+                         {:.1}",
+                        i + 1,
+                        lim.max_lateral_accel_mps2
+                    ));
+                }
+            }
+            prev_step = Some((h, len));
+        } else {
+            prev_step = None;
+        }
         if len > 0.05 {
             prev_heading = Some([d[0] / len, d[1] / len]);
         }
@@ -87,6 +126,74 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(check(&t, Some(&s), &lim()), Ok(()));
+    }
+
+    /// Ground truth of every synthetic scenario passes: the limits refuse only what the
+    /// generator's kinematics (|a| <= 6, a_lat <= 4, jerk-limited) cannot produce.
+    #[test]
+    fn synthetic_ground_truth_passes() {
+        let cfg = crate::synth::SynthConfig {
+            grid: 40,
+            cell_m: 2.5,
+            ..Default::default()
+        };
+        for rec in crate::synth::generate_split(400, 4242, &cfg) {
+            let t = trajectory_from_xy(std::array::from_fn(|k| {
+                [rec.ground_truth[k].x, rec.ground_truth[k].y]
+            }));
+            let st = rec.request.as_ref().unwrap().ego_status.unwrap();
+            let s = EgoStatus {
+                velocity: [st.velocity_x, st.velocity_y],
+                acceleration: [st.acceleration_x, st.acceleration_y],
+                yaw_rate: st.yaw_rate,
+            };
+            assert_eq!(check(&t, Some(&s), &lim()), Ok(()), "{}", rec.scene_id);
+        }
+    }
+
+    #[test]
+    fn implausible_jerk_and_lateral_acceleration_are_refused() {
+        // Full throttle, then full brake, then throttle again: a sawtooth in the speed.
+        let saw = trajectory_from_xy([
+            [5.0, 0.0],
+            [12.0, 0.0],
+            [17.0, 0.0],
+            [24.0, 0.0],
+            [29.0, 0.0],
+            [36.0, 0.0],
+        ]);
+        let s = EgoStatus {
+            velocity: [10.0, 0.0],
+            ..Default::default()
+        };
+        let e = check(&saw, Some(&s), &lim()).unwrap_err();
+        assert!(e.contains("jerk") && e.contains("at step 3"), "{e}");
+        // A 45-degree swerve at 14 m/s within one step: 14 * 0.79 / 0.5 = 22 m/s^2 lateral.
+        let swerve = trajectory_from_xy([
+            [7.0, 0.0],
+            [14.0, 0.0],
+            [19.0, 3.5],
+            [24.0, 7.0],
+            [29.0, 10.5],
+            [34.0, 14.0],
+        ]);
+        let s = EgoStatus {
+            velocity: [14.0, 0.0],
+            ..Default::default()
+        };
+        let e = check(&swerve, Some(&s), &lim()).unwrap_err();
+        assert!(e.contains("lateral acceleration"), "{e}");
+        // A gentle curve (R = 100 m at 10 m/s: 1 m/s^2) passes.
+        let r = 100.0;
+        let curve = trajectory_from_xy(std::array::from_fn(|k| {
+            let a = 5.0 * (k + 1) as f64 / r;
+            [r * a.sin(), r * (1.0 - a.cos())]
+        }));
+        let s = EgoStatus {
+            velocity: [10.0, 0.0],
+            ..Default::default()
+        };
+        assert_eq!(check(&curve, Some(&s), &lim()), Ok(()));
     }
 
     #[test]
