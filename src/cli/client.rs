@@ -64,6 +64,7 @@ pub async fn plan_and_draw(
         let mut img = image::load_from_memory_with_format(&r.png, image::ImageFormat::Png)
             .context("decoding the server's PNG")?
             .to_rgb8();
+        let model_input = img.clone();
         let cfg = RenderConfig {
             image_size: info.image_size,
             extent: api::extent_from_proto(info.image_extent.as_ref(), "image_extent")?,
@@ -73,6 +74,16 @@ pub async fn plan_and_draw(
         }
         let pred = api::trajectory_from_proto(&resp.waypoints, "waypoints")?;
         render::draw_trajectory(&mut img, &cfg, &pred, PRED_COLOR);
+        let fallback = resp.fallback.then(|| resp.fallback_reason.clone());
+        crate::scene::debug_view::write_record_view(
+            &crate::scene::debug_view::debug_path(path),
+            &model_input,
+            cfg.extent,
+            rec,
+            Some(&pred),
+            fallback,
+            vec![format!("planner {}", info.model_id)],
+        )?;
         img.save(path)
             .with_context(|| format!("writing {}", path.display()))?;
     }

@@ -265,6 +265,17 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             }
         };
         if want_example && let Some(mut img) = image {
+            crate::scene::debug_view::write_record_view(
+                &crate::scene::debug_view::eval_debug_path(&args.grid_out, &rec.scenario),
+                &img,
+                render_cfg.extent,
+                &rec,
+                outcome.trajectory.as_ref().map(|t| &t[..]),
+                outcome
+                    .fallback
+                    .then(|| "fell back to the baseline".to_string()),
+                Vec::new(),
+            )?;
             if let Ok(gt) = api::trajectory_from_proto(&rec.ground_truth, "ground_truth") {
                 render::draw_trajectory(&mut img, &render_cfg, &gt, GT_COLOR);
             }

@@ -9,6 +9,7 @@
 //!
 //! Everything here is plain data and pure functions: no model, no server.
 
+pub mod debug_view;
 pub mod geometry;
 pub mod pca;
 pub mod render;

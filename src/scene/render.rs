@@ -116,6 +116,11 @@ fn style(class: MapClass) -> Style {
     Style { color, width_m }
 }
 
+/// The stroke colour of a map class in the BEV-HD map (for legends).
+pub fn map_class_color(class: MapClass) -> [u8; 3] {
+    style(class).color
+}
+
 /// Alpha of the pedestrian-crossing fill.
 const CROSSING_FILL_ALPHA: u8 = 90;
 
