@@ -280,7 +280,12 @@ fn draw_agent(pm: &mut Pixmap, frame: &ImageFrame, ppm: f64, a: &AgentFuture) {
         .map(|b| frame.ego_to_pixel([b[0], b[1]]))
         .filter(|p| p[0].abs() < 1e5 && p[1].abs() < 1e5)
         .collect();
-    if centres.len() >= 2 {
+    let travelled: f64 = centres
+        .windows(2)
+        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+        .sum();
+    // A standing agent has no path to draw (tiny-skia refuses zero-length strokes).
+    if centres.len() >= 2 && travelled >= 1.0 {
         let mut pb = PathBuilder::new();
         pb.move_to(centres[0][0] as f32, centres[0][1] as f32);
         for p in &centres[1..] {
