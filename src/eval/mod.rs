@@ -64,6 +64,9 @@ pub struct Evaluation {
     pub unparseable: usize,
     pub latencies_ms: Vec<f64>,
     pub scenes: usize,
+    /// Plans returned as the planner's own (no fallback) that step backwards while the ego
+    /// drives forward (the kinematic check's rule); must be 0 for the VLM planner.
+    pub accepted_backward: usize,
 }
 
 /// Summary of an [`Evaluation`], ready to print or serialise.
@@ -77,10 +80,34 @@ pub struct EvalSummary {
     pub failure_rate: f64,
     pub fallback_rate: f64,
     pub unparseable_rate: f64,
+    /// Accepted (non-fallback) plans with a backward step while the ego drives forward.
+    pub accepted_backward_steps: usize,
     pub latency_ms_p50: f64,
     pub latency_ms_p90: f64,
     pub latency_ms_p99: f64,
     pub latency_ms_max: f64,
+}
+
+/// Whether `t` steps backwards by more than the kinematic check's default tolerance while the
+/// ego of `rec` is not reversing (only the backward rule: every other limit is off).
+pub fn has_backward_step(t: &Trajectory, rec: &SceneRecord) -> bool {
+    use crate::planner::vlm::config::KinematicLimits;
+    let st = rec.request.as_ref().and_then(|r| r.ego_status);
+    let status = st.map(|s| crate::scene::EgoStatus {
+        velocity: [s.velocity_x, s.velocity_y],
+        acceleration: [s.acceleration_x, s.acceleration_y],
+        yaw_rate: s.yaw_rate,
+    });
+    let lim = KinematicLimits {
+        max_speed_mps: f64::INFINITY,
+        max_accel_mps2: f64::INFINITY,
+        max_lateral_step_m: f64::INFINITY,
+        max_lateral_accel_mps2: f64::INFINITY,
+        max_jerk_mps3: f64::INFINITY,
+        ..KinematicLimits::default()
+    };
+    crate::planner::vlm::kinematics::check(t, status.as_ref(), &lim)
+        .is_err_and(|e| e.contains("backward"))
 }
 
 /// Percentile of an unsorted sample (nearest rank).
@@ -104,7 +131,12 @@ impl Evaluation {
         self.fallbacks += usize::from(out.fallback);
         self.unparseable += usize::from(out.unparseable);
         let pred = match out.trajectory {
-            Some(t) => t,
+            Some(t) => {
+                if !out.fallback && has_backward_step(&t, rec) {
+                    self.accepted_backward += 1;
+                }
+                t
+            }
             None => {
                 self.failures += 1;
                 crate::scene::trajectory_from_xy([[0.0, 0.0]; NUM_WAYPOINTS])
@@ -135,6 +167,7 @@ impl Evaluation {
             failure_rate: self.failures as f64 / n,
             fallback_rate: self.fallbacks as f64 / n,
             unparseable_rate: self.unparseable as f64 / n,
+            accepted_backward_steps: self.accepted_backward,
             latency_ms_p50: percentile(&self.latencies_ms, 50.0),
             latency_ms_p90: percentile(&self.latencies_ms, 90.0),
             latency_ms_p99: percentile(&self.latencies_ms, 99.0),
