@@ -50,6 +50,47 @@ use crate::scene::geometry::{ego_to_global, quat_from_yaw};
 use crate::scene::{DType, Extent, GridFrame, Pose};
 use crate::{Error, Result};
 
+/// Version of the scene generator (written into v2 manifests).
+pub const GENERATOR_VERSION: u32 = 2;
+
+/// The scene distribution of this generator, as written into `manifest.json` (`generator`).
+pub fn generator_description() -> serde_json::Value {
+    serde_json::json!({
+        "version": GENERATOR_VERSION,
+        "scenarios": ScenarioKind::ALL.iter().map(|k| k.as_str()).collect::<Vec<_>>(),
+        "scenario_mix": "round robin over the eight kinds (generate_split)",
+        "ego_status_at_t0": "cruise state only: speed, the free-road acceleration toward the \
+            ego's own desired speed (never the braking for a lead, an obstacle, a crossing or a \
+            curve, which starts after t = 0, jerk-limited 8 m/s^3), yaw rate 0 (the ego is on a \
+            straight segment at t = 0 in every scenario)",
+        "command": "route command: left / right at a junction turn, straight everywhere else \
+            (through a junction, along curves, lane changes, stops); it never encodes the final \
+            lateral offset of a curve or a lane change",
+        "ego_speed_mps": {"straight": [0.0, 25.0], "curve": "3 .. min(sqrt(3 R) + 1, 25)",
+            "follow": [4.0, 25.0], "stop_obstacle": [0.0, 16.0], "stop_pedestrian": [0.0, 16.0],
+            "lane_change": [4.0, 15.0], "junction_through": [3.0, 15.0],
+            "turns": "1 .. min(sqrt(3 R) + 4, 12)"},
+        "curve": {"radius_m": [30.0, 300.0], "angle_deg": [30.0, 90.0], "direction": "left / right 50 %",
+            "start_ahead_m": [2.0, 30.0]},
+        "follow": {"lead_speed": "0.3 .. 1.0 x ego speed", "lead_accel_mps2": [-1.0, 0.4],
+            "gap_m": "gap_min .. max(gap_min, 42), gap_min = jam + 0.5 v + dv^2 / 6"},
+        "lane_change": {"direction": "left / right 50 %", "reason": "stopped vehicle (30 %: two) in \
+            the ego lane, rear 0.8 x manoeuvre length + 1-5 m ahead; a car beside the ego in the \
+            other neighbouring lane when there is one", "length_m": "max(16, 2.8-3.4 x speed)",
+            "start_ahead_m": [0.0, 6.0]},
+        "junction": {"crossing_lanes_each_way": [1, 3], "approach_lanes": [1, 3],
+            "turn": "from the inner (left) / outer (right) lane, radius from the corner geometry",
+            "through": "40 % of straight scenes"},
+        "stops": "stopped vehicle or zebra crossing with a walking pedestrian, 2-43 m ahead",
+        "pose": "translation uniform +-3000 m, yaw uniform",
+        "traffic_side": "right-hand 50 %, left-hand 50 % (the right-hand scene of the mirror \
+            movement, mirrored left-right; turn_left / turn_right keep their movement)",
+        "bev_planes": ["drivable", "divider", "boundary", "vehicle", "pedestrian",
+            "crossing_and_stop_line", "agent_motion"],
+        "bev": "each channel a fixed random linear mixture of the planes + N(0, noise_std^2)",
+    })
+}
+
 /// Half-side (m) of the square around the ego that map elements are clipped to.
 pub const MAP_HALF_M: f64 = 60.0;
 /// Spacing (m) map polylines are resampled at.
@@ -288,6 +329,13 @@ pub fn scene_id(kind: ScenarioKind, seed: u64) -> String {
 const TAG_GEOMETRY: u64 = 1;
 const TAG_POSE: u64 = 2;
 const TAG_NOISE: u64 = 3;
+const TAG_TRAFFIC_SIDE: u64 = 4;
+
+/// Whether scene `(kind, seed)` is a left-hand-traffic scene (v2: half of them, like nuScenes'
+/// Boston / Singapore mix). Drawn from its own stream, so the rest of the scene is unaffected.
+pub fn left_hand_traffic(kind: ScenarioKind, seed: u64) -> bool {
+    Rng::new(derive(derive(seed, kind.tag()), TAG_TRAFFIC_SIDE)).chance(0.5)
+}
 
 /// Builds one scene. Deterministic: the same `(kind, seed, cfg)` always gives the same record,
 /// byte for byte (on the same platform family, see [`rng`]).
@@ -299,9 +347,20 @@ pub fn generate(kind: ScenarioKind, seed: u64, cfg: &SynthConfig) -> proto::Scen
         panic!("invalid SynthConfig: {e}");
     }
     let base = derive(seed, kind.tag());
-    let built = scenario::build(kind, |attempt| {
+    // Left-hand traffic: the right-hand scene of the mirror movement (a left turn is the mirror
+    // of a right turn: the short turn from the kerb-side lane), mirrored left-right.
+    let lht = left_hand_traffic(kind, seed);
+    let build_kind = match (lht, kind) {
+        (true, ScenarioKind::TurnLeft) => ScenarioKind::TurnRight,
+        (true, ScenarioKind::TurnRight) => ScenarioKind::TurnLeft,
+        _ => kind,
+    };
+    let mut built = scenario::build(build_kind, |attempt| {
         Rng::new(derive(derive(base, TAG_GEOMETRY), attempt as u64))
     });
+    if lht {
+        built.mirror();
+    }
 
     // Global pose: a few km from the map origin, any heading.
     let mut prng = Rng::new(derive(base, TAG_POSE));
