@@ -120,7 +120,7 @@ impl Manifest {
 
     fn from_json(j: ManifestJson, path: &Path) -> Result<Self> {
         let bad = |field: &str, e: Error| {
-            Error::invalid(
+            Error::config(
                 format!("{}: {field}", path.display()),
                 match e {
                     Error::InvalidArgument { reason, .. } => reason,
@@ -129,13 +129,13 @@ impl Manifest {
             )
         };
         if j.format != FORMAT && j.format != FORMAT_V1 {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 format!("{}: format", path.display()),
                 format!("{:?} is not {FORMAT:?} (or {FORMAT_V1:?})", j.format),
             ));
         }
         if j.count != j.scenes.len() {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 format!("{}: count", path.display()),
                 format!("says {} but {} scenes are listed", j.count, j.scenes.len()),
             ));
@@ -176,7 +176,7 @@ fn check_file_name(name: &str) -> Result<()> {
     if ok {
         Ok(())
     } else {
-        Err(Error::invalid(
+        Err(Error::config(
             "scene_id",
             format!("{name:?} is not a safe file name ([A-Za-z0-9_.-])"),
         ))
@@ -204,14 +204,14 @@ where
         all_synth &=
             rec.scenario.parse::<ScenarioKind>().is_ok() && rec.scene_id.starts_with("synth-");
         check_file_name(&rec.scene_id).map_err(|e| match e {
-            Error::InvalidArgument { reason, .. } => Error::invalid(
+            Error::InvalidArgument { reason, .. } => Error::config(
                 format!("{}: scenes[{}].scene_id", dir.display(), scenes.len()),
                 reason,
             ),
             other => other,
         })?;
         if !seen.insert(rec.scene_id.clone()) {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 format!("{}: scenes[{}].scene_id", dir.display(), scenes.len()),
                 format!("duplicate scene id {:?}", rec.scene_id),
             ));
@@ -247,7 +247,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST_FILE);
     let bytes = std::fs::read(&path).map_err(|e| io_err("reading manifest", &path, e))?;
     let j: ManifestJson = serde_json::from_slice(&bytes).map_err(|e| {
-        Error::invalid(
+        Error::config(
             path.display().to_string(),
             format!("not a {FORMAT} manifest: {e}"),
         )
@@ -259,7 +259,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
 pub fn read_record(path: &Path) -> Result<SceneRecord> {
     let bytes = std::fs::read(path).map_err(|e| io_err("reading scene record", path, e))?;
     SceneRecord::decode(bytes.as_slice()).map_err(|e| {
-        Error::invalid(
+        Error::config(
             path.display().to_string(),
             format!("not a SceneRecord: {e}"),
         )
@@ -313,7 +313,7 @@ impl Dataset {
     /// Loads scene `i` and checks that it is the scene the manifest lists.
     pub fn load(&self, i: usize) -> Result<SceneRecord> {
         let entry = self.manifest.scenes.get(i).ok_or_else(|| {
-            Error::invalid(
+            Error::config(
                 format!("{}: scenes", self.dir.display()),
                 format!("index {i} out of range (dataset has {})", self.len()),
             )
@@ -321,7 +321,7 @@ impl Dataset {
         let path = self.dir.join(&entry.file);
         let rec = read_record(&path)?;
         if rec.scene_id != entry.id {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 path.display().to_string(),
                 format!(
                     "holds scene {:?}, manifest says {:?}",

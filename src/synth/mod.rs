@@ -171,7 +171,7 @@ impl FromStr for ScenarioKind {
             .find(|k| k.as_str() == s)
             .ok_or_else(|| {
                 let names: Vec<_> = ScenarioKind::ALL.iter().map(|k| k.as_str()).collect();
-                Error::invalid(
+                Error::config(
                     "scenario",
                     format!(
                         "unknown scenario {s:?}; expected one of {}",
@@ -210,7 +210,7 @@ impl FromStr for SynthLayout {
         match s {
             "bevfusion" => Ok(SynthLayout::Bevfusion),
             "forward_up" => Ok(SynthLayout::ForwardUp),
-            _ => Err(Error::invalid(
+            _ => Err(Error::config(
                 "layout",
                 format!("unknown layout {s:?}; expected bevfusion or forward_up"),
             )),
@@ -233,7 +233,7 @@ pub fn parse_dtype(s: &str) -> Result<DType> {
         "f32" => Ok(DType::F32),
         "f16" => Ok(DType::F16),
         "bf16" => Ok(DType::BF16),
-        _ => Err(Error::invalid(
+        _ => Err(Error::config(
             "dtype",
             format!("unknown dtype {s:?}; expected f32, f16 or bf16"),
         )),
@@ -275,20 +275,20 @@ impl SynthConfig {
     /// Rejects settings the generator does not support (errors name the field).
     pub fn validate(&self) -> Result<()> {
         if !(64..=512).contains(&self.channels) {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "channels",
                 format!("{} is outside 64..=512", self.channels),
             ));
         }
         if !(8..=1024).contains(&self.grid) {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "grid",
                 format!("{} is outside 8..=1024", self.grid),
             ));
         }
         let half = self.half_extent_m();
         if !(self.cell_m.is_finite() && self.cell_m > 0.0 && (10.0..=200.0).contains(&half)) {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "cell_m",
                 format!(
                     "{} m gives a +-{half} m grid; need a positive cell and +-10..200 m",
@@ -297,7 +297,7 @@ impl SynthConfig {
             ));
         }
         if !(self.noise_std.is_finite() && self.noise_std >= 0.0) {
-            return Err(Error::invalid(
+            return Err(Error::config(
                 "noise_std",
                 format!("{} must be finite and >= 0", self.noise_std),
             ));
