@@ -33,6 +33,7 @@ COUNTERS = {
     "bevvlm_expired_total": set(),
     "bevvlm_cancelled_total": set(),
     "bevvlm_generated_tokens_total": set(),
+    "bevvlm_decode_steps_total": set(),
     "bevvlm_fallback_total": {"reason"},
     "bevvlm_deadline_cut_total": set(),
     "bevvlm_upload_timeouts_total": set(),
@@ -43,6 +44,7 @@ HISTOGRAMS = {
     "bevvlm_queue_wait_seconds": set(),
     "bevvlm_batch_size": set(),
     "bevvlm_refusal_duration_seconds": {"code"},
+    "bevvlm_time_to_first_token_seconds": set(),
 }
 GAUGES = {
     "bevvlm_queue_depth": set(),

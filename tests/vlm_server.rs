@@ -12,7 +12,6 @@ use bevvlm::planner::Planner;
 use bevvlm::planner::vlm::VlmPlanner;
 use bevvlm::planner::vlm::format::parse_waypoints;
 use bevvlm::proto::planner_client::PlannerClient;
-use bevvlm::server::ServerConfig;
 
 fn fixture() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen/tied")
@@ -27,10 +26,7 @@ async fn vlm_planner_serves_grammar_valid_plans() {
     )
     .expect("fixture loads");
     assert_eq!(planner.info().kind, "qwen2_5_vl");
-    let mut cfg = ServerConfig {
-        metrics_addr: None,
-        ..common::loopback_config()
-    };
+    let mut cfg = common::loopback_config();
     cfg.render.image_size = planner.config().image_size;
     let h = common::start_ready(cfg, Arc::new(planner)).await;
     let mut c = PlannerClient::connect(format!("http://{}", h.grpc_addr))
@@ -65,5 +61,19 @@ async fn vlm_planner_serves_grammar_valid_plans() {
         let t = r.timings.unwrap();
         assert!(t.vision_ms > 0.0 && t.prefill_ms > 0.0, "{t:?}");
     }
+    // Decode metrics: jump-forward makes fewer decoder forwards than tokens (the grammar
+    // forces the punctuation), and every plan has a time to first token.
+    let m = common::http_get(h.metrics_addr.unwrap(), "/metrics").await;
+    let tokens = common::metric(&m, "bevvlm_generated_tokens_total");
+    let steps = common::metric(&m, "bevvlm_decode_steps_total");
+    assert!(
+        steps > 0.0 && steps < tokens - 3.0,
+        "{steps} steps for {tokens} tokens"
+    );
+    // The three plans (the warm-up is not a request).
+    assert_eq!(
+        common::metric(&m, "bevvlm_time_to_first_token_seconds_count"),
+        3.0
+    );
     h.shutdown().await.unwrap();
 }

@@ -130,6 +130,7 @@ pub struct Ticket {
     _permit: tokio::sync::OwnedSemaphorePermit,
     incoming: Option<Incoming<Prepared, Planned>>,
     deadline: Option<Instant>,
+    received: Instant,
 }
 
 /// See the module docs.
@@ -217,6 +218,7 @@ impl Engine {
             _permit: permit,
             incoming: Some(self.batcher.incoming()),
             deadline,
+            received,
         })
     }
 
@@ -226,6 +228,7 @@ impl Engine {
             _permit: self.admission.enter()?,
             incoming: None,
             deadline: None,
+            received: Instant::now(),
         })
     }
 
@@ -256,6 +259,7 @@ impl Engine {
             _permit,
             incoming,
             deadline,
+            received,
         } = ticket;
         let priority = crate::api::priority(req.priority)?;
         let prepared = self.prepare(req).await?;
@@ -280,7 +284,7 @@ impl Engine {
             plan_ms,
         } = done.result;
         let output = output?;
-        self.record_plan(&output);
+        self.record_plan(&output, received);
         Ok(PlanResult {
             prepared,
             output,
@@ -316,15 +320,21 @@ impl Engine {
         Ok(p)
     }
 
-    fn record_plan(&self, out: &PlanOutput) {
+    fn record_plan(&self, out: &PlanOutput, received: Instant) {
         let m = &self.metrics;
         if out.timings.vision_ms > 0.0 {
             m.stage("vision", out.timings.vision_ms);
             m.stage("prefill", out.timings.prefill_ms);
             m.stage("decode_tokens", out.timings.decode_ms);
         }
+        if out.timings.generated_tokens > 0 {
+            // Static batches: the first token came when the batch's decode began.
+            let ttft = received.elapsed().as_secs_f64() - out.timings.decode_ms / 1e3;
+            m.time_to_first_token.observe(ttft.max(0.0));
+        }
         m.generated_tokens
             .inc_by(out.timings.generated_tokens as u64);
+        m.decode_steps.inc_by(out.timings.decode_steps as u64);
         if let Some(reason) = &out.fallback {
             // Reason label: the text before the first ':' keeps the cardinality bounded.
             let label = reason.split(':').next().unwrap_or("other");
