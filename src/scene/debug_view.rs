@@ -87,12 +87,12 @@ pub fn render_debug_view(
         image::imageops::FilterType::Triangle,
     );
     let frame = cfg.frame();
-    if let Some(mut pm) = to_pixmap(&map) {
+    if let Some(mut pm) = super::render::rgb_to_pixmap(&map) {
         let ppm = 1.0 / frame.metres_per_pixel();
         for a in &v.agents {
             draw_agent(&mut pm, &frame, ppm, a);
         }
-        map = from_pixmap(&pm);
+        map = super::render::pixmap_to_rgb(&pm);
     }
     if let Some(gt) = &v.ground_truth {
         render::draw_trajectory(&mut map, &cfg, gt, GT_COLOR);
@@ -571,29 +571,6 @@ fn glyph(c: char) -> [u8; 7] {
         '\'' => [4, 4, 8, 0, 0, 0, 0],
         _ => [14, 17, 1, 2, 4, 0, 4],
     }
-}
-
-fn to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
-    let mut pm = Pixmap::new(img.width(), img.height())?;
-    for (o, i) in pm
-        .data_mut()
-        .chunks_exact_mut(4)
-        .zip(img.as_raw().chunks_exact(3))
-    {
-        o[..3].copy_from_slice(i);
-        o[3] = 255;
-    }
-    Some(pm)
-}
-
-fn from_pixmap(pm: &Pixmap) -> image::RgbImage {
-    let data: Vec<u8> = pm
-        .data()
-        .chunks_exact(4)
-        .flat_map(|p| [p[0], p[1], p[2]])
-        .collect();
-    image::RgbImage::from_raw(pm.width(), pm.height(), data)
-        .unwrap_or_else(|| image::RgbImage::new(pm.width(), pm.height()))
 }
 
 #[cfg(test)]

@@ -515,7 +515,7 @@ fn clip_polygon(poly: &[[f64; 2]], rect: [f64; 4]) -> Vec<[f64; 2]> {
     out
 }
 
-fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
+pub(crate) fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
     let mut pm = Pixmap::new(img.width(), img.height())?;
     for (o, i) in pm
         .data_mut()
@@ -530,7 +530,7 @@ fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
 
 /// The pixmap is opaque everywhere (opaque background, source-over drawing), so premultiplied
 /// RGBA is plain RGBA and the alpha byte can be dropped.
-fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
+pub(crate) fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
     let data: Vec<u8> = pm
         .data()
         .chunks_exact(4)
