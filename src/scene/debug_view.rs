@@ -435,6 +435,8 @@ fn panel(img: &mut image::RgbImage, inp: &image::RgbImage, v: &DebugView) {
             fill_rect(img, x0, y + 1, 24, 12, [0, 0, 0]);
             fill_rect(img, x0 + 2, y + 3, 20, 8, color);
         } else {
+            // A light backing so dark swatches (agent futures) stay visible on the panel.
+            fill_rect(img, x0 - 1, y + 2, 26, 9, [150, 150, 150]);
             fill_rect(img, x0, y + 4, 24, 5, color);
         }
         text(img, x0 + 32, y, label, TEXT_COLOR);
