@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Reproduces models/default: data, PCA basis, tokenizer, export, training, evaluation, model dir.
+# Reproduces a models/default from scratch: data, PCA basis, tokenizer, export, training,
+# evaluation, model dir. The scenes are those of the current generator (v2 since issue 11). The
+# shipped weights are a warm start instead: tools/train/runs/scenes-v2/command.sh.
 #
 #   bash tools/train/make_default.sh            # from the repository root; CPU, ~2 h on 2 cores
 #
