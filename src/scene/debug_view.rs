@@ -188,6 +188,18 @@ pub fn write_record_view(
             l2[l2.len() - 1]
         ));
     }
+    // Collisions on the ST-P3 occupancy grid (the metric's check), for the plan and the GT.
+    if let Some(p) = plan
+        && let Ok(t) = <[Waypoint; crate::scene::NUM_WAYPOINTS]>::try_from(p)
+    {
+        let occ = crate::eval::occupancy(rec);
+        let hits = crate::eval::metrics::collisions_grid(&t, &occ);
+        let first = hits.iter().position(|&h| h);
+        facts.push(match first {
+            Some(k) => format!("PLAN COLLIDES AT {:.1} S", 0.5 * (k + 1) as f64),
+            None => "plan collision-free".to_string(),
+        });
+    }
     facts.append(&mut notes);
     let v = DebugView {
         title: rec.scene_id.clone(),
