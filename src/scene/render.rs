@@ -463,7 +463,10 @@ fn stroke(width: f32) -> Stroke {
 }
 
 fn path_of(pts: &[[f64; 2]], close: bool) -> Option<Path> {
-    if pts.len() < 2 {
+    // A path of one point (or of one point repeated: a standing ego's plan) has no length:
+    // stroking it draws nothing and tiny-skia reports a failed stroke.
+    let first = pts.first()?.map(|c| c as f32);
+    if pts.iter().all(|p| p.map(|c| c as f32) == first) {
         return None;
     }
     let mut pb = PathBuilder::new();
@@ -544,6 +547,14 @@ pub(crate) fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
 mod tests {
     use super::*;
     use crate::scene::geometry::grid_to_ego;
+
+    #[test]
+    fn zero_length_paths_are_not_stroked() {
+        assert!(path_of(&[], false).is_none());
+        assert!(path_of(&[[3.0, 4.0]], false).is_none());
+        assert!(path_of(&[[3.0, 4.0]; 7], false).is_none());
+        assert!(path_of(&[[3.0, 4.0], [3.0, 4.5]], false).is_some());
+    }
     use crate::scene::tensor::{self, RawTensor, TensorLimits};
     use crate::scene::{AxisDir, BevGrid, DType, Layout, MapElement};
 
