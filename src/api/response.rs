@@ -83,7 +83,7 @@ pub fn render_response(
         png,
         width: p.rendered.image.width(),
         height: p.rendered.image.height(),
-        metres_per_pixel: preparer.image_frame().metres_per_pixel(),
+        metres_per_pixel: preparer.render_config().frame().metres_per_pixel(),
         pca: Some(pca_info(p)),
         timings: Some(proto::StageTimings {
             decode_ms: p.decode_ms,

@@ -135,6 +135,7 @@ pub enum Refused {
     Full { waiting: usize },
 }
 
+#[cfg(test)]
 impl From<Refused> for Error {
     fn from(r: Refused) -> Self {
         match r {
@@ -298,8 +299,9 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
     }
 
     /// [`enqueue`](Self::enqueue) and wait, a refusal as its error; with a deadline the wait
-    /// ends `deadline_margin` before it (DEADLINE_EXCEEDED, the job withdrawn). The engine
-    /// keeps its own timer over the whole request instead.
+    /// ends `deadline_margin` before it (DEADLINE_EXCEEDED, the job withdrawn). For the tests:
+    /// the engine keeps one timer over the whole request instead.
+    #[cfg(test)]
     pub async fn submit(
         &self,
         job: J,

@@ -9,7 +9,6 @@ use crate::api::{self, Limits};
 use crate::error::Result;
 use crate::proto;
 use crate::scene::Scene;
-use crate::scene::geometry::ImageFrame;
 use crate::scene::pca::PcaBasis;
 use crate::scene::render::{self, RenderConfig, Rendered};
 
@@ -51,11 +50,6 @@ impl Preparer {
 
     pub fn render_config(&self) -> &RenderConfig {
         &self.render
-    }
-
-    /// The pixel grid of the rendered image.
-    pub fn image_frame(&self) -> ImageFrame {
-        ImageFrame::new(self.render.image_size, self.render.extent)
     }
 
     /// Validate + decode, PCA, render (CPU-bound).

@@ -164,7 +164,7 @@ impl Qwen25VL {
                     .map(|&s| generated[s].last().copied().unwrap_or(0))
                     .collect()
             } else {
-                feed.clone()
+                std::mem::take(&mut feed)
             };
             let len = toks.len() / n;
             let pos: Vec<i64> = rows

@@ -458,9 +458,10 @@ fn simulate(path: &Path, s_now: f64, plan: &SpeedPlan) -> Sim {
             + (v * plan.time_gap + v * dv / (2.0 * (plan.a_idm * plan.b_idm).sqrt())).max(0.0);
         plan.a_idm * (s_star / gap).powi(2)
     };
-    let accel = |s: f64, v: f64, t: f64| -> f64 {
-        let vt = target(s);
-        let free = if v <= vt {
+    // The free-road term toward the speed `vt`: IDM's approach below it, a bounded
+    // deceleration above it.
+    let free_road = |v: f64, vt: f64| -> f64 {
+        if v <= vt {
             if vt < 1e-3 {
                 0.0
             } else {
@@ -468,7 +469,10 @@ fn simulate(path: &Path, s_now: f64, plan: &SpeedPlan) -> Sim {
             }
         } else {
             (-1.2 * (v - vt)).max(-3.0)
-        };
+        }
+    };
+    let accel = |s: f64, v: f64, t: f64| -> f64 {
+        let free = free_road(v, target(s));
         // Kinematic stop law toward a stopping target `d` metres ahead of the front bumper.
         let stop_law = |d: f64| -> f64 {
             let d = d - plan.jam_gap;
@@ -504,19 +508,7 @@ fn simulate(path: &Path, s_now: f64, plan: &SpeedPlan) -> Sim {
     // The ego status at t = 0 carries no future (v2): the ego is cruising, its acceleration
     // is the free-road term toward its own desired speed only. Leads, stopping targets and the
     // curvature envelope act from the first step on (jerk-limited), i.e. after t = 0.
-    let cruise = |v: f64| -> f64 {
-        let vt = plan.v_des;
-        let a = if v <= vt {
-            if vt < 1e-3 {
-                0.0
-            } else {
-                plan.a_idm * (1.0 - (v / vt).powi(4))
-            }
-        } else {
-            (-1.2 * (v - vt)).max(-3.0)
-        };
-        a.clamp(plan.a_min, A_LON_MAX)
-    };
+    let cruise = |v: f64| -> f64 { free_road(v, plan.v_des).clamp(plan.a_min, A_LON_MAX) };
     let mut s = s_now;
     let mut v = plan.v0;
     let a0 = if v < 1e-6 {
