@@ -1,5 +1,6 @@
-//! Dynamic batching on (`max_batch_size` 8) versus off (1), through the real server and the
-//! real gRPC client path, at closed-loop concurrency 1 and 8, plus an open-loop overload level
+//! Batching settings through the real server and the real gRPC client path: continuous
+//! batching (requests join the running decode batch, `max_batch_size` 8), static batches (8,
+//! with and without the eager dispatch) and batching off (1), at closed-loop concurrency 1 and 8, plus an open-loop overload level
 //! at 4x the sustainable rate.
 //!
 //!     cargo bench --bench batching [-- OPTIONS]
@@ -247,12 +248,16 @@ async fn run(a: Args) -> anyhow::Result<()> {
     );
 
     let mut settings = Vec::new();
-    // "always-wait": batching on with the Triton rule without the eager dispatch (a partial batch waits
-    // the queue delay even when nothing else is coming), the previous default, as a baseline.
-    for (name, max_batch_size, eager) in [
-        ("batching on", 8, true),
-        ("always-wait", 8, false),
-        ("batching off", 1, true),
+    // "continuous": requests join the running decode batch between steps (the default where
+    // the planner decodes step by step; the simulated cost model only has whole batches, so
+    // there it is the static batcher). "static": Triton-style batches that run to the end
+    // with the eager dispatch. "always-wait": static without the eager dispatch (a partial
+    // batch waits the queue delay even when nothing else is coming), an older default.
+    for (name, max_batch_size, eager, continuous) in [
+        ("continuous", 8, true, true),
+        ("static", 8, true, false),
+        ("always-wait", 8, false, false),
+        ("batching off", 1, true, false),
     ] {
         let cfg = ServerConfig {
             grpc_addr: ([127, 0, 0, 1], 0).into(),
@@ -265,6 +270,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 max_queue_delay: Duration::from_millis(a.max_queue_delay_ms),
                 queue_capacity: a.queue_capacity,
                 eager,
+                continuous,
                 ..Default::default()
             },
             ..Default::default()
@@ -358,15 +364,17 @@ async fn run(a: Args) -> anyhow::Result<()> {
             .find(|s| s.name == name)
             .and_then(|s| s.c1.latency_ok.p50_ms)
     };
-    if let (Some(on), Some(wait), Some(off)) = (
-        c1_p50("batching on"),
+    if let (Some(cont), Some(stat), Some(wait), Some(off)) = (
+        c1_p50("continuous"),
+        c1_p50("static"),
         c1_p50("always-wait"),
         c1_p50("batching off"),
     ) {
         println!(
-            "c=1 p50 vs batching off: batching on {:.2}x, always-wait {:.2}x (a lone request's \
-             cost of batching)",
-            on / off,
+            "c=1 p50 vs batching off: continuous {:.2}x, static {:.2}x, always-wait {:.2}x (a \
+             lone request's cost of batching)",
+            cont / off,
+            stat / off,
             wait / off
         );
     }

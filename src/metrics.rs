@@ -44,8 +44,19 @@ pub struct Metrics {
     pub queue_capacity: IntGauge,
     /// `bevvlm_queue_wait_seconds`: time from admission to the start of the request's batch.
     pub queue_wait: Histogram,
-    /// `bevvlm_batch_size`: requests per planner batch.
+    /// `bevvlm_batch_size`: requests per planner batch (continuous batching: live sequences
+    /// per decoder step).
     pub batch_size: Histogram,
+    /// `bevvlm_live_sequences`: sequences in the running batch (continuous batching).
+    pub live_sequences: IntGauge,
+    /// `bevvlm_step_tokens`: tokens one decoder step ran through the model (one per live
+    /// sequence, more with jump-forward).
+    pub step_tokens: Histogram,
+    /// `bevvlm_request_decode_steps`: decoder forwards one planned request took part in.
+    pub request_decode_steps: Histogram,
+    /// `bevvlm_withdrawn_total{reason}`: sequences taken out of the running batch before they
+    /// finished (`expired`: answered DEADLINE_EXCEEDED; `cancelled`: the client went away).
+    pub withdrawn: IntCounterVec,
     /// `bevvlm_rejected_total{reason}`: refused at admission (queue_full, deadline, unavailable).
     pub rejected: IntCounterVec,
     /// `bevvlm_expired_total`: deadline passed while queued (answered, never computed).
@@ -153,6 +164,39 @@ impl Metrics {
             ]),
         )
         .expect("valid metric");
+        let live_sequences = IntGauge::new(
+            "bevvlm_live_sequences",
+            "Sequences in the running decode batch",
+        )
+        .expect("valid metric");
+        let step_tokens = Histogram::with_opts(
+            HistogramOpts::new(
+                "bevvlm_step_tokens",
+                "Tokens one decoder step ran through the model",
+            )
+            .buckets(vec![
+                1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0,
+            ]),
+        )
+        .expect("valid metric");
+        let request_decode_steps = Histogram::with_opts(
+            HistogramOpts::new(
+                "bevvlm_request_decode_steps",
+                "Decoder forwards per planned request",
+            )
+            .buckets(vec![
+                1.0, 2.0, 4.0, 8.0, 16.0, 24.0, 32.0, 48.0, 64.0, 96.0, 128.0, 256.0,
+            ]),
+        )
+        .expect("valid metric");
+        let withdrawn = IntCounterVec::new(
+            Opts::new(
+                "bevvlm_withdrawn_total",
+                "Sequences taken out of the running batch before they finished, by reason (expired, cancelled)",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
         let rejected = IntCounterVec::new(
             Opts::new(
                 "bevvlm_rejected_total",
@@ -212,6 +256,10 @@ impl Metrics {
             Box::new(queue_capacity.clone()),
             Box::new(queue_wait.clone()),
             Box::new(batch_size.clone()),
+            Box::new(live_sequences.clone()),
+            Box::new(step_tokens.clone()),
+            Box::new(request_decode_steps.clone()),
+            Box::new(withdrawn.clone()),
             Box::new(rejected.clone()),
             Box::new(expired.clone()),
             Box::new(cancelled.clone()),
@@ -237,6 +285,10 @@ impl Metrics {
             queue_capacity,
             queue_wait,
             batch_size,
+            live_sequences,
+            step_tokens,
+            request_decode_steps,
+            withdrawn,
             rejected,
             expired,
             deadline_cut,

@@ -139,6 +139,146 @@ fn batch_matches_one_by_one() {
     check(&a, &b[0], "batch of one");
 }
 
+/// Continuous batching: sequences join a running batch at different steps (so their cache
+/// rows are padded on either side as lengths change) and leave as they finish; each produces
+/// exactly the tokens it produces alone, step logits within 1e-3.
+#[test]
+fn sequences_joining_and_leaving_a_running_batch_match_alone() {
+    use bevvlm::runtime::{Joining, RunningBatch};
+    let m = model();
+    let prompts = [
+        "Describe the map and plan six waypoints for the ego vehicle, please.",
+        "Plan.",
+        "Where next?",
+        "Plan six waypoints.",
+    ];
+    let prepared: Vec<PreparedPrompt> = prompts
+        .iter()
+        .enumerate()
+        .map(|(i, p)| m.prepare(&image(i as u32), p).unwrap())
+        .collect();
+    let stop = m.stop_tokens()[0];
+    let afters = [None, Some(3), Some(9), Some(1)];
+    let mut opts = GenerateOptions::greedy(14);
+    opts.return_step_logits = true;
+    let mk = |i: usize| Proc {
+        after: afters[i],
+        stop,
+        ban: 100 + i as u32,
+    };
+    let alone: Vec<Generation> = (0..4)
+        .map(|i| {
+            let mut p = mk(i);
+            m.generate_prepared(&prepared[i], &opts, Some(&mut p))
+                .unwrap()
+        })
+        .collect();
+
+    // Join schedules: (step at which it joins, which prompts); a longer prompt joining a
+    // batch of shorter ones pads the running rows, a shorter one is padded itself.
+    let schedules: [&[(usize, &[usize])]; 3] = [
+        &[(0, &[1]), (2, &[0]), (4, &[2, 3])],
+        &[(0, &[0, 2]), (1, &[1]), (6, &[3])],
+        &[(0, &[3]), (3, &[0]), (3, &[1]), (12, &[2])],
+    ];
+    for schedule in schedules {
+        let mut batch = RunningBatch::new(&m, opts.clone());
+        let mut out: Vec<Option<Generation>> = vec![None; 4];
+        let mut step = 0;
+        let mut pending = schedule.to_vec();
+        while !pending.is_empty() || !batch.is_empty() {
+            while let Some(&(at, ids)) = pending.first()
+                && (at <= step || batch.is_empty())
+            {
+                pending.remove(0);
+                let joining = ids
+                    .iter()
+                    .map(|&i| Joining {
+                        tag: i,
+                        prompt: &prepared[i],
+                        processor: Some(mk(i)),
+                    })
+                    .collect();
+                batch.join(joining).unwrap();
+            }
+            for f in batch.step().unwrap() {
+                out[f.tag] = Some(f.generation);
+            }
+            step += 1;
+        }
+        for (i, g) in out.iter().enumerate() {
+            let g = g.as_ref().expect("finished");
+            check(&alone[i], g, &format!("schedule {schedule:?} item {i}"));
+        }
+    }
+}
+
+/// The VLM planner's running batch (continuous batching) plans every frame exactly as
+/// planning it alone does, frames joining while others decode.
+#[test]
+fn vlm_session_plans_match_plan() {
+    use bevvlm::planner::vlm::VlmPlanner;
+    use bevvlm::planner::{PlanInput, Planner};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let planner = VlmPlanner::load(&dir, DType::F32, &device()).expect("load");
+    let rcfg = planner.render_config();
+    let basis = planner.load_pca_basis().unwrap();
+    let synth = bevvlm::synth::SynthConfig {
+        channels: basis.as_ref().map_or(64, |b| b.channels()),
+        ..Default::default()
+    };
+    let mut scenes = Vec::new();
+    for (i, kind) in bevvlm::synth::ScenarioKind::ALL.iter().take(5).enumerate() {
+        let req = bevvlm::synth::generate(*kind, 900 + i as u64, &synth)
+            .request
+            .unwrap();
+        scenes.push(bevvlm::api::scene_from_request(&req, &Default::default()).unwrap());
+    }
+    let images: Vec<image::RgbImage> = scenes
+        .iter()
+        .map(|s| {
+            bevvlm::scene::render::render_bev_hd(s, basis.as_ref(), &rcfg)
+                .unwrap()
+                .image
+        })
+        .collect();
+    let input = |i: usize| PlanInput {
+        scene: &scenes[i],
+        image: &images[i],
+    };
+    let alone: Vec<_> = (0..5).map(|i| planner.plan(&input(i)).unwrap()).collect();
+    let mut session = planner
+        .session()
+        .expect("the VLM planner has a running batch");
+    let mut out: Vec<Option<_>> = vec![None; 5];
+    let mut answered = session.join(vec![(0, input(0))]);
+    let mut step = 0;
+    while session.live() > 0 || step < 12 {
+        match step {
+            2 => answered.extend(session.join(vec![(1, input(1)), (2, input(2))])),
+            5 => answered.extend(session.join(vec![(3, input(3))])),
+            9 => answered.extend(session.join(vec![(4, input(4))])),
+            _ => {}
+        }
+        if step == 7 {
+            answered.extend(session.remove(&[3]));
+        }
+        answered.extend(session.step());
+        step += 1;
+        assert!(step < 1000, "the session never finished");
+    }
+    for (id, r) in answered {
+        out[id as usize] = Some(r.unwrap());
+    }
+    assert!(out[3].is_none(), "a removed frame is not answered");
+    for i in [0, 1, 2, 4] {
+        let b = out[i].as_ref().expect("answered");
+        assert_eq!(alone[i].text, b.text, "frame {i}");
+        assert_eq!(alone[i].trajectory, b.trajectory, "frame {i}");
+        assert_eq!(alone[i].fallback, b.fallback, "frame {i}");
+    }
+}
+
 #[test]
 fn vlm_plan_batch_matches_plan() {
     use bevvlm::planner::vlm::VlmPlanner;

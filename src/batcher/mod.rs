@@ -25,6 +25,9 @@ use tokio::sync::{Notify, oneshot, watch};
 use crate::error::{Error, Result};
 use crate::metrics::Metrics;
 
+pub mod continuous;
+pub use continuous::{Driver, Stepper};
+
 /// Queue and batch settings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BatcherConfig {
@@ -42,6 +45,9 @@ pub struct BatcherConfig {
     /// the queue delay is only spent while a fuller batch can still form, so a lone request
     /// never waits for it.
     pub eager: bool,
+    /// Continuous batching where the planner supports it ([`continuous`]): requests join
+    /// the running batch between decoder steps instead of waiting for it to finish.
+    pub continuous: bool,
 }
 
 impl Default for BatcherConfig {
@@ -52,6 +58,7 @@ impl Default for BatcherConfig {
             queue_capacity: 64,
             deadline_margin: Duration::from_millis(25),
             eager: true,
+            continuous: true,
         }
     }
 }
@@ -198,6 +205,35 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
     where
         F: Fn(Vec<J>) -> Vec<R> + Send + Sync + 'static,
     {
+        let (batcher, shared, idle_tx) = Self::new(cfg, metrics);
+        tokio::spawn(run_queue(shared, Arc::new(run), idle_tx));
+        batcher
+    }
+
+    /// Spawns a continuous-batching scheduler instead ([`continuous`]): `run` is called on a
+    /// thread of its own with the [`Driver`], builds the running batch and hands it to
+    /// [`Driver::run`], which returns once every handle is gone. Needs a tokio runtime.
+    pub fn spawn_continuous<F>(cfg: BatcherConfig, metrics: Arc<Metrics>, run: F) -> Self
+    where
+        F: FnOnce(Driver<J, R>) + Send + 'static,
+    {
+        let (batcher, shared, idle) = Self::new(cfg, metrics);
+        let driver = Driver {
+            shared,
+            idle,
+            handle: tokio::runtime::Handle::current(),
+        };
+        std::thread::Builder::new()
+            .name("bevvlm-scheduler".into())
+            .spawn(move || run(driver))
+            .expect("spawn the scheduler thread");
+        batcher
+    }
+
+    fn new(
+        cfg: BatcherConfig,
+        metrics: Arc<Metrics>,
+    ) -> (Self, Arc<Shared<J, R>>, watch::Sender<bool>) {
         assert!(cfg.max_batch_size > 0 && cfg.queue_capacity > 0);
         metrics.queue_capacity.set(cfg.queue_capacity as i64);
         let shared = Arc::new(Shared {
@@ -213,11 +249,11 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             incoming: AtomicUsize::new(0),
         });
         let (idle_tx, idle_rx) = watch::channel(true);
-        tokio::spawn(run_queue(shared.clone(), Arc::new(run), idle_tx));
-        Batcher {
-            shared,
+        let batcher = Batcher {
+            shared: shared.clone(),
             idle: idle_rx,
-        }
+        };
+        (batcher, shared, idle_tx)
     }
 
     /// Seeds the expected service time (e.g. from warm-up) used for up-front deadline checks.
@@ -513,6 +549,7 @@ mod tests {
             queue_capacity: cap,
             deadline_margin: Duration::from_millis(2),
             eager: false,
+            continuous: false,
         }
     }
 

@@ -96,6 +96,11 @@ pub struct PlannerArgs {
     /// Largest batch the planner runs in one forward pass (1 = no batching).
     #[arg(long, env = "BEVVLM_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,
+    /// Static batches (Triton semantics: a batch runs to its end while new requests wait)
+    /// instead of continuous batching (requests join the running decode batch between
+    /// steps); planners without step-wise decoding always run static batches.
+    #[arg(long, env = "BEVVLM_STATIC_BATCHING")]
+    pub static_batching: bool,
     /// Longest the oldest queued request waits for a fuller batch, milliseconds.
     #[arg(long, env = "BEVVLM_MAX_QUEUE_DELAY_MS", default_value_t = 5)]
     pub max_queue_delay_ms: u64,
@@ -209,6 +214,7 @@ impl PlannerArgs {
                 max_batch_size: self.max_batch_size.max(1),
                 max_queue_delay: Duration::from_millis(self.max_queue_delay_ms),
                 queue_capacity: self.queue_capacity.max(1),
+                continuous: !self.static_batching,
                 ..Default::default()
             },
             compute_threads: self.compute_threads,

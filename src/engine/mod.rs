@@ -13,14 +13,15 @@
 pub mod admission;
 pub mod prepare;
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::batcher::{Batcher, BatcherConfig, Incoming, Refused};
+use crate::batcher::{Batcher, BatcherConfig, Incoming, Refused, Stepper};
 use crate::error::{Error, Result};
 use crate::metrics::Metrics;
 use crate::planner::pool::ComputePool;
-use crate::planner::{PlanInput, PlanOutput, Planner, PlannerInfo};
+use crate::planner::{PlanInput, PlanOutput, PlanSession, Planner, PlannerInfo};
 use crate::proto;
 use crate::scene::Scene;
 
@@ -156,13 +157,29 @@ impl Engine {
         // Requests admitted at once: the queue plus one running batch.
         let admitted = batching.queue_capacity + batching.max_batch_size;
         let deadline_margin = batching.deadline_margin;
+        let continuous = batching.continuous && pipeline.planner().session().is_some();
         let batcher = {
             let pipeline = pipeline.clone();
             let metrics = metrics.clone();
             let compute = pools.compute.clone();
-            Batcher::spawn(batching, metrics.clone(), move |batch| {
-                run_batch(&pipeline, &compute, &metrics, batch)
-            })
+            if continuous {
+                Batcher::spawn_continuous(batching, metrics.clone(), move |driver| {
+                    let Some(session) = pipeline.planner().session() else {
+                        return;
+                    };
+                    let mut st = SessionStepper {
+                        session,
+                        prepared: HashMap::new(),
+                        compute: &compute,
+                        metrics: &metrics,
+                    };
+                    driver.run(&mut st);
+                })
+            } else {
+                Batcher::spawn(batching, metrics.clone(), move |batch| {
+                    run_batch(&pipeline, &compute, &metrics, batch)
+                })
+            }
         };
         Engine {
             admission: Admission::new(admitted, metrics.clone()),
@@ -335,6 +352,10 @@ impl Engine {
         m.generated_tokens
             .inc_by(out.timings.generated_tokens as u64);
         m.decode_steps.inc_by(out.timings.decode_steps as u64);
+        if out.timings.generated_tokens > 0 {
+            m.request_decode_steps
+                .observe(out.timings.decode_steps as f64);
+        }
         if let Some(reason) = &out.fallback {
             // Reason label: the text before the first ':' keeps the cardinality bounded.
             let label = reason.split(':').next().unwrap_or("other");
@@ -373,6 +394,76 @@ fn run_batch(
             plan_ms,
         })
         .collect()
+}
+
+/// The planner's running batch as the continuous batcher drives it: keeps each request's
+/// prepared frame until it is answered, computes in the compute pool.
+struct SessionStepper<'p> {
+    session: Box<dyn PlanSession + 'p>,
+    prepared: HashMap<u64, Prepared>,
+    compute: &'p ComputePool,
+    metrics: &'p Metrics,
+}
+
+impl SessionStepper<'_> {
+    fn planned(&mut self, answered: Vec<(u64, Result<PlanOutput>)>) -> Vec<(u64, Planned)> {
+        answered
+            .into_iter()
+            .filter_map(|(id, output)| {
+                let prepared = self.prepared.remove(&id)?;
+                let plan_ms = output.as_ref().map_or(0.0, |o| {
+                    o.timings.vision_ms + o.timings.prefill_ms + o.timings.decode_ms
+                });
+                if output.is_ok() {
+                    self.metrics.stage("plan", plan_ms);
+                }
+                Some((
+                    id,
+                    Planned {
+                        prepared,
+                        output,
+                        plan_ms,
+                    },
+                ))
+            })
+            .collect()
+    }
+}
+
+impl Stepper<Prepared, Planned> for SessionStepper<'_> {
+    fn join(&mut self, jobs: Vec<(u64, Prepared)>) -> Vec<(u64, Planned)> {
+        let ids: Vec<u64> = jobs.iter().map(|j| j.0).collect();
+        self.prepared.extend(jobs);
+        let (session, prepared) = (&mut self.session, &self.prepared);
+        let answered = self.compute.install(|| {
+            let frames = ids.iter().map(|id| (*id, input(&prepared[id]))).collect();
+            session.join(frames)
+        });
+        self.planned(answered)
+    }
+
+    fn step(&mut self) -> Vec<(u64, Planned)> {
+        let session = &mut self.session;
+        let answered = self.compute.install(|| session.step());
+        let tokens = self.session.last_step_tokens();
+        if tokens > 0 {
+            self.metrics.step_tokens.observe(tokens as f64);
+        }
+        self.planned(answered)
+    }
+
+    fn remove(&mut self, ids: &[u64]) -> Vec<(u64, Planned)> {
+        let session = &mut self.session;
+        let answered = self.compute.install(|| session.remove(ids));
+        for id in ids {
+            self.prepared.remove(id);
+        }
+        self.planned(answered)
+    }
+
+    fn live(&self) -> usize {
+        self.session.live()
+    }
 }
 
 #[cfg(test)]

@@ -177,6 +177,86 @@ impl KvCache {
         }
         Ok(())
     }
+
+    /// Rows in the batch (0 before the first forward).
+    pub fn rows(&self) -> Result<usize> {
+        match self.layers.first().map(|l| l.k()).transpose()?.flatten() {
+            Some(k) => k.dim(0),
+            None => Ok(0),
+        }
+    }
+
+    /// Rebuilds every layer from `f(k, v)` (tensors `[b, kv_heads, len, d]`), with room for
+    /// `room` more tokens; `len` becomes the new length.
+    fn rebuild(
+        &mut self,
+        len: usize,
+        room: usize,
+        mut f: impl FnMut(&Tensor, &Tensor) -> Result<(Tensor, Tensor)>,
+    ) -> Result<()> {
+        for layer in &mut self.layers {
+            let (Some(k), Some(v)) = (layer.k()?, layer.v()?) else {
+                continue;
+            };
+            let (k, v) = f(&k, &v)?;
+            let mut fresh = candle_nn::kv_cache::KvCache::new(2, (len + room).max(1));
+            fresh.append(&k.contiguous()?, &v.contiguous()?)?;
+            *layer = fresh;
+        }
+        self.len = len;
+        Ok(())
+    }
+
+    /// Prepends `n` zero positions to every row: left padding, which the caller's attention
+    /// mask hides. Lets sequences of different lengths share one batch.
+    pub fn pad_front(&mut self, n: usize, room: usize) -> Result<()> {
+        if n == 0 || self.is_empty() {
+            return Ok(());
+        }
+        let len = self.len + n;
+        self.rebuild(len, room, |k, v| {
+            let (b, h, _, d) = k.dims4()?;
+            let z = Tensor::zeros((b, h, n, d), k.dtype(), k.device())?;
+            Ok((Tensor::cat(&[&z, k], 2)?, Tensor::cat(&[&z, v], 2)?))
+        })
+    }
+
+    /// Drops the first `n` positions of every row (padding every row has, once the sequences
+    /// that needed it have left).
+    pub fn trim_front(&mut self, n: usize, room: usize) -> Result<()> {
+        if n == 0 || self.is_empty() {
+            return Ok(());
+        }
+        if n > self.len {
+            candle_core::bail!("trimming {n} of {} cached positions", self.len);
+        }
+        let len = self.len - n;
+        self.rebuild(len, room, |k, v| {
+            Ok((k.narrow(2, n, len)?, v.narrow(2, n, len)?))
+        })
+    }
+
+    /// Appends the rows of `other` (a cache of the same length) after this cache's rows.
+    pub fn append_rows(&mut self, other: &KvCache, room: usize) -> Result<()> {
+        if other.len != self.len || other.layers.len() != self.layers.len() {
+            candle_core::bail!(
+                "appending a cache of {} positions to one of {}",
+                other.len,
+                self.len
+            );
+        }
+        let len = self.len;
+        let mut others = other.layers.iter();
+        self.rebuild(len, room, |k, v| {
+            let o = others.next().expect("same number of layers");
+            match (o.k()?, o.v()?) {
+                (Some(ok), Some(ov)) => {
+                    Ok((Tensor::cat(&[k, &ok], 0)?, Tensor::cat(&[v, &ov], 0)?))
+                }
+                _ => candle_core::bail!("appending an empty cache"),
+            }
+        })
+    }
 }
 
 /// `cos` / `sin` tables `[len, head_dim / 2]` (f32) of a run of tokens.

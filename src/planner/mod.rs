@@ -68,4 +68,33 @@ pub trait Planner: Send + Sync {
     fn warm_up(&self, input: &PlanInput<'_>) -> Result<()> {
         self.plan(input).map(|_| ())
     }
+
+    /// A running batch that frames join and leave between decoder steps (iteration-level
+    /// scheduling), for planners that decode step by step; `None` (the default): the planner
+    /// only plans whole batches ([`plan_batch`](Self::plan_batch)).
+    fn session(&self) -> Option<Box<dyn PlanSession + '_>> {
+        None
+    }
+}
+
+/// Frames of a running batch (see [`Planner::session`]), named by the caller's ids. Every
+/// call returns the frames that left the batch with their answers: finished plans, frames
+/// that failed, and, if the batch itself failed, every frame it held. A frame leaves exactly
+/// once.
+pub trait PlanSession: Send {
+    /// Frames join: their prompts are prepared and prefilled now, their first token comes at
+    /// the next [`step`](Self::step).
+    fn join(&mut self, frames: Vec<(u64, PlanInput<'_>)>) -> Vec<(u64, Result<PlanOutput>)>;
+
+    /// One decoder step for every live frame.
+    fn step(&mut self) -> Vec<(u64, Result<PlanOutput>)>;
+
+    /// Withdraws frames (cancelled, expired) without an answer for them.
+    fn remove(&mut self, ids: &[u64]) -> Vec<(u64, Result<PlanOutput>)>;
+
+    /// Frames in the batch.
+    fn live(&self) -> usize;
+
+    /// Tokens the last step ran through the model.
+    fn last_step_tokens(&self) -> usize;
 }

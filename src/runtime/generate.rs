@@ -1,6 +1,19 @@
-//! The generation loop: one vision pass, one (left-padded) prefill, then one decoder step per
-//! token for the unfinished sequences. A batch of one is the single case: no padding, so no
-//! mask at decode steps, exactly the tokens and the cost of a dedicated single-sequence loop.
+//! The generation loop, as a batch that sequences join and leave between decoder steps
+//! (iteration-level scheduling, as in Orca / vLLM / text-generation-inference).
+//!
+//! [`RunningBatch`] holds the live sequences: one KV-cache row each, left-padded to a common
+//! length (the attention mask hides the padding), each with its own M-RoPE offset, logits
+//! processor (grammar state), sampler and counters. [`RunningBatch::join`] runs the vision
+//! tower and one left-padded prefill for newly arrived prompts and appends their rows;
+//! [`RunningBatch::step`] picks one token per live sequence, retires the finished ones (their
+//! rows leave the cache at once) and runs one decoder forward for the rest.
+//! [`Qwen25VL::generate_prepared_batch`] is the static case: everyone joins, then steps until
+//! all are done. A batch of one has no padding, so no mask at decode steps: exactly the tokens
+//! and the cost of a dedicated single-sequence loop.
+//!
+//! A sequence's tokens do not depend on who else is in the batch: the decode kernels compute
+//! every row as they would alone and padding contributes exact zeros (tested on the f32 path:
+//! `tests/batch_parity.rs`).
 
 use std::time::Instant;
 
@@ -10,16 +23,512 @@ use super::decode;
 use super::generation::{Allowed, Generation, LogitsProcessor, Sampler, Sampling, Timings};
 use super::loader::cerr;
 use super::{GenerateOptions, PreparedPrompt, ProcessedImage, Qwen25VL};
+use crate::model::KvCache;
 use crate::{Error, Result};
 
+/// Room (tokens) left in the cache when it is rebuilt, so that the next decode steps append
+/// without growing it.
+const CACHE_ROOM: usize = 128;
+
+/// A prompt joining a [`RunningBatch`], with the caller's tag for it.
+pub struct Joining<'p, T, P> {
+    pub tag: T,
+    pub prompt: &'p PreparedPrompt,
+    pub processor: Option<P>,
+}
+
+/// A sequence that left the batch: its tag and what it generated.
+pub struct Finished<T> {
+    pub tag: T,
+    pub generation: Generation,
+}
+
+/// Per-sequence state besides the parallel vectors [`pick_tokens`](decode::pick_tokens)
+/// reads.
+struct Seq<T> {
+    tag: T,
+    /// Left padding of its cache row.
+    pad: usize,
+    /// M-RoPE position of a text token = cache index - pad + delta.
+    delta: i64,
+    prompt_ids: Vec<u32>,
+    first_logits: Vec<f32>,
+    stopped: bool,
+    decode_steps: usize,
+    forced_tokens: usize,
+    vision_ms: f64,
+    prefill_ms: f64,
+    /// When its prefill ended (decode time is measured from here).
+    decoding_since: Instant,
+}
+
+/// The live sequences of a continuously batched generation (see the module docs). Row `i`
+/// of the cache and of the pending logits is sequence `i`.
+pub struct RunningBatch<'m, T, P> {
+    model: &'m Qwen25VL,
+    opts: GenerateOptions,
+    stops: Vec<u32>,
+    jump: bool,
+    cache: Option<KvCache>,
+    /// `[rows, vocab]`: each live sequence's next-token logits.
+    logits: Option<Tensor>,
+    seqs: Vec<Seq<T>>,
+    generated: Vec<Vec<u32>>,
+    processors: Vec<Option<P>>,
+    samplers: Vec<Sampler>,
+    step_logits: Vec<Vec<Vec<f32>>>,
+    /// Tokens the last forward ran (one per row, or several with jump-forward).
+    last_step_tokens: usize,
+}
+
+impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
+    /// An empty batch generating with `opts` (shared by every sequence).
+    pub fn new(model: &'m Qwen25VL, opts: GenerateOptions) -> Self {
+        let stops = opts
+            .stop_tokens
+            .clone()
+            .unwrap_or_else(|| model.stop_tokens.clone());
+        let jump = opts.jump_forward
+            && matches!(opts.sampling, Sampling::Greedy)
+            && !opts.return_step_logits;
+        RunningBatch {
+            model,
+            opts,
+            stops,
+            jump,
+            cache: None,
+            logits: None,
+            seqs: Vec::new(),
+            generated: Vec::new(),
+            processors: Vec::new(),
+            samplers: Vec::new(),
+            step_logits: Vec::new(),
+            last_step_tokens: 0,
+        }
+    }
+
+    /// Live sequences.
+    pub fn len(&self) -> usize {
+        self.seqs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.seqs.is_empty()
+    }
+
+    /// Positions per cache row (the longest live sequence, padding included).
+    pub fn cache_len(&self) -> usize {
+        self.cache.as_ref().map_or(0, KvCache::len)
+    }
+
+    /// Tokens the last decoder step ran through the model (0 before the first).
+    pub fn last_step_tokens(&self) -> usize {
+        self.last_step_tokens
+    }
+
+    /// The tags of the live sequences, in row order.
+    pub fn tags(&self) -> impl Iterator<Item = &T> {
+        self.seqs.iter().map(|s| &s.tag)
+    }
+
+    /// Adds prompts: one vision pass over their images, one left-padded prefill (per-sequence
+    /// M-RoPE positions, padding masked), then their cache rows are appended to the running
+    /// ones (whichever side is shorter is left-padded). Their first token is picked at the
+    /// next [`step`](Self::step). If the vision pass or the prefill fails, the batch is
+    /// unchanged; if merging the caches fails (out of memory), the batch is emptied.
+    pub fn join(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
+        if joining.is_empty() {
+            return Ok(());
+        }
+        let model = self.model;
+        let net = &model.model;
+        let text = &net.language_model;
+        let cfg = model.config();
+        let vocab = cfg.text.vocab_size;
+        let b = joining.len();
+        let t0 = Instant::now();
+        let images: Vec<&ProcessedImage> = joining.iter().map(|j| &j.prompt.image).collect();
+        let all_embeds = model.encode_images(&images)?;
+        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+
+        let t1 = Instant::now();
+        let m = cfg.vision.spatial_merge_size;
+        let lmax = joining
+            .iter()
+            .map(|j| j.prompt.input_ids.len())
+            .max()
+            .unwrap_or(1);
+        let hidden = cfg.text.hidden_size;
+        let mut rows = Vec::with_capacity(b);
+        let mut positions: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        let mut pads = Vec::with_capacity(b);
+        let mut deltas = Vec::with_capacity(b);
+        let mut off = 0usize;
+        for j in &joining {
+            let p = j.prompt;
+            let n = p.image.num_tokens(m);
+            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
+            off += n;
+            let e = net.input_embeddings(&p.input_ids, &img).map_err(cerr)?;
+            let ri = model.rope_index(&p.input_ids, &[p.image.grid_thw])?;
+            let pad = lmax - p.input_ids.len();
+            let e = if pad > 0 {
+                let z = Tensor::zeros((pad, hidden), e.dtype(), &model.device).map_err(cerr)?;
+                Tensor::cat(&[&z, &e], 0).map_err(cerr)?
+            } else {
+                e
+            };
+            rows.push(e);
+            for (a, pa) in positions.iter_mut().enumerate() {
+                pa.extend(std::iter::repeat_n(0i64, pad));
+                pa.extend_from_slice(&ri.positions[a]);
+            }
+            pads.push(pad);
+            deltas.push(ri.delta);
+        }
+        let x = Tensor::stack(&rows, 0).map_err(cerr)?;
+        let tables = text.rope_tables(&positions).map_err(cerr)?;
+        let mask = text.attention_mask(&pads, lmax, 0).map_err(cerr)?;
+        let mut cache = net.new_cache(lmax + self.opts.max_new_tokens + 1);
+        let h = net
+            .forward(&x, &tables, mask.as_ref(), &mut cache)
+            .map_err(cerr)?;
+        let last = h.narrow(1, lmax - 1, 1).map_err(cerr)?;
+        let logits = net
+            .logits(&last)
+            .and_then(|l| l.reshape((b, vocab)))
+            .map_err(cerr)?;
+        // The prompts' last rows, once per join (not per step).
+        let first: Vec<Vec<f32>> = logits.to_vec2().map_err(cerr)?;
+
+        // Merge with the running rows: the shorter side is left-padded to the longer.
+        let (cache, logits) = match (self.cache.take(), self.logits.take()) {
+            (Some(mut run), Some(run_logits)) => {
+                let (p, q) = (run.len(), cache.len());
+                let merged = (|| -> candle_core::Result<(KvCache, Tensor)> {
+                    if p > q {
+                        cache.pad_front(p - q, CACHE_ROOM)?;
+                    } else if q > p {
+                        run.pad_front(q - p, CACHE_ROOM)?;
+                    }
+                    run.append_rows(&cache, CACHE_ROOM)?;
+                    Ok((run, Tensor::cat(&[&run_logits, &logits], 0)?))
+                })();
+                match merged {
+                    Ok(m) => {
+                        if q > p {
+                            self.seqs.iter_mut().for_each(|s| s.pad += q - p);
+                        } else {
+                            pads.iter_mut().for_each(|pad| *pad += p - q);
+                        }
+                        m
+                    }
+                    Err(e) => {
+                        // The running cache may be half rebuilt: nothing running survives a
+                        // failed merge (the caller sees the batch emptied).
+                        self.clear();
+                        return Err(cerr(e));
+                    }
+                }
+            }
+            _ => (cache, logits),
+        };
+        self.cache = Some(cache);
+        self.logits = Some(logits);
+        let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let now = Instant::now();
+        for ((j, (pad, delta)), first_logits) in joining
+            .into_iter()
+            .zip(pads.into_iter().zip(deltas))
+            .zip(first)
+        {
+            self.seqs.push(Seq {
+                tag: j.tag,
+                pad,
+                delta,
+                prompt_ids: j.prompt.input_ids.clone(),
+                first_logits,
+                stopped: false,
+                decode_steps: 0,
+                forced_tokens: 0,
+                vision_ms,
+                prefill_ms,
+                decoding_since: now,
+            });
+            self.generated.push(Vec::new());
+            self.processors.push(j.processor);
+            self.samplers.push(Sampler::new(&self.opts.sampling));
+            self.step_logits.push(Vec::new());
+        }
+        Ok(())
+    }
+
+    /// One iteration: picks each live sequence's next token (and, with jump-forward and one
+    /// live sequence, the tokens its grammar forces after it), retires the sequences that
+    /// finished and runs one decoder forward for the others. Returns the finished ones.
+    ///
+    /// On error every live sequence is lost (the batch is emptied); the caller answers them.
+    pub fn step(&mut self) -> Result<Vec<Finished<T>>> {
+        let r = self.step_inner();
+        if r.is_err() {
+            self.clear();
+        }
+        r
+    }
+
+    fn step_inner(&mut self) -> Result<Vec<Finished<T>>> {
+        let n = self.seqs.len();
+        self.last_step_tokens = 0;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let max_new = self.opts.max_new_tokens;
+        let mut done = vec![max_new == 0; n];
+        let mut feed: Vec<u32> = Vec::new();
+        if max_new > 0 {
+            let logits = self
+                .logits
+                .as_ref()
+                .ok_or_else(|| Error::Internal("a live batch without logits".into()))?;
+            let rows: Vec<usize> = (0..n).collect();
+            let mut procs: Vec<Option<&mut dyn LogitsProcessor>> = self
+                .processors
+                .iter_mut()
+                .map(|p| p.as_mut().map(|p| p as &mut dyn LogitsProcessor))
+                .collect();
+            let toks = decode::pick_tokens(
+                self.model.pick_path,
+                logits,
+                &rows,
+                &self.generated,
+                &mut procs,
+                &mut self.samplers,
+                self.opts
+                    .return_step_logits
+                    .then_some(self.step_logits.as_mut_slice()),
+            )
+            .map_err(cerr)?;
+            drop(procs);
+            for (s, tok) in toks.into_iter().enumerate() {
+                self.generated[s].push(tok);
+                (done[s], self.seqs[s].stopped) = ends(&self.generated[s], &self.stops, max_new);
+            }
+            if self.jump && n == 1 && !done[0] {
+                feed.push(self.generated[0].last().copied().unwrap_or(0));
+                while !done[0] {
+                    let Some(p) = self.processors[0].as_mut() else {
+                        break;
+                    };
+                    let forced = match p.allowed(&self.generated[0]) {
+                        Some(Allowed::Only(&[t])) => t,
+                        _ => break,
+                    };
+                    self.generated[0].push(forced);
+                    self.seqs[0].forced_tokens += 1;
+                    feed.push(forced);
+                    (done[0], self.seqs[0].stopped) =
+                        ends(&self.generated[0], &self.stops, max_new);
+                }
+                if done[0] {
+                    feed.clear();
+                }
+            }
+        }
+        let finished = self.retire(&done)?;
+        if self.seqs.is_empty() {
+            return Ok(finished);
+        }
+        self.forward(feed)?;
+        Ok(finished)
+    }
+
+    /// Removes the sequences whose tag matches (cancelled or expired ones), returning their
+    /// tags; the others go on.
+    pub fn remove(&mut self, mut pred: impl FnMut(&T) -> bool) -> Result<Vec<T>> {
+        let drop: Vec<bool> = self.seqs.iter().map(|s| pred(&s.tag)).collect();
+        if !drop.iter().any(|&d| d) {
+            return Ok(Vec::new());
+        }
+        let keep: Vec<usize> = (0..drop.len()).filter(|&i| !drop[i]).collect();
+        if let Some(l) = self.logits.take()
+            && !keep.is_empty()
+        {
+            let idx: Vec<u32> = keep.iter().map(|&i| i as u32).collect();
+            let r = Tensor::new(idx.as_slice(), l.device()).and_then(|i| l.index_select(&i, 0));
+            match r {
+                Ok(l) => self.logits = Some(l),
+                Err(e) => {
+                    self.clear();
+                    return Err(cerr(e));
+                }
+            }
+        }
+        let gone = self.retire_rows(&drop)?;
+        Ok(gone.into_iter().map(|(s, ..)| s.tag).collect())
+    }
+
+    /// Drops every live sequence (after an error).
+    fn clear(&mut self) {
+        self.cache = None;
+        self.logits = None;
+        self.seqs.clear();
+        self.generated.clear();
+        self.processors.clear();
+        self.samplers.clear();
+        self.step_logits.clear();
+    }
+
+    /// Retires the sequences marked done, building their generations.
+    fn retire(&mut self, done: &[bool]) -> Result<Vec<Finished<T>>> {
+        if !done.iter().any(|&d| d) {
+            return Ok(Vec::new());
+        }
+        let gone = self.retire_rows(done)?;
+        let mut out = Vec::with_capacity(gone.len());
+        for (s, token_ids, step_logits) in gone {
+            let text = self
+                .model
+                .tokenizer
+                .decode(&token_ids, true)
+                .map_err(|e| Error::Planner(format!("tokenizer decode: {e}")))?;
+            out.push(Finished {
+                tag: s.tag,
+                generation: Generation {
+                    token_ids,
+                    text,
+                    prompt_token_ids: s.prompt_ids,
+                    first_logits: s.first_logits,
+                    step_logits,
+                    stopped: s.stopped,
+                    decode_steps: s.decode_steps,
+                    forced_tokens: s.forced_tokens,
+                    timings: Timings {
+                        vision_ms: s.vision_ms,
+                        prefill_ms: s.prefill_ms,
+                        decode_ms: s.decoding_since.elapsed().as_secs_f64() * 1e3,
+                        tokenize_ms: 0.0,
+                    },
+                },
+            });
+        }
+        Ok(out)
+    }
+
+    /// Takes the marked rows out of the cache and the per-sequence vectors (the pending
+    /// logits are the caller's business), then drops the padding every remaining row has.
+    #[allow(clippy::type_complexity)]
+    fn retire_rows(&mut self, gone: &[bool]) -> Result<Vec<(Seq<T>, Vec<u32>, Vec<Vec<f32>>)>> {
+        let keep: Vec<usize> = (0..gone.len()).filter(|&i| !gone[i]).collect();
+        let mut out = Vec::new();
+        let seqs = std::mem::take(&mut self.seqs);
+        let generated = std::mem::take(&mut self.generated);
+        let processors = std::mem::take(&mut self.processors);
+        let samplers = std::mem::take(&mut self.samplers);
+        let step_logits = std::mem::take(&mut self.step_logits);
+        for (i, ((((s, g), p), sm), sl)) in seqs
+            .into_iter()
+            .zip(generated)
+            .zip(processors)
+            .zip(samplers)
+            .zip(step_logits)
+            .enumerate()
+        {
+            if gone[i] {
+                out.push((s, g, sl));
+            } else {
+                self.seqs.push(s);
+                self.generated.push(g);
+                self.processors.push(p);
+                self.samplers.push(sm);
+                self.step_logits.push(sl);
+            }
+        }
+        if keep.is_empty() {
+            self.cache = None;
+            self.logits = None;
+            return Ok(out);
+        }
+        let compact = (|| -> candle_core::Result<()> {
+            let Some(cache) = self.cache.as_mut() else {
+                return Ok(());
+            };
+            cache.retain_rows(&keep)?;
+            let common = self.seqs.iter().map(|s| s.pad).min().unwrap_or(0);
+            if common > 0 {
+                cache.trim_front(common, CACHE_ROOM)?;
+                self.seqs.iter_mut().for_each(|s| s.pad -= common);
+            }
+            Ok(())
+        })();
+        if let Err(e) = compact {
+            self.clear();
+            return Err(cerr(e));
+        }
+        Ok(out)
+    }
+
+    /// One decoder forward: one token per row (its last), or (one row, jump-forward) the
+    /// tokens in `feed`; leaves the next logits.
+    fn forward(&mut self, feed: Vec<u32>) -> Result<()> {
+        let net = &self.model.model;
+        let text = &net.language_model;
+        let vocab = self.model.config().text.vocab_size;
+        let n = self.seqs.len();
+        let cache = self
+            .cache
+            .as_mut()
+            .ok_or_else(|| Error::Internal("a live batch without a cache".into()))?;
+        let past = cache.len();
+        let toks: Vec<u32> = if feed.is_empty() {
+            self.generated
+                .iter()
+                .map(|g| g.last().copied().unwrap_or(0))
+                .collect()
+        } else {
+            feed
+        };
+        let len = toks.len() / n;
+        let pos: Vec<i64> = self
+            .seqs
+            .iter()
+            .flat_map(|s| {
+                let p0 = (past - s.pad) as i64 + s.delta;
+                (0..len as i64).map(move |i| p0 + i)
+            })
+            .collect();
+        let tables = text
+            .rope_tables(&[pos.clone(), pos.clone(), pos])
+            .map_err(cerr)?;
+        let pads: Vec<usize> = self.seqs.iter().map(|s| s.pad).collect();
+        // None for one token per row without padding (always for a batch of one): the step
+        // sees the whole cache; several tokens get the causal mask.
+        let mask = text.attention_mask(&pads, len, past).map_err(cerr)?;
+        let x = text
+            .embed(&toks)
+            .and_then(|e| e.reshape((n, len, e.dim(1)?)))
+            .map_err(cerr)?;
+        let h = net
+            .forward(&x, &tables, mask.as_ref(), cache)
+            .map_err(cerr)?;
+        let last = h.narrow(1, len - 1, 1).map_err(cerr)?;
+        self.logits = Some(
+            net.logits(&last)
+                .and_then(|l| l.reshape((n, vocab)))
+                .map_err(cerr)?,
+        );
+        self.seqs.iter_mut().for_each(|s| s.decode_steps += 1);
+        self.last_step_tokens = toks.len();
+        Ok(())
+    }
+}
+
 impl Qwen25VL {
-    /// Generates for several prepared prompts at once: one vision pass over all images, one
-    /// left-padded prefill (per-sequence M-RoPE positions, padding masked, causal within each
-    /// sequence) and one decoder forward per step for the unfinished sequences, each with its
-    /// own logits processor. A sequence that stops is retired at once: its rows leave the KV
-    /// cache and the batch, so later steps cost only what is still generating. Nobody attends
-    /// across sequences. `processors` is empty or one per prompt. Timings are those of the
-    /// whole batch, without the preparation ([`PreparedPrompt::add_timings_to`]).
+    /// Generates for several prepared prompts at once: all join one [`RunningBatch`] (one
+    /// vision pass, one left-padded prefill), then it steps until every sequence is done;
+    /// each has its own logits processor, and a sequence that stops leaves the batch at once,
+    /// so later steps cost only what is still generating. `processors` is empty or one per
+    /// prompt. Results are in prompt order; timings are those of the whole batch, without
+    /// the preparation ([`PreparedPrompt::add_timings_to`]).
     pub fn generate_prepared_batch(
         &self,
         prompts: &[&PreparedPrompt],
@@ -39,189 +548,49 @@ impl Qwen25VL {
                 processors.len()
             )));
         }
-        let net = &self.model;
-        let vocab = self.config().text.vocab_size;
-        let t0 = Instant::now();
-        let images: Vec<&ProcessedImage> = prompts.iter().map(|p| &p.image).collect();
-        let all_embeds = self.encode_images(&images)?;
-        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
-
-        // Prefill.
-        let t1 = Instant::now();
-        let m = self.config().vision.spatial_merge_size;
-        let mut embeds = Vec::with_capacity(b);
-        let mut ris = Vec::with_capacity(b);
-        let mut off = 0usize;
-        for p in prompts {
-            let n = p.image.num_tokens(m);
-            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
-            off += n;
-            embeds.push(net.input_embeddings(&p.input_ids, &img).map_err(cerr)?);
-            ris.push(self.rope_index(&p.input_ids, &[p.image.grid_thw])?);
-        }
-        let lmax = prompts.iter().map(|p| p.input_ids.len()).max().unwrap_or(1);
-        let pads: Vec<usize> = prompts.iter().map(|p| lmax - p.input_ids.len()).collect();
-        let hidden = self.config().text.hidden_size;
-        let mut rows = Vec::with_capacity(b);
-        let mut positions: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-        for s in 0..b {
-            let e = if pads[s] > 0 {
-                let z = Tensor::zeros((pads[s], hidden), embeds[s].dtype(), &self.device)
-                    .map_err(cerr)?;
-                Tensor::cat(&[&z, &embeds[s]], 0).map_err(cerr)?
-            } else {
-                embeds[s].clone()
-            };
-            rows.push(e);
-            for (a, pa) in positions.iter_mut().enumerate() {
-                pa.extend(std::iter::repeat_n(0i64, pads[s]));
-                pa.extend_from_slice(&ris[s].positions[a]);
+        let mut batch = RunningBatch::new(self, opts.clone());
+        let joining = prompts
+            .iter()
+            .zip(processors)
+            .enumerate()
+            .map(|(tag, (prompt, p))| Joining {
+                tag,
+                prompt,
+                processor: p.map(Borrowed),
+            })
+            .collect();
+        let t = Instant::now();
+        batch.join(joining)?;
+        let mut out: Vec<Option<Generation>> = (0..b).map(|_| None).collect();
+        while !batch.is_empty() {
+            for f in batch.step()? {
+                out[f.tag] = Some(f.generation);
             }
         }
-        let text = &net.language_model;
-        let x = Tensor::stack(&rows, 0).map_err(cerr)?;
-        let tables = text.rope_tables(&positions).map_err(cerr)?;
-        let mask = text.attention_mask(&pads, lmax, 0).map_err(cerr)?;
-        let mut cache = net.new_cache(lmax + opts.max_new_tokens + 1);
-        let h = net
-            .forward(&x, &tables, mask.as_ref(), &mut cache)
-            .map_err(cerr)?;
-        let last = h.narrow(1, lmax - 1, 1).map_err(cerr)?;
-        let mut logits = net
-            .logits(&last)
-            .and_then(|l| l.reshape((b, vocab)))
-            .map_err(cerr)?;
-        // The prompts' last rows, once per batch (not per step).
-        let mut first_logits: Vec<Vec<f32>> = logits.to_vec2().map_err(cerr)?;
-        let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
-
-        // Decode.
-        let t2 = Instant::now();
-        let stops: &[u32] = opts.stop_tokens.as_deref().unwrap_or(&self.stop_tokens);
-        let mut samplers: Vec<Sampler> = (0..b).map(|_| Sampler::new(&opts.sampling)).collect();
-        let mut step_logits: Vec<Vec<Vec<f32>>> = vec![Vec::new(); b];
-        let mut generated: Vec<Vec<u32>> = vec![Vec::new(); b];
-        let mut stopped = vec![false; b];
-        let mut done = vec![opts.max_new_tokens == 0; b];
-        let mut decode_steps = vec![0usize; b];
-        let mut forced_tokens = vec![0usize; b];
-        let jump = opts.jump_forward
-            && matches!(opts.sampling, Sampling::Greedy)
-            && !opts.return_step_logits;
-        // The tokens each live row feeds the next forward: its picked token, then (with
-        // jump-forward) the forced ones after it.
-        let mut feed: Vec<u32> = Vec::new();
-        // Batch row -> sequence index: exactly the unfinished sequences (all of them unless
-        // max_new_tokens is 0); rows of finished sequences are retired.
-        let mut rows: Vec<usize> = (0..b).collect();
-        while !done.iter().all(|&d| d) {
-            let toks = decode::pick_tokens(
-                self.pick_path,
-                &logits,
-                &rows,
-                &generated,
-                &mut processors,
-                &mut samplers,
-                opts.return_step_logits
-                    .then_some(step_logits.as_mut_slice()),
-            )
-            .map_err(cerr)?;
-            for (&s, tok) in rows.iter().zip(toks) {
-                generated[s].push(tok);
-                (done[s], stopped[s]) = ends(&generated[s], stops, opts.max_new_tokens);
-            }
-            feed.clear();
-            if jump && rows.len() == 1 {
-                let s = rows[0];
-                feed.push(generated[s].last().copied().unwrap_or(0));
-                while !done[s] {
-                    let Some(p) = processors[s].as_mut() else {
-                        break;
-                    };
-                    let forced = match p.allowed(&generated[s]) {
-                        Some(Allowed::Only(&[t])) => t,
-                        _ => break,
-                    };
-                    generated[s].push(forced);
-                    forced_tokens[s] += 1;
-                    feed.push(forced);
-                    (done[s], stopped[s]) = ends(&generated[s], stops, opts.max_new_tokens);
-                }
-            }
-            if done.iter().all(|&d| d) {
-                break;
-            }
-            if rows.iter().any(|&s| done[s]) {
-                let keep: Vec<usize> = (0..rows.len()).filter(|&ri| !done[rows[ri]]).collect();
-                cache.retain_rows(&keep).map_err(cerr)?;
-                rows = keep.iter().map(|&ri| rows[ri]).collect();
-            }
-            let n = rows.len();
-            let past = cache.len();
-            // One token per row, or (one row, jump-forward) its picked and forced tokens.
-            let toks: Vec<u32> = if feed.is_empty() {
-                rows.iter()
-                    .map(|&s| generated[s].last().copied().unwrap_or(0))
-                    .collect()
-            } else {
-                std::mem::take(&mut feed)
-            };
-            let len = toks.len() / n;
-            let pos: Vec<i64> = rows
-                .iter()
-                .flat_map(|&s| {
-                    let p0 = (past - pads[s]) as i64 + ris[s].delta;
-                    (0..len as i64).map(move |i| p0 + i)
+        // Static batch: every sequence reports the batch's decode time.
+        let total_ms = t.elapsed().as_secs_f64() * 1e3;
+        out.into_iter()
+            .map(|g| {
+                g.map(|mut g| {
+                    g.timings.decode_ms = total_ms - g.timings.vision_ms - g.timings.prefill_ms;
+                    g
                 })
-                .collect();
-            let tables = text
-                .rope_tables(&[pos.clone(), pos.clone(), pos])
-                .map_err(cerr)?;
-            let row_pads: Vec<usize> = rows.iter().map(|&s| pads[s]).collect();
-            // None for one token per row without padding (always for a batch of one): the
-            // step sees the whole cache; several tokens get the causal mask.
-            let mask = text.attention_mask(&row_pads, len, past).map_err(cerr)?;
-            let x = text
-                .embed(&toks)
-                .and_then(|e| e.reshape((n, len, e.dim(1)?)))
-                .map_err(cerr)?;
-            let h = net
-                .forward(&x, &tables, mask.as_ref(), &mut cache)
-                .map_err(cerr)?;
-            let last = h.narrow(1, len - 1, 1).map_err(cerr)?;
-            logits = net
-                .logits(&last)
-                .and_then(|l| l.reshape((n, vocab)))
-                .map_err(cerr)?;
-            for &s in &rows {
-                decode_steps[s] += 1;
-            }
-        }
-        let decode_ms = t2.elapsed().as_secs_f64() * 1e3;
-        let mut out = Vec::with_capacity(b);
-        for (s, p) in prompts.iter().enumerate() {
-            let text = self
-                .tokenizer
-                .decode(&generated[s], true)
-                .map_err(|e| Error::Planner(format!("tokenizer decode: {e}")))?;
-            out.push(Generation {
-                token_ids: std::mem::take(&mut generated[s]),
-                text,
-                prompt_token_ids: p.input_ids.clone(),
-                first_logits: std::mem::take(&mut first_logits[s]),
-                step_logits: std::mem::take(&mut step_logits[s]),
-                stopped: stopped[s],
-                decode_steps: decode_steps[s],
-                forced_tokens: forced_tokens[s],
-                timings: Timings {
-                    vision_ms,
-                    prefill_ms,
-                    decode_ms,
-                    tokenize_ms: 0.0,
-                },
-            });
-        }
-        Ok(out)
+                .ok_or_else(|| Error::Internal("a sequence never finished".into()))
+            })
+            .collect()
+    }
+}
+
+/// A borrowed processor, owned by the batch for the duration of a static generation.
+struct Borrowed<'x>(&'x mut dyn LogitsProcessor);
+
+impl LogitsProcessor for Borrowed<'_> {
+    fn process(&mut self, generated: &[u32], logits: &mut [f32]) {
+        self.0.process(generated, logits)
+    }
+
+    fn allowed(&mut self, generated: &[u32]) -> Option<Allowed<'_>> {
+        self.0.allowed(generated)
     }
 }
 

@@ -32,6 +32,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 
 pub use decode::PickPath;
+pub use generate::{Finished, Joining, RunningBatch};
 pub use generation::{Allowed, GenerateOptions, Generation, LogitsProcessor, Sampling, Timings};
 pub use processor::{ImageProcessor, PreprocessorConfig, ProcessedImage};
 

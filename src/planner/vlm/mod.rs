@@ -9,15 +9,20 @@ pub mod format;
 pub mod grammar;
 pub mod kinematics;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::planner::baseline::LaneFollow;
-use crate::planner::{ModelTimings, PlanInput, PlanOutput, Planner, PlannerInfo};
-use crate::runtime::{GenerateOptions, Generation, LogitsProcessor, PreparedPrompt, Qwen25VL};
+use crate::planner::{ModelTimings, PlanInput, PlanOutput, PlanSession, Planner, PlannerInfo};
+use crate::runtime::{
+    Finished, GenerateOptions, Generation, Joining, LogitsProcessor, PreparedPrompt, Qwen25VL,
+    RunningBatch,
+};
+use crate::scene::Scene;
 
 use config::VlmConfig;
-use grammar::WaypointGrammar;
+use grammar::{GrammarState, WaypointGrammar};
 
 /// A loaded VLM planner.
 pub struct VlmPlanner {
@@ -86,21 +91,15 @@ impl VlmPlanner {
 
     /// Turns a generation into the answer: parsed and kinematically sane, or the baseline
     /// with the reason. The timings include the prompt's preparation.
-    fn output(
-        &self,
-        input: &PlanInput<'_>,
-        prepared: &PreparedPrompt,
-        g: Generation,
-    ) -> PlanOutput {
+    fn output(&self, scene: &Scene, prepared: &PreparedPrompt, g: Generation) -> PlanOutput {
         let mut t = g.timings;
         prepared.add_timings_to(&mut t);
         let (trajectory, fallback) = match format::parse_waypoints(&g.text) {
-            Ok(t) => match kinematics::check(&t, input.scene.status.as_ref(), &self.cfg.kinematics)
-            {
+            Ok(t) => match kinematics::check(&t, scene.status.as_ref(), &self.cfg.kinematics) {
                 Ok(()) => (t, None),
-                Err(reason) => (LaneFollow::trajectory(input.scene), Some(reason)),
+                Err(reason) => (LaneFollow::trajectory(scene), Some(reason)),
             },
-            Err(e) => (LaneFollow::trajectory(input.scene), Some(e.to_string())),
+            Err(e) => (LaneFollow::trajectory(scene), Some(e.to_string())),
         };
         PlanOutput {
             trajectory,
@@ -126,11 +125,20 @@ impl VlmPlanner {
             .collect();
         // Jump-forward: the grammar forces about a fifth of the plan's tokens (the `,` after
         // an x, the `)` after a y, the `(` of the next waypoint, the closing `]`).
-        let opts = GenerateOptions {
+        self.model
+            .generate_prepared_batch(prepared, &self.options(), procs)
+    }
+
+    fn options(&self) -> GenerateOptions {
+        GenerateOptions {
             jump_forward: self.jump_forward,
             ..GenerateOptions::greedy(self.cfg.max_new_tokens)
-        };
-        self.model.generate_prepared_batch(prepared, &opts, procs)
+        }
+    }
+
+    fn prepare(&self, input: &PlanInput<'_>) -> Result<PreparedPrompt> {
+        let prompt = format::render_prompt(&self.cfg.prompt_template, input.scene);
+        self.model.prepare(input.image, &prompt)
     }
 }
 
@@ -161,8 +169,7 @@ impl Planner for VlmPlanner {
         let mut idx = Vec::new();
         let mut prepared = Vec::new();
         for (k, input) in inputs.iter().enumerate() {
-            let prompt = format::render_prompt(&self.cfg.prompt_template, input.scene);
-            match self.model.prepare(input.image, &prompt) {
+            match self.prepare(input) {
                 Ok(p) => {
                     idx.push(k);
                     prepared.push(p);
@@ -174,7 +181,7 @@ impl Planner for VlmPlanner {
         match self.generate(&refs) {
             Ok(gens) => {
                 for ((&k, p), g) in idx.iter().zip(&prepared).zip(gens) {
-                    out[k] = Some(Ok(self.output(&inputs[k], p, g)));
+                    out[k] = Some(Ok(self.output(inputs[k].scene, p, g)));
                 }
             }
             Err(e) if refs.len() > 1 => {
@@ -191,7 +198,7 @@ impl Planner for VlmPlanner {
                                     Error::Internal("a batch of one generated nothing".into())
                                 })
                             })
-                            .map(|g| self.output(&inputs[k], p, g)),
+                            .map(|g| self.output(inputs[k].scene, p, g)),
                     );
                 }
             }
@@ -204,5 +211,132 @@ impl Planner for VlmPlanner {
         out.into_iter()
             .map(|o| o.unwrap_or_else(|| Err(Error::Internal("frame not planned".into()))))
             .collect()
+    }
+
+    fn session(&self) -> Option<Box<dyn PlanSession + '_>> {
+        Some(Box::new(VlmSession {
+            planner: self,
+            batch: RunningBatch::new(&self.model, self.options()),
+            frames: HashMap::new(),
+        }))
+    }
+}
+
+/// What a frame in a [`VlmSession`] keeps until it is answered: its scene (for the kinematic
+/// check and the fallback) and its prompt (for the timings).
+struct Frame {
+    scene: Scene,
+    prompt: PreparedPrompt,
+}
+
+/// The VLM planner's running batch: grammar-constrained sequences joining and leaving one
+/// [`RunningBatch`].
+struct VlmSession<'p> {
+    planner: &'p VlmPlanner,
+    batch: RunningBatch<'p, u64, GrammarState<'p>>,
+    frames: HashMap<u64, Frame>,
+}
+
+impl VlmSession<'_> {
+    /// Answers the frames no longer in the batch (after a failed batch call) with `e`.
+    fn lost(&mut self, e: &Error, out: &mut Vec<(u64, Result<PlanOutput>)>) {
+        let live: std::collections::HashSet<u64> = self.batch.tags().copied().collect();
+        let gone: Vec<u64> = self
+            .frames
+            .keys()
+            .filter(|id| !live.contains(id))
+            .copied()
+            .collect();
+        for id in gone {
+            self.frames.remove(&id);
+            out.push((
+                id,
+                Err(Error::Planner(format!("the running batch failed: {e}"))),
+            ));
+        }
+    }
+
+    fn answer(&mut self, finished: Vec<Finished<u64>>, out: &mut Vec<(u64, Result<PlanOutput>)>) {
+        for f in finished {
+            match self.frames.remove(&f.tag) {
+                Some(fr) => out.push((
+                    f.tag,
+                    Ok(self.planner.output(&fr.scene, &fr.prompt, f.generation)),
+                )),
+                None => tracing::error!(id = f.tag, "a finished sequence without its frame"),
+            }
+        }
+    }
+}
+
+impl PlanSession for VlmSession<'_> {
+    fn join(&mut self, frames: Vec<(u64, PlanInput<'_>)>) -> Vec<(u64, Result<PlanOutput>)> {
+        let mut out = Vec::new();
+        let mut ids = Vec::with_capacity(frames.len());
+        for (id, input) in frames {
+            match self.planner.prepare(&input) {
+                Ok(prompt) => {
+                    self.frames.insert(
+                        id,
+                        Frame {
+                            scene: input.scene.clone(),
+                            prompt,
+                        },
+                    );
+                    ids.push(id);
+                }
+                Err(e) => out.push((id, Err(e))),
+            }
+        }
+        if ids.is_empty() {
+            return out;
+        }
+        let joining = ids
+            .iter()
+            .map(|id| Joining {
+                tag: *id,
+                prompt: &self.frames[id].prompt,
+                processor: Some(self.planner.grammar.start()),
+            })
+            .collect();
+        if let Err(e) = self.batch.join(joining) {
+            self.lost(&e, &mut out);
+        }
+        out
+    }
+
+    fn step(&mut self) -> Vec<(u64, Result<PlanOutput>)> {
+        let mut out = Vec::new();
+        match self.batch.step() {
+            Ok(finished) => self.answer(finished, &mut out),
+            Err(e) => self.lost(&e, &mut out),
+        }
+        out
+    }
+
+    fn remove(&mut self, ids: &[u64]) -> Vec<(u64, Result<PlanOutput>)> {
+        let mut out = Vec::new();
+        match self.batch.remove(|id| ids.contains(id)) {
+            Ok(gone) => {
+                for id in gone {
+                    self.frames.remove(&id);
+                }
+            }
+            Err(e) => {
+                for id in ids {
+                    self.frames.remove(id);
+                }
+                self.lost(&e, &mut out);
+            }
+        }
+        out
+    }
+
+    fn live(&self) -> usize {
+        self.batch.len()
+    }
+
+    fn last_step_tokens(&self) -> usize {
+        self.batch.last_step_tokens()
     }
 }
