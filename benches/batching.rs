@@ -22,7 +22,7 @@
 //! `--level-s` [5] and `--warmup-s` [1] (per closed-loop level), `--overload-s` [4],
 //! `--timeout-ms` [2000] (grpc-timeout of the overload requests), `--queue-capacity` [64],
 //! `--max-queue-delay-ms` [5], `--grid` [100], `--channels` [64], `--scenes` [16],
-//! `--json-out FILE`, `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
+//! `--json-out FILE`, `--only continuous,static,...` (a subset of the settings), `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
 //! --cpu-matmul amx-bf16`).
 //!
 //! Printed: per setting and concurrency, throughput (OK/s), p50 and p99 latency of OK
@@ -103,6 +103,8 @@ struct Args {
     channels: usize,
     scenes: usize,
     json_out: Option<PathBuf>,
+    /// Settings to run (all when empty).
+    only: Vec<String>,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -122,6 +124,7 @@ fn parse_args() -> anyhow::Result<Args> {
         channels: 64,
         scenes: 16,
         json_out: None,
+        only: Vec::new(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -151,6 +154,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--channels" => a.channels = val()?.parse()?,
             "--scenes" => a.scenes = val()?.parse()?,
             "--json-out" => a.json_out = Some(val()?.into()),
+            "--only" => a.only = val()?.split(',').map(|s| s.trim().to_string()).collect(),
             other => {
                 anyhow::bail!("unknown option {other} (see the header of benches/batching.rs)")
             }
@@ -259,6 +263,9 @@ async fn run(a: Args) -> anyhow::Result<()> {
         ("always-wait", 8, false, false),
         ("batching off", 1, true, false),
     ] {
+        if !a.only.is_empty() && !a.only.iter().any(|o| o == name) {
+            continue;
+        }
         let cfg = ServerConfig {
             grpc_addr: ([127, 0, 0, 1], 0).into(),
             metrics_addr: Some(([127, 0, 0, 1], 0).into()),

@@ -5,10 +5,13 @@
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
 //! - [`amx`]: the opt-in Intel AMX bf16 tile matmul of the many-row linears;
-//! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2).
+//! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
+//! - [`ragged`]: the decode attention of a running batch whose sequences keep their own
+//!   caches (continuous batching).
 //!
 //! Callers outside this module contain no `unsafe` for these kernels.
 
 pub mod amx;
 pub mod cpu;
 pub mod pca;
+pub mod ragged;

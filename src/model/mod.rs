@@ -27,7 +27,7 @@ use candle_nn::VarBuilder;
 
 pub use config::{Config, TextConfig, VisionConfig};
 pub use nn::Gelu;
-pub use text::{KvCache, RopeIndex, RopeTables, TextModel};
+pub use text::{KvCache, RopeIndex, RopeTables, SeqCache, TextModel};
 pub use vision::VisionModel;
 
 /// Qwen2.5-VL (transformers' `Qwen2_5_VLForConditionalGeneration`): the vision tower and the

@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 use super::config::{Config, TextConfig};
 use super::nn::{Linear, RmsNorm, activation, attend};
 use super::vision::apply_rope;
+use crate::kernels::ragged::{self, Heads, HostKv};
 
 /// 3-D (t, h, w) positions of a prompt, and the offset that decode steps add.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -177,85 +178,61 @@ impl KvCache {
         }
         Ok(())
     }
+}
 
-    /// Rows in the batch (0 before the first forward).
-    pub fn rows(&self) -> Result<usize> {
-        match self.layers.first().map(|l| l.k()).transpose()?.flatten() {
-            Some(k) => k.dim(0),
-            None => Ok(0),
-        }
-    }
+/// One sequence's key/value cache of all layers for ragged decoding
+/// ([`TextModel::forward_ragged`]): no padding, its own length, nothing shared with the other
+/// sequences of a running batch. Host buffers for the CPU f32 kernel
+/// ([`crate::kernels::ragged`]), else candle tensors `[1, kv_heads, len, head_dim]`.
+#[derive(Debug, Clone)]
+pub struct SeqCache {
+    layers: Vec<LayerKv>,
+}
 
-    /// Rebuilds every layer from `f(k, v)` (tensors `[b, kv_heads, len, d]`), with room for
-    /// `room` more tokens; `len` becomes the new length.
-    fn rebuild(
-        &mut self,
-        len: usize,
-        room: usize,
-        mut f: impl FnMut(&Tensor, &Tensor) -> Result<(Tensor, Tensor)>,
-    ) -> Result<()> {
-        for layer in &mut self.layers {
+#[derive(Debug, Clone)]
+enum LayerKv {
+    Host(HostKv),
+    Device(candle_nn::kv_cache::KvCache),
+}
+
+impl SeqCache {
+    /// Row `row` of a batched (prefill) cache without its first `pad` (left padding)
+    /// positions, with room for `room` more.
+    pub fn from_batch_row(cache: &KvCache, row: usize, pad: usize, room: usize) -> Result<Self> {
+        let len = cache.len().saturating_sub(pad);
+        let mut layers = Vec::with_capacity(cache.layers.len());
+        for layer in &cache.layers {
             let (Some(k), Some(v)) = (layer.k()?, layer.v()?) else {
-                continue;
+                candle_core::bail!("splitting an empty cache");
             };
-            let (k, v) = f(&k, &v)?;
-            let mut fresh = candle_nn::kv_cache::KvCache::new(2, (len + room).max(1));
-            fresh.append(&k.contiguous()?, &v.contiguous()?)?;
-            *layer = fresh;
+            let k = k.narrow(0, row, 1)?.narrow(2, pad, len)?.contiguous()?;
+            let v = v.narrow(0, row, 1)?.narrow(2, pad, len)?.contiguous()?;
+            let (_, kvh, _, d) = k.dims4()?;
+            let host = crate::kernels::cpu::cpu_kernels_apply(k.device().location(), k.dtype());
+            layers.push(if host {
+                let kf = k.flatten_all()?.to_vec1::<f32>()?;
+                let vf = v.flatten_all()?.to_vec1::<f32>()?;
+                LayerKv::Host(HostKv::from_heads(&kf, &vf, kvh, len, d, room))
+            } else {
+                let mut c = candle_nn::kv_cache::KvCache::new(2, (len + room).max(1));
+                c.append(&k, &v)?;
+                LayerKv::Device(c)
+            });
         }
-        self.len = len;
-        Ok(())
+        Ok(SeqCache { layers })
     }
 
-    /// Prepends `n` zero positions to every row: left padding, which the caller's attention
-    /// mask hides. Lets sequences of different lengths share one batch.
-    pub fn pad_front(&mut self, n: usize, room: usize) -> Result<()> {
-        if n == 0 || self.is_empty() {
-            return Ok(());
+    /// Positions cached (the sequence's tokens so far).
+    pub fn len(&self) -> usize {
+        match self.layers.first() {
+            Some(LayerKv::Host(h)) => h.len(),
+            Some(LayerKv::Device(c)) => c.current_seq_len(),
+            None => 0,
         }
-        let len = self.len + n;
-        self.rebuild(len, room, |k, v| {
-            let (b, h, _, d) = k.dims4()?;
-            let z = Tensor::zeros((b, h, n, d), k.dtype(), k.device())?;
-            Ok((Tensor::cat(&[&z, k], 2)?, Tensor::cat(&[&z, v], 2)?))
-        })
     }
 
-    /// Drops the first `n` positions of every row (padding every row has, once the sequences
-    /// that needed it have left).
-    pub fn trim_front(&mut self, n: usize, room: usize) -> Result<()> {
-        if n == 0 || self.is_empty() {
-            return Ok(());
-        }
-        if n > self.len {
-            candle_core::bail!("trimming {n} of {} cached positions", self.len);
-        }
-        let len = self.len - n;
-        self.rebuild(len, room, |k, v| {
-            Ok((k.narrow(2, n, len)?, v.narrow(2, n, len)?))
-        })
-    }
-
-    /// Appends the rows of `other` (a cache of the same length) after this cache's rows.
-    pub fn append_rows(&mut self, other: &KvCache, room: usize) -> Result<()> {
-        if other.len != self.len || other.layers.len() != self.layers.len() {
-            candle_core::bail!(
-                "appending a cache of {} positions to one of {}",
-                other.len,
-                self.len
-            );
-        }
-        let len = self.len;
-        let mut others = other.layers.iter();
-        self.rebuild(len, room, |k, v| {
-            let o = others.next().expect("same number of layers");
-            match (o.k()?, o.v()?) {
-                (Some(ok), Some(ov)) => {
-                    Ok((Tensor::cat(&[k, &ok], 0)?, Tensor::cat(&[v, &ov], 0)?))
-                }
-                _ => candle_core::bail!("appending an empty cache"),
-            }
-        })
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 }
 
@@ -445,6 +422,33 @@ impl TextModel {
         self.norm.forward(&x)
     }
 
+    /// The decoder over a ragged batch: `x` `[T, hidden]` holds the new tokens of every
+    /// sequence, sequence after sequence (`segs[s]` each), `rope` their `T` rows of
+    /// positions; each token sees its own sequence's cache and the new tokens before it.
+    /// Appends to `caches` (one per sequence) and returns the final-norm hidden states
+    /// `[T, hidden]`. Nothing is padded and no two sequences share a tensor row.
+    pub fn forward_ragged(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        segs: &[usize],
+        caches: &mut [&mut SeqCache],
+    ) -> Result<Tensor> {
+        if caches.len() != segs.len() {
+            candle_core::bail!("{} caches for {} sequences", caches.len(), segs.len());
+        }
+        let mut x = x.to_dtype(self.dtype)?;
+        for (li, layer) in self.layers.iter().enumerate() {
+            let h = layer.input_layernorm.forward(&x)?;
+            let mut kvs: Vec<&mut LayerKv> = caches.iter_mut().map(|c| &mut c.layers[li]).collect();
+            let a = layer.self_attn.forward_ragged(&h, rope, segs, &mut kvs)?;
+            x = (x + a)?;
+            let h = layer.post_attention_layernorm.forward(&x)?;
+            x = (x + layer.mlp.forward(&h)?)?;
+        }
+        self.norm.forward(&x)
+    }
+
     /// LM-head logits (f32) of hidden states `[.., hidden]`.
     pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
         let dims = h.dims().to_vec();
@@ -498,6 +502,91 @@ impl Attention {
             .reshape((b, h, len, d))?
             .transpose(1, 2)?
             .reshape((b, len, h * d))?;
+        self.o_proj.forward(&o)
+    }
+}
+
+impl Attention {
+    /// [`TextModel::forward_ragged`]'s attention: `x` `[T, hidden]`, one cache per sequence.
+    fn forward_ragged(
+        &self,
+        x: &Tensor,
+        rope: &RopeTables,
+        segs: &[usize],
+        kvs: &mut [&mut LayerKv],
+    ) -> Result<Tensor> {
+        let (h, kvh, d) = (self.heads, self.kv_heads, self.head_dim);
+        let total = x.dim(0)?;
+        let qkv = self.qkv.forward(x)?;
+        let scale = 1.0 / (d as f64).sqrt();
+        let mut host: Vec<&mut HostKv> = Vec::with_capacity(kvs.len());
+        for kv in kvs.iter_mut() {
+            if let LayerKv::Host(hk) = &mut **kv {
+                host.push(hk);
+            }
+        }
+        let cpu =
+            |t: &Tensor| crate::kernels::cpu::cpu_kernels_apply(t.device().location(), t.dtype());
+        if host.len() == segs.len() && cpu(&qkv) && cpu(&rope.cos) {
+            let heads = Heads {
+                heads: h,
+                kv_heads: kvh,
+                head_dim: d,
+                scale: scale as f32,
+            };
+            let cos = rope.cos.contiguous()?;
+            let sin = rope.sin.contiguous()?;
+            let out = crate::kernels::cpu::cpu_f32_slice(&qkv, |q| {
+                crate::kernels::cpu::cpu_f32_slice(&cos, |c| {
+                    crate::kernels::cpu::cpu_f32_slice(&sin, |s| {
+                        ragged::attend(q, c, s, segs, &mut host, heads)
+                    })
+                })
+            })
+            .flatten()
+            .flatten();
+            if let Some(o) = out {
+                let o = Tensor::from_vec(o, (total, h * d), x.device())?;
+                return self.o_proj.forward(&o);
+            }
+            candle_core::bail!("ragged attention: non-contiguous inputs");
+        }
+        drop(host);
+        // Any other device or dtype: the same computation with candle ops, sequence by
+        // sequence.
+        let g = h / kvh;
+        let mut outs = Vec::with_capacity(segs.len());
+        let mut off = 0;
+        for (kv, &n) in kvs.iter_mut().zip(segs) {
+            let LayerKv::Device(cache) = &mut **kv else {
+                candle_core::bail!("a host cache on the device path");
+            };
+            let part = qkv.narrow(0, off, n)?.reshape((1, n, h + 2 * kvh, d))?;
+            let q = part.narrow(2, 0, h)?.transpose(1, 2)?.contiguous()?;
+            let k = part.narrow(2, h, kvh)?.transpose(1, 2)?.contiguous()?;
+            let v = part
+                .narrow(2, h + kvh, kvh)?
+                .transpose(1, 2)?
+                .contiguous()?;
+            let tables = RopeTables {
+                cos: rope.cos.narrow(0, off, n)?,
+                sin: rope.sin.narrow(0, off, n)?,
+            };
+            let q = rope_flat(&q, &tables)?;
+            let k = rope_flat(&k, &tables)?;
+            let (k, v) = cache.append(&k, &v)?;
+            let past = k.dim(2)? - n;
+            let mask = attention_mask(&[0], n, past, g, x.device())?;
+            let q = q.reshape((1, kvh, g * n, d))?;
+            let o = attend(&q, &k.transpose(2, 3)?, &v, scale, mask.as_ref())?;
+            outs.push(
+                o.reshape((1, h, n, d))?
+                    .transpose(1, 2)?
+                    .reshape((n, h * d))?,
+            );
+            off += n;
+        }
+        let o = Tensor::cat(&outs, 0)?;
         self.o_proj.forward(&o)
     }
 }

@@ -1,19 +1,20 @@
 //! The generation loop, as a batch that sequences join and leave between decoder steps
 //! (iteration-level scheduling, as in Orca / vLLM / text-generation-inference).
 //!
-//! [`RunningBatch`] holds the live sequences: one KV-cache row each, left-padded to a common
-//! length (the attention mask hides the padding), each with its own M-RoPE offset, logits
-//! processor (grammar state), sampler and counters. [`RunningBatch::join`] runs the vision
-//! tower and one left-padded prefill for newly arrived prompts and appends their rows;
-//! [`RunningBatch::step`] picks one token per live sequence, retires the finished ones (their
-//! rows leave the cache at once) and runs one decoder forward for the rest.
+//! [`RunningBatch`] holds the live sequences, each with its own KV cache ([`SeqCache`]: no
+//! padding, nothing shared), M-RoPE offset, logits processor (grammar state), sampler and
+//! counters. [`RunningBatch::join`] runs the vision tower and one left-padded prefill for
+//! newly arrived prompts and splits the result into their own caches;
+//! [`RunningBatch::step`] picks one token per live sequence (plus, with jump-forward, the
+//! tokens its grammar forces after it), retires the finished ones (dropping their caches;
+//! nobody else is copied) and runs one ragged decoder forward
+//! ([`crate::model::TextModel::forward_ragged`]) over every live sequence's new tokens.
 //! [`Qwen25VL::generate_prepared_batch`] is the static case: everyone joins, then steps until
-//! all are done. A batch of one has no padding, so no mask at decode steps: exactly the tokens
-//! and the cost of a dedicated single-sequence loop.
+//! all are done.
 //!
-//! A sequence's tokens do not depend on who else is in the batch: the decode kernels compute
-//! every row as they would alone and padding contributes exact zeros (tested on the f32 path:
-//! `tests/batch_parity.rs`).
+//! A sequence's tokens do not depend on who else is in the batch: every row of the linears
+//! is computed as it would be alone and attention only ever reads the sequence's own cache
+//! (tested on the f32 path: `tests/batch_parity.rs`).
 
 use std::time::Instant;
 
@@ -23,11 +24,11 @@ use super::decode;
 use super::generation::{Allowed, Generation, LogitsProcessor, Sampler, Sampling, Timings};
 use super::loader::cerr;
 use super::{GenerateOptions, PreparedPrompt, ProcessedImage, Qwen25VL};
-use crate::model::KvCache;
+use crate::model::SeqCache;
 use crate::{Error, Result};
 
-/// Room (tokens) left in the cache when it is rebuilt, so that the next decode steps append
-/// without growing it.
+/// Room (tokens) a sequence's cache gets beyond its prompt when it joins (it grows when
+/// needed).
 const CACHE_ROOM: usize = 128;
 
 /// A prompt joining a [`RunningBatch`], with the caller's tag for it.
@@ -47,9 +48,7 @@ pub struct Finished<T> {
 /// reads.
 struct Seq<T> {
     tag: T,
-    /// Left padding of its cache row.
-    pad: usize,
-    /// M-RoPE position of a text token = cache index - pad + delta.
+    /// M-RoPE position of a text token = its index in the sequence + delta.
     delta: i64,
     prompt_ids: Vec<u32>,
     first_logits: Vec<f32>,
@@ -63,13 +62,14 @@ struct Seq<T> {
 }
 
 /// The live sequences of a continuously batched generation (see the module docs). Row `i`
-/// of the cache and of the pending logits is sequence `i`.
+/// of the pending logits is sequence `i`.
 pub struct RunningBatch<'m, T, P> {
     model: &'m Qwen25VL,
     opts: GenerateOptions,
     stops: Vec<u32>,
     jump: bool,
-    cache: Option<KvCache>,
+    /// One per live sequence.
+    caches: Vec<SeqCache>,
     /// `[rows, vocab]`: each live sequence's next-token logits.
     logits: Option<Tensor>,
     seqs: Vec<Seq<T>>,
@@ -96,7 +96,7 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
             opts,
             stops,
             jump,
-            cache: None,
+            caches: Vec::new(),
             logits: None,
             seqs: Vec::new(),
             generated: Vec::new(),
@@ -116,9 +116,9 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         self.seqs.is_empty()
     }
 
-    /// Positions per cache row (the longest live sequence, padding included).
-    pub fn cache_len(&self) -> usize {
-        self.cache.as_ref().map_or(0, KvCache::len)
+    /// Tokens cached over all live sequences (what the batch holds in memory).
+    pub fn cached_tokens(&self) -> usize {
+        self.caches.iter().map(SeqCache::len).sum()
     }
 
     /// Tokens the last decoder step ran through the model (0 before the first).
@@ -132,10 +132,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
     }
 
     /// Adds prompts: one vision pass over their images, one left-padded prefill (per-sequence
-    /// M-RoPE positions, padding masked), then their cache rows are appended to the running
-    /// ones (whichever side is shorter is left-padded). Their first token is picked at the
-    /// next [`step`](Self::step). If the vision pass or the prefill fails, the batch is
-    /// unchanged; if merging the caches fails (out of memory), the batch is emptied.
+    /// M-RoPE positions, padding masked), split into one cache per sequence. Their first
+    /// token is picked at the next [`step`](Self::step). On error the batch is unchanged.
     pub fn join(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
         if joining.is_empty() {
             return Ok(());
@@ -201,50 +199,28 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         // The prompts' last rows, once per join (not per step).
         let first: Vec<Vec<f32>> = logits.to_vec2().map_err(cerr)?;
 
-        // Merge with the running rows: the shorter side is left-padded to the longer.
-        let (cache, logits) = match (self.cache.take(), self.logits.take()) {
-            (Some(mut run), Some(run_logits)) => {
-                let (p, q) = (run.len(), cache.len());
-                let merged = (|| -> candle_core::Result<(KvCache, Tensor)> {
-                    if p > q {
-                        cache.pad_front(p - q, CACHE_ROOM)?;
-                    } else if q > p {
-                        run.pad_front(q - p, CACHE_ROOM)?;
-                    }
-                    run.append_rows(&cache, CACHE_ROOM)?;
-                    Ok((run, Tensor::cat(&[&run_logits, &logits], 0)?))
-                })();
-                match merged {
-                    Ok(m) => {
-                        if q > p {
-                            self.seqs.iter_mut().for_each(|s| s.pad += q - p);
-                        } else {
-                            pads.iter_mut().for_each(|pad| *pad += p - q);
-                        }
-                        m
-                    }
-                    Err(e) => {
-                        // The running cache may be half rebuilt: nothing running survives a
-                        // failed merge (the caller sees the batch emptied).
-                        self.clear();
-                        return Err(cerr(e));
-                    }
+        let mut caches = Vec::with_capacity(b);
+        for (row, &pad) in pads.iter().enumerate() {
+            caches.push(SeqCache::from_batch_row(&cache, row, pad, CACHE_ROOM).map_err(cerr)?);
+        }
+        drop(cache);
+        let logits = match self.logits.take() {
+            Some(run) => match Tensor::cat(&[&run, &logits], 0) {
+                Ok(l) => l,
+                Err(e) => {
+                    self.logits = Some(run);
+                    return Err(cerr(e));
                 }
-            }
-            _ => (cache, logits),
+            },
+            None => logits,
         };
-        self.cache = Some(cache);
         self.logits = Some(logits);
+        self.caches.extend(caches);
         let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
         let now = Instant::now();
-        for ((j, (pad, delta)), first_logits) in joining
-            .into_iter()
-            .zip(pads.into_iter().zip(deltas))
-            .zip(first)
-        {
+        for ((j, delta), first_logits) in joining.into_iter().zip(deltas).zip(first) {
             self.seqs.push(Seq {
                 tag: j.tag,
-                pad,
                 delta,
                 prompt_ids: j.prompt.input_ids.clone(),
                 first_logits,
@@ -263,9 +239,9 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         Ok(())
     }
 
-    /// One iteration: picks each live sequence's next token (and, with jump-forward and one
-    /// live sequence, the tokens its grammar forces after it), retires the sequences that
-    /// finished and runs one decoder forward for the others. Returns the finished ones.
+    /// One iteration: picks each live sequence's next token (and, with jump-forward, the
+    /// tokens its grammar forces after it), retires the sequences that finished and runs one
+    /// ragged decoder forward for the others. Returns the finished ones.
     ///
     /// On error every live sequence is lost (the batch is emptied); the caller answers them.
     pub fn step(&mut self) -> Result<Vec<Finished<T>>> {
@@ -284,7 +260,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         }
         let max_new = self.opts.max_new_tokens;
         let mut done = vec![max_new == 0; n];
-        let mut feed: Vec<u32> = Vec::new();
+        // Per row: the tokens its next forward runs (the picked one, then any forced ones).
+        let mut feed: Vec<Vec<u32>> = vec![Vec::new(); n];
         if max_new > 0 {
             let logits = self
                 .logits
@@ -311,29 +288,31 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
             drop(procs);
             for (s, tok) in toks.into_iter().enumerate() {
                 self.generated[s].push(tok);
+                feed[s].push(tok);
                 (done[s], self.seqs[s].stopped) = ends(&self.generated[s], &self.stops, max_new);
-            }
-            if self.jump && n == 1 && !done[0] {
-                feed.push(self.generated[0].last().copied().unwrap_or(0));
-                while !done[0] {
-                    let Some(p) = self.processors[0].as_mut() else {
+                // Jump-forward: tokens the grammar forces ride along in the same forward.
+                while self.jump && !done[s] {
+                    let Some(p) = self.processors[s].as_mut() else {
                         break;
                     };
-                    let forced = match p.allowed(&self.generated[0]) {
+                    let forced = match p.allowed(&self.generated[s]) {
                         Some(Allowed::Only(&[t])) => t,
                         _ => break,
                     };
-                    self.generated[0].push(forced);
-                    self.seqs[0].forced_tokens += 1;
-                    feed.push(forced);
-                    (done[0], self.seqs[0].stopped) =
-                        ends(&self.generated[0], &self.stops, max_new);
-                }
-                if done[0] {
-                    feed.clear();
+                    self.generated[s].push(forced);
+                    self.seqs[s].forced_tokens += 1;
+                    feed[s].push(forced);
+                    (done[s], self.seqs[s].stopped) =
+                        ends(&self.generated[s], &self.stops, max_new);
                 }
             }
         }
+        let feed: Vec<Vec<u32>> = feed
+            .into_iter()
+            .zip(&done)
+            .filter(|(_, d)| !**d)
+            .map(|(f, _)| f)
+            .collect();
         let finished = self.retire(&done)?;
         if self.seqs.is_empty() {
             return Ok(finished);
@@ -369,7 +348,7 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
 
     /// Drops every live sequence (after an error).
     fn clear(&mut self) {
-        self.cache = None;
+        self.caches.clear();
         self.logits = None;
         self.seqs.clear();
         self.generated.clear();
@@ -414,23 +393,24 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         Ok(out)
     }
 
-    /// Takes the marked rows out of the cache and the per-sequence vectors (the pending
-    /// logits are the caller's business), then drops the padding every remaining row has.
+    /// Takes the marked sequences out (their caches are dropped; the pending logits are the
+    /// caller's business).
     #[allow(clippy::type_complexity)]
     fn retire_rows(&mut self, gone: &[bool]) -> Result<Vec<(Seq<T>, Vec<u32>, Vec<Vec<f32>>)>> {
-        let keep: Vec<usize> = (0..gone.len()).filter(|&i| !gone[i]).collect();
         let mut out = Vec::new();
         let seqs = std::mem::take(&mut self.seqs);
         let generated = std::mem::take(&mut self.generated);
         let processors = std::mem::take(&mut self.processors);
         let samplers = std::mem::take(&mut self.samplers);
         let step_logits = std::mem::take(&mut self.step_logits);
-        for (i, ((((s, g), p), sm), sl)) in seqs
+        let caches = std::mem::take(&mut self.caches);
+        for (i, (((((s, g), p), sm), sl), c)) in seqs
             .into_iter()
             .zip(generated)
             .zip(processors)
             .zip(samplers)
             .zip(step_logits)
+            .zip(caches)
             .enumerate()
         {
             if gone[i] {
@@ -441,76 +421,52 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                 self.processors.push(p);
                 self.samplers.push(sm);
                 self.step_logits.push(sl);
+                self.caches.push(c);
             }
         }
-        if keep.is_empty() {
-            self.cache = None;
+        if self.seqs.is_empty() {
             self.logits = None;
-            return Ok(out);
-        }
-        let compact = (|| -> candle_core::Result<()> {
-            let Some(cache) = self.cache.as_mut() else {
-                return Ok(());
-            };
-            cache.retain_rows(&keep)?;
-            let common = self.seqs.iter().map(|s| s.pad).min().unwrap_or(0);
-            if common > 0 {
-                cache.trim_front(common, CACHE_ROOM)?;
-                self.seqs.iter_mut().for_each(|s| s.pad -= common);
-            }
-            Ok(())
-        })();
-        if let Err(e) = compact {
-            self.clear();
-            return Err(cerr(e));
         }
         Ok(out)
     }
 
-    /// One decoder forward: one token per row (its last), or (one row, jump-forward) the
-    /// tokens in `feed`; leaves the next logits.
-    fn forward(&mut self, feed: Vec<u32>) -> Result<()> {
+    /// One ragged decoder forward over every live sequence's new tokens in `feed` (one row
+    /// each, in batch order); leaves the next logits (of each sequence's last token).
+    fn forward(&mut self, feed: Vec<Vec<u32>>) -> Result<()> {
         let net = &self.model.model;
         let text = &net.language_model;
         let vocab = self.model.config().text.vocab_size;
         let n = self.seqs.len();
-        let cache = self
-            .cache
-            .as_mut()
-            .ok_or_else(|| Error::Internal("a live batch without a cache".into()))?;
-        let past = cache.len();
-        let toks: Vec<u32> = if feed.is_empty() {
-            self.generated
-                .iter()
-                .map(|g| g.last().copied().unwrap_or(0))
-                .collect()
-        } else {
-            feed
-        };
-        let len = toks.len() / n;
-        let pos: Vec<i64> = self
-            .seqs
-            .iter()
-            .flat_map(|s| {
-                let p0 = (past - s.pad) as i64 + s.delta;
-                (0..len as i64).map(move |i| p0 + i)
-            })
-            .collect();
+        if feed.len() != n || feed.iter().any(Vec::is_empty) {
+            return Err(Error::Internal(
+                "a decode step without a token per sequence".into(),
+            ));
+        }
+        let segs: Vec<usize> = feed.iter().map(Vec::len).collect();
+        let mut pos: Vec<i64> = Vec::with_capacity(segs.iter().sum());
+        for ((s, c), &len) in self.seqs.iter().zip(&self.caches).zip(&segs) {
+            let p0 = c.len() as i64 + s.delta;
+            pos.extend((0..len as i64).map(|i| p0 + i));
+        }
+        let toks: Vec<u32> = feed.into_iter().flatten().collect();
         let tables = text
             .rope_tables(&[pos.clone(), pos.clone(), pos])
             .map_err(cerr)?;
-        let pads: Vec<usize> = self.seqs.iter().map(|s| s.pad).collect();
-        // None for one token per row without padding (always for a batch of one): the step
-        // sees the whole cache; several tokens get the causal mask.
-        let mask = text.attention_mask(&pads, len, past).map_err(cerr)?;
-        let x = text
-            .embed(&toks)
-            .and_then(|e| e.reshape((n, len, e.dim(1)?)))
+        let x = text.embed(&toks).map_err(cerr)?;
+        let mut caches: Vec<&mut SeqCache> = self.caches.iter_mut().collect();
+        let h = text
+            .forward_ragged(&x, &tables, &segs, &mut caches)
             .map_err(cerr)?;
-        let h = net
-            .forward(&x, &tables, mask.as_ref(), cache)
+        let last: Vec<u32> = segs
+            .iter()
+            .scan(0u32, |end, &len| {
+                *end += len as u32;
+                Some(*end - 1)
+            })
+            .collect();
+        let last = Tensor::new(last.as_slice(), h.device())
+            .and_then(|i| h.index_select(&i, 0))
             .map_err(cerr)?;
-        let last = h.narrow(1, len - 1, 1).map_err(cerr)?;
         self.logits = Some(
             net.logits(&last)
                 .and_then(|l| l.reshape((n, vocab)))

@@ -63,8 +63,8 @@ pub struct GenerateOptions {
     /// ([`LogitsProcessor::allowed`] = one id) is appended without a sampling step and goes
     /// through the decoder together with the token before it, one forward for several tokens.
     /// The same tokens as without it (a forced token is the only one the step could choose);
-    /// applied while one sequence is generating, under greedy decoding, without
-    /// `return_step_logits`.
+    /// applied to every sequence of a batch (each feeds its own number of tokens), under
+    /// greedy decoding, without `return_step_logits`.
     pub jump_forward: bool,
 }
 
