@@ -8,8 +8,13 @@ use candle_core::Device;
 use candle_core::{DType, DeviceLocation, Result, Storage, Tensor};
 use rayon::prelude::*;
 
-/// Largest number of activation rows the small-batch kernel is used for.
+/// Largest number of activation rows the small-batch kernel takes in one pass.
 pub const MAX_ROWS: usize = 8;
+
+/// Largest number of rows [`small_matmul_t`] takes, in passes of at most [`MAX_ROWS`] (a
+/// ragged decode step of 8 sequences with jump-forward runs 8-24 rows; gemm's small-m path
+/// is several times slower there, and each row comes out as it would alone).
+pub const MAX_CHUNKED_ROWS: usize = 32;
 
 #[inline]
 fn dot_scalar(a: &[f32], b: &[f32]) -> f32 {
@@ -554,20 +559,35 @@ pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Optio
 }
 
 /// `x [rows, k] @ w[n, k]^T + bias` with the fast kernel when it applies (CPU, f32,
-/// contiguous, few rows); `None` otherwise.
+/// contiguous, at most [`MAX_CHUNKED_ROWS`] rows); `None` otherwise.
 pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
     let (rows, k) = x.dims2()?;
-    if rows > MAX_ROWS || !all_cpu_f32(&[x, w]) || bias.is_some_and(|b| !all_cpu_f32(&[b])) {
+    if rows > MAX_CHUNKED_ROWS || !all_cpu_f32(&[x, w]) || bias.is_some_and(|b| !all_cpu_f32(&[b]))
+    {
         return Ok(None);
     }
     let (n, k2) = w.dims2()?;
     if k != k2 {
         return Ok(None);
     }
+    // Passes of at most MAX_ROWS rows, as even as possible (11 rows: 6 + 5).
+    let passes = rows.div_ceil(MAX_ROWS).max(1);
+    let per = rows.div_ceil(passes).max(1);
+    let run = |xs: &[f32], ws: &[f32], bs: Option<&[f32]>| {
+        let mut out = Vec::with_capacity(rows * n);
+        for (i, part) in xs.chunks(per * k).enumerate() {
+            let r = part.len() / k.max(1);
+            if r == 0 && i > 0 {
+                break;
+            }
+            out.extend(matvec_rows(part, ws, bs, r, k, n));
+        }
+        out
+    };
     let out = cpu_f32_slice(x, |xs| {
         cpu_f32_slice(w, |ws| match bias {
-            None => Some(matvec_rows(xs, ws, None, rows, k, n)),
-            Some(b) => cpu_f32_slice(b, |bs| matvec_rows(xs, ws, Some(bs), rows, k, n)),
+            None => Some(run(xs, ws, None)),
+            Some(b) => cpu_f32_slice(b, |bs| run(xs, ws, Some(bs))),
         })
         .flatten()
     })
@@ -732,7 +752,14 @@ mod tests {
             (5, 1031, 17),
         ]
         .into_iter()
-        .chain((1..=MAX_ROWS).flat_map(|r| [(r, 1031, 11), (r, 48, 7), (r, 520, 301)]));
+        .chain((1..=MAX_ROWS).flat_map(|r| [(r, 1031, 11), (r, 48, 7), (r, 520, 301)]))
+        // Several passes of at most MAX_ROWS rows.
+        .chain([
+            (9, 64, 37),
+            (11, 520, 31),
+            (17, 48, 7),
+            (MAX_CHUNKED_ROWS, 256, 64),
+        ]);
         for (rows, k, n) in shapes {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
             let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
@@ -745,6 +772,45 @@ mod tests {
             let got = small_matmul_t(&x, &w, Some(&b)).unwrap().unwrap();
             let d = max_abs_diff(&want, &got);
             assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
+        }
+    }
+
+    /// A row's result hardly depends on the rows computed with it (a sequence's logits do not
+    /// depend on its batch beyond rounding): alone and in 2..=32-row calls it agrees to f32
+    /// rounding of a 264-term dot product (the one-row and the packed kernels sum in
+    /// different orders).
+    #[test]
+    fn each_row_comes_out_as_it_would_alone() {
+        let dev = Device::Cpu;
+        let (k, n) = (264, 77);
+        let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (MAX_CHUNKED_ROWS, k), &dev).unwrap();
+        let alone: Vec<Vec<f32>> = (0..MAX_CHUNKED_ROWS)
+            .map(|r| {
+                let xr = x.narrow(0, r, 1).unwrap();
+                small_matmul_t(&xr, &w, None)
+                    .unwrap()
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            })
+            .collect();
+        for rows in [2, 5, 8, 9, 13, 24, MAX_CHUNKED_ROWS] {
+            let got: Vec<Vec<f32>> = small_matmul_t(&x.narrow(0, 0, rows).unwrap(), &w, None)
+                .unwrap()
+                .unwrap()
+                .to_vec2()
+                .unwrap();
+            for (r, g) in got.iter().enumerate() {
+                for (a, b) in g.iter().zip(&alone[r]) {
+                    assert!(
+                        (a - b).abs() <= 2e-5 * (1.0 + a.abs()),
+                        "row {r} of {rows}: {a} vs {b}"
+                    );
+                }
+            }
         }
     }
 

@@ -127,8 +127,9 @@ impl Module for Linear {
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.out_dim());
         // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
-        // and computes each row exactly as it would alone, so a sequence's logits do not depend
-        // on the batch it runs in; gemm's small-m path is several times slower here.
+        // and computes each row as it would alone (up to f32 rounding), so a sequence's
+        // logits do not depend on the batch it runs in; gemm's small-m path is several times
+        // slower here.
         if let Some(y) = crate::kernels::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())?
         {
             return y.reshape(out_dims);

@@ -19,7 +19,7 @@ use crate::runtime::{
     Finished, GenerateOptions, Generation, Joining, LogitsProcessor, PreparedPrompt, Qwen25VL,
     RunningBatch,
 };
-use crate::scene::Scene;
+use crate::scene::{EgoStatus, Scene, Trajectory};
 
 use config::VlmConfig;
 use grammar::{GrammarState, WaypointGrammar};
@@ -91,15 +91,15 @@ impl VlmPlanner {
 
     /// Turns a generation into the answer: parsed and kinematically sane, or the baseline
     /// with the reason. The timings include the prompt's preparation.
-    fn output(&self, scene: &Scene, prepared: &PreparedPrompt, g: Generation) -> PlanOutput {
+    fn output(&self, frame: &FrameFacts, prepared: &PreparedPrompt, g: Generation) -> PlanOutput {
         let mut t = g.timings;
         prepared.add_timings_to(&mut t);
         let (trajectory, fallback) = match format::parse_waypoints(&g.text) {
-            Ok(t) => match kinematics::check(&t, scene.status.as_ref(), &self.cfg.kinematics) {
+            Ok(t) => match kinematics::check(&t, frame.status.as_ref(), &self.cfg.kinematics) {
                 Ok(()) => (t, None),
-                Err(reason) => (LaneFollow::trajectory(scene), Some(reason)),
+                Err(reason) => (frame.lane_follow.clone(), Some(reason)),
             },
-            Err(e) => (LaneFollow::trajectory(scene), Some(e.to_string())),
+            Err(e) => (frame.lane_follow.clone(), Some(e.to_string())),
         };
         PlanOutput {
             trajectory,
@@ -181,7 +181,7 @@ impl Planner for VlmPlanner {
         match self.generate(&refs) {
             Ok(gens) => {
                 for ((&k, p), g) in idx.iter().zip(&prepared).zip(gens) {
-                    out[k] = Some(Ok(self.output(inputs[k].scene, p, g)));
+                    out[k] = Some(Ok(self.output(&FrameFacts::of(inputs[k].scene), p, g)));
                 }
             }
             Err(e) if refs.len() > 1 => {
@@ -198,7 +198,7 @@ impl Planner for VlmPlanner {
                                     Error::Internal("a batch of one generated nothing".into())
                                 })
                             })
-                            .map(|g| self.output(inputs[k].scene, p, g)),
+                            .map(|g| self.output(&FrameFacts::of(inputs[k].scene), p, g)),
                     );
                 }
             }
@@ -222,10 +222,26 @@ impl Planner for VlmPlanner {
     }
 }
 
-/// What a frame in a [`VlmSession`] keeps until it is answered: its scene (for the kinematic
-/// check and the fallback) and its prompt (for the timings).
+/// What turning a generation into a plan needs of its frame: the ego status (for the
+/// kinematic check) and the lane-follow baseline's trajectory (the fallback), so that a
+/// frame in a running batch does not keep its scene (the BEV tensor) alive.
+struct FrameFacts {
+    status: Option<EgoStatus>,
+    lane_follow: Trajectory,
+}
+
+impl FrameFacts {
+    fn of(scene: &Scene) -> Self {
+        FrameFacts {
+            status: scene.status.clone(),
+            lane_follow: LaneFollow::trajectory(scene),
+        }
+    }
+}
+
+/// What a frame in a [`VlmSession`] keeps until it is answered.
 struct Frame {
-    scene: Scene,
+    facts: FrameFacts,
     prompt: PreparedPrompt,
 }
 
@@ -261,7 +277,7 @@ impl VlmSession<'_> {
             match self.frames.remove(&f.tag) {
                 Some(fr) => out.push((
                     f.tag,
-                    Ok(self.planner.output(&fr.scene, &fr.prompt, f.generation)),
+                    Ok(self.planner.output(&fr.facts, &fr.prompt, f.generation)),
                 )),
                 None => tracing::error!(id = f.tag, "a finished sequence without its frame"),
             }
@@ -279,7 +295,7 @@ impl PlanSession for VlmSession<'_> {
                     self.frames.insert(
                         id,
                         Frame {
-                            scene: input.scene.clone(),
+                            facts: FrameFacts::of(input.scene),
                             prompt,
                         },
                     );
