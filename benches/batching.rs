@@ -431,6 +431,9 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 .collect();
             parts.push(format!("expired={}", report::fmt_num(d.expired)));
             parts.push(format!("cancelled={}", report::fmt_num(d.cancelled)));
+            for (reason, n) in &d.withdrawn {
+                parts.push(format!("withdrawn[{reason}]={}", report::fmt_num(*n)));
+            }
             for (code, ms) in &d.refusal_p99_ms {
                 parts.push(format!("server-p99[{code}]={ms:.2}ms"));
             }

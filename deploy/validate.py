@@ -37,6 +37,7 @@ COUNTERS = {
     "bevvlm_fallback_total": {"reason"},
     "bevvlm_deadline_cut_total": set(),
     "bevvlm_upload_timeouts_total": set(),
+    "bevvlm_withdrawn_total": {"reason"},
 }
 HISTOGRAMS = {
     "bevvlm_request_duration_seconds": {"method"},
@@ -45,12 +46,15 @@ HISTOGRAMS = {
     "bevvlm_batch_size": set(),
     "bevvlm_refusal_duration_seconds": {"code"},
     "bevvlm_time_to_first_token_seconds": set(),
+    "bevvlm_step_tokens": set(),
+    "bevvlm_request_decode_steps": set(),
 }
 GAUGES = {
     "bevvlm_queue_depth": set(),
     "bevvlm_model_info": {"model_id", "planner"},
     "bevvlm_ready": set(),
     "bevvlm_uploads_in_progress": set(),
+    "bevvlm_live_sequences": set(),
 }
 LABEL_VALUES = {
     "stage": {"decode", "pca", "render", "queue", "vision", "prefill", "decode_tokens", "plan"},
@@ -60,7 +64,8 @@ LABEL_VALUES = {
                "grpc.health.v1.Health/Check", "grpc.health.v1.Health/Watch", "other"},
 }
 REASON_VALUES = {
-    "bevvlm_rejected_total": {"queue_full", "connection_uploads", "deadline", "unavailable"}
+    "bevvlm_rejected_total": {"queue_full", "connection_uploads", "deadline", "unavailable"},
+    "bevvlm_withdrawn_total": {"expired", "cancelled"},
 }
 GRPC_CODES = {
     "OK", "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND",

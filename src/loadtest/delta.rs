@@ -37,6 +37,9 @@ pub struct ServerDelta {
     pub rejected: BTreeMap<String, f64>,
     pub expired: f64,
     pub cancelled: f64,
+    /// `bevvlm_withdrawn_total` by reason: sequences taken out of the running batch
+    /// (continuous batching) before they finished.
+    pub withdrawn: BTreeMap<String, f64>,
     /// Server-side p99 of `bevvlm_refusal_duration_seconds` by code (receipt to refusal), ms.
     pub refusal_p99_ms: BTreeMap<String, f64>,
     pub queue_depth_after: Option<f64>,
@@ -121,6 +124,10 @@ pub fn server_delta(before: &prom::Exposition, after: &prom::Exposition) -> Serv
         ),
         expired: counter("bevvlm_expired_total"),
         cancelled: counter("bevvlm_cancelled_total"),
+        withdrawn: delta_map(
+            after.by_label("bevvlm_withdrawn_total", "reason", &[]),
+            &before.by_label("bevvlm_withdrawn_total", "reason", &[]),
+        ),
         refusal_p99_ms: after
             .by_label("bevvlm_refusal_duration_seconds_count", "code", &[])
             .keys()

@@ -97,9 +97,9 @@ impl VlmPlanner {
         let (trajectory, fallback) = match format::parse_waypoints(&g.text) {
             Ok(t) => match kinematics::check(&t, frame.status.as_ref(), &self.cfg.kinematics) {
                 Ok(()) => (t, None),
-                Err(reason) => (frame.lane_follow.clone(), Some(reason)),
+                Err(reason) => (frame.lane_follow, Some(reason)),
             },
-            Err(e) => (frame.lane_follow.clone(), Some(e.to_string())),
+            Err(e) => (frame.lane_follow, Some(e.to_string())),
         };
         PlanOutput {
             trajectory,
@@ -233,7 +233,7 @@ struct FrameFacts {
 impl FrameFacts {
     fn of(scene: &Scene) -> Self {
         FrameFacts {
-            status: scene.status.clone(),
+            status: scene.status,
             lane_follow: LaneFollow::trajectory(scene),
         }
     }
