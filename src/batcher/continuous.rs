@@ -34,6 +34,10 @@ pub trait Stepper<J, R> {
     fn remove(&mut self, ids: &[u64]) -> Vec<(u64, R)>;
     /// Live jobs.
     fn live(&self) -> usize;
+    /// Tokens the live jobs hold in their caches (for [`super::BatcherConfig::max_batch_tokens`]).
+    fn cached_tokens(&self) -> usize {
+        0
+    }
 }
 
 /// A job in the running batch.
@@ -68,7 +72,15 @@ impl<J, R> Driver<J, R> {
                 let now = Instant::now();
                 prune(&mut q, &sh.metrics, now, sh.budget_needed(0));
                 let running = st.live();
-                let free = cfg.max_batch_size.saturating_sub(running);
+                let mut free = cfg.max_batch_size.saturating_sub(running);
+                // The token budget: nobody joins a batch whose caches already hold it (a
+                // sequence that joins may still grow past it, by at most one plan).
+                if cfg.max_batch_tokens > 0
+                    && running > 0
+                    && st.cached_tokens() >= cfg.max_batch_tokens
+                {
+                    free = 0;
+                }
                 let mut wake_at = None;
                 let mut joining = Vec::new();
                 if let (true, Some(t0)) = (free > 0, oldest(&q)) {
@@ -276,9 +288,22 @@ mod tests {
         fn live(&self) -> usize {
             self.live.len()
         }
+
+        /// Ten prompt tokens plus one per step taken.
+        fn cached_tokens(&self) -> usize {
+            self.live.iter().map(|l| 10 + l.2.len()).sum()
+        }
     }
 
     fn start(max_batch: usize, step_ms: u64) -> (Batcher<u32, Vec<u32>>, Arc<Metrics>) {
+        start_with(max_batch, 0, step_ms)
+    }
+
+    fn start_with(
+        max_batch: usize,
+        max_tokens: usize,
+        step_ms: u64,
+    ) -> (Batcher<u32, Vec<u32>>, Arc<Metrics>) {
         let metrics = Arc::new(Metrics::new());
         let cfg = BatcherConfig {
             max_batch_size: max_batch,
@@ -287,6 +312,7 @@ mod tests {
             deadline_margin: Duration::from_millis(2),
             eager: true,
             continuous: true,
+            max_batch_tokens: max_tokens,
         };
         let log = Arc::new(Mutex::new(Vec::new()));
         let b = Batcher::spawn_continuous(cfg, metrics.clone(), move |driver| {
@@ -347,6 +373,21 @@ mod tests {
         }
         let h = m.batch_size.get_sample_sum() / m.batch_size.get_sample_count() as f64;
         assert!(h <= 2.0, "mean live sequences per step {h}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_token_budget_holds_back_joiners_until_it_frees() {
+        // The first job holds 10 + its steps; with a budget of 15 the second may join only
+        // while the first holds fewer than 15 tokens, i.e. during its first 5 steps.
+        let (b, _m) = start_with(8, 15, 2);
+        let first = b.enqueue(30, Priority::Normal, None, None).unwrap();
+        tokio::time::sleep(Duration::from_millis(40)).await;
+        let second = b.enqueue(3, Priority::Normal, None, None).unwrap();
+        let first = first.wait().await.unwrap();
+        let second = second.wait().await.unwrap();
+        // It ran after the first finished, alone.
+        assert_eq!(second.batch_size, 1);
+        assert!(second.result[0] > *first.result.last().unwrap());
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -48,6 +48,9 @@ pub struct BatcherConfig {
     /// Continuous batching where the planner supports it ([`continuous`]): requests join
     /// the running batch between decoder steps instead of waiting for it to finish.
     pub continuous: bool,
+    /// Continuous batching: no new sequence joins while the live ones hold this many tokens
+    /// in their KV caches (0 = no limit; `max_batch_size` still bounds the sequences).
+    pub max_batch_tokens: usize,
 }
 
 impl Default for BatcherConfig {
@@ -59,6 +62,7 @@ impl Default for BatcherConfig {
             deadline_margin: Duration::from_millis(25),
             eager: true,
             continuous: true,
+            max_batch_tokens: 0,
         }
     }
 }
@@ -550,6 +554,7 @@ mod tests {
             deadline_margin: Duration::from_millis(2),
             eager: false,
             continuous: false,
+            max_batch_tokens: 0,
         }
     }
 

@@ -101,6 +101,10 @@ pub struct PlannerArgs {
     /// steps); planners without step-wise decoding always run static batches.
     #[arg(long, env = "BEVVLM_STATIC_BATCHING")]
     pub static_batching: bool,
+    /// Continuous batching: no new request joins while the running sequences hold this many
+    /// tokens in their KV caches (0 = no limit; `--max-batch-size` bounds the sequences).
+    #[arg(long, env = "BEVVLM_MAX_BATCH_TOKENS", default_value_t = 0)]
+    pub max_batch_tokens: usize,
     /// Longest the oldest queued request waits for a fuller batch, milliseconds.
     #[arg(long, env = "BEVVLM_MAX_QUEUE_DELAY_MS", default_value_t = 5)]
     pub max_queue_delay_ms: u64,
@@ -215,6 +219,7 @@ impl PlannerArgs {
                 max_queue_delay: Duration::from_millis(self.max_queue_delay_ms),
                 queue_capacity: self.queue_capacity.max(1),
                 continuous: !self.static_batching,
+                max_batch_tokens: self.max_batch_tokens,
                 ..Default::default()
             },
             compute_threads: self.compute_threads,

@@ -464,6 +464,10 @@ impl Stepper<Prepared, Planned> for SessionStepper<'_> {
     fn live(&self) -> usize {
         self.session.live()
     }
+
+    fn cached_tokens(&self) -> usize {
+        self.session.cached_tokens()
+    }
 }
 
 #[cfg(test)]

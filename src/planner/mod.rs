@@ -95,6 +95,11 @@ pub trait PlanSession: Send {
     /// Frames in the batch.
     fn live(&self) -> usize;
 
+    /// Tokens the frames hold in their KV caches.
+    fn cached_tokens(&self) -> usize {
+        0
+    }
+
     /// Tokens the last step ran through the model.
     fn last_step_tokens(&self) -> usize;
 }

@@ -352,6 +352,10 @@ impl PlanSession for VlmSession<'_> {
         self.batch.len()
     }
 
+    fn cached_tokens(&self) -> usize {
+        self.batch.cached_tokens()
+    }
+
     fn last_step_tokens(&self) -> usize {
         self.batch.last_step_tokens()
     }
