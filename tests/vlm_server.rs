@@ -77,3 +77,73 @@ async fn vlm_planner_serves_grammar_valid_plans() {
     );
     h.shutdown().await.unwrap();
 }
+
+/// Continuous batching through the real server: concurrent requests share the running decode
+/// batch (more than one live sequence per step) and each gets exactly the plan it gets alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_requests_share_the_running_batch_and_plan_as_alone() {
+    let planner = VlmPlanner::load(
+        &fixture(),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .expect("fixture loads");
+    let mut cfg = common::loopback_config();
+    cfg.render.image_size = planner.config().image_size;
+    assert!(
+        cfg.batching.continuous,
+        "continuous batching is the default"
+    );
+    let h = common::start_ready(cfg, Arc::new(planner)).await;
+    let connect = || async {
+        PlannerClient::connect(format!("http://{}", h.grpc_addr))
+            .await
+            .unwrap()
+            .max_encoding_message_size(64 << 20)
+    };
+    let synth = bevvlm::synth::SynthConfig {
+        grid: 100,
+        cell_m: 1.0,
+        ..Default::default()
+    };
+    let requests: Vec<_> = (0..6u64)
+        .map(|i| {
+            let kind = bevvlm::synth::ScenarioKind::ALL[i as usize % 3];
+            bevvlm::synth::generate(kind, 40 + i, &synth)
+                .request
+                .unwrap()
+        })
+        .collect();
+    let mut alone = Vec::new();
+    let mut c = connect().await;
+    for r in &requests {
+        alone.push(c.plan(r.clone()).await.expect("plan").into_inner());
+    }
+    let before = common::http_get(h.metrics_addr.unwrap(), "/metrics").await;
+    let mut tasks = Vec::new();
+    for (i, r) in requests.iter().enumerate() {
+        let mut c = connect().await;
+        let r = r.clone();
+        tasks.push(tokio::spawn(async move {
+            // Staggered: later ones join a batch that is already decoding.
+            tokio::time::sleep(std::time::Duration::from_millis(3 * i as u64)).await;
+            c.plan(r).await.expect("plan").into_inner()
+        }));
+    }
+    for (i, t) in tasks.into_iter().enumerate() {
+        let r = t.await.unwrap();
+        assert_eq!(r.generated_text, alone[i].generated_text, "request {i}");
+        assert_eq!(r.waypoints, alone[i].waypoints, "request {i}");
+    }
+    let after = common::http_get(h.metrics_addr.unwrap(), "/metrics").await;
+    let steps = common::metric(&after, "bevvlm_batch_size_count")
+        - common::metric(&before, "bevvlm_batch_size_count");
+    let rows = common::metric(&after, "bevvlm_batch_size_sum")
+        - common::metric(&before, "bevvlm_batch_size_sum");
+    assert!(
+        rows / steps > 1.2,
+        "{rows} sequence-steps in {steps} steps: the requests did not share the batch"
+    );
+    assert_eq!(common::metric(&after, "bevvlm_live_sequences"), 0.0);
+    h.shutdown().await.unwrap();
+}
