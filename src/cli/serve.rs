@@ -33,6 +33,8 @@ pub enum PlannerKind {
 /// How the VLM's many-row CPU matmuls (vision tower, prefill) run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum CpuMatmul {
+    /// AMX bf16 where the CPU has it (Sapphire Rapids or later), f32 elsewhere.
+    Auto,
     /// f32 throughout (matches the `transformers` reference to 1e-4).
     F32,
     /// Intel AMX bf16 tiles with f32 accumulation (Sapphire Rapids or later); decode steps
@@ -127,8 +129,9 @@ pub struct PlannerArgs {
     /// refused with RESOURCE_EXHAUSTED (so stalled uploads cannot hold the server).
     #[arg(long, env = "BEVVLM_MAX_UPLOADS_PER_CONNECTION", default_value_t = 32)]
     pub max_uploads_per_connection: usize,
-    /// Vision-tower and prefill matmuls on CPU: f32, or amx-bf16 (2-4x faster on AMX CPUs).
-    #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "f32")]
+    /// Vision-tower and prefill matmuls on CPU: auto (AMX bf16 where the CPU has it, else
+    /// f32), f32, or amx-bf16 (an error without AMX).
+    #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "auto")]
     pub cpu_matmul: CpuMatmul,
 }
 
@@ -168,9 +171,18 @@ impl PlannerArgs {
                     .context("--planner vlm needs --model DIR (no embedded model found)")?;
                 let dtype = crate::runtime::parse_dtype(&self.dtype)?;
                 let device = crate::runtime::parse_device(&self.device)?;
-                crate::kernels::amx::set_enabled(self.cpu_matmul == CpuMatmul::AmxBf16)
+                let amx = match self.cpu_matmul {
+                    CpuMatmul::Auto => crate::kernels::amx::available(),
+                    CpuMatmul::F32 => false,
+                    CpuMatmul::AmxBf16 => true,
+                };
+                crate::kernels::amx::set_enabled(amx)
                     .map_err(anyhow::Error::msg)
                     .context("--cpu-matmul amx-bf16")?;
+                tracing::info!(
+                    cpu_matmul = if amx { "amx-bf16" } else { "f32" },
+                    "vision and prefill matmuls"
+                );
                 let t = std::time::Instant::now();
                 let vlm = VlmPlanner::load(&dir, dtype, &device)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;

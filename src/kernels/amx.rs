@@ -4,10 +4,11 @@
 //! cores), and they cost the same per image whatever the batch size, so they bound what
 //! batching can win. Sapphire Rapids and later Xeons have AMX: `tdpbf16ps` multiplies a
 //! 16 x 32 bf16 tile by a 32 x 16 one into 16 x 16 f32 accumulators, ~16x the f32 FMA rate.
-//! With it enabled (`set_enabled`, the server's `--cpu-matmul amx-bf16`), a linear with more
-//! than [`super::cpu::MAX_CHUNKED_ROWS`] rows rounds its input and weight to bf16 (what a bf16
-//! checkpoint holds anyway) and accumulates in f32; decode steps keep the f32 mat-vec.
-//! Off by default: the parity tests compare f32 against `transformers` at 1e-4.
+//! With it enabled (`set_enabled`: the server's default `--cpu-matmul auto` where the CPU has
+//! AMX, or `amx-bf16`), a linear with more than [`super::cpu::MAX_CHUNKED_ROWS`] rows rounds
+//! its input and weight to bf16 (what a bf16 checkpoint holds anyway) and accumulates in f32;
+//! decode steps keep the f32 mat-vec. Off in the library unless switched on: the parity tests
+//! compare f32 against `transformers` at 1e-4.
 //!
 //! The weight is packed once, on first use, into the tile layout `tdpbf16ps` reads (pairs of
 //! consecutive `k` interleaved per output column, one 1 KiB tile per 16 columns x 32 `k`).
