@@ -55,7 +55,6 @@ struct Live<R> {
 pub struct Driver<J, R> {
     pub(super) shared: Arc<Shared<J, R>>,
     pub(super) idle: watch::Sender<bool>,
-    pub(super) handle: tokio::runtime::Handle,
 }
 
 impl<J, R> Driver<J, R> {
@@ -109,12 +108,7 @@ impl<J, R> Driver<J, R> {
                     return; // every Batcher handle is gone
                 }
                 let until = wake_at.unwrap_or_else(|| Instant::now() + Duration::from_millis(250));
-                self.handle.block_on(async {
-                    tokio::select! {
-                        _ = notified => {},
-                        _ = tokio::time::sleep_until(until.into()) => {},
-                    }
-                });
+                wait_notified(notified, until);
                 continue;
             }
             self.idle.send_if_modified(|v| std::mem::replace(v, false));
@@ -209,6 +203,31 @@ impl<J, R> Driver<J, R> {
         }
         let answered = guarded(st, live, |st| st.remove(&gone));
         self.answer(live, answered);
+    }
+}
+
+/// Waits on this (plain, non-runtime) thread until `notified` fires or `until` passes: the
+/// future is polled with a waker that unparks the thread, so no tokio runtime is needed (the
+/// scheduler may outlive the runtime that started it, e.g. at process exit).
+fn wait_notified(notified: tokio::sync::futures::Notified<'_>, until: Instant) {
+    struct Unpark(std::thread::Thread);
+    impl std::task::Wake for Unpark {
+        fn wake(self: Arc<Self>) {
+            self.0.unpark();
+        }
+    }
+    let waker = std::task::Waker::from(Arc::new(Unpark(std::thread::current())));
+    let mut cx = std::task::Context::from_waker(&waker);
+    let mut fut = std::pin::pin!(notified);
+    loop {
+        if std::future::Future::poll(fut.as_mut(), &mut cx).is_ready() {
+            return;
+        }
+        let now = Instant::now();
+        if now >= until {
+            return;
+        }
+        std::thread::park_timeout(until - now);
     }
 }
 

@@ -216,17 +216,14 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
 
     /// Spawns a continuous-batching scheduler instead ([`continuous`]): `run` is called on a
     /// thread of its own with the [`Driver`], builds the running batch and hands it to
-    /// [`Driver::run`], which returns once every handle is gone. Needs a tokio runtime.
+    /// [`Driver::run`], which returns once every handle is gone. The scheduler thread needs
+    /// no tokio runtime.
     pub fn spawn_continuous<F>(cfg: BatcherConfig, metrics: Arc<Metrics>, run: F) -> Self
     where
         F: FnOnce(Driver<J, R>) + Send + 'static,
     {
         let (batcher, shared, idle) = Self::new(cfg, metrics);
-        let driver = Driver {
-            shared,
-            idle,
-            handle: tokio::runtime::Handle::current(),
-        };
+        let driver = Driver { shared, idle };
         std::thread::Builder::new()
             .name("bevvlm-scheduler".into())
             .spawn(move || run(driver))
