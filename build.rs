@@ -13,6 +13,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         prost::Message::encode_to_vec(&fds),
     )?;
     tonic_prost_build::configure()
+        // The BEV tensor is read where it arrives: `bytes::Bytes` slices the decode buffer
+        // instead of copying tens of megabytes into a fresh `Vec<u8>`.
+        .bytes(".bevvlm.v1.BevTensor.data")
         .build_client(true)
         .build_server(true)
         .compile_fds(fds)?;

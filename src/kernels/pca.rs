@@ -138,3 +138,323 @@ pub fn dot2x4(
     }
     acc.map(|r| r.map(hsum))
 }
+
+/// Accumulator lanes of [`project_pixels`]: lane `j` of each accumulator sums the channels
+/// `j, j + 16, j + 32, ...`, and the 16 lanes are reduced by a fixed tree
+/// (`(a[j] + a[j + 8])`, then `+ 4`, `+ 2`, `+ 1`). Every implementation (AVX-512, SSE2,
+/// portable) follows exactly this order with separate multiplies and adds (no FMA), so the
+/// result is bit-identical on every host.
+pub const LANES: usize = 16;
+
+/// Pixel values as they are stored: decoded `f32`, or the request's little-endian bytes.
+/// Holds whole pixels (`channels` values each), HWC.
+#[derive(Debug, Clone, Copy)]
+pub enum Src<'a> {
+    F32(&'a [f32]),
+    LeF32(&'a [u8]),
+    LeF16(&'a [u8]),
+    LeBf16(&'a [u8]),
+}
+
+impl Src<'_> {
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            Src::F32(v) => v.len(),
+            Src::LeF32(b) => b.len() / 4,
+            Src::LeF16(b) | Src::LeBf16(b) => b.len() / 2,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Values `start..start + dst.len()` as `f32` (exact for every element type).
+    fn convert(&self, start: usize, dst: &mut [f32]) {
+        let n = dst.len();
+        match *self {
+            Src::F32(v) => dst.copy_from_slice(&v[start..start + n]),
+            Src::LeF32(b) => {
+                for (o, b) in dst.iter_mut().zip(b[start * 4..(start + n) * 4].chunks_exact(4)) {
+                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+            Src::LeF16(b) => {
+                for (o, b) in dst.iter_mut().zip(b[start * 2..(start + n) * 2].chunks_exact(2)) {
+                    *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
+                }
+            }
+            Src::LeBf16(b) => {
+                for (o, b) in dst.iter_mut().zip(b[start * 2..(start + n) * 2].chunks_exact(2)) {
+                    *o = f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16);
+                }
+            }
+        }
+    }
+}
+
+/// Projects consecutive pixels of `c = m.len()` channels: for pixel `i`,
+/// `out[i] = [w0 . d, w1 . d, w2 . d, d . d]` with `d = x_i - m`, and `d` is added to `dsum`
+/// (per-channel sums for the total variance). `src` holds exactly `out.len()` pixels.
+///
+/// A non-finite input value makes that pixel's `d . d` non-finite (the mean is finite and
+/// `d . d` sums non-negative terms), which is how callers detect them without a separate scan.
+/// Uses AVX-512 where the CPU has it (reading `f16` / `bf16` / `f32` bytes directly), else
+/// SSE2 (x86_64) or portable code on a converted copy of each pixel; all give the same bits
+/// (see [`LANES`]).
+pub fn project_pixels(
+    src: Src<'_>,
+    m: &[f32],
+    w: [&[f32]; 3],
+    out: &mut [[f32; 4]],
+    dsum: &mut [f32],
+) {
+    let c = m.len();
+    assert!(c > 0 && dsum.len() == c && w.iter().all(|v| v.len() == c));
+    assert_eq!(src.len(), out.len() * c);
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F is present (checked above); the lengths are asserted above and the
+        // kernel only touches values inside them.
+        unsafe { avx512::project(src, m, w, out, dsum) };
+        return;
+    }
+    let mut x = vec![0f32; c];
+    for (i, o) in out.iter_mut().enumerate() {
+        src.convert(i * c, &mut x);
+        *o = pixel16(&x, m, w, dsum);
+    }
+}
+
+/// Fixed reduction tree of 16 lanes (see [`LANES`]).
+fn tree16(a: &[f32; 16]) -> f32 {
+    let mut r8 = [0f32; 8];
+    for j in 0..8 {
+        r8[j] = a[j] + a[j + 8];
+    }
+    let r4: [f32; 4] = std::array::from_fn(|j| r8[j] + r8[j + 4]);
+    let r2 = [r4[0] + r4[2], r4[1] + r4[3]];
+    r2[0] + r2[1]
+}
+
+/// One pixel in the 16-lane order, SSE2 (four 4-lane vectors per accumulator).
+#[cfg(target_arch = "x86_64")]
+fn pixel16(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
+    use std::arch::x86_64::*;
+    let c = x.len();
+    let full = c / LANES * LANES;
+    let mut lanes = [[0f32; 16]; 4];
+    // SAFETY: every load / store touches 4 floats at offset t + 4q < full <= c of slices of
+    // length c (asserted by the caller). SSE2 is part of the x86_64 baseline.
+    unsafe {
+        let mut acc = [[_mm_setzero_ps(); 4]; 4];
+        let mut t = 0;
+        while t < full {
+            for q in 0..4 {
+                let i = t + 4 * q;
+                let d = _mm_sub_ps(
+                    _mm_loadu_ps(x.as_ptr().add(i)),
+                    _mm_loadu_ps(m.as_ptr().add(i)),
+                );
+                for k in 0..3 {
+                    let p = _mm_mul_ps(d, _mm_loadu_ps(w[k].as_ptr().add(i)));
+                    acc[k][q] = _mm_add_ps(acc[k][q], p);
+                }
+                acc[3][q] = _mm_add_ps(acc[3][q], _mm_mul_ps(d, d));
+                let ds = dsum.as_mut_ptr().add(i);
+                _mm_storeu_ps(ds, _mm_add_ps(_mm_loadu_ps(ds), d));
+            }
+            t += LANES;
+        }
+        for (l, a) in lanes.iter_mut().zip(acc) {
+            for (q, v) in a.into_iter().enumerate() {
+                _mm_storeu_ps(l.as_mut_ptr().add(4 * q), v);
+            }
+        }
+    }
+    tail16(x, m, w, dsum, full, &mut lanes);
+    lanes.map(|l| tree16(&l))
+}
+
+/// One pixel in the 16-lane order, portable.
+#[cfg(not(target_arch = "x86_64"))]
+fn pixel16(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
+    let c = x.len();
+    let full = c / LANES * LANES;
+    let mut lanes = [[0f32; 16]; 4];
+    for t in (0..full).step_by(LANES) {
+        for j in 0..LANES {
+            let i = t + j;
+            let d = x[i] - m[i];
+            for k in 0..3 {
+                lanes[k][j] += d * w[k][i];
+            }
+            lanes[3][j] += d * d;
+            dsum[i] += d;
+        }
+    }
+    tail16(x, m, w, dsum, full, &mut lanes);
+    lanes.map(|l| tree16(&l))
+}
+
+/// The last `c - full` channels (fewer than 16) into lanes `0..c - full`; the other lanes add
+/// nothing, as the zero-filled lanes of the AVX-512 kernel's masked loads do.
+fn tail16(
+    x: &[f32],
+    m: &[f32],
+    w: [&[f32]; 3],
+    dsum: &mut [f32],
+    full: usize,
+    lanes: &mut [[f32; 16]; 4],
+) {
+    for i in full..x.len() {
+        let j = i - full;
+        let d = x[i] - m[i];
+        for k in 0..3 {
+            lanes[k][j] += d * w[k][i];
+        }
+        lanes[3][j] += d * d;
+        dsum[i] += d;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{LANES, Src};
+    use std::arch::x86_64::*;
+
+    /// [`super::tree16`] on a register.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn tree(v: __m512) -> f32 {
+        let lo = _mm512_castps512_ps256(v);
+        let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)));
+        let r8 = _mm256_add_ps(lo, hi);
+        let r4 = _mm_add_ps(_mm256_castps256_ps128(r8), _mm256_extractf128_ps::<1>(r8));
+        let r2 = _mm_add_ps(r4, _mm_movehl_ps(r4, r4));
+        _mm_cvtss_f32(_mm_add_ss(r2, _mm_shuffle_ps::<1>(r2, r2)))
+    }
+
+    /// 16 values at `p` (an element pointer of the source type) as `f32`.
+    macro_rules! load16 {
+        (f32, $p:expr) => {
+            _mm512_loadu_ps($p as *const f32)
+        };
+        (f16, $p:expr) => {
+            _mm512_cvtph_ps(_mm256_loadu_si256($p as *const __m256i))
+        };
+        (bf16, $p:expr) => {
+            _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(
+                _mm256_loadu_si256($p as *const __m256i),
+            )))
+        };
+    }
+
+    macro_rules! kernel {
+        ($name:ident, $ty:tt, $size:expr) => {
+            /// # Safety
+            /// AVX-512F must be available; `base` must point to `out.len() * m.len()` values
+            /// of the source type; `w[k]` and `dsum` hold `m.len()` values.
+            #[target_feature(enable = "avx512f")]
+            unsafe fn $name(
+                base: *const u8,
+                m: &[f32],
+                w: [&[f32]; 3],
+                out: &mut [[f32; 4]],
+                dsum: &mut [f32],
+            ) {
+                let c = m.len();
+                let full = c / LANES * LANES;
+                let rest = c - full;
+                let mask: __mmask16 = ((1u32 << rest) - 1) as __mmask16;
+                let (mp, dp) = (m.as_ptr(), dsum.as_mut_ptr());
+                let wp = [w[0].as_ptr(), w[1].as_ptr(), w[2].as_ptr()];
+                let mut tail = [0f32; LANES];
+                for (i, o) in out.iter_mut().enumerate() {
+                    // SAFETY (whole block): offsets stay below c for the m / w / dsum slices
+                    // and below (i + 1) * c values from `base` (the caller's contract); the
+                    // tail is read through a zero-padded copy.
+                    unsafe {
+                        let xp = base.add(i * c * $size);
+                        let mut a0 = _mm512_setzero_ps();
+                        let mut a1 = _mm512_setzero_ps();
+                        let mut a2 = _mm512_setzero_ps();
+                        let mut aq = _mm512_setzero_ps();
+                        let mut t = 0;
+                        while t < full {
+                            let x = load16!($ty, xp.add(t * $size));
+                            let d = _mm512_sub_ps(x, _mm512_loadu_ps(mp.add(t)));
+                            a0 = _mm512_add_ps(a0, _mm512_mul_ps(d, _mm512_loadu_ps(wp[0].add(t))));
+                            a1 = _mm512_add_ps(a1, _mm512_mul_ps(d, _mm512_loadu_ps(wp[1].add(t))));
+                            a2 = _mm512_add_ps(a2, _mm512_mul_ps(d, _mm512_loadu_ps(wp[2].add(t))));
+                            aq = _mm512_add_ps(aq, _mm512_mul_ps(d, d));
+                            let ds = dp.add(t);
+                            _mm512_storeu_ps(ds, _mm512_add_ps(_mm512_loadu_ps(ds), d));
+                            t += LANES;
+                        }
+                        if rest > 0 {
+                            for (j, v) in tail.iter_mut().enumerate().take(rest) {
+                                *v = read_one!($ty, xp.add((full + j) * $size));
+                            }
+                            let x = _mm512_loadu_ps(tail.as_ptr());
+                            let d = _mm512_sub_ps(x, _mm512_maskz_loadu_ps(mask, mp.add(full)));
+                            let wv = |k: usize| _mm512_maskz_loadu_ps(mask, wp[k].add(full));
+                            a0 = _mm512_add_ps(a0, _mm512_mul_ps(d, wv(0)));
+                            a1 = _mm512_add_ps(a1, _mm512_mul_ps(d, wv(1)));
+                            a2 = _mm512_add_ps(a2, _mm512_mul_ps(d, wv(2)));
+                            aq = _mm512_add_ps(aq, _mm512_mul_ps(d, d));
+                            let ds = dp.add(full);
+                            let sum = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ds), d);
+                            _mm512_mask_storeu_ps(ds, mask, sum);
+                        }
+                        *o = [tree(a0), tree(a1), tree(a2), tree(aq)];
+                    }
+                }
+            }
+        };
+    }
+
+    /// One value at `p` as `f32`, unaligned.
+    macro_rules! read_one {
+        (f32, $p:expr) => {
+            f32::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 4]))
+        };
+        (f16, $p:expr) => {
+            half::f16::from_bits(u16::from_le_bytes(std::ptr::read_unaligned(
+                $p as *const [u8; 2],
+            )))
+            .to_f32()
+        };
+        (bf16, $p:expr) => {
+            f32::from_bits(
+                (u16::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 2])) as u32) << 16,
+            )
+        };
+    }
+
+    kernel!(project_f32, f32, 4);
+    kernel!(project_f16, f16, 2);
+    kernel!(project_bf16, bf16, 2);
+
+    /// # Safety
+    /// AVX-512F must be available and the lengths as [`super::project_pixels`] asserts.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn project(
+        src: Src<'_>,
+        m: &[f32],
+        w: [&[f32]; 3],
+        out: &mut [[f32; 4]],
+        dsum: &mut [f32],
+    ) {
+        // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
+        unsafe {
+            match src {
+                Src::F32(v) => project_f32(v.as_ptr() as *const u8, m, w, out, dsum),
+                Src::LeF32(b) => project_f32(b.as_ptr(), m, w, out, dsum),
+                Src::LeF16(b) => project_f16(b.as_ptr(), m, w, out, dsum),
+                Src::LeBf16(b) => project_bf16(b.as_ptr(), m, w, out, dsum),
+            }
+        }
+    }
+}

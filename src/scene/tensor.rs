@@ -117,6 +117,30 @@ pub fn validate_extent(e: &Extent, field: &str) -> Result<()> {
 /// - `bev.extent`, `bev.row_direction` / `bev.col_direction`: see [`validate_frame`].
 /// - `bev.data`: byte length equal to the value count times the element size; every value finite.
 pub fn decode(raw: &RawTensor, limits: &TensorLimits) -> Result<BevGrid> {
+    decode_checked(&check(raw, limits)?)
+}
+
+/// A tensor whose shape, frame and byte length [`check`] has validated; its values have not been
+/// read yet (a non-finite one is found by whoever reads them: [`decode_checked`], or the fused
+/// projection of [`crate::scene::pca::project_raw`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Checked<'a> {
+    pub raw: RawTensor<'a>,
+    pub rows: usize,
+    pub cols: usize,
+    pub channels: usize,
+}
+
+impl Checked<'_> {
+    /// Pixels (`rows * cols`).
+    pub fn pixels(&self) -> usize {
+        self.rows * self.cols
+    }
+}
+
+/// Every check of [`decode`] except the value scan, in the same order and with the same
+/// errors; allocates nothing.
+pub fn check<'a>(raw: &RawTensor<'a>, limits: &TensorLimits) -> Result<Checked<'a>> {
     if raw.shape.len() != 3 {
         return Err(Error::invalid(
             "bev.shape",
@@ -184,22 +208,144 @@ pub fn decode(raw: &RawTensor, limits: &TensorLimits) -> Result<BevGrid> {
             ),
         ));
     }
-
-    let mut data = vec![0f32; n];
-    let finite = match raw.layout {
-        Layout::Hwc => convert_contiguous(raw.dtype, raw.data, &mut data),
-        Layout::Chw => transpose_chw(raw.dtype, raw.data, &mut data, channels),
-    };
-    if !finite {
-        return Err(non_finite_error(raw, rows, cols, channels));
-    }
-    Ok(BevGrid {
+    Ok(Checked {
+        raw: *raw,
         rows,
         cols,
         channels,
+    })
+}
+
+/// Converts a [`check`]ed tensor into an HWC `f32` grid; `bev.data` error on a non-finite value.
+pub fn decode_checked(t: &Checked) -> Result<BevGrid> {
+    let (grid, finite) = convert_checked(t);
+    if !finite {
+        return Err(non_finite_error(t));
+    }
+    Ok(grid)
+}
+
+/// The conversion of [`decode_checked`] and whether every value is finite.
+fn convert_checked(t: &Checked) -> (BevGrid, bool) {
+    let raw = &t.raw;
+    let mut data = vec![0f32; t.rows * t.cols * t.channels];
+    let finite = match raw.layout {
+        Layout::Hwc => convert_contiguous(raw.dtype, raw.data, &mut data),
+        Layout::Chw => transpose_chw(raw.dtype, raw.data, &mut data, t.channels),
+    };
+    let grid = BevGrid {
+        rows: t.rows,
+        cols: t.cols,
+        channels: t.channels,
         data,
         frame: raw.frame,
-    })
+    };
+    (grid, finite)
+}
+
+/// Pixels `p0..p0 + pn` (storage order, `row * cols + col`) of a CHW tensor as HWC `f32` in
+/// `dst` (`pn * channels` values): the tiled transpose of [`decode`], one pixel block at a time,
+/// so a CHW tensor can be projected without materialising the whole HWC grid. Returns whether
+/// every value is finite.
+pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) -> bool {
+    let (dtype, src, channels) = (t.raw.dtype, t.raw.data, t.channels);
+    let size = dtype.size();
+    let pixels = t.pixels();
+    assert!(t.raw.layout == Layout::Chw && p0 + pn <= pixels && dst.len() == pn * channels);
+    let mut finite = true;
+    let mut tile = [0f32; TILE * TILE];
+    for q0 in (0..pn).step_by(TILE) {
+        let qn = TILE.min(pn - q0);
+        for c0 in (0..channels).step_by(TILE) {
+            let cn = TILE.min(channels - c0);
+            for dc in 0..cn {
+                let start = ((c0 + dc) * pixels + p0 + q0) * size;
+                finite &= convert_run(
+                    dtype,
+                    &src[start..start + qn * size],
+                    &mut tile[dc * TILE..dc * TILE + qn],
+                );
+            }
+            for dq in 0..qn {
+                let base = (q0 + dq) * channels + c0;
+                for (dc, o) in dst[base..base + cn].iter_mut().enumerate() {
+                    *o = tile[dc * TILE + dq];
+                }
+            }
+        }
+    }
+    finite
+}
+
+/// A request's BEV tensor kept as its bytes (a reference-counted slice of the request, no
+/// copy): shape, frame and length validated by [`check`] and every value read once and found
+/// finite. It is what a scene holds when its image was projected straight from the bytes
+/// ([`crate::scene::pca::project_raw`]); [`RawBev::decode`] gives the `f32` grid when some
+/// later step needs one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawBev {
+    data: bytes::Bytes,
+    shape: [u32; 3],
+    dtype: DType,
+    layout: Layout,
+    frame: GridFrame,
+    rows: usize,
+    cols: usize,
+    channels: usize,
+}
+
+impl RawBev {
+    /// Keeps `data` (the bytes `t` was checked on) after its values were all found finite.
+    pub(crate) fn verified(data: bytes::Bytes, t: &Checked) -> Self {
+        debug_assert_eq!(&data[..], t.raw.data);
+        RawBev {
+            data,
+            shape: [t.raw.shape[0], t.raw.shape[1], t.raw.shape[2]],
+            dtype: t.raw.dtype,
+            layout: t.raw.layout,
+            frame: t.raw.frame,
+            rows: t.rows,
+            cols: t.cols,
+            channels: t.channels,
+        }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    pub fn frame(&self) -> GridFrame {
+        self.frame
+    }
+
+    /// The checked view of the bytes.
+    pub fn view(&self) -> Checked<'_> {
+        Checked {
+            raw: RawTensor {
+                data: &self.data,
+                shape: &self.shape,
+                dtype: self.dtype,
+                layout: self.layout,
+                frame: self.frame,
+            },
+            rows: self.rows,
+            cols: self.cols,
+            channels: self.channels,
+        }
+    }
+
+    /// The HWC `f32` grid (infallible: the values were verified when this was made).
+    pub fn decode(&self) -> BevGrid {
+        convert_checked(&self.view()).0
+    }
 }
 
 #[inline(always)]
@@ -302,8 +448,14 @@ fn transpose_chw(dtype: DType, src: &[u8], dst: &mut [f32], channels: usize) -> 
 }
 
 /// Builds the `bev.data` error for the first non-finite value in source order (only reached on
-/// the error path, so a plain scan is fine).
-fn non_finite_error(raw: &RawTensor, rows: usize, cols: usize, channels: usize) -> Error {
+/// the error path, so a plain scan is fine). A tensor without one gets a generic message.
+fn non_finite_error(t: &Checked) -> Error {
+    find_non_finite(t).unwrap_or_else(|| Error::invalid("bev.data", "contains a non-finite value"))
+}
+
+/// The `bev.data` error of [`decode`] for the first non-finite value of `t`, if it has one.
+pub fn find_non_finite(t: &Checked) -> Option<Error> {
+    let (raw, rows, cols, channels) = (&t.raw, t.rows, t.cols, t.channels);
     let size = raw.dtype.size();
     let value = |i: usize| -> f32 {
         let b = &raw.data[i * size..(i + 1) * size];
@@ -314,20 +466,18 @@ fn non_finite_error(raw: &RawTensor, rows: usize, cols: usize, channels: usize) 
         }
     };
     let n = raw.data.len() / size;
-    let Some(i) = (0..n).find(|&i| !value(i).is_finite()) else {
-        return Error::invalid("bev.data", "contains a non-finite value");
-    };
+    let i = (0..n).find(|&i| !value(i).is_finite())?;
     let (r, c, ch) = match raw.layout {
         Layout::Hwc => (i / (cols * channels), (i / channels) % cols, i % channels),
         Layout::Chw => (i % (rows * cols) / cols, i % cols, i / (rows * cols)),
     };
-    Error::invalid(
+    Some(Error::invalid(
         "bev.data",
         format!(
             "value {} at index {i} (row {r}, col {c}, channel {ch}) is not finite",
             value(i)
         ),
-    )
+    ))
 }
 
 /// The inverse of [`decode`]: `grid` as little-endian bytes of `dtype` in `layout`, and the shape

@@ -274,7 +274,7 @@ pub fn encode(pl: &Planes, cfg: &SynthConfig, noise_seed: u64) -> proto::BevTens
     };
     let e = frame.extent;
     proto::BevTensor {
-        data,
+        data: data.into(),
         shape,
         dtype: match cfg.dtype {
             DType::F32 => proto::DType::DtypeF32,
