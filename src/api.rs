@@ -11,9 +11,9 @@ use crate::batcher::Priority;
 use crate::error::{Error, Result};
 use crate::proto;
 use crate::scene::geometry::{ego_to_global, global_to_ego, quat_norm};
-use crate::scene::tensor::{self, RawTensor, TensorLimits};
+use crate::scene::tensor::{self, Checked, RawTensor, TensorLimits};
 use crate::scene::{
-    AxisDir, Command, DType, EgoStatus, Extent, GridFrame, Layout, MapClass, MapElement, Pose,
+    AxisDir, Bev, Command, DType, EgoStatus, Extent, GridFrame, Layout, MapClass, MapElement, Pose,
     Scene, Trajectory,
 };
 
@@ -287,6 +287,12 @@ pub fn bev_from_proto(
     bev: &proto::BevTensor,
     limits: &TensorLimits,
 ) -> Result<crate::scene::BevGrid> {
+    tensor::decode_checked(&bev_check(bev, limits)?)
+}
+
+/// Validates the grid description, the shape and the byte length of the tensor (every error of
+/// [`bev_from_proto`] but a non-finite value), without reading or copying its values.
+pub fn bev_check<'a>(bev: &'a proto::BevTensor, limits: &TensorLimits) -> Result<Checked<'a>> {
     let frame = GridFrame {
         extent: extent_from_proto(bev.extent.as_ref(), "bev.extent")?,
         row_dir: axis(bev.row_direction, "bev.row_direction")?,
@@ -299,7 +305,7 @@ pub fn bev_from_proto(
         layout: layout(bev.layout)?,
         frame,
     };
-    tensor::decode(&raw, limits)
+    tensor::check(&raw, limits)
 }
 
 /// Checks the client's `request_id`: it is echoed back and written to logs, so it is bounded
@@ -344,10 +350,9 @@ pub fn priority(raw: i32) -> Result<Priority> {
     }
 }
 
-/// Validates a whole request into a [`Scene`]; map elements are brought into the EGO frame.
-/// The request's tensor must have the channels the frozen PCA basis was fitted on.
-pub fn check_bev_channels(scene: &Scene, expected: usize) -> Result<()> {
-    let c = scene.bev.channels;
+/// The request's tensor (`c` channels) must have the channels the frozen PCA basis was fitted
+/// on.
+pub fn check_bev_channels(c: usize, expected: usize) -> Result<()> {
     if c != expected {
         return Err(Error::invalid(
             "bev.shape",
@@ -357,10 +362,24 @@ pub fn check_bev_channels(scene: &Scene, expected: usize) -> Result<()> {
     Ok(())
 }
 
+/// Validates a whole request into a [`Scene`]; map elements are brought into the EGO frame and
+/// the tensor is decoded.
 pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<Scene> {
+    scene_from_request_with(req, limits, |bev| {
+        bev_from_proto(bev, &limits.tensor).map(Bev::Grid)
+    })
+}
+
+/// [`scene_from_request`] with the tensor turned into the scene's [`Bev`] by `bev`, which runs
+/// after every other check passed (the tensor is the expensive part; cheap checks fail first).
+pub fn scene_from_request_with(
+    req: &proto::PlanRequest,
+    limits: &Limits,
+    bev: impl FnOnce(&proto::BevTensor) -> Result<Bev>,
+) -> Result<Scene> {
     request_id(&req.request_id)?;
     priority(req.priority)?;
-    let Some(bev) = req.bev.as_ref() else {
+    let Some(bev_proto) = req.bev.as_ref() else {
         return Err(Error::invalid("bev", "must be set"));
     };
     let pose = req.ego_pose.as_ref().map(pose).transpose()?;
@@ -446,8 +465,8 @@ pub fn scene_from_request(req: &proto::PlanRequest, limits: &Limits) -> Result<S
     }
     let status = req.ego_status.as_ref().map(status).transpose()?;
     let command = command(req.command)?;
-    // The tensor is decoded last: it is the expensive part, and cheap checks should fail first.
-    let bev = bev_from_proto(bev, &limits.tensor)?;
+    // The tensor comes last: it is the expensive part, and cheap checks should fail first.
+    let bev = bev(bev_proto)?;
     Ok(Scene {
         bev,
         map,

@@ -303,7 +303,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
                     mirror_stats[k].add(&plan, &m);
                 }
             }
-            prev_bev = Some(scene.bev.clone());
+            prev_bev = Some(scene.bev.grid().into_owned());
         }
         progress.tick(i + 1);
     }

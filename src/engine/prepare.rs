@@ -6,17 +6,20 @@
 use std::time::Instant;
 
 use crate::api::{self, Limits};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::proto;
-use crate::scene::Scene;
-use crate::scene::pca::PcaBasis;
+use crate::scene::pca::{self, PcaBasis};
 use crate::scene::render::{self, RenderConfig, Rendered};
+use crate::scene::tensor::RawBev;
+use crate::scene::{Bev, Scene};
 
 /// A validated request with its rendered BEV-HD map.
 pub struct Prepared {
     pub scene: Scene,
     pub rendered: Rendered,
-    /// Validation and tensor decode, milliseconds.
+    /// Validation and tensor decode, milliseconds. With a frozen basis the tensor is projected
+    /// straight from the request bytes and never decoded: this is then validation only, and
+    /// reading the tensor is part of `rendered.pca_ms`.
     pub decode_ms: f64,
 }
 
@@ -53,14 +56,45 @@ impl Preparer {
     }
 
     /// Validate + decode, PCA, render (CPU-bound).
+    ///
+    /// With a frozen basis the tensor is validated without being read, then projected straight
+    /// from the request's bytes ([`pca::project_raw`]: no decoded copy, the rows spread over the
+    /// current rayon pool, i.e. the prepare pool in the server); the scene keeps the bytes
+    /// ([`Bev::Raw`], a reference-counted slice of the request). The image is the one
+    /// [`Preparer::render`] makes of the decoded scene.
     pub fn prepare(&self, req: &proto::PlanRequest) -> Result<Prepared> {
         let t = Instant::now();
-        let scene = api::scene_from_request(req, &self.limits)?;
-        if let Some(b) = &self.basis {
-            api::check_bev_channels(&scene, b.channels())?;
-        }
-        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        let rendered = self.render(&scene)?;
+        let Some(b) = &self.basis else {
+            let scene = api::scene_from_request(req, &self.limits)?;
+            let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+            let rendered = self.render(&scene)?;
+            return Ok(Prepared {
+                scene,
+                rendered,
+                decode_ms,
+            });
+        };
+        let mut projected = None;
+        let scene = api::scene_from_request_with(req, &self.limits, |bev| {
+            let checked = api::bev_check(bev, &self.limits.tensor)?;
+            api::check_bev_channels(checked.channels, b.channels())?;
+            let t0 = Instant::now();
+            let img = pca::project_raw(&checked, b)?;
+            projected = Some((img, t0.elapsed()));
+            Ok(Bev::Raw(RawBev::verified(bev.data.clone(), &checked)))
+        })?;
+        let Some((img, pca_time)) = projected else {
+            return Err(Error::Internal("the tensor was not projected".into()));
+        };
+        let decode_ms = t.elapsed().saturating_sub(pca_time).as_secs_f64() * 1e3;
+        let pca_ms = pca_time.as_secs_f64() * 1e3;
+        let rendered = render::render_projected(
+            &img,
+            pca_ms,
+            &scene.bev.frame(),
+            &scene.map,
+            &self.render,
+        )?;
         Ok(Prepared {
             scene,
             rendered,
@@ -77,7 +111,7 @@ impl Preparer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::Error;
+
     use crate::synth::{self, ScenarioKind, SynthConfig};
 
     fn request(channels: usize) -> proto::PlanRequest {

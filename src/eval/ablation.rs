@@ -63,17 +63,17 @@ impl Ablation {
         match self {
             Ablation::Full => {}
             Ablation::BevOnly => s.map.clear(),
-            Ablation::MapOnly => s.bev.data.fill(0.0),
+            Ablation::MapOnly => s.bev.grid_mut().data.fill(0.0),
             Ablation::PromptOnly => {
                 s.map.clear();
-                s.bev.data.fill(0.0);
+                s.bev.grid_mut().data.fill(0.0);
             }
             Ablation::OtherBev => {
                 let o = other_bev?;
-                if (o.rows, o.cols, o.channels) != (s.bev.rows, s.bev.cols, s.bev.channels) {
+                if (o.rows, o.cols, o.channels) != (s.bev.rows(), s.bev.cols(), s.bev.channels()) {
                     return None;
                 }
-                s.bev = o.clone();
+                s.bev = o.clone().into();
             }
         }
         Some(s)
@@ -85,7 +85,7 @@ impl Ablation {
 /// turn command flipped.
 pub fn mirror(scene: &Scene) -> Scene {
     let mut s = scene.clone();
-    mirror_grid(&mut s.bev);
+    mirror_grid(s.bev.grid_mut());
     for e in &mut s.map {
         for p in &mut e.points {
             p[1] = -p[1];

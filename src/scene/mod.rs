@@ -128,6 +128,73 @@ pub struct BevGrid {
     pub frame: GridFrame,
 }
 
+/// A scene's BEV tensor: decoded, or kept as the request's bytes.
+///
+/// A [`crate::engine::Preparer`] with a frozen PCA basis projects the tensor straight from the
+/// request bytes and never decodes it ([`pca::project_raw`]); its scenes hold
+/// [`Bev::Raw`]. Everything else (`api::scene_from_request`, the generators, tests) holds a
+/// decoded [`Bev::Grid`]. Both render to the same image.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Bev {
+    Grid(BevGrid),
+    Raw(tensor::RawBev),
+}
+
+impl From<BevGrid> for Bev {
+    fn from(g: BevGrid) -> Self {
+        Bev::Grid(g)
+    }
+}
+
+impl Bev {
+    pub fn rows(&self) -> usize {
+        match self {
+            Bev::Grid(g) => g.rows,
+            Bev::Raw(r) => r.rows(),
+        }
+    }
+
+    pub fn cols(&self) -> usize {
+        match self {
+            Bev::Grid(g) => g.cols,
+            Bev::Raw(r) => r.cols(),
+        }
+    }
+
+    pub fn channels(&self) -> usize {
+        match self {
+            Bev::Grid(g) => g.channels,
+            Bev::Raw(r) => r.channels(),
+        }
+    }
+
+    pub fn frame(&self) -> GridFrame {
+        match self {
+            Bev::Grid(g) => g.frame,
+            Bev::Raw(r) => r.frame(),
+        }
+    }
+
+    /// The decoded grid (decoding a [`Bev::Raw`] into a new one).
+    pub fn grid(&self) -> std::borrow::Cow<'_, BevGrid> {
+        match self {
+            Bev::Grid(g) => std::borrow::Cow::Borrowed(g),
+            Bev::Raw(r) => std::borrow::Cow::Owned(r.decode()),
+        }
+    }
+
+    /// The decoded grid, for editing (a [`Bev::Raw`] is decoded in place first).
+    pub fn grid_mut(&mut self) -> &mut BevGrid {
+        if let Bev::Raw(r) = self {
+            *self = Bev::Grid(r.decode());
+        }
+        match self {
+            Bev::Grid(g) => g,
+            Bev::Raw(_) => unreachable!("decoded above"),
+        }
+    }
+}
+
 /// Vectorized HD-map element classes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MapClass {
@@ -204,7 +271,7 @@ pub enum Command {
 /// frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
-    pub bev: BevGrid,
+    pub bev: Bev,
     pub map: Vec<MapElement>,
     pub pose: Option<Pose>,
     pub status: Option<EgoStatus>,

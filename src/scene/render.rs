@@ -19,7 +19,8 @@ use super::geometry::{ImageFrame, clip_segment, ego_to_grid};
 use super::pca::{self, PcaBasis, PcaImage};
 use super::tensor::validate_extent;
 use super::{
-    EGO_CENTRE_AHEAD_M, EGO_LENGTH_M, EGO_WIDTH_M, Extent, GridFrame, MapClass, Scene, Waypoint,
+    Bev, EGO_CENTRE_AHEAD_M, EGO_LENGTH_M, EGO_WIDTH_M, Extent, GridFrame, MapClass, MapElement,
+    Scene, Waypoint,
 };
 use crate::error::{Error, Result};
 
@@ -137,6 +138,10 @@ const DRAW_ORDER: [MapClass; 6] = [
 /// Renders the BEV-HD map: PCA of `scene.bev` (frozen `basis` when given), resampled bilinearly
 /// into the ego-centric image (pixels outside the grid are black), the map polylines of
 /// `scene.map` on top, and the ego box at the centre.
+///
+/// A decoded grid is projected with [`pca::project`]; a scene that kept the request's bytes
+/// ([`Bev::Raw`]) with [`pca::project_raw`] when the basis is frozen (the same image), and is
+/// decoded first for a per-frame fit.
 pub fn render_bev_hd(
     scene: &Scene,
     basis: Option<&PcaBasis>,
@@ -144,17 +149,33 @@ pub fn render_bev_hd(
 ) -> Result<Rendered> {
     cfg.validate()?;
     let t0 = Instant::now();
-    let pca = pca::project(&scene.bev, basis)?;
+    let pca = match (&scene.bev, basis) {
+        (Bev::Grid(g), _) => pca::project(g, basis)?,
+        (Bev::Raw(r), Some(b)) => pca::project_raw(&r.view(), b)?,
+        (Bev::Raw(r), None) => pca::project(&r.decode(), None)?,
+    };
     let pca_ms = t0.elapsed().as_secs_f64() * 1e3;
+    render_projected(&pca, pca_ms, &scene.bev.frame(), &scene.map, cfg)
+}
 
+/// The rest of [`render_bev_hd`] once the PCA image `pca` of a grid in orientation `grid` is
+/// there (`pca_ms`: what computing it took, reported back): resampling, map, ego box.
+pub fn render_projected(
+    pca: &PcaImage,
+    pca_ms: f64,
+    grid: &GridFrame,
+    map: &[MapElement],
+    cfg: &RenderConfig,
+) -> Result<Rendered> {
+    cfg.validate()?;
     let t1 = Instant::now();
     let frame = cfg.frame();
     let mut pixmap = Pixmap::new(cfg.image_size, cfg.image_size)
         .ok_or_else(|| Error::Internal("cannot allocate the image".into()))?;
-    resample(&pca, &scene.bev.frame, &frame, pixmap.data_mut());
+    resample(pca, grid, &frame, pixmap.data_mut());
     let canvas = Canvas::new(&frame);
     for class in DRAW_ORDER {
-        for el in scene.map.iter().filter(|e| e.class == class) {
+        for el in map.iter().filter(|e| e.class == class) {
             canvas.draw_element(&mut pixmap, class, &el.points);
         }
     }

@@ -24,7 +24,8 @@ use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use super::{AxisDir, BevGrid};
+use super::tensor::{self, Checked};
+use super::{AxisDir, BevGrid, DType, Layout};
 use crate::error::{Error, Result};
 use crate::kernels::pca as kernels;
 
@@ -382,6 +383,109 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
     project_impl(grid, basis).map(|(img, _)| img)
 }
 
+/// [`project`] with a frozen basis, straight from a checked tensor's little-endian bytes (any
+/// dtype, HWC or CHW): the decoded `f32` grid is never materialised (CHW is transposed one
+/// block of pixels at a time into a small buffer). The result is bit-identical to decoding
+/// with [`tensor::decode`](super::tensor::decode) and calling [`project`] (same kernel, same
+/// summation order). A non-finite value is the `bev.data` error `decode` gives; a channel
+/// count other than the basis's is an internal error, as in [`project`] (requests are checked
+/// first).
+pub fn project_raw(t: &Checked, basis: &PcaBasis) -> Result<PcaImage> {
+    check_channels(t.channels, basis)?;
+    let n = t.pixels();
+    let mut proj = vec![0f32; 3 * n];
+    let (stats, suspect) = project_all(&Pixels::Raw(t), basis, &mut proj);
+    // A non-finite value makes its pixel's |d|^2 non-finite; so does a finite one large enough
+    // to overflow it (which `decode` accepts), hence the exact scan before refusing.
+    if suspect && let Some(e) = tensor::find_non_finite(t) {
+        return Err(e);
+    }
+    Ok(finish(proj, &stats, basis, true, t.rows, t.cols).0)
+}
+
+/// The projection as it was before the fused path (issue 16): one thread, 4-lane SSE2 sums
+/// ([`kernels::pixel`]) over a decoded grid. Kept as the baseline of `benches/scene_pipeline.rs`
+/// and the reference the equivalence tests compare [`project`] / [`project_raw`] with; not
+/// used by the service.
+#[doc(hidden)]
+pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
+    check_grid(grid, "bev")?;
+    let c = grid.channels;
+    let n = grid.rows * grid.cols;
+    let owned;
+    let (b, frozen) = match basis {
+        Some(b) => {
+            check_channels(c, b)?;
+            (b, true)
+        }
+        None => {
+            let f = fit_core(&[grid], per_frame_samples(n, c));
+            owned = PcaBasis {
+                mean: f.mean.iter().map(|&v| v as f32).collect(),
+                components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
+                lo: [0.0; 3],
+                hi: [0.0; 3],
+            };
+            (&owned, false)
+        }
+    };
+    let mut stats = ProjStats {
+        proj_sum: [0.0; 3],
+        proj_sq: [0.0; 3],
+        proj_cross: [0.0; 3],
+        sq: 0.0,
+        chan_sum: vec![0.0; c],
+        n,
+    };
+    let mut proj = vec![0f32; 3 * n];
+    let m = &b.mean[..];
+    let w = [
+        &b.components[0][..],
+        &b.components[1][..],
+        &b.components[2][..],
+    ];
+    let mut row_chan = vec![0f32; c];
+    for (row, out_row) in grid
+        .data
+        .chunks_exact(grid.cols * c)
+        .zip(proj.chunks_exact_mut(grid.cols * 3))
+    {
+        row_chan.fill(0.0);
+        let mut row_sq = 0f64;
+        for (x, o) in row.chunks_exact(c).zip(out_row.chunks_exact_mut(3)) {
+            let [p0, p1, p2, q] = kernels::pixel(x, m, w, &mut row_chan);
+            let p = [p0, p1, p2];
+            o.copy_from_slice(&p);
+            row_sq += q as f64;
+            let d = p.map(|v| v as f64);
+            for k in 0..3 {
+                stats.proj_sum[k] += d[k];
+                stats.proj_sq[k] += d[k] * d[k];
+            }
+            stats.proj_cross[0] += d[0] * d[1];
+            stats.proj_cross[1] += d[0] * d[2];
+            stats.proj_cross[2] += d[1] * d[2];
+        }
+        stats.sq += row_sq;
+        for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
+            *s += *r as f64;
+        }
+    }
+    Ok(finish(proj, &stats, b, frozen, grid.rows, grid.cols).0)
+}
+
+/// The frozen basis must have the tensor's channel count.
+fn check_channels(c: usize, b: &PcaBasis) -> Result<()> {
+    // Requests are checked against the basis by `api::check_bev_channels` first.
+    if b.channels() != c {
+        return Err(Error::Internal(format!(
+            "bev.shape: tensor has {c} channels but the frozen PCA basis expects {} channels",
+            b.channels()
+        )));
+    }
+    Ok(())
+}
+
 /// [`project`], also returning the per-frame components (after re-diagonalisation; `None`
 /// with a frozen basis).
 fn project_impl(
@@ -394,14 +498,7 @@ fn project_impl(
     let owned;
     let (b, frozen) = match basis {
         Some(b) => {
-            // Requests are checked against the basis by `api::check_bev_channels` first.
-            if b.channels() != c {
-                return Err(Error::Internal(format!(
-                    "bev.shape: tensor has {c} channels but the frozen PCA basis expects {} \
-                     channels",
-                    b.channels()
-                )));
-            }
+            check_channels(c, b)?;
             (b, true)
         }
         None => {
@@ -417,7 +514,21 @@ fn project_impl(
     };
 
     let mut proj = vec![0f32; 3 * n];
-    let stats = project_all(grid, b, &mut proj);
+    let (stats, _) = project_all(&Pixels::Grid(grid), b, &mut proj);
+    Ok(finish(proj, &stats, b, frozen, grid.rows, grid.cols))
+}
+
+/// Per-frame re-diagonalisation (when not `frozen`), explained variance and normalisation to
+/// RGB of the projections `proj` (3 per pixel) of a `rows x cols` frame.
+fn finish(
+    mut proj: Vec<f32>,
+    stats: &ProjStats,
+    b: &PcaBasis,
+    frozen: bool,
+    rows: usize,
+    cols: usize,
+) -> (PcaImage, Option<[Vec<f64>; 3]>) {
+    let n = rows * cols;
     let total = stats.total_variance();
     let cov = stats.covariance();
     let mut per_frame = None;
@@ -471,16 +582,16 @@ fn project_impl(
             })
         })
         .collect();
-    Ok((
+    (
         PcaImage {
-            rows: grid.rows,
-            cols: grid.cols,
+            rows,
+            cols,
             rgb,
             explained_variance: explained,
             frozen,
         },
         per_frame,
-    ))
+    )
 }
 
 /// Grids built in code (not through `tensor::decode`) can be inconsistent; never index out of
@@ -592,54 +703,141 @@ impl ProjStats {
     }
 }
 
+/// Where [`project_all`] reads pixels: a decoded grid, or a checked tensor's bytes.
+enum Pixels<'a> {
+    Grid(&'a BevGrid),
+    Raw(&'a Checked<'a>),
+}
+
+impl Pixels<'_> {
+    fn dims(&self) -> (usize, usize, usize) {
+        match self {
+            Pixels::Grid(g) => (g.rows, g.cols, g.channels),
+            Pixels::Raw(t) => (t.rows, t.cols, t.channels),
+        }
+    }
+
+    /// Row `r` as HWC values: a slice of the grid or of the HWC bytes, or (CHW) transposed
+    /// into `scratch` (`cols * channels` values).
+    fn row<'s>(&'s self, r: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
+        let (_, cols, c) = self.dims();
+        let (a, b) = (r * cols * c, (r + 1) * cols * c);
+        match self {
+            Pixels::Grid(g) => kernels::Src::F32(&g.data[a..b]),
+            Pixels::Raw(t) => match t.raw.layout {
+                Layout::Hwc => {
+                    let size = t.raw.dtype.size();
+                    let bytes = &t.raw.data[a * size..b * size];
+                    match t.raw.dtype {
+                        DType::F32 => kernels::Src::LeF32(bytes),
+                        DType::F16 => kernels::Src::LeF16(bytes),
+                        DType::BF16 => kernels::Src::LeBf16(bytes),
+                    }
+                }
+                Layout::Chw => {
+                    scratch.resize(cols * c, 0.0);
+                    // Finiteness is left to the projection (see `project_raw`).
+                    tensor::chw_block_to_hwc(t, r * cols, cols, scratch);
+                    kernels::Src::F32(scratch)
+                }
+            },
+        }
+    }
+}
+
+/// Rows per parallel task of [`project_all`]. Partial sums are combined task by task in row
+/// order, so the result does not depend on the number of threads.
+const ROWS_PER_TASK: usize = 4;
+
+/// One task's share of [`ProjStats`].
+struct Partial {
+    proj_sum: [f64; 3],
+    proj_sq: [f64; 3],
+    proj_cross: [f64; 3],
+    sq: f64,
+    chan_sum: Vec<f64>,
+    suspect: bool,
+}
+
 /// Projects every pixel onto the three components (`out`: 3 values per pixel) in one pass over
-/// the grid, gathering what the explained variance needs. The per-pixel work is
-/// [`kernels::pixel`] over contiguous channels; per-row `f32` partial sums are flushed into
-/// `f64`.
-fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
-    let c = grid.channels;
-    let mut stats = ProjStats {
-        proj_sum: [0.0; 3],
-        proj_sq: [0.0; 3],
-        proj_cross: [0.0; 3],
-        sq: 0.0,
-        chan_sum: vec![0.0; c],
-        n: grid.rows * grid.cols,
-    };
+/// the pixels, gathering what the explained variance needs. The per-pixel work is
+/// [`kernels::project_pixels`] (16-lane, reading `f32`, `f16` or `bf16` directly), one row at
+/// a time; per-row `f32` channel sums are flushed into `f64`. Rows are shared out over the
+/// current rayon pool in tasks of [`ROWS_PER_TASK`]. Also returns whether some pixel's
+/// `|x - mean|^2` is not finite (a non-finite value, or an overflowing finite one).
+fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) {
+    use rayon::prelude::*;
+    let (rows, cols, c) = px.dims();
     let m = &b.mean[..];
     let w = [
         &b.components[0][..],
         &b.components[1][..],
         &b.components[2][..],
     ];
-    let mut row_chan = vec![0f32; c];
-    for (row, out_row) in grid
-        .data
-        .chunks_exact(grid.cols * c)
-        .zip(out.chunks_exact_mut(grid.cols * 3))
-    {
-        row_chan.fill(0.0);
-        let mut row_sq = 0f64;
-        for (x, o) in row.chunks_exact(c).zip(out_row.chunks_exact_mut(3)) {
-            let [p0, p1, p2, q] = kernels::pixel(x, m, w, &mut row_chan);
-            let p = [p0, p1, p2];
-            o.copy_from_slice(&p);
-            row_sq += q as f64;
-            for ((s, q), &v) in stats.proj_sum.iter_mut().zip(&mut stats.proj_sq).zip(&p) {
-                *s += v as f64;
-                *q += (v as f64) * (v as f64);
+    let parts: Vec<Partial> = out
+        .par_chunks_mut(ROWS_PER_TASK * cols * 3)
+        .enumerate()
+        .map(|(task, out_rows)| {
+            let mut part = Partial {
+                proj_sum: [0.0; 3],
+                proj_sq: [0.0; 3],
+                proj_cross: [0.0; 3],
+                sq: 0.0,
+                chan_sum: vec![0.0; c],
+                suspect: false,
+            };
+            let mut row_chan = vec![0f32; c];
+            let mut pix = vec![[0f32; 4]; cols];
+            let mut scratch = Vec::new();
+            for (i, out_row) in out_rows.chunks_exact_mut(cols * 3).enumerate() {
+                let src = px.row(task * ROWS_PER_TASK + i, &mut scratch);
+                row_chan.fill(0.0);
+                kernels::project_pixels(src, m, w, &mut pix, &mut row_chan);
+                let mut row_sq = 0f64;
+                for (o, &[p0, p1, p2, q]) in out_row.chunks_exact_mut(3).zip(&pix) {
+                    let p = [p0, p1, p2];
+                    o.copy_from_slice(&p);
+                    part.suspect |= !q.is_finite();
+                    row_sq += q as f64;
+                    let d = p.map(|v| v as f64);
+                    for k in 0..3 {
+                        part.proj_sum[k] += d[k];
+                        part.proj_sq[k] += d[k] * d[k];
+                    }
+                    part.proj_cross[0] += d[0] * d[1];
+                    part.proj_cross[1] += d[0] * d[2];
+                    part.proj_cross[2] += d[1] * d[2];
+                }
+                part.sq += row_sq;
+                for (s, r) in part.chan_sum.iter_mut().zip(&row_chan) {
+                    *s += *r as f64;
+                }
             }
-            let d = p.map(|v| v as f64);
-            stats.proj_cross[0] += d[0] * d[1];
-            stats.proj_cross[1] += d[0] * d[2];
-            stats.proj_cross[2] += d[1] * d[2];
+            part
+        })
+        .collect();
+    let mut stats = ProjStats {
+        proj_sum: [0.0; 3],
+        proj_sq: [0.0; 3],
+        proj_cross: [0.0; 3],
+        sq: 0.0,
+        chan_sum: vec![0.0; c],
+        n: rows * cols,
+    };
+    let mut suspect = false;
+    for p in &parts {
+        for k in 0..3 {
+            stats.proj_sum[k] += p.proj_sum[k];
+            stats.proj_sq[k] += p.proj_sq[k];
+            stats.proj_cross[k] += p.proj_cross[k];
         }
-        stats.sq += row_sq;
-        for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
-            *s += *r as f64;
+        stats.sq += p.sq;
+        for (s, v) in stats.chan_sum.iter_mut().zip(&p.chan_sum) {
+            *s += v;
         }
+        suspect |= p.suspect;
     }
-    stats
+    (stats, suspect)
 }
 
 /// Result of a fit, in `f64`.
