@@ -169,7 +169,7 @@ fn main() {
     let fit_set = [grid(1), grid(2), grid(3)];
     let (basis, ev) = PcaBasis::fit(&fit_set, 4096).expect("fit");
     let scene = Scene {
-        bev: g.clone(),
+        bev: g.clone().into(),
         map: map(),
         pose: None,
         status: None,
@@ -307,7 +307,7 @@ fn main() {
             tensor::decode(&raw(&f32_hwc, &shape_hwc, DType::F32, Layout::Hwc), &limits).unwrap();
         // Only the map is cloned: cloning `scene` would copy its 41 MB grid too.
         let req = Scene {
-            bev: g,
+            bev: g.into(),
             map: scene.map.clone(),
             pose: None,
             status: None,
@@ -323,4 +323,117 @@ fn main() {
         &naive,
         "naive",
     );
+
+    request_path(&g, &basis, &scene.map, &cfg);
+}
+
+/// Rounds of the before / after comparison; each round times every variant [`PER_ROUND`]
+/// times, variants in turn, so slow phases of a noisy machine hit all of them alike.
+const ROUNDS: usize = 10;
+const PER_ROUND: usize = 5;
+
+/// Median and min over all rounds of each variant, timed in alternation.
+fn alternate(variants: &mut [(&str, &mut dyn FnMut())]) -> Vec<Stat> {
+    for (_, f) in variants.iter_mut() {
+        for _ in 0..WARMUP {
+            f();
+        }
+    }
+    let mut ms: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
+    for _ in 0..ROUNDS {
+        for (i, (_, f)) in variants.iter_mut().enumerate() {
+            for _ in 0..PER_ROUND {
+                let t = Instant::now();
+                f();
+                ms[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    ms.into_iter()
+        .map(|mut v| {
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            Stat {
+                median: v[n / 2],
+                p90: v[(n * 9) / 10],
+                min: v[0],
+            }
+        })
+        .collect()
+}
+
+/// The request path before the model, with a frozen basis: before (decode into a fresh `f32`
+/// grid, then the old one-thread SSE2 projection, then render) and after (validate the bytes,
+/// project straight from them, render), for each supported element type and layout.
+fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderConfig) {
+    let threads = rayon::current_num_threads();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    println!(
+        "request path before the model, frozen basis (validate/decode + PCA + render, no PNG): \
+         {ROUNDS} alternating rounds x {PER_ROUND} runs; before = decode into a new f32 grid + \
+         one-thread SSE2 projection + render; after = validate + fused projection from the \
+         bytes + render, on 1 thread and on the {threads}-thread rayon pool"
+    );
+    let limits = TensorLimits::default();
+    for (dtype, layout) in [
+        (DType::F32, Layout::Hwc),
+        (DType::BF16, Layout::Hwc),
+        (DType::F16, Layout::Hwc),
+        (DType::F32, Layout::Chw),
+        (DType::F16, Layout::Chw),
+    ] {
+        let (bytes, shape) = tensor::encode(g, dtype, layout);
+        let raw = RawTensor {
+            data: &bytes,
+            shape: &shape,
+            dtype,
+            layout,
+            frame: g.frame,
+        };
+        let mut before = || {
+            let grid = tensor::decode(black_box(&raw), &limits).unwrap();
+            let t = Instant::now();
+            let img = pca::project_reference(&grid, Some(basis)).unwrap();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            black_box(render::render_projected(&img, ms, &grid.frame, map, cfg).unwrap());
+        };
+        let after = || {
+            let t = tensor::check(black_box(&raw), &limits).unwrap();
+            let t0 = Instant::now();
+            let img = pca::project_raw(&t, basis).unwrap();
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            black_box(render::render_projected(&img, ms, &t.raw.frame, map, cfg).unwrap());
+        };
+        let mut after_1 = || one.install(after);
+        let mut after_n = after;
+        let mut proj_only = || {
+            let t = tensor::check(black_box(&raw), &limits).unwrap();
+            black_box(pca::project_raw(&t, basis).unwrap());
+        };
+        let st = alternate(&mut [
+            ("before", &mut before),
+            ("after, 1 thread", &mut after_1),
+            ("after", &mut after_n),
+            ("after, PCA only", &mut proj_only),
+        ]);
+        let name = format!("{dtype:?} {layout:?}").to_lowercase();
+        let labels = [
+            "before".to_string(),
+            "after, 1 thread".to_string(),
+            format!("after, {threads} threads"),
+            format!("  (fused PCA alone, {threads} threads)"),
+        ];
+        for (label, s) in labels.iter().zip(&st) {
+            println!(
+                "  {name:<9} {label:<34} median {:>8.3} ms  min {:>8.3} ms  before/this: median {:>5.2} x  min {:>5.2} x",
+                s.median,
+                s.min,
+                st[0].median / s.median,
+                st[0].min / s.min,
+            );
+        }
+    }
 }

@@ -686,7 +686,9 @@ fn soak_request(kind: Kind, i: usize, valid: &[PlanRequest], big: &PlanRequest) 
             // f16 quiet NaN somewhere in the tensor (found only by the full value scan).
             let n = bev.data.len() / 2;
             let k = (i * 7919) % n;
-            bev.data[2 * k..2 * k + 2].copy_from_slice(&0x7e00u16.to_le_bytes());
+            let mut data = bev.data.to_vec();
+            data[2 * k..2 * k + 2].copy_from_slice(&0x7e00u16.to_le_bytes());
+            bev.data = data.into();
         }
         Kind::ShortData => {
             let cut = 1 + i % 1000;

@@ -189,7 +189,7 @@ fn check_request(req: &PlanRequest, stats: &Stats) -> Result<(), TestCaseError> 
             }
         };
         stats.accepted.fetch_add(1, Ordering::Relaxed);
-        let g = &scene.bev;
+        let g = scene.bev.grid();
         prop_assert_eq!(g.data.len(), g.rows * g.cols * g.channels);
         prop_assert!(g.data.iter().all(|v| v.is_finite()));
         prop_assert!(scene.map.len() <= limits.max_map_elements);
@@ -498,7 +498,7 @@ fn bev() -> impl Strategy<Value = Option<BevTensor>> {
         .prop_map(|(shape, dtype, layout, extent, (row, col), plan, seed)| {
             let data = tensor_data(&shape, dtype, &plan, seed);
             BevTensor {
-                data,
+                data: data.into(),
                 shape,
                 dtype,
                 layout,
@@ -655,7 +655,7 @@ fn small_valid_request() -> PlanRequest {
     PlanRequest {
         request_id: "fuzz-seed".into(),
         bev: Some(BevTensor {
-            data: encode_values(&vals, 1),
+            data: encode_values(&vals, 1).into(),
             shape,
             dtype: proto::DType::DtypeF32 as i32,
             layout: proto::Layout::Hwc as i32,
@@ -773,7 +773,7 @@ fn huge_shapes_over_small_data_are_rejected_cheaply() {
             bev.shape = shape;
             bev.dtype = dtype;
             bev.layout = layout;
-            bev.data = data;
+            bev.data = data.into();
             check_request(&req, stats)
         },
     );

@@ -336,7 +336,7 @@ fn gaussian_request(rows: u32, cols: u32, sd: &[f32], seed: u64) -> PlanRequest 
             data.extend_from_slice(&((g as f32) * s).to_le_bytes());
         }
     }
-    bev.data = data;
+    bev.data = data.into();
     bev.dtype = proto::DType::DtypeF32 as i32;
     bev.layout = proto::Layout::Hwc as i32;
     bev.shape = vec![rows, cols, c as u32];

@@ -249,26 +249,31 @@ async fn bad_input_is_invalid_argument_naming_the_field() {
         (
             "bev.data",
             Box::new(|r| {
-                r.bev.as_mut().unwrap().data.pop();
+                let data = &mut r.bev.as_mut().unwrap().data;
+                data.truncate(data.len() - 1);
             }),
         ),
         (
             "bev.data",
             Box::new(|r| {
                 // First value -> NaN (f16 0x7e00, little-endian).
-                let d = &mut r.bev.as_mut().unwrap().data;
+                let bev = r.bev.as_mut().unwrap();
+                let mut d = bev.data.to_vec();
                 d[0] = 0x00;
                 d[1] = 0x7e;
+                bev.data = d.into();
             }),
         ),
         (
             "bev.data",
             Box::new(|r| {
                 // Last value -> +Inf (f16 0x7c00).
-                let d = &mut r.bev.as_mut().unwrap().data;
+                let bev = r.bev.as_mut().unwrap();
+                let mut d = bev.data.to_vec();
                 let n = d.len();
                 d[n - 2] = 0x00;
                 d[n - 1] = 0x7c;
+                bev.data = d.into();
             }),
         ),
         (
@@ -426,7 +431,7 @@ async fn oversize_message_is_resource_exhausted() {
     let mut req = straight();
     let bev = req.bev.as_mut().unwrap();
     bev.shape = vec![300, 100, 160];
-    bev.data = vec![0; 300 * 100 * 160 * 2];
+    bev.data = vec![0; 300 * 100 * 160 * 2].into();
     let err = c.plan(req).await.unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
     c.plan(straight()).await.expect("still serving");

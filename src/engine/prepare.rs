@@ -88,13 +88,8 @@ impl Preparer {
         };
         let decode_ms = t.elapsed().saturating_sub(pca_time).as_secs_f64() * 1e3;
         let pca_ms = pca_time.as_secs_f64() * 1e3;
-        let rendered = render::render_projected(
-            &img,
-            pca_ms,
-            &scene.bev.frame(),
-            &scene.map,
-            &self.render,
-        )?;
+        let rendered =
+            render::render_projected(&img, pca_ms, &scene.bev.frame(), &scene.map, &self.render)?;
         Ok(Prepared {
             scene,
             rendered,
@@ -141,6 +136,76 @@ mod tests {
             Err(Error::InvalidArgument { field, reason }) => {
                 assert_eq!(field, "bev.shape");
                 assert!(reason.contains("65 channels"), "{reason}");
+            }
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("accepted"),
+        }
+    }
+
+    /// With a frozen basis the request's tensor is projected from its bytes, never decoded:
+    /// the image is byte-identical to rendering the decoded scene, for every element type and
+    /// layout the generator writes, and the scene keeps the bytes (which render the same again).
+    #[test]
+    fn frozen_prepare_renders_what_the_decoded_scene_renders() {
+        use crate::scene::DType;
+        use crate::synth::SynthLayout;
+        let render = RenderConfig {
+            image_size: 112,
+            ..Default::default()
+        };
+        for layout in [SynthLayout::Bevfusion, SynthLayout::ForwardUp] {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let cfg = SynthConfig {
+                    channels: 40,
+                    grid: 48,
+                    layout,
+                    dtype,
+                    ..Default::default()
+                };
+                let req = synth::generate(ScenarioKind::Straight, 5, &cfg)
+                    .request
+                    .unwrap();
+                let decoded = api::scene_from_request(&req, &Limits::default()).unwrap();
+                let (basis, _) = PcaBasis::fit([&*decoded.bev.grid()], 1024).unwrap();
+                let p = Preparer::new(Limits::default(), Some(basis), render).unwrap();
+                let prepared = p.prepare(&req).unwrap();
+                assert!(
+                    matches!(prepared.scene.bev, Bev::Raw(_)),
+                    "{layout:?} {dtype:?}"
+                );
+                assert_eq!(*prepared.scene.bev.grid(), *decoded.bev.grid());
+                let want = p.render(&decoded).unwrap();
+                assert_eq!(prepared.rendered.image, want.image, "{layout:?} {dtype:?}");
+                assert_eq!(
+                    prepared.rendered.explained_variance,
+                    want.explained_variance
+                );
+                let again = p.render(&prepared.scene).unwrap();
+                assert_eq!(again.image, want.image);
+                // The other fields are those of the decoding path.
+                assert_eq!(prepared.scene.map, decoded.map);
+                assert_eq!(prepared.scene.status, decoded.status);
+            }
+        }
+    }
+
+    #[test]
+    fn frozen_prepare_refuses_a_non_finite_value_naming_bev_data() {
+        let mut req = request(16);
+        let grid = api::bev_from_proto(req.bev.as_ref().unwrap(), &Default::default()).unwrap();
+        let (basis, _) = PcaBasis::fit([&grid], 1024).unwrap();
+        let p = Preparer::new(Limits::default(), Some(basis), RenderConfig::default()).unwrap();
+        let bev = req.bev.as_mut().unwrap();
+        let mut data = bev.data.to_vec();
+        data[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+        bev.data = data.into();
+        let want = api::scene_from_request(&req, &Limits::default())
+            .err()
+            .unwrap();
+        match p.prepare(&req) {
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert_eq!(field, "bev.data");
+                assert_eq!(Error::invalid(field, reason).to_string(), want.to_string());
             }
             Err(e) => panic!("wrong error: {e}"),
             Ok(_) => panic!("accepted"),

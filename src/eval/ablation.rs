@@ -195,10 +195,14 @@ mod tests {
         for kind in crate::synth::ScenarioKind::ALL {
             let s = scene(kind, 5);
             let m = mirror(&s);
-            assert_ne!(m.bev.data, s.bev.data, "{kind:?}: the tensor changed");
+            assert_ne!(
+                m.bev.grid().data,
+                s.bev.grid().data,
+                "{kind:?}: the tensor changed"
+            );
             let mm = mirror(&m);
-            assert_eq!(mm.bev.data, s.bev.data);
-            assert_eq!(mm.bev.frame, s.bev.frame);
+            assert_eq!(mm.bev.grid().data, s.bev.grid().data);
+            assert_eq!(mm.bev.frame(), s.bev.frame());
             assert_eq!(mm.map.len(), s.map.len());
             for (a, b) in mm.map.iter().zip(&s.map) {
                 assert_eq!(a.points, b.points);
@@ -253,12 +257,14 @@ mod tests {
         let other = scene(crate::synth::ScenarioKind::TurnLeft, 2);
         assert!(Ablation::BevOnly.apply(&s, None).unwrap().map.is_empty());
         let m = Ablation::MapOnly.apply(&s, None).unwrap();
-        assert!(m.bev.data.iter().all(|&v| v == 0.0) && !m.map.is_empty());
+        assert!(m.bev.grid().data.iter().all(|&v| v == 0.0) && !m.map.is_empty());
         let p = Ablation::PromptOnly.apply(&s, None).unwrap();
-        assert!(p.map.is_empty() && p.bev.data.iter().all(|&v| v == 0.0));
+        assert!(p.map.is_empty() && p.bev.grid().data.iter().all(|&v| v == 0.0));
         assert!(Ablation::OtherBev.apply(&s, None).is_none());
-        let o = Ablation::OtherBev.apply(&s, Some(&other.bev)).unwrap();
-        assert_eq!(o.bev.data, other.bev.data);
+        let o = Ablation::OtherBev
+            .apply(&s, Some(&*other.bev.grid()))
+            .unwrap();
+        assert_eq!(o.bev.grid().data, other.bev.grid().data);
         assert_eq!(o.map.len(), s.map.len());
     }
 }

@@ -176,17 +176,26 @@ impl Src<'_> {
         match *self {
             Src::F32(v) => dst.copy_from_slice(&v[start..start + n]),
             Src::LeF32(b) => {
-                for (o, b) in dst.iter_mut().zip(b[start * 4..(start + n) * 4].chunks_exact(4)) {
+                for (o, b) in dst
+                    .iter_mut()
+                    .zip(b[start * 4..(start + n) * 4].chunks_exact(4))
+                {
                     *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
                 }
             }
             Src::LeF16(b) => {
-                for (o, b) in dst.iter_mut().zip(b[start * 2..(start + n) * 2].chunks_exact(2)) {
+                for (o, b) in dst
+                    .iter_mut()
+                    .zip(b[start * 2..(start + n) * 2].chunks_exact(2))
+                {
                     *o = half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32();
                 }
             }
             Src::LeBf16(b) => {
-                for (o, b) in dst.iter_mut().zip(b[start * 2..(start + n) * 2].chunks_exact(2)) {
+                for (o, b) in dst
+                    .iter_mut()
+                    .zip(b[start * 2..(start + n) * 2].chunks_exact(2))
+                {
                     *o = f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16);
                 }
             }
@@ -220,6 +229,20 @@ pub fn project_pixels(
         unsafe { avx512::project(src, m, w, out, dsum) };
         return;
     }
+    project_pixels_fallback(src, m, w, out, dsum);
+}
+
+/// [`project_pixels`] without AVX-512: each pixel converted to `f32`, then SSE2 (x86_64) or
+/// portable code in the same order. Public to the crate so tests can compare it with the
+/// AVX-512 kernel on machines that have one.
+pub(crate) fn project_pixels_fallback(
+    src: Src<'_>,
+    m: &[f32],
+    w: [&[f32]; 3],
+    out: &mut [[f32; 4]],
+    dsum: &mut [f32],
+) {
+    let c = m.len();
     let mut x = vec![0f32; c];
     for (i, o) in out.iter_mut().enumerate() {
         src.convert(i * c, &mut x);
@@ -240,6 +263,7 @@ fn tree16(a: &[f32; 16]) -> f32 {
 
 /// One pixel in the 16-lane order, SSE2 (four 4-lane vectors per accumulator).
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::needless_range_loop)] // `q` indexes lanes of several arrays at once
 fn pixel16(x: &[f32], m: &[f32], w: [&[f32]; 3], dsum: &mut [f32]) -> [f32; 4] {
     use std::arch::x86_64::*;
     let c = x.len();
@@ -454,6 +478,104 @@ mod avx512 {
                 Src::LeF32(b) => project_f32(b.as_ptr(), m, w, out, dsum),
                 Src::LeF16(b) => project_f16(b.as_ptr(), m, w, out, dsum),
                 Src::LeBf16(b) => project_bf16(b.as_ptr(), m, w, out, dsum),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn vals(rng: &mut SplitMix64, n: usize, scale: f64) -> Vec<f32> {
+        (0..n).map(|_| (rng.next_signed() * scale) as f32).collect()
+    }
+
+    /// The AVX-512 kernel (where the CPU has it), the SSE2 / portable fallback and every source
+    /// type give the same bits; against the old 4-lane kernel ([`pixel`]) the projections agree
+    /// to float rounding: within 1e-5 of `|w| |x - m|` (measured ~1e-7).
+    #[test]
+    fn project_pixels_is_the_same_everywhere_and_matches_the_4_lane_kernel() {
+        let mut rng = SplitMix64::new(5);
+        for c in [1usize, 3, 15, 16, 17, 64, 70, 256, 259] {
+            let px = 9;
+            // Values exactly representable in bf16 and in f16, so every source holds the same
+            // numbers.
+            let x: Vec<f32> = vals(&mut rng, px * c, 8.0)
+                .into_iter()
+                .map(|v| {
+                    let b = half::bf16::from_f32(v).to_f32();
+                    if half::f16::from_f32(b).to_f32() == b {
+                        b
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let m = vals(&mut rng, c, 2.0);
+            let w: Vec<Vec<f32>> = (0..3).map(|_| vals(&mut rng, c, 1.0)).collect();
+            let w = [&w[0][..], &w[1][..], &w[2][..]];
+            let le32: Vec<u8> = x.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let le16: Vec<u8> = x
+                .iter()
+                .flat_map(|&v| half::f16::from_f32(v).to_bits().to_le_bytes())
+                .collect();
+            let lebf: Vec<u8> = x
+                .iter()
+                .flat_map(|&v| half::bf16::from_f32(v).to_bits().to_le_bytes())
+                .collect();
+            let run = |src: Src, fallback: bool| {
+                let mut out = vec![[0f32; 4]; px];
+                let mut ds = vec![0f32; c];
+                if fallback {
+                    project_pixels_fallback(src, &m, w, &mut out, &mut ds);
+                } else {
+                    project_pixels(src, &m, w, &mut out, &mut ds);
+                }
+                (out, ds)
+            };
+            let want = run(Src::F32(&x), true);
+            for src in [
+                Src::F32(&x),
+                Src::LeF32(&le32),
+                Src::LeF16(&le16),
+                Src::LeBf16(&lebf),
+            ] {
+                for fallback in [false, true] {
+                    let got = run(src, fallback);
+                    let bits = |v: &(Vec<[f32; 4]>, Vec<f32>)| -> Vec<u32> {
+                        v.0.iter()
+                            .flatten()
+                            .chain(&v.1)
+                            .map(|f| f.to_bits())
+                            .collect()
+                    };
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "C = {c}, {src:?}, fallback {fallback}"
+                    );
+                }
+            }
+            let norm = |v: &[f32]| v.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+            let mut ds = vec![0f32; c];
+            for (i, got) in want.0.iter().enumerate() {
+                let xi = &x[i * c..(i + 1) * c];
+                let old = pixel(xi, &m, w, &mut ds);
+                let d: Vec<f32> = xi.iter().zip(&m).map(|(a, b)| a - b).collect();
+                for k in 0..4 {
+                    let scale = if k < 3 {
+                        norm(w[k]) * norm(&d)
+                    } else {
+                        norm(&d).powi(2)
+                    };
+                    let err = (got[k] as f64 - old[k] as f64).abs();
+                    assert!(
+                        err <= 1e-5 * scale.max(1e-30),
+                        "C = {c} px {i} k {k}: {err} vs {scale}"
+                    );
+                }
             }
         }
     }

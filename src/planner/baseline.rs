@@ -158,7 +158,8 @@ mod tests {
                 channels: 1,
                 data: vec![0.0],
                 frame: GridFrame::forward_up(Extent::default()),
-            },
+            }
+            .into(),
             map,
             pose: None,
             status: Some(EgoStatus {

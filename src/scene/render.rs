@@ -626,7 +626,7 @@ mod tests {
 
     fn scene(bev: BevGrid, map: Vec<MapElement>) -> Scene {
         Scene {
-            bev,
+            bev: bev.into(),
             map,
             pose: None,
             status: None,

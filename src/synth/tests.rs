@@ -559,7 +559,10 @@ fn records_pass_the_service_validation() {
             &limits,
         )
         .unwrap_or_else(|e| panic!("{kind}: {e}"));
-        assert_eq!((sa.bev.rows, sa.bev.cols, sa.bev.channels), (200, 200, 64));
+        assert_eq!(
+            (sa.bev.rows(), sa.bev.cols(), sa.bev.channels()),
+            (200, 200, 64)
+        );
         for p in [[0.2, 0.3], [20.1, -7.7], [-44.4, 31.3]] {
             let cell = |g: &crate::scene::BevGrid| {
                 let rc = ego_to_grid(&g.frame, g.rows, g.cols, p);
@@ -567,7 +570,11 @@ fn records_pass_the_service_validation() {
                 let i = (r * g.cols + c) * g.channels;
                 g.data[i..i + g.channels].to_vec()
             };
-            assert_eq!(cell(&sa.bev), cell(&sb.bev), "{kind} at {p:?}");
+            assert_eq!(
+                cell(&sa.bev.grid()),
+                cell(&sb.bev.grid()),
+                "{kind} at {p:?}"
+            );
         }
         // Map elements arrive in the EGO frame inside the clip window.
         assert!(

@@ -458,9 +458,9 @@ pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<Pca
             o.copy_from_slice(&p);
             row_sq += q as f64;
             let d = p.map(|v| v as f64);
-            for k in 0..3 {
-                stats.proj_sum[k] += d[k];
-                stats.proj_sq[k] += d[k] * d[k];
+            for (k, &v) in d.iter().enumerate() {
+                stats.proj_sum[k] += v;
+                stats.proj_sq[k] += v * v;
             }
             stats.proj_cross[0] += d[0] * d[1];
             stats.proj_cross[1] += d[0] * d[2];
@@ -800,9 +800,9 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
                     part.suspect |= !q.is_finite();
                     row_sq += q as f64;
                     let d = p.map(|v| v as f64);
-                    for k in 0..3 {
-                        part.proj_sum[k] += d[k];
-                        part.proj_sq[k] += d[k] * d[k];
+                    for (k, &v) in d.iter().enumerate() {
+                        part.proj_sum[k] += v;
+                        part.proj_sq[k] += v * v;
                     }
                     part.proj_cross[0] += d[0] * d[1];
                     part.proj_cross[1] += d[0] * d[2];
@@ -1241,6 +1241,154 @@ mod tests {
             ));
         }
         println!("{}", report.join("\n"));
+    }
+
+    /// A `rows x cols x c` grid of planted structure with noise and an offset.
+    fn random_grid(rows: usize, cols: usize, c: usize, seed: u64) -> BevGrid {
+        let mut rng = SplitMix::new(seed);
+        let u = orthonormal(&mut rng, 3, c);
+        let offset: Vec<f64> = (0..c).map(|_| 3.0 * rng.next_signed()).collect();
+        let mut data = Vec::with_capacity(rows * cols * c);
+        for _ in 0..rows * cols {
+            let a = [4.0, 2.0, 1.0].map(|s| s * gauss(&mut rng));
+            for j in 0..c {
+                let v = offset[j]
+                    + a[0] * u[0][j]
+                    + a[1] * u[1][j]
+                    + a[2] * u[2][j]
+                    + 0.3 * gauss(&mut rng);
+                data.push(v as f32);
+            }
+        }
+        BevGrid {
+            rows,
+            cols,
+            channels: c,
+            data,
+            frame: GridFrame::bevfusion(Extent::default()),
+        }
+    }
+
+    fn checked<'a>(bytes: &'a [u8], shape: &'a [u32], dtype: DType, layout: Layout) -> Checked<'a> {
+        let raw = tensor::RawTensor {
+            data: bytes,
+            shape,
+            dtype,
+            layout,
+            frame: GridFrame::bevfusion(Extent::default()),
+        };
+        tensor::check(&raw, &Default::default()).unwrap()
+    }
+
+    /// The fused path (bytes -> projection) is bit-identical to decoding and projecting, for
+    /// every element type and layout, channel counts on and off the 16-lane width, and any
+    /// number of threads.
+    #[test]
+    fn fused_projection_is_bit_identical_to_decode_then_project() {
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let three = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        for (i, (rows, cols, c)) in [(13, 9, 3), (7, 70, 17), (21, 11, 64), (9, 10, 259)]
+            .into_iter()
+            .enumerate()
+        {
+            let g = random_grid(rows, cols, c, 40 + i as u64);
+            let (basis, _) =
+                PcaBasis::fit([&random_grid(rows, cols, c, 90 + i as u64)], 4096).unwrap();
+            for layout in [Layout::Hwc, Layout::Chw] {
+                for dtype in [DType::F32, DType::F16, DType::BF16] {
+                    let (bytes, shape) = tensor::encode(&g, dtype, layout);
+                    let t = checked(&bytes, &shape, dtype, layout);
+                    let decoded = tensor::decode_checked(&t).unwrap();
+                    let want = project(&decoded, Some(&basis)).unwrap();
+                    assert!(want.frozen);
+                    let got = one.install(|| project_raw(&t, &basis)).unwrap();
+                    assert_eq!(got, want, "{rows}x{cols}x{c} {dtype:?} {layout:?}");
+                    let got = three.install(|| project_raw(&t, &basis)).unwrap();
+                    assert_eq!(
+                        got, want,
+                        "{rows}x{cols}x{c} {dtype:?} {layout:?}, 3 threads"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The new projection against the one it replaced ([`project_reference`]: 4-lane SSE2
+    /// sums, one thread): the same image up to float rounding. Tolerance: every RGB byte within
+    /// 1 and at most 0.5 % of them different (a projection within rounding of a quantisation
+    /// boundary), explained variance within 1e-5 (frozen) / 1e-4 (per-frame).
+    #[test]
+    fn projection_matches_the_pre_fusion_reference() {
+        for (i, (rows, cols, c)) in [(40, 37, 3), (33, 30, 17), (50, 50, 64), (24, 25, 256)]
+            .into_iter()
+            .enumerate()
+        {
+            let g = random_grid(rows, cols, c, 7 + i as u64);
+            let (basis, _) =
+                PcaBasis::fit([&random_grid(rows, cols, c, 70 + i as u64)], 4096).unwrap();
+            for (b, tol) in [(Some(&basis), 1e-5f32), (None, 1e-4)] {
+                let new = project(&g, b).unwrap();
+                let old = project_reference(&g, b).unwrap();
+                let name = format!("{rows}x{cols}x{c} frozen {}", b.is_some());
+                assert_eq!(
+                    (new.rows, new.cols, new.frozen),
+                    (old.rows, old.cols, old.frozen)
+                );
+                let mut differ = 0usize;
+                for (a, o) in new.rgb.iter().zip(&old.rgb) {
+                    assert!(a.abs_diff(*o) <= 1, "{name}: {a} vs {o}");
+                    differ += (a != o) as usize;
+                }
+                assert!(
+                    differ as f64 <= 0.005 * new.rgb.len() as f64,
+                    "{name}: {differ} of {} bytes differ",
+                    new.rgb.len()
+                );
+                for k in 0..3 {
+                    let d = (new.explained_variance[k] - old.explained_variance[k]).abs();
+                    assert!(d <= tol, "{name}: explained[{k}] {d}");
+                }
+            }
+        }
+    }
+
+    /// A non-finite value is refused by the fused path with exactly the error `decode` gives;
+    /// huge finite values (whose squares overflow) are accepted by both.
+    #[test]
+    fn fused_projection_refuses_non_finite_values_like_decode() {
+        let (rows, cols, c) = (6, 5, 20);
+        let mut g = random_grid(rows, cols, c, 3);
+        let (basis, _) = PcaBasis::fit([&g], 4096).unwrap();
+        g.data[(4 * cols + 2) * c + 17] = f32::INFINITY;
+        g.data[(5 * cols + 1) * c + 3] = f32::NAN;
+        for layout in [Layout::Hwc, Layout::Chw] {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let (bytes, shape) = tensor::encode(&g, dtype, layout);
+                let t = checked(&bytes, &shape, dtype, layout);
+                let want = tensor::decode_checked(&t).unwrap_err().to_string();
+                let got = project_raw(&t, &basis).unwrap_err().to_string();
+                assert_eq!(got, want, "{dtype:?} {layout:?}");
+                assert!(
+                    got.contains("bev.data") && got.contains("not finite"),
+                    "{got}"
+                );
+            }
+        }
+        let mut big = random_grid(rows, cols, c, 4);
+        big.data[7] = 3e38;
+        let (bytes, shape) = tensor::encode(&big, DType::F32, Layout::Hwc);
+        let t = checked(&bytes, &shape, DType::F32, Layout::Hwc);
+        let want = project(&tensor::decode_checked(&t).unwrap(), Some(&basis)).unwrap();
+        assert_eq!(project_raw(&t, &basis).unwrap(), want);
+        // A channel mismatch is a caller bug: an error, never a panic.
+        let (b8, _) = PcaBasis::fit([&random_grid(4, 4, 8, 1)], 64).unwrap();
+        assert!(matches!(project_raw(&t, &b8), Err(Error::Internal(_))));
     }
 
     #[test]
