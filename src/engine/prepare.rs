@@ -156,7 +156,7 @@ mod tests {
         for layout in [SynthLayout::Bevfusion, SynthLayout::ForwardUp] {
             for dtype in [DType::F32, DType::F16, DType::BF16] {
                 let cfg = SynthConfig {
-                    channels: 40,
+                    channels: 64,
                     grid: 48,
                     layout,
                     dtype,
@@ -191,7 +191,7 @@ mod tests {
 
     #[test]
     fn frozen_prepare_refuses_a_non_finite_value_naming_bev_data() {
-        let mut req = request(16);
+        let mut req = request(64);
         let grid = api::bev_from_proto(req.bev.as_ref().unwrap(), &Default::default()).unwrap();
         let (basis, _) = PcaBasis::fit([&grid], 1024).unwrap();
         let p = Preparer::new(Limits::default(), Some(basis), RenderConfig::default()).unwrap();
