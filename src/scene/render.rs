@@ -299,33 +299,43 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
         .collect();
     let rgb = &pca.rgb;
     let w = frame.width as usize;
-    for (v, line) in out.chunks_exact_mut(w * 4).enumerate() {
-        let ty = row_taps[v];
-        for (u, px) in line.chunks_exact_mut(4).enumerate() {
-            let (Some(ty), Some(tx)) = (ty, col_taps[u]) else {
+    // The blend is separable and exact in integers: with weights a (the grid axis that is fixed
+    // along an image row) and b (the one that varies),
+    // s = (256 - a) * ((256 - b) p00 + b p01) + a * ((256 - b) p10 + b p11)
+    //   = (256 - b) * L[i0] + b * L[i1],  L[j] = (256 - a) * P0[j] + a * P1[j],
+    // so each image row first blends the two grid lines it lies between (once per grid cell),
+    // then every pixel blends two entries of that line: the same sums as the four-tap form,
+    // with no rounding in between, so the same bytes.
+    let (vary, stride_vary, stride_fixed) = if row_from_x {
+        (rows, cols * 3, 3) // image columns move along grid rows; image rows fix a column
+    } else {
+        (cols, 3, cols * 3)
+    };
+    let mut line = vec![0u32; vary * 3];
+    for (v, out_row) in out.chunks_exact_mut(w * 4).enumerate() {
+        let Some(fixed) = row_taps[v] else {
+            for px in out_row.chunks_exact_mut(4) {
+                px.copy_from_slice(&[0, 0, 0, 255]);
+            }
+            continue;
+        };
+        let (a0, a1) = (256 - fixed.w, fixed.w);
+        let (o0, o1) = (fixed.i0 * stride_fixed, fixed.i1 * stride_fixed);
+        for (j, l) in line.chunks_exact_mut(3).enumerate() {
+            let (q0, q1) = (o0 + j * stride_vary, o1 + j * stride_vary);
+            for (k, l) in l.iter_mut().enumerate() {
+                *l = a0 * rgb[q0 + k] as u32 + a1 * rgb[q1 + k] as u32;
+            }
+        }
+        for (px, tap) in out_row.chunks_exact_mut(4).zip(&col_taps) {
+            let Some(t) = tap else {
                 px.copy_from_slice(&[0, 0, 0, 255]);
                 continue;
             };
-            // (r, c) taps in grid terms.
-            let (tr, tc) = if row_from_x { (tx, ty) } else { (ty, tx) };
-            let at = |r: usize, c: usize| (r * cols + c) * 3;
-            let (p00, p01, p10, p11) = (
-                at(tr.i0, tc.i0),
-                at(tr.i0, tc.i1),
-                at(tr.i1, tc.i0),
-                at(tr.i1, tc.i1),
-            );
-            let (wr, wc) = (tr.w, tc.w);
-            let w00 = (256 - wr) * (256 - wc);
-            let w01 = (256 - wr) * wc;
-            let w10 = wr * (256 - wc);
-            let w11 = wr * wc;
-            for k in 0..3 {
-                let s = rgb[p00 + k] as u32 * w00
-                    + rgb[p01 + k] as u32 * w01
-                    + rgb[p10 + k] as u32 * w10
-                    + rgb[p11 + k] as u32 * w11;
-                px[k] = ((s + 32768) >> 16) as u8;
+            let (b0, b1) = (256 - t.w, t.w);
+            let (l0, l1) = (&line[t.i0 * 3..t.i0 * 3 + 3], &line[t.i1 * 3..t.i1 * 3 + 3]);
+            for (k, p) in px[..3].iter_mut().enumerate() {
+                *p = ((b0 * l0[k] + b1 * l1[k] + 32768) >> 16) as u8;
             }
             px[3] = 255;
         }
@@ -555,11 +565,11 @@ pub(crate) fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
 /// The pixmap is opaque everywhere (opaque background, source-over drawing), so premultiplied
 /// RGBA is plain RGBA and the alpha byte can be dropped.
 pub(crate) fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
-    let data: Vec<u8> = pm
-        .data()
-        .chunks_exact(4)
-        .flat_map(|p| [p[0], p[1], p[2]])
-        .collect();
+    let src = pm.data();
+    let mut data = vec![0u8; src.len() / 4 * 3];
+    for (o, p) in data.chunks_exact_mut(3).zip(src.chunks_exact(4)) {
+        o.copy_from_slice(&p[..3]);
+    }
     image::RgbImage::from_raw(pm.width(), pm.height(), data)
         .unwrap_or_else(|| image::RgbImage::new(pm.width(), pm.height()))
 }
@@ -568,6 +578,91 @@ pub(crate) fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
 mod tests {
     use super::*;
     use crate::scene::geometry::grid_to_ego;
+
+    /// The four-tap blend `resample` replaced (separable since issue 16), as the reference.
+    fn resample_four_tap(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
+        let (rows, cols) = (pca.rows, pca.cols);
+        let row_from_x = grid.row_dir.is_x();
+        let col_taps: Vec<Option<Tap>> = (0..frame.width)
+            .map(|u| {
+                let x = frame.pixel_to_ego([u as f64 + 0.5, 0.0])[0];
+                let rc = ego_to_grid(grid, rows, cols, [x, 0.0]);
+                if row_from_x {
+                    tap(rc[0], rows)
+                } else {
+                    tap(rc[1], cols)
+                }
+            })
+            .collect();
+        let row_taps: Vec<Option<Tap>> = (0..frame.height)
+            .map(|v| {
+                let y = frame.pixel_to_ego([0.0, v as f64 + 0.5])[1];
+                let rc = ego_to_grid(grid, rows, cols, [0.0, y]);
+                if row_from_x {
+                    tap(rc[1], cols)
+                } else {
+                    tap(rc[0], rows)
+                }
+            })
+            .collect();
+        let w = frame.width as usize;
+        for (v, line) in out.chunks_exact_mut(w * 4).enumerate() {
+            for (u, px) in line.chunks_exact_mut(4).enumerate() {
+                let (Some(ty), Some(tx)) = (row_taps[v], col_taps[u]) else {
+                    px.copy_from_slice(&[0, 0, 0, 255]);
+                    continue;
+                };
+                let (tr, tc) = if row_from_x { (tx, ty) } else { (ty, tx) };
+                let at = |r: usize, c: usize| (r * cols + c) * 3;
+                let (wr, wc) = (tr.w, tc.w);
+                let taps = [
+                    (at(tr.i0, tc.i0), (256 - wr) * (256 - wc)),
+                    (at(tr.i0, tc.i1), (256 - wr) * wc),
+                    (at(tr.i1, tc.i0), wr * (256 - wc)),
+                    (at(tr.i1, tc.i1), wr * wc),
+                ];
+                for k in 0..3 {
+                    let s: u32 = taps.iter().map(|&(p, w)| pca.rgb[p + k] as u32 * w).sum();
+                    px[k] = ((s + 32768) >> 16) as u8;
+                }
+                px[3] = 255;
+            }
+        }
+    }
+
+    #[test]
+    fn separable_resample_is_byte_identical_to_the_four_tap_blend() {
+        let mut rng = crate::rng::SplitMix64::new(12);
+        for (rows, cols) in [(200, 200), (37, 53), (1, 5)] {
+            let pca = PcaImage {
+                rows,
+                cols,
+                rgb: (0..rows * cols * 3)
+                    .map(|_| ((rng.next_signed() + 1.0) * 127.9) as u8)
+                    .collect(),
+                explained_variance: [0.0; 3],
+                frozen: true,
+            };
+            for grid in [
+                GridFrame::forward_up(Extent::default()),
+                GridFrame::bevfusion(Extent::square(40.0)),
+                GridFrame {
+                    extent: Extent::default(),
+                    row_dir: AxisDir::Left,
+                    col_dir: AxisDir::Backward,
+                },
+            ] {
+                for size in [448u32, 112] {
+                    let frame = ImageFrame::new(size, Extent::square(45.0));
+                    let n = (size * size * 4) as usize;
+                    let (mut a, mut b) = (vec![0u8; n], vec![0u8; n]);
+                    resample(&pca, &grid, &frame, &mut a);
+                    resample_four_tap(&pca, &grid, &frame, &mut b);
+                    assert!(a == b, "{rows}x{cols} {grid:?} {size}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn zero_length_paths_are_not_stroked() {

@@ -574,14 +574,12 @@ fn finish(
             0.0
         };
     }
-    let rgb = proj
-        .chunks_exact(3)
-        .flat_map(|p| {
-            std::array::from_fn::<u8, 3, _>(|k| {
-                ((p[k] - lo[k]) * scale[k]).clamp(0.0, 255.0).round() as u8
-            })
-        })
-        .collect();
+    let mut rgb = vec![0u8; proj.len()];
+    for (o, p) in rgb.chunks_exact_mut(3).zip(proj.chunks_exact(3)) {
+        for (k, o) in o.iter_mut().enumerate() {
+            *o = to_byte((p[k] - lo[k]) * scale[k]);
+        }
+    }
     (
         PcaImage {
             rows,
@@ -592,6 +590,14 @@ fn finish(
         },
         per_frame,
     )
+}
+
+/// `v.clamp(0, 255).round() as u8` (round half away from zero; NaN -> 0) without the `roundf`
+/// call the x86_64 baseline compiles `round` to: for `0 <= v <= 255`, `v + 0.5` is exact in
+/// `f64` and truncating it is rounding half up, which is half away from zero for `v >= 0`.
+#[inline]
+fn to_byte(v: f32) -> u8 {
+    (v.clamp(0.0, 255.0) as f64 + 0.5) as u8
 }
 
 /// Grids built in code (not through `tensor::decode`) can be inconsistent; never index out of
@@ -1389,6 +1395,35 @@ mod tests {
         // A channel mismatch is a caller bug: an error, never a panic.
         let (b8, _) = PcaBasis::fit([&random_grid(4, 4, 8, 1)], 64).unwrap();
         assert!(matches!(project_raw(&t, &b8), Err(Error::Internal(_))));
+    }
+
+    #[test]
+    fn to_byte_is_clamp_and_round() {
+        let mut rng = SplitMix::new(8);
+        let special = [
+            -1.0f32,
+            -0.0,
+            0.0,
+            0.5,
+            0.49999997,
+            1.5,
+            2.5,
+            254.5,
+            254.49998,
+            255.0,
+            255.5,
+            300.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        let vals = special
+            .into_iter()
+            .chain((0..100_000).map(|_| (rng.next_signed() * 300.0) as f32))
+            .chain((0..=510).map(|i| i as f32 * 0.5));
+        for v in vals {
+            assert_eq!(to_byte(v), v.clamp(0.0, 255.0).round() as u8, "{v}");
+        }
     }
 
     #[test]
