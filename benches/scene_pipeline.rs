@@ -1,7 +1,8 @@
 //! Scene pipeline timings on a BEVFusion-sized frame: 200 x 200 cells x 256 channels `f32`
 //! (41 MB), 40 map polylines, a 448 px image.
 //!
-//! `cargo bench --bench scene_pipeline` (plain binary, no criterion: it only needs medians).
+//! `cargo bench --bench scene_pipeline` (plain binary, no criterion: it only needs medians;
+//! `-- request-path` prints only the last table).
 //! Each stage runs 3 warm-up + 30 timed iterations on one thread; the report gives median, p90
 //! and min in milliseconds (min is the least disturbed by other load on a shared machine) and
 //! the median as a multiple of a baseline measured in the same run, so numbers from different
@@ -11,7 +12,11 @@
 //!   too, and the gap between the two is page-fault cost);
 //! - PCA stages vs. a naive triple-loop projection onto three components (pixels x components x
 //!   channels, scalar accumulation) with no fitting and no normalisation;
-//! - render / PNG / total vs. the same naive projection (the work PCA would cost without care).
+//! - render / PNG / total vs. the same naive projection (the work PCA would cost without care);
+//! - last, the request path before the model with a frozen basis (issue 16): before (decode
+//!   into a fresh grid + the pre-fusion projection + render) against after (validate, project
+//!   straight from the bytes, render) per element type and layout, timed in alternating rounds,
+//!   medians, minima and ratios.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -152,6 +157,8 @@ fn row(name: &str, s: &Stat, base: &Stat, base_name: &str) {
 }
 
 fn main() {
+    // `cargo bench --bench scene_pipeline -- request-path`: only the before / after table.
+    let only_request_path = std::env::args().any(|a| a == "request-path");
     let g = grid(42);
     let (f32_hwc, shape_hwc) = tensor::encode(&g, DType::F32, Layout::Hwc);
     let (f32_chw, shape_chw) = tensor::encode(&g, DType::F32, Layout::Chw);
@@ -189,6 +196,10 @@ fn main() {
         "frozen basis fit on 3 frames x 4096 px: explained variance {:.3} {:.3} {:.3}",
         ev[0], ev[1], ev[2]
     );
+    if only_request_path {
+        request_path(&g, &basis, &scene.map, &cfg);
+        return;
+    }
 
     let mut dst = vec![0u8; f32_hwc.len()];
     let memcpy = time(|| {
@@ -373,9 +384,10 @@ fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderC
         .expect("pool");
     println!(
         "request path before the model, frozen basis (validate/decode + PCA + render, no PNG): \
-         {ROUNDS} alternating rounds x {PER_ROUND} runs; before = decode into a new f32 grid + \
-         one-thread SSE2 projection + render; after = validate + fused projection from the \
-         bytes + render, on 1 thread and on the {threads}-thread rayon pool"
+         {ROUNDS} alternating rounds x {PER_ROUND} runs per variant;\n  before = decode into a \
+         new f32 grid + the pre-fusion one-thread SSE2 projection (pca::project_reference) + \
+         today's render;\n  after = validate + fused projection from the bytes + render, on 1 \
+         thread and on the {threads}-thread rayon pool"
     );
     let limits = TensorLimits::default();
     for (dtype, layout) in [
@@ -413,11 +425,16 @@ fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderC
             let t = tensor::check(black_box(&raw), &limits).unwrap();
             black_box(pca::project_raw(&t, basis).unwrap());
         };
+        let img = pca::project_raw(&tensor::check(&raw, &limits).unwrap(), basis).unwrap();
+        let mut render_only = || {
+            black_box(render::render_projected(black_box(&img), 0.0, &g.frame, map, cfg).unwrap());
+        };
         let st = alternate(&mut [
             ("before", &mut before),
             ("after, 1 thread", &mut after_1),
             ("after", &mut after_n),
             ("after, PCA only", &mut proj_only),
+            ("after, render only", &mut render_only),
         ]);
         let name = format!("{dtype:?} {layout:?}").to_lowercase();
         let labels = [
@@ -425,6 +442,7 @@ fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderC
             "after, 1 thread".to_string(),
             format!("after, {threads} threads"),
             format!("  (fused PCA alone, {threads} threads)"),
+            format!("  (render alone, {threads} threads)"),
         ];
         for (label, s) in labels.iter().zip(&st) {
             println!(

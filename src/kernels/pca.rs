@@ -407,6 +407,12 @@ mod avx512 {
                         let mut aq = _mm512_setzero_ps();
                         let mut t = 0;
                         while t < full {
+                            // The hardware prefetcher stops at every 4 KiB page; a software
+                            // prefetch a little ahead keeps the stream going across them
+                            // (prefetches never fault, even past the end of the tensor).
+                            _mm_prefetch::<_MM_HINT_T0>(
+                                xp.wrapping_add(t * $size + PREFETCH_BYTES) as *const i8,
+                            );
                             let x = load16!($ty, xp.add(t * $size));
                             let d = _mm512_sub_ps(x, _mm512_loadu_ps(mp.add(t)));
                             a0 = _mm512_add_ps(a0, _mm512_mul_ps(d, _mm512_loadu_ps(wp[0].add(t))));
@@ -456,6 +462,9 @@ mod avx512 {
             )
         };
     }
+
+    /// How far ahead of the current load [`project_pixels`] prefetches the source bytes.
+    const PREFETCH_BYTES: usize = 2048;
 
     kernel!(project_f32, f32, 4);
     kernel!(project_f16, f16, 2);

@@ -311,36 +311,46 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
     } else {
         (cols, 3, cols * 3)
     };
-    let mut line = vec![0u32; vary * 3];
-    for (v, out_row) in out.chunks_exact_mut(w * 4).enumerate() {
-        let Some(fixed) = row_taps[v] else {
-            for px in out_row.chunks_exact_mut(4) {
-                px.copy_from_slice(&[0, 0, 0, 255]);
+    // Bands of image rows in parallel on the current rayon pool (each row depends only on
+    // the taps and the PCA image, so the bytes do not depend on the thread count).
+    use rayon::prelude::*;
+    out.par_chunks_mut(w * 4 * RESAMPLE_BAND)
+        .enumerate()
+        .for_each(|(band, out_rows)| {
+            let mut line = vec![0u32; vary * 3];
+            for (i, out_row) in out_rows.chunks_exact_mut(w * 4).enumerate() {
+                let Some(fixed) = row_taps[band * RESAMPLE_BAND + i] else {
+                    for px in out_row.chunks_exact_mut(4) {
+                        px.copy_from_slice(&[0, 0, 0, 255]);
+                    }
+                    continue;
+                };
+                let (a0, a1) = (256 - fixed.w, fixed.w);
+                let (o0, o1) = (fixed.i0 * stride_fixed, fixed.i1 * stride_fixed);
+                for (j, l) in line.chunks_exact_mut(3).enumerate() {
+                    let (q0, q1) = (o0 + j * stride_vary, o1 + j * stride_vary);
+                    for (k, l) in l.iter_mut().enumerate() {
+                        *l = a0 * rgb[q0 + k] as u32 + a1 * rgb[q1 + k] as u32;
+                    }
+                }
+                for (px, tap) in out_row.chunks_exact_mut(4).zip(&col_taps) {
+                    let Some(t) = tap else {
+                        px.copy_from_slice(&[0, 0, 0, 255]);
+                        continue;
+                    };
+                    let (b0, b1) = (256 - t.w, t.w);
+                    let (l0, l1) = (&line[t.i0 * 3..t.i0 * 3 + 3], &line[t.i1 * 3..t.i1 * 3 + 3]);
+                    for (k, p) in px[..3].iter_mut().enumerate() {
+                        *p = ((b0 * l0[k] + b1 * l1[k] + 32768) >> 16) as u8;
+                    }
+                    px[3] = 255;
+                }
             }
-            continue;
-        };
-        let (a0, a1) = (256 - fixed.w, fixed.w);
-        let (o0, o1) = (fixed.i0 * stride_fixed, fixed.i1 * stride_fixed);
-        for (j, l) in line.chunks_exact_mut(3).enumerate() {
-            let (q0, q1) = (o0 + j * stride_vary, o1 + j * stride_vary);
-            for (k, l) in l.iter_mut().enumerate() {
-                *l = a0 * rgb[q0 + k] as u32 + a1 * rgb[q1 + k] as u32;
-            }
-        }
-        for (px, tap) in out_row.chunks_exact_mut(4).zip(&col_taps) {
-            let Some(t) = tap else {
-                px.copy_from_slice(&[0, 0, 0, 255]);
-                continue;
-            };
-            let (b0, b1) = (256 - t.w, t.w);
-            let (l0, l1) = (&line[t.i0 * 3..t.i0 * 3 + 3], &line[t.i1 * 3..t.i1 * 3 + 3]);
-            for (k, p) in px[..3].iter_mut().enumerate() {
-                *p = ((b0 * l0[k] + b1 * l1[k] + 32768) >> 16) as u8;
-            }
-            px[3] = 255;
-        }
-    }
+        });
 }
+
+/// Image rows per parallel task of [`resample`].
+const RESAMPLE_BAND: usize = 32;
 
 fn solid(color: [u8; 3], alpha: u8) -> Paint<'static> {
     let mut p = Paint::default();
