@@ -170,6 +170,16 @@ impl Src<'_> {
         self.len() == 0
     }
 
+    /// Values `start..start + len`.
+    pub fn slice(&self, start: usize, len: usize) -> Self {
+        match *self {
+            Src::F32(v) => Src::F32(&v[start..start + len]),
+            Src::LeF32(b) => Src::LeF32(&b[start * 4..(start + len) * 4]),
+            Src::LeF16(b) => Src::LeF16(&b[start * 2..(start + len) * 2]),
+            Src::LeBf16(b) => Src::LeBf16(&b[start * 2..(start + len) * 2]),
+        }
+    }
+
     /// Values `start..start + dst.len()` as `f32` (exact for every element type).
     fn convert(&self, start: usize, dst: &mut [f32]) {
         let n = dst.len();

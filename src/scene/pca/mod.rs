@@ -723,11 +723,12 @@ impl Pixels<'_> {
         }
     }
 
-    /// Row `r` as HWC values: a slice of the grid or of the HWC bytes, or (CHW) transposed
-    /// into `scratch` (`cols * channels` values).
-    fn row<'s>(&'s self, r: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
+    /// Rows `r0..r1` as HWC values: a slice of the grid or of the HWC bytes, or (CHW)
+    /// transposed into `scratch` (a band of rows at a time, so each channel is read in runs of
+    /// `(r1 - r0) * cols` values).
+    fn rows<'s>(&'s self, r0: usize, r1: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
         let (_, cols, c) = self.dims();
-        let (a, b) = (r * cols * c, (r + 1) * cols * c);
+        let (a, b) = (r0 * cols * c, r1 * cols * c);
         match self {
             Pixels::Grid(g) => kernels::Src::F32(&g.data[a..b]),
             Pixels::Raw(t) => match t.raw.layout {
@@ -741,9 +742,9 @@ impl Pixels<'_> {
                     }
                 }
                 Layout::Chw => {
-                    scratch.resize(cols * c, 0.0);
+                    scratch.resize(b - a, 0.0);
                     // Finiteness is left to the projection (see `project_raw`).
-                    tensor::chw_block_to_hwc(t, r * cols, cols, scratch);
+                    tensor::chw_block_to_hwc(t, r0 * cols, (r1 - r0) * cols, scratch);
                     kernels::Src::F32(scratch)
                 }
             },
@@ -795,8 +796,10 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
             let mut row_chan = vec![0f32; c];
             let mut pix = vec![[0f32; 4]; cols];
             let mut scratch = Vec::new();
+            let r0 = task * ROWS_PER_TASK;
+            let band = px.rows(r0, r0 + out_rows.len() / (cols * 3), &mut scratch);
             for (i, out_row) in out_rows.chunks_exact_mut(cols * 3).enumerate() {
-                let src = px.row(task * ROWS_PER_TASK + i, &mut scratch);
+                let src = band.slice(i * cols * c, cols * c);
                 row_chan.fill(0.0);
                 kernels::project_pixels(src, m, w, &mut pix, &mut row_chan);
                 let mut row_sq = 0f64;
