@@ -631,9 +631,9 @@ mod tests {
                     (at(tr.i1, tc.i0), wr * (256 - wc)),
                     (at(tr.i1, tc.i1), wr * wc),
                 ];
-                for k in 0..3 {
+                for (k, out) in px[..3].iter_mut().enumerate() {
                     let s: u32 = taps.iter().map(|&(p, w)| pca.rgb[p + k] as u32 * w).sum();
-                    px[k] = ((s + 32768) >> 16) as u8;
+                    *out = ((s + 32768) >> 16) as u8;
                 }
                 px[3] = 255;
             }
