@@ -3,7 +3,8 @@
 //!
 //! `cargo bench --bench scene_pipeline` (plain binary, no criterion: it only needs medians;
 //! `-- request-path` prints only the last table).
-//! Each stage runs 3 warm-up + 30 timed iterations on one thread; the report gives median, p90
+//! Each stage runs 3 warm-up + 30 timed iterations from one thread (the PCA projection and the
+//! resampling use the rayon pool); the report gives median, p90
 //! and min in milliseconds (min is the least disturbed by other load on a shared machine) and
 //! the median as a multiple of a baseline measured in the same run, so numbers from different
 //! machines stay comparable:
@@ -187,10 +188,12 @@ fn main() {
 
     println!(
         "scene pipeline: {ROWS} x {COLS} x {CHANNELS} f32 ({:.1} MB), {} map polylines, {} px image; \
-         {RUNS} runs after {WARMUP} warm-up, one thread",
+         {RUNS} runs after {WARMUP} warm-up on one calling thread (the PCA projection and the \
+         resampling spread rows over the {}-thread rayon pool)",
         f32_hwc.len() as f64 / 1e6,
         scene.map.len(),
-        cfg.image_size
+        cfg.image_size,
+        rayon::current_num_threads()
     );
     println!(
         "frozen basis fit on 3 frames x 4096 px: explained variance {:.3} {:.3} {:.3}",
