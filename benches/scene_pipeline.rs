@@ -1,8 +1,10 @@
 //! Scene pipeline timings on a BEVFusion-sized frame: 200 x 200 cells x 256 channels `f32`
 //! (41 MB), 40 map polylines, a 448 px image.
 //!
-//! `cargo bench --bench scene_pipeline` (plain binary, no criterion: it only needs medians).
-//! Each stage runs 3 warm-up + 30 timed iterations on one thread; the report gives median, p90
+//! `cargo bench --bench scene_pipeline` (plain binary, no criterion: it only needs medians;
+//! `-- request-path` prints only the last table).
+//! Each stage runs 3 warm-up + 30 timed iterations from one thread (the PCA projection and the
+//! resampling use the rayon pool); the report gives median, p90
 //! and min in milliseconds (min is the least disturbed by other load on a shared machine) and
 //! the median as a multiple of a baseline measured in the same run, so numbers from different
 //! machines stay comparable:
@@ -11,7 +13,11 @@
 //!   too, and the gap between the two is page-fault cost);
 //! - PCA stages vs. a naive triple-loop projection onto three components (pixels x components x
 //!   channels, scalar accumulation) with no fitting and no normalisation;
-//! - render / PNG / total vs. the same naive projection (the work PCA would cost without care).
+//! - render / PNG / total vs. the same naive projection (the work PCA would cost without care);
+//! - last, the request path before the model with a frozen basis (issue 16): before (decode
+//!   into a fresh grid + the pre-fusion projection + render) against after (validate, project
+//!   straight from the bytes, render) per element type and layout, timed in alternating rounds,
+//!   medians, minima and ratios.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -152,6 +158,8 @@ fn row(name: &str, s: &Stat, base: &Stat, base_name: &str) {
 }
 
 fn main() {
+    // `cargo bench --bench scene_pipeline -- request-path`: only the before / after table.
+    let only_request_path = std::env::args().any(|a| a == "request-path");
     let g = grid(42);
     let (f32_hwc, shape_hwc) = tensor::encode(&g, DType::F32, Layout::Hwc);
     let (f32_chw, shape_chw) = tensor::encode(&g, DType::F32, Layout::Chw);
@@ -169,7 +177,7 @@ fn main() {
     let fit_set = [grid(1), grid(2), grid(3)];
     let (basis, ev) = PcaBasis::fit(&fit_set, 4096).expect("fit");
     let scene = Scene {
-        bev: g.clone(),
+        bev: g.clone().into(),
         map: map(),
         pose: None,
         status: None,
@@ -180,15 +188,21 @@ fn main() {
 
     println!(
         "scene pipeline: {ROWS} x {COLS} x {CHANNELS} f32 ({:.1} MB), {} map polylines, {} px image; \
-         {RUNS} runs after {WARMUP} warm-up, one thread",
+         {RUNS} runs after {WARMUP} warm-up on one calling thread (the PCA projection and the \
+         resampling spread rows over the {}-thread rayon pool)",
         f32_hwc.len() as f64 / 1e6,
         scene.map.len(),
-        cfg.image_size
+        cfg.image_size,
+        rayon::current_num_threads()
     );
     println!(
         "frozen basis fit on 3 frames x 4096 px: explained variance {:.3} {:.3} {:.3}",
         ev[0], ev[1], ev[2]
     );
+    if only_request_path {
+        request_path(&g, &basis, &scene.map, &cfg);
+        return;
+    }
 
     let mut dst = vec![0u8; f32_hwc.len()];
     let memcpy = time(|| {
@@ -307,7 +321,7 @@ fn main() {
             tensor::decode(&raw(&f32_hwc, &shape_hwc, DType::F32, Layout::Hwc), &limits).unwrap();
         // Only the map is cloned: cloning `scene` would copy its 41 MB grid too.
         let req = Scene {
-            bev: g,
+            bev: g.into(),
             map: scene.map.clone(),
             pose: None,
             status: None,
@@ -323,4 +337,124 @@ fn main() {
         &naive,
         "naive",
     );
+
+    request_path(&g, &basis, &scene.map, &cfg);
+}
+
+/// Rounds of the before / after comparison; each round times every variant [`PER_ROUND`]
+/// times, variants in turn, so slow phases of a noisy machine hit all of them alike.
+const ROUNDS: usize = 10;
+const PER_ROUND: usize = 5;
+
+/// Median and min over all rounds of each variant, timed in alternation.
+fn alternate(variants: &mut [(&str, &mut dyn FnMut())]) -> Vec<Stat> {
+    for (_, f) in variants.iter_mut() {
+        for _ in 0..WARMUP {
+            f();
+        }
+    }
+    let mut ms: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
+    for _ in 0..ROUNDS {
+        for (i, (_, f)) in variants.iter_mut().enumerate() {
+            for _ in 0..PER_ROUND {
+                let t = Instant::now();
+                f();
+                ms[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    ms.into_iter()
+        .map(|mut v| {
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            Stat {
+                median: v[n / 2],
+                p90: v[(n * 9) / 10],
+                min: v[0],
+            }
+        })
+        .collect()
+}
+
+/// The request path before the model, with a frozen basis: before (decode into a fresh `f32`
+/// grid, then the old one-thread SSE2 projection, then render) and after (validate the bytes,
+/// project straight from them, render), for each supported element type and layout.
+fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderConfig) {
+    let threads = rayon::current_num_threads();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    println!(
+        "request path before the model, frozen basis (validate/decode + PCA + render, no PNG): \
+         {ROUNDS} alternating rounds x {PER_ROUND} runs per variant;\n  before = decode into a \
+         new f32 grid + the pre-fusion one-thread SSE2 projection (pca::project_reference) + \
+         today's render;\n  after = validate + fused projection from the bytes + render, on 1 \
+         thread and on the {threads}-thread rayon pool"
+    );
+    let limits = TensorLimits::default();
+    for (dtype, layout) in [
+        (DType::F32, Layout::Hwc),
+        (DType::BF16, Layout::Hwc),
+        (DType::F16, Layout::Hwc),
+        (DType::F32, Layout::Chw),
+        (DType::F16, Layout::Chw),
+    ] {
+        let (bytes, shape) = tensor::encode(g, dtype, layout);
+        let raw = RawTensor {
+            data: &bytes,
+            shape: &shape,
+            dtype,
+            layout,
+            frame: g.frame,
+        };
+        let mut before = || {
+            let grid = tensor::decode(black_box(&raw), &limits).unwrap();
+            let t = Instant::now();
+            let img = pca::project_reference(&grid, Some(basis)).unwrap();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            black_box(render::render_projected(&img, ms, &grid.frame, map, cfg).unwrap());
+        };
+        let after = || {
+            let t = tensor::check(black_box(&raw), &limits).unwrap();
+            let t0 = Instant::now();
+            let img = pca::project_raw(&t, basis).unwrap();
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            black_box(render::render_projected(&img, ms, &t.raw.frame, map, cfg).unwrap());
+        };
+        let mut after_1 = || one.install(after);
+        let mut after_n = after;
+        let mut proj_only = || {
+            let t = tensor::check(black_box(&raw), &limits).unwrap();
+            black_box(pca::project_raw(&t, basis).unwrap());
+        };
+        let img = pca::project_raw(&tensor::check(&raw, &limits).unwrap(), basis).unwrap();
+        let mut render_only = || {
+            black_box(render::render_projected(black_box(&img), 0.0, &g.frame, map, cfg).unwrap());
+        };
+        let st = alternate(&mut [
+            ("before", &mut before),
+            ("after, 1 thread", &mut after_1),
+            ("after", &mut after_n),
+            ("after, PCA only", &mut proj_only),
+            ("after, render only", &mut render_only),
+        ]);
+        let name = format!("{dtype:?} {layout:?}").to_lowercase();
+        let labels = [
+            "before".to_string(),
+            "after, 1 thread".to_string(),
+            format!("after, {threads} threads"),
+            format!("  (fused PCA alone, {threads} threads)"),
+            format!("  (render alone, {threads} threads)"),
+        ];
+        for (label, s) in labels.iter().zip(&st) {
+            println!(
+                "  {name:<9} {label:<34} median {:>8.3} ms  min {:>8.3} ms  before/this: median {:>5.2} x  min {:>5.2} x",
+                s.median,
+                s.min,
+                st[0].median / s.median,
+                st[0].min / s.min,
+            );
+        }
+    }
 }

@@ -6,17 +6,20 @@
 use std::time::Instant;
 
 use crate::api::{self, Limits};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::proto;
-use crate::scene::Scene;
-use crate::scene::pca::PcaBasis;
+use crate::scene::pca::{self, PcaBasis};
 use crate::scene::render::{self, RenderConfig, Rendered};
+use crate::scene::tensor::RawBev;
+use crate::scene::{Bev, Scene};
 
 /// A validated request with its rendered BEV-HD map.
 pub struct Prepared {
     pub scene: Scene,
     pub rendered: Rendered,
-    /// Validation and tensor decode, milliseconds.
+    /// Validation and tensor decode, milliseconds. With a frozen basis the tensor is projected
+    /// straight from the request bytes and never decoded: this is then validation only, and
+    /// reading the tensor is part of `rendered.pca_ms`.
     pub decode_ms: f64,
 }
 
@@ -53,14 +56,40 @@ impl Preparer {
     }
 
     /// Validate + decode, PCA, render (CPU-bound).
+    ///
+    /// With a frozen basis the tensor is validated without being read, then projected straight
+    /// from the request's bytes ([`pca::project_raw`]: no decoded copy, the rows spread over the
+    /// current rayon pool, i.e. the prepare pool in the server); the scene keeps the bytes
+    /// ([`Bev::Raw`], a reference-counted slice of the request). The image is the one
+    /// [`Preparer::render`] makes of the decoded scene.
     pub fn prepare(&self, req: &proto::PlanRequest) -> Result<Prepared> {
         let t = Instant::now();
-        let scene = api::scene_from_request(req, &self.limits)?;
-        if let Some(b) = &self.basis {
-            api::check_bev_channels(&scene, b.channels())?;
-        }
-        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        let rendered = self.render(&scene)?;
+        let Some(b) = &self.basis else {
+            let scene = api::scene_from_request(req, &self.limits)?;
+            let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+            let rendered = self.render(&scene)?;
+            return Ok(Prepared {
+                scene,
+                rendered,
+                decode_ms,
+            });
+        };
+        let mut projected = None;
+        let scene = api::scene_from_request_with(req, &self.limits, |bev| {
+            let checked = api::bev_check(bev, &self.limits.tensor)?;
+            api::check_bev_channels(checked.channels, b.channels())?;
+            let t0 = Instant::now();
+            let img = pca::project_raw(&checked, b)?;
+            projected = Some((img, t0.elapsed()));
+            Ok(Bev::Raw(RawBev::verified(bev.data.clone(), &checked)))
+        })?;
+        let Some((img, pca_time)) = projected else {
+            return Err(Error::Internal("the tensor was not projected".into()));
+        };
+        let decode_ms = t.elapsed().saturating_sub(pca_time).as_secs_f64() * 1e3;
+        let pca_ms = pca_time.as_secs_f64() * 1e3;
+        let rendered =
+            render::render_projected(&img, pca_ms, &scene.bev.frame(), &scene.map, &self.render)?;
         Ok(Prepared {
             scene,
             rendered,
@@ -77,7 +106,7 @@ impl Preparer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::error::Error;
+
     use crate::synth::{self, ScenarioKind, SynthConfig};
 
     fn request(channels: usize) -> proto::PlanRequest {
@@ -107,6 +136,76 @@ mod tests {
             Err(Error::InvalidArgument { field, reason }) => {
                 assert_eq!(field, "bev.shape");
                 assert!(reason.contains("65 channels"), "{reason}");
+            }
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("accepted"),
+        }
+    }
+
+    /// With a frozen basis the request's tensor is projected from its bytes, never decoded:
+    /// the image is byte-identical to rendering the decoded scene, for every element type and
+    /// layout the generator writes, and the scene keeps the bytes (which render the same again).
+    #[test]
+    fn frozen_prepare_renders_what_the_decoded_scene_renders() {
+        use crate::scene::DType;
+        use crate::synth::SynthLayout;
+        let render = RenderConfig {
+            image_size: 112,
+            ..Default::default()
+        };
+        for layout in [SynthLayout::Bevfusion, SynthLayout::ForwardUp] {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let cfg = SynthConfig {
+                    channels: 64,
+                    grid: 48,
+                    layout,
+                    dtype,
+                    ..Default::default()
+                };
+                let req = synth::generate(ScenarioKind::Straight, 5, &cfg)
+                    .request
+                    .unwrap();
+                let decoded = api::scene_from_request(&req, &Limits::default()).unwrap();
+                let (basis, _) = PcaBasis::fit([&*decoded.bev.grid()], 1024).unwrap();
+                let p = Preparer::new(Limits::default(), Some(basis), render).unwrap();
+                let prepared = p.prepare(&req).unwrap();
+                assert!(
+                    matches!(prepared.scene.bev, Bev::Raw(_)),
+                    "{layout:?} {dtype:?}"
+                );
+                assert_eq!(*prepared.scene.bev.grid(), *decoded.bev.grid());
+                let want = p.render(&decoded).unwrap();
+                assert_eq!(prepared.rendered.image, want.image, "{layout:?} {dtype:?}");
+                assert_eq!(
+                    prepared.rendered.explained_variance,
+                    want.explained_variance
+                );
+                let again = p.render(&prepared.scene).unwrap();
+                assert_eq!(again.image, want.image);
+                // The other fields are those of the decoding path.
+                assert_eq!(prepared.scene.map, decoded.map);
+                assert_eq!(prepared.scene.status, decoded.status);
+            }
+        }
+    }
+
+    #[test]
+    fn frozen_prepare_refuses_a_non_finite_value_naming_bev_data() {
+        let mut req = request(64);
+        let grid = api::bev_from_proto(req.bev.as_ref().unwrap(), &Default::default()).unwrap();
+        let (basis, _) = PcaBasis::fit([&grid], 1024).unwrap();
+        let p = Preparer::new(Limits::default(), Some(basis), RenderConfig::default()).unwrap();
+        let bev = req.bev.as_mut().unwrap();
+        let mut data = bev.data.to_vec();
+        data[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+        bev.data = data.into();
+        let want = api::scene_from_request(&req, &Limits::default())
+            .err()
+            .unwrap();
+        match p.prepare(&req) {
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert_eq!(field, "bev.data");
+                assert_eq!(Error::invalid(field, reason).to_string(), want.to_string());
             }
             Err(e) => panic!("wrong error: {e}"),
             Ok(_) => panic!("accepted"),

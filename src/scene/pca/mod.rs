@@ -24,7 +24,8 @@ use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use super::{AxisDir, BevGrid};
+use super::tensor::{self, Checked};
+use super::{AxisDir, BevGrid, DType, Layout};
 use crate::error::{Error, Result};
 use crate::kernels::pca as kernels;
 
@@ -382,6 +383,109 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
     project_impl(grid, basis).map(|(img, _)| img)
 }
 
+/// [`project`] with a frozen basis, straight from a checked tensor's little-endian bytes (any
+/// dtype, HWC or CHW): the decoded `f32` grid is never materialised (CHW is transposed one
+/// block of pixels at a time into a small buffer). The result is bit-identical to decoding
+/// with [`tensor::decode`](super::tensor::decode) and calling [`project`] (same kernel, same
+/// summation order). A non-finite value is the `bev.data` error `decode` gives; a channel
+/// count other than the basis's is an internal error, as in [`project`] (requests are checked
+/// first).
+pub fn project_raw(t: &Checked, basis: &PcaBasis) -> Result<PcaImage> {
+    check_channels(t.channels, basis)?;
+    let n = t.pixels();
+    let mut proj = vec![0f32; 3 * n];
+    let (stats, suspect) = project_all(&Pixels::Raw(t), basis, &mut proj);
+    // A non-finite value makes its pixel's |d|^2 non-finite; so does a finite one large enough
+    // to overflow it (which `decode` accepts), hence the exact scan before refusing.
+    if suspect && let Some(e) = tensor::find_non_finite(t) {
+        return Err(e);
+    }
+    Ok(finish(proj, &stats, basis, true, t.rows, t.cols).0)
+}
+
+/// The projection as it was before the fused path (issue 16): one thread, 4-lane SSE2 sums
+/// ([`kernels::pixel`]) over a decoded grid. Kept as the baseline of `benches/scene_pipeline.rs`
+/// and the reference the equivalence tests compare [`project`] / [`project_raw`] with; not
+/// used by the service.
+#[doc(hidden)]
+pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
+    check_grid(grid, "bev")?;
+    let c = grid.channels;
+    let n = grid.rows * grid.cols;
+    let owned;
+    let (b, frozen) = match basis {
+        Some(b) => {
+            check_channels(c, b)?;
+            (b, true)
+        }
+        None => {
+            let f = fit_core(&[grid], per_frame_samples(n, c));
+            owned = PcaBasis {
+                mean: f.mean.iter().map(|&v| v as f32).collect(),
+                components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
+                lo: [0.0; 3],
+                hi: [0.0; 3],
+            };
+            (&owned, false)
+        }
+    };
+    let mut stats = ProjStats {
+        proj_sum: [0.0; 3],
+        proj_sq: [0.0; 3],
+        proj_cross: [0.0; 3],
+        sq: 0.0,
+        chan_sum: vec![0.0; c],
+        n,
+    };
+    let mut proj = vec![0f32; 3 * n];
+    let m = &b.mean[..];
+    let w = [
+        &b.components[0][..],
+        &b.components[1][..],
+        &b.components[2][..],
+    ];
+    let mut row_chan = vec![0f32; c];
+    for (row, out_row) in grid
+        .data
+        .chunks_exact(grid.cols * c)
+        .zip(proj.chunks_exact_mut(grid.cols * 3))
+    {
+        row_chan.fill(0.0);
+        let mut row_sq = 0f64;
+        for (x, o) in row.chunks_exact(c).zip(out_row.chunks_exact_mut(3)) {
+            let [p0, p1, p2, q] = kernels::pixel(x, m, w, &mut row_chan);
+            let p = [p0, p1, p2];
+            o.copy_from_slice(&p);
+            row_sq += q as f64;
+            let d = p.map(|v| v as f64);
+            for (k, &v) in d.iter().enumerate() {
+                stats.proj_sum[k] += v;
+                stats.proj_sq[k] += v * v;
+            }
+            stats.proj_cross[0] += d[0] * d[1];
+            stats.proj_cross[1] += d[0] * d[2];
+            stats.proj_cross[2] += d[1] * d[2];
+        }
+        stats.sq += row_sq;
+        for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
+            *s += *r as f64;
+        }
+    }
+    Ok(finish(proj, &stats, b, frozen, grid.rows, grid.cols).0)
+}
+
+/// The frozen basis must have the tensor's channel count.
+fn check_channels(c: usize, b: &PcaBasis) -> Result<()> {
+    // Requests are checked against the basis by `api::check_bev_channels` first.
+    if b.channels() != c {
+        return Err(Error::Internal(format!(
+            "bev.shape: tensor has {c} channels but the frozen PCA basis expects {} channels",
+            b.channels()
+        )));
+    }
+    Ok(())
+}
+
 /// [`project`], also returning the per-frame components (after re-diagonalisation; `None`
 /// with a frozen basis).
 fn project_impl(
@@ -394,14 +498,7 @@ fn project_impl(
     let owned;
     let (b, frozen) = match basis {
         Some(b) => {
-            // Requests are checked against the basis by `api::check_bev_channels` first.
-            if b.channels() != c {
-                return Err(Error::Internal(format!(
-                    "bev.shape: tensor has {c} channels but the frozen PCA basis expects {} \
-                     channels",
-                    b.channels()
-                )));
-            }
+            check_channels(c, b)?;
             (b, true)
         }
         None => {
@@ -417,7 +514,21 @@ fn project_impl(
     };
 
     let mut proj = vec![0f32; 3 * n];
-    let stats = project_all(grid, b, &mut proj);
+    let (stats, _) = project_all(&Pixels::Grid(grid), b, &mut proj);
+    Ok(finish(proj, &stats, b, frozen, grid.rows, grid.cols))
+}
+
+/// Per-frame re-diagonalisation (when not `frozen`), explained variance and normalisation to
+/// RGB of the projections `proj` (3 per pixel) of a `rows x cols` frame.
+fn finish(
+    mut proj: Vec<f32>,
+    stats: &ProjStats,
+    b: &PcaBasis,
+    frozen: bool,
+    rows: usize,
+    cols: usize,
+) -> (PcaImage, Option<[Vec<f64>; 3]>) {
+    let n = rows * cols;
     let total = stats.total_variance();
     let cov = stats.covariance();
     let mut per_frame = None;
@@ -463,24 +574,30 @@ fn project_impl(
             0.0
         };
     }
-    let rgb = proj
-        .chunks_exact(3)
-        .flat_map(|p| {
-            std::array::from_fn::<u8, 3, _>(|k| {
-                ((p[k] - lo[k]) * scale[k]).clamp(0.0, 255.0).round() as u8
-            })
-        })
-        .collect();
-    Ok((
+    let mut rgb = vec![0u8; proj.len()];
+    for (o, p) in rgb.chunks_exact_mut(3).zip(proj.chunks_exact(3)) {
+        for (k, o) in o.iter_mut().enumerate() {
+            *o = to_byte((p[k] - lo[k]) * scale[k]);
+        }
+    }
+    (
         PcaImage {
-            rows: grid.rows,
-            cols: grid.cols,
+            rows,
+            cols,
             rgb,
             explained_variance: explained,
             frozen,
         },
         per_frame,
-    ))
+    )
+}
+
+/// `v.clamp(0, 255).round() as u8` (round half away from zero; NaN -> 0) without the `roundf`
+/// call the x86_64 baseline compiles `round` to: for `0 <= v <= 255`, `v + 0.5` is exact in
+/// `f64` and truncating it is rounding half up, which is half away from zero for `v >= 0`.
+#[inline]
+fn to_byte(v: f32) -> u8 {
+    (v.clamp(0.0, 255.0) as f64 + 0.5) as u8
 }
 
 /// Grids built in code (not through `tensor::decode`) can be inconsistent; never index out of
@@ -592,54 +709,144 @@ impl ProjStats {
     }
 }
 
+/// Where [`project_all`] reads pixels: a decoded grid, or a checked tensor's bytes.
+enum Pixels<'a> {
+    Grid(&'a BevGrid),
+    Raw(&'a Checked<'a>),
+}
+
+impl Pixels<'_> {
+    fn dims(&self) -> (usize, usize, usize) {
+        match self {
+            Pixels::Grid(g) => (g.rows, g.cols, g.channels),
+            Pixels::Raw(t) => (t.rows, t.cols, t.channels),
+        }
+    }
+
+    /// Rows `r0..r1` as HWC values: a slice of the grid or of the HWC bytes, or (CHW)
+    /// transposed into `scratch` (a band of rows at a time, so each channel is read in runs of
+    /// `(r1 - r0) * cols` values).
+    fn rows<'s>(&'s self, r0: usize, r1: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
+        let (_, cols, c) = self.dims();
+        let (a, b) = (r0 * cols * c, r1 * cols * c);
+        match self {
+            Pixels::Grid(g) => kernels::Src::F32(&g.data[a..b]),
+            Pixels::Raw(t) => match t.raw.layout {
+                Layout::Hwc => {
+                    let size = t.raw.dtype.size();
+                    let bytes = &t.raw.data[a * size..b * size];
+                    match t.raw.dtype {
+                        DType::F32 => kernels::Src::LeF32(bytes),
+                        DType::F16 => kernels::Src::LeF16(bytes),
+                        DType::BF16 => kernels::Src::LeBf16(bytes),
+                    }
+                }
+                Layout::Chw => {
+                    scratch.resize(b - a, 0.0);
+                    // Finiteness is left to the projection (see `project_raw`).
+                    tensor::chw_block_to_hwc(t, r0 * cols, (r1 - r0) * cols, scratch);
+                    kernels::Src::F32(scratch)
+                }
+            },
+        }
+    }
+}
+
+/// Rows per parallel task of [`project_all`]. Partial sums are combined task by task in row
+/// order, so the result does not depend on the number of threads.
+const ROWS_PER_TASK: usize = 4;
+
+/// One task's share of [`ProjStats`].
+struct Partial {
+    proj_sum: [f64; 3],
+    proj_sq: [f64; 3],
+    proj_cross: [f64; 3],
+    sq: f64,
+    chan_sum: Vec<f64>,
+    suspect: bool,
+}
+
 /// Projects every pixel onto the three components (`out`: 3 values per pixel) in one pass over
-/// the grid, gathering what the explained variance needs. The per-pixel work is
-/// [`kernels::pixel`] over contiguous channels; per-row `f32` partial sums are flushed into
-/// `f64`.
-fn project_all(grid: &BevGrid, b: &PcaBasis, out: &mut [f32]) -> ProjStats {
-    let c = grid.channels;
-    let mut stats = ProjStats {
-        proj_sum: [0.0; 3],
-        proj_sq: [0.0; 3],
-        proj_cross: [0.0; 3],
-        sq: 0.0,
-        chan_sum: vec![0.0; c],
-        n: grid.rows * grid.cols,
-    };
+/// the pixels, gathering what the explained variance needs. The per-pixel work is
+/// [`kernels::project_pixels`] (16-lane, reading `f32`, `f16` or `bf16` directly), one row at
+/// a time; per-row `f32` channel sums are flushed into `f64`. Rows are shared out over the
+/// current rayon pool in tasks of [`ROWS_PER_TASK`]. Also returns whether some pixel's
+/// `|x - mean|^2` is not finite (a non-finite value, or an overflowing finite one).
+fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) {
+    use rayon::prelude::*;
+    let (rows, cols, c) = px.dims();
     let m = &b.mean[..];
     let w = [
         &b.components[0][..],
         &b.components[1][..],
         &b.components[2][..],
     ];
-    let mut row_chan = vec![0f32; c];
-    for (row, out_row) in grid
-        .data
-        .chunks_exact(grid.cols * c)
-        .zip(out.chunks_exact_mut(grid.cols * 3))
-    {
-        row_chan.fill(0.0);
-        let mut row_sq = 0f64;
-        for (x, o) in row.chunks_exact(c).zip(out_row.chunks_exact_mut(3)) {
-            let [p0, p1, p2, q] = kernels::pixel(x, m, w, &mut row_chan);
-            let p = [p0, p1, p2];
-            o.copy_from_slice(&p);
-            row_sq += q as f64;
-            for ((s, q), &v) in stats.proj_sum.iter_mut().zip(&mut stats.proj_sq).zip(&p) {
-                *s += v as f64;
-                *q += (v as f64) * (v as f64);
+    let parts: Vec<Partial> = out
+        .par_chunks_mut(ROWS_PER_TASK * cols * 3)
+        .enumerate()
+        .map(|(task, out_rows)| {
+            let mut part = Partial {
+                proj_sum: [0.0; 3],
+                proj_sq: [0.0; 3],
+                proj_cross: [0.0; 3],
+                sq: 0.0,
+                chan_sum: vec![0.0; c],
+                suspect: false,
+            };
+            let mut row_chan = vec![0f32; c];
+            let mut pix = vec![[0f32; 4]; cols];
+            let mut scratch = Vec::new();
+            let r0 = task * ROWS_PER_TASK;
+            let band = px.rows(r0, r0 + out_rows.len() / (cols * 3), &mut scratch);
+            for (i, out_row) in out_rows.chunks_exact_mut(cols * 3).enumerate() {
+                let src = band.slice(i * cols * c, cols * c);
+                row_chan.fill(0.0);
+                kernels::project_pixels(src, m, w, &mut pix, &mut row_chan);
+                let mut row_sq = 0f64;
+                for (o, &[p0, p1, p2, q]) in out_row.chunks_exact_mut(3).zip(&pix) {
+                    let p = [p0, p1, p2];
+                    o.copy_from_slice(&p);
+                    part.suspect |= !q.is_finite();
+                    row_sq += q as f64;
+                    let d = p.map(|v| v as f64);
+                    for (k, &v) in d.iter().enumerate() {
+                        part.proj_sum[k] += v;
+                        part.proj_sq[k] += v * v;
+                    }
+                    part.proj_cross[0] += d[0] * d[1];
+                    part.proj_cross[1] += d[0] * d[2];
+                    part.proj_cross[2] += d[1] * d[2];
+                }
+                part.sq += row_sq;
+                for (s, r) in part.chan_sum.iter_mut().zip(&row_chan) {
+                    *s += *r as f64;
+                }
             }
-            let d = p.map(|v| v as f64);
-            stats.proj_cross[0] += d[0] * d[1];
-            stats.proj_cross[1] += d[0] * d[2];
-            stats.proj_cross[2] += d[1] * d[2];
+            part
+        })
+        .collect();
+    let mut stats = ProjStats {
+        proj_sum: [0.0; 3],
+        proj_sq: [0.0; 3],
+        proj_cross: [0.0; 3],
+        sq: 0.0,
+        chan_sum: vec![0.0; c],
+        n: rows * cols,
+    };
+    let mut suspect = false;
+    for p in &parts {
+        for k in 0..3 {
+            stats.proj_sum[k] += p.proj_sum[k];
+            stats.proj_sq[k] += p.proj_sq[k];
+            stats.proj_cross[k] += p.proj_cross[k];
         }
-        stats.sq += row_sq;
-        for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
-            *s += *r as f64;
+        stats.sq += p.sq;
+        for (s, v) in stats.chan_sum.iter_mut().zip(&p.chan_sum) {
+            *s += v;
         }
+        suspect |= p.suspect;
     }
-    stats
+    (stats, suspect)
 }
 
 /// Result of a fit, in `f64`.
@@ -1043,6 +1250,183 @@ mod tests {
             ));
         }
         println!("{}", report.join("\n"));
+    }
+
+    /// A `rows x cols x c` grid of planted structure with noise and an offset.
+    fn random_grid(rows: usize, cols: usize, c: usize, seed: u64) -> BevGrid {
+        let mut rng = SplitMix::new(seed);
+        let u = orthonormal(&mut rng, 3, c);
+        let offset: Vec<f64> = (0..c).map(|_| 3.0 * rng.next_signed()).collect();
+        let mut data = Vec::with_capacity(rows * cols * c);
+        for _ in 0..rows * cols {
+            let a = [4.0, 2.0, 1.0].map(|s| s * gauss(&mut rng));
+            for j in 0..c {
+                let v = offset[j]
+                    + a[0] * u[0][j]
+                    + a[1] * u[1][j]
+                    + a[2] * u[2][j]
+                    + 0.3 * gauss(&mut rng);
+                data.push(v as f32);
+            }
+        }
+        BevGrid {
+            rows,
+            cols,
+            channels: c,
+            data,
+            frame: GridFrame::bevfusion(Extent::default()),
+        }
+    }
+
+    fn checked<'a>(bytes: &'a [u8], shape: &'a [u32], dtype: DType, layout: Layout) -> Checked<'a> {
+        let raw = tensor::RawTensor {
+            data: bytes,
+            shape,
+            dtype,
+            layout,
+            frame: GridFrame::bevfusion(Extent::default()),
+        };
+        tensor::check(&raw, &Default::default()).unwrap()
+    }
+
+    /// The fused path (bytes -> projection) is bit-identical to decoding and projecting, for
+    /// every element type and layout, channel counts on and off the 16-lane width, and any
+    /// number of threads.
+    #[test]
+    fn fused_projection_is_bit_identical_to_decode_then_project() {
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let three = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        for (i, (rows, cols, c)) in [(13, 9, 3), (7, 70, 17), (21, 11, 64), (9, 10, 259)]
+            .into_iter()
+            .enumerate()
+        {
+            let g = random_grid(rows, cols, c, 40 + i as u64);
+            let (basis, _) =
+                PcaBasis::fit([&random_grid(rows, cols, c, 90 + i as u64)], 4096).unwrap();
+            for layout in [Layout::Hwc, Layout::Chw] {
+                for dtype in [DType::F32, DType::F16, DType::BF16] {
+                    let (bytes, shape) = tensor::encode(&g, dtype, layout);
+                    let t = checked(&bytes, &shape, dtype, layout);
+                    let decoded = tensor::decode_checked(&t).unwrap();
+                    let want = project(&decoded, Some(&basis)).unwrap();
+                    assert!(want.frozen);
+                    let got = one.install(|| project_raw(&t, &basis)).unwrap();
+                    assert_eq!(got, want, "{rows}x{cols}x{c} {dtype:?} {layout:?}");
+                    let got = three.install(|| project_raw(&t, &basis)).unwrap();
+                    assert_eq!(
+                        got, want,
+                        "{rows}x{cols}x{c} {dtype:?} {layout:?}, 3 threads"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The new projection against the one it replaced ([`project_reference`]: 4-lane SSE2
+    /// sums, one thread): the same image up to float rounding. Tolerance: every RGB byte within
+    /// 1 and at most 0.5 % of them different (a projection within rounding of a quantisation
+    /// boundary), explained variance within 1e-5 (frozen) / 1e-4 (per-frame).
+    #[test]
+    fn projection_matches_the_pre_fusion_reference() {
+        for (i, (rows, cols, c)) in [(40, 37, 3), (33, 30, 17), (50, 50, 64), (24, 25, 256)]
+            .into_iter()
+            .enumerate()
+        {
+            let g = random_grid(rows, cols, c, 7 + i as u64);
+            let (basis, _) =
+                PcaBasis::fit([&random_grid(rows, cols, c, 70 + i as u64)], 4096).unwrap();
+            for (b, tol) in [(Some(&basis), 1e-5f32), (None, 1e-4)] {
+                let new = project(&g, b).unwrap();
+                let old = project_reference(&g, b).unwrap();
+                let name = format!("{rows}x{cols}x{c} frozen {}", b.is_some());
+                assert_eq!(
+                    (new.rows, new.cols, new.frozen),
+                    (old.rows, old.cols, old.frozen)
+                );
+                let mut differ = 0usize;
+                for (a, o) in new.rgb.iter().zip(&old.rgb) {
+                    assert!(a.abs_diff(*o) <= 1, "{name}: {a} vs {o}");
+                    differ += (a != o) as usize;
+                }
+                assert!(
+                    differ as f64 <= 0.005 * new.rgb.len() as f64,
+                    "{name}: {differ} of {} bytes differ",
+                    new.rgb.len()
+                );
+                for k in 0..3 {
+                    let d = (new.explained_variance[k] - old.explained_variance[k]).abs();
+                    assert!(d <= tol, "{name}: explained[{k}] {d}");
+                }
+            }
+        }
+    }
+
+    /// A non-finite value is refused by the fused path with exactly the error `decode` gives;
+    /// huge finite values (whose squares overflow) are accepted by both.
+    #[test]
+    fn fused_projection_refuses_non_finite_values_like_decode() {
+        let (rows, cols, c) = (6, 5, 20);
+        let mut g = random_grid(rows, cols, c, 3);
+        let (basis, _) = PcaBasis::fit([&g], 4096).unwrap();
+        g.data[(4 * cols + 2) * c + 17] = f32::INFINITY;
+        g.data[(5 * cols + 1) * c + 3] = f32::NAN;
+        for layout in [Layout::Hwc, Layout::Chw] {
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let (bytes, shape) = tensor::encode(&g, dtype, layout);
+                let t = checked(&bytes, &shape, dtype, layout);
+                let want = tensor::decode_checked(&t).unwrap_err().to_string();
+                let got = project_raw(&t, &basis).unwrap_err().to_string();
+                assert_eq!(got, want, "{dtype:?} {layout:?}");
+                assert!(
+                    got.contains("bev.data") && got.contains("not finite"),
+                    "{got}"
+                );
+            }
+        }
+        let mut big = random_grid(rows, cols, c, 4);
+        big.data[7] = 3e38;
+        let (bytes, shape) = tensor::encode(&big, DType::F32, Layout::Hwc);
+        let t = checked(&bytes, &shape, DType::F32, Layout::Hwc);
+        let want = project(&tensor::decode_checked(&t).unwrap(), Some(&basis)).unwrap();
+        assert_eq!(project_raw(&t, &basis).unwrap(), want);
+        // A channel mismatch is a caller bug: an error, never a panic.
+        let (b8, _) = PcaBasis::fit([&random_grid(4, 4, 8, 1)], 64).unwrap();
+        assert!(matches!(project_raw(&t, &b8), Err(Error::Internal(_))));
+    }
+
+    #[test]
+    fn to_byte_is_clamp_and_round() {
+        let mut rng = SplitMix::new(8);
+        let special = [
+            -1.0f32,
+            -0.0,
+            0.0,
+            0.5,
+            0.49999997,
+            1.5,
+            2.5,
+            254.5,
+            254.49998,
+            255.0,
+            255.5,
+            300.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        let vals = special
+            .into_iter()
+            .chain((0..100_000).map(|_| (rng.next_signed() * 300.0) as f32))
+            .chain((0..=510).map(|i| i as f32 * 0.5));
+        for v in vals {
+            assert_eq!(to_byte(v), v.clamp(0.0, 255.0).round() as u8, "{v}");
+        }
     }
 
     #[test]
