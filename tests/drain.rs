@@ -40,6 +40,9 @@ struct Counts {
     unavailable: AtomicU64,
     unavailable_before_signal: AtomicU64,
     other: AtomicU64,
+    /// After the signal: the client's connection went away under a call it had just sent
+    /// (h2 GOAWAY racing a new stream); never admitted, checked against the server's log.
+    connection_closed: AtomicU64,
     hung: AtomicU64,
     /// Refusals by code and message.
     refusals: std::sync::Mutex<std::collections::BTreeMap<String, u64>>,
@@ -158,6 +161,13 @@ async fn sigterm_under_load_drains_and_exits_zero() {
                         // Refused: back off a little instead of spinning on reconnects.
                         tokio::time::sleep(Duration::from_millis(20)).await;
                     }
+                    Ok(Err(s))
+                        if signalled.load(Ordering::Acquire)
+                            && s.code() == Code::Unknown
+                            && s.message().contains("transport error") =>
+                    {
+                        counts.connection_closed.fetch_add(1, Ordering::Relaxed);
+                    }
                     Ok(Err(s)) => {
                         let what = format!(
                             "task {task}: not served: {:?}: {} (signalled: {})",
@@ -242,7 +252,7 @@ async fn sigterm_under_load_drains_and_exits_zero() {
     let c = |a: &AtomicU64| a.load(Ordering::Relaxed);
     println!(
         "drain: ok {} (before signal {}, finished after signal {}), refused {} (before signal \
-         {}; {:?}), accepted but not OK {}, hung {}; health after signal {:?} (first non-SERVING after {:.3} s); \
+         {}; {:?}), connection closed under a new call {}, accepted but not OK {}, hung {}; health after signal {:?} (first non-SERVING after {:.3} s); \
          exit {:?} after {:.3} s (bound {} s)",
         c(&counts.ok),
         ok_before,
@@ -250,6 +260,7 @@ async fn sigterm_under_load_drains_and_exits_zero() {
         c(&counts.unavailable),
         c(&counts.unavailable_before_signal),
         counts.refusals.lock().unwrap(),
+        c(&counts.connection_closed),
         c(&counts.other),
         c(&counts.hung),
         health_seen,
@@ -266,6 +277,17 @@ async fn sigterm_under_load_drains_and_exits_zero() {
         "exit took {exit_after:?}"
     );
     assert_eq!(c(&counts.hung), 0, "calls hung");
+    // A call whose connection closed under it after the signal was never answered by the
+    // server: every plan the server logged reached its client as OK (a planned call lost on
+    // a closing connection would make the server's count exceed the clients').
+    let planned = log_text.matches("planned total_ms").count() as u64;
+    assert!(
+        planned <= c(&counts.ok),
+        "the server planned {planned} calls, clients got {} OK ({} connections closed under a \
+         call); log:\n{log_text}",
+        c(&counts.ok),
+        c(&counts.connection_closed)
+    );
     assert_eq!(
         c(&counts.other),
         0,
