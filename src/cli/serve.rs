@@ -121,6 +121,10 @@ pub struct PlannerArgs {
     /// Vision-tower and prefill matmuls on CPU: f32, or amx-bf16 (2-4x faster on AMX CPUs).
     #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "f32")]
     pub cpu_matmul: CpuMatmul,
+    /// Language-model weights: dense (as --dtype), or int8 (Q8_0-like blocks quantized at
+    /// load, ~4x fewer bytes per decode step and in memory; CPU and --dtype f32 only).
+    #[arg(long, env = "BEVVLM_WEIGHTS", value_enum, default_value = "dense")]
+    pub weights: crate::runtime::WeightFormat,
 }
 
 impl PlannerArgs {
@@ -163,11 +167,11 @@ impl PlannerArgs {
                     .map_err(anyhow::Error::msg)
                     .context("--cpu-matmul amx-bf16")?;
                 let t = std::time::Instant::now();
-                let vlm = VlmPlanner::load(&dir, dtype, &device)
+                let vlm = VlmPlanner::load_with(&dir, dtype, &device, self.weights)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;
                 let cfg = vlm.config().clone();
                 tracing::info!(model = %dir.display(), model_id = %cfg.model_id,
-                    secs = t.elapsed().as_secs_f64(), "model loaded");
+                    weights = ?self.weights, secs = t.elapsed().as_secs_f64(), "model loaded");
                 LoadedPlanner {
                     pca_basis: vlm.pca_basis_path(),
                     render: Some(vlm.render_config()),

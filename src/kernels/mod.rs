@@ -5,6 +5,7 @@
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
 //! - [`amx`]: the opt-in Intel AMX bf16 tile matmul of the many-row linears;
+//! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2).
 //!
 //! Callers outside this module contain no `unsafe` for these kernels.
@@ -12,3 +13,4 @@
 pub mod amx;
 pub mod cpu;
 pub mod pca;
+pub mod q8;

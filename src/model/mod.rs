@@ -26,7 +26,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 pub use config::{Config, TextConfig, VisionConfig};
-pub use nn::Gelu;
+pub use nn::{Gelu, WeightFormat};
 pub use text::{KvCache, RopeIndex, RopeTables, TextModel};
 pub use vision::VisionModel;
 
@@ -49,9 +49,21 @@ impl Qwen25VLModel {
         lm_head: Option<VarBuilder>,
         config: &Config,
     ) -> Result<Self> {
+        Self::load_with(visual, text, lm_head, config, WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the language model's weights in `weights` (the vision tower stays
+    /// dense).
+    pub fn load_with(
+        visual: VarBuilder,
+        text: VarBuilder,
+        lm_head: Option<VarBuilder>,
+        config: &Config,
+        weights: WeightFormat,
+    ) -> Result<Self> {
         Ok(Qwen25VLModel {
             visual: VisionModel::load(visual, &config.vision)?,
-            language_model: TextModel::load(text, lm_head, &config.text)?,
+            language_model: TextModel::load_with(text, lm_head, &config.text, weights)?,
             config: config.clone(),
         })
     }

@@ -4,6 +4,93 @@ use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::{Arc, OnceLock};
 
+use crate::kernels::q8::Q8Matrix;
+
+/// How the text decoder's linears, LM head and token embedding are held (`--weights`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum WeightFormat {
+    /// As loaded, in the model dtype (`--dtype`).
+    #[default]
+    Dense,
+    /// Int8 blocks of 32 values with an f16 scale each (GGUF Q8_0-like), quantized at load
+    /// time; the dense copy is dropped. CPU and f32 only.
+    Int8,
+}
+
+/// A `[rows, cols]` weight matrix: dense (model dtype, any device) or int8 blocks (CPU).
+#[derive(Debug, Clone)]
+pub enum Matrix {
+    Dense(Tensor),
+    Q8(Arc<Q8Matrix>),
+}
+
+impl Matrix {
+    /// The same matrix in `format` (dense is kept as is; int8 quantizes an f32 CPU tensor).
+    pub fn into_format(self, format: WeightFormat) -> Result<Self> {
+        match (self, format) {
+            (Matrix::Dense(w), WeightFormat::Int8) => {
+                if !crate::kernels::cpu::cpu_kernels_apply(w.device().location(), w.dtype()) {
+                    candle_core::bail!("int8 weights need f32 tensors on the CPU");
+                }
+                let (n, k) = w.dims2()?;
+                let data = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+                drop(w);
+                Ok(Matrix::Q8(Arc::new(Q8Matrix::quantize(&data, n, k))))
+            }
+            (m, _) => Ok(m),
+        }
+    }
+
+    /// `(rows, cols)`.
+    pub fn dims(&self) -> (usize, usize) {
+        match self {
+            Matrix::Dense(w) => w.dims2().unwrap_or((0, 0)),
+            Matrix::Q8(q) => q.dims(),
+        }
+    }
+
+    /// Bytes of the weights (what one decode step reads).
+    pub fn bytes(&self) -> usize {
+        match self {
+            Matrix::Dense(w) => w.elem_count() * w.dtype().size_in_bytes(),
+            Matrix::Q8(q) => q.bytes(),
+        }
+    }
+
+    /// Rows `ids` (a lookup, e.g. token embeddings): `[ids.len(), cols]`.
+    pub fn rows(&self, ids: &[u32], device: &Device) -> Result<Tensor> {
+        match self {
+            Matrix::Dense(w) => w.index_select(&Tensor::new(ids, device)?, 0),
+            Matrix::Q8(q) => {
+                let (n, k) = q.dims();
+                let mut data = vec![0f32; ids.len() * k];
+                for (&id, out) in ids.iter().zip(data.chunks_exact_mut(k)) {
+                    if id as usize >= n {
+                        candle_core::bail!("row {id} out of range of {n}");
+                    }
+                    q.dequantize_rows(id as usize, out);
+                }
+                Tensor::from_vec(data, (ids.len(), k), device)
+            }
+        }
+    }
+}
+
+/// `x [rows, k] W^T (+ bias)` on the int8 kernels; `x` must be an f32 CPU tensor.
+fn q8_forward(q: &Q8Matrix, x2: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
+    let (rows, k) = x2.dims2()?;
+    let (n, k2) = q.dims();
+    if k != k2 {
+        candle_core::bail!("int8 linear of {n} x {k2} applied to {rows} x {k}");
+    }
+    let x2 = x2.to_dtype(DType::F32)?.contiguous()?;
+    let y = crate::kernels::cpu::cpu_f32_slice(&x2, |xs| q.forward(xs, rows, bias));
+    let Some(y) = y else {
+        candle_core::bail!("int8 weights need activations on the CPU");
+    };
+    Tensor::from_vec(y, (rows, n), x2.device())
+}
+
 /// What the AMX path keeps per layer.
 #[derive(Debug)]
 struct AmxWeight {
@@ -15,8 +102,10 @@ struct AmxWeight {
 #[derive(Debug, Clone)]
 pub struct Linear {
     /// `[out, in]`.
-    pub weight: Tensor,
+    weight: Matrix,
     pub bias: Option<Tensor>,
+    /// The bias as f32 host data, for the int8 kernels.
+    bias_f32: Option<Arc<Vec<f32>>>,
     /// The weight in AMX bf16 tile layout (and the bias in f32), made on the first many-row
     /// call with AMX on.
     amx: Arc<OnceLock<Option<AmxWeight>>>,
@@ -25,10 +114,33 @@ pub struct Linear {
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Linear {
-            weight,
+            weight: Matrix::Dense(weight),
             bias,
+            bias_f32: None,
             amx: Arc::default(),
         }
+    }
+
+    /// The weight, dense or int8.
+    pub fn weight(&self) -> &Matrix {
+        &self.weight
+    }
+
+    /// The same layer with its weight in `format` (int8: quantized, the dense copy dropped).
+    pub fn into_format(self, format: WeightFormat) -> Result<Self> {
+        if format == WeightFormat::Dense {
+            return Ok(self);
+        }
+        let bias_f32 = match &self.bias {
+            Some(b) => Some(Arc::new(b.to_dtype(DType::F32)?.to_vec1::<f32>()?)),
+            None => None,
+        };
+        Ok(Linear {
+            weight: self.weight.into_format(format)?,
+            bias: self.bias,
+            bias_f32,
+            amx: Arc::default(),
+        })
     }
 
     /// `x2 [rows, in] W^T + b` on AMX tiles, when enabled and the weight is an f32 CPU tensor.
@@ -42,15 +154,17 @@ impl Linear {
     /// [`Self::forward_amx`] whatever the process-wide switch says (tests flip no global).
     fn forward_amx_always(&self, x2: &Tensor) -> Result<Option<Tensor>> {
         use crate::kernels::amx;
+        let Matrix::Dense(weight) = &self.weight else {
+            return Ok(None);
+        };
         let cpu_f32 =
             |t: &Tensor| crate::kernels::cpu::cpu_kernels_apply(t.device().location(), t.dtype());
-        if !amx::available() || !cpu_f32(&self.weight) || !cpu_f32(x2) {
+        if !amx::available() || !cpu_f32(weight) || !cpu_f32(x2) {
             return Ok(None);
         }
         let packed = self.amx.get_or_init(|| {
-            let (n, k) = self.weight.dims2().ok()?;
-            let w = self
-                .weight
+            let (n, k) = weight.dims2().ok()?;
+            let w = weight
                 .contiguous()
                 .ok()?
                 .flatten_all()
@@ -94,14 +208,16 @@ impl Linear {
     /// Several linears with the same input, stacked along the output (e.g. q/k/v, gate/up):
     /// one matmul instead of several.
     pub fn load_fused(parts: &[(VarBuilder, usize)], in_dim: usize, bias: bool) -> Result<Self> {
-        let ls = parts
-            .iter()
-            .map(|(vb, out)| Linear::load(vb, in_dim, *out, bias))
-            .collect::<Result<Vec<_>>>()?;
-        let ws: Vec<&Tensor> = ls.iter().map(|l| &l.weight).collect();
+        let mut ws = Vec::with_capacity(parts.len());
+        let mut bs = Vec::with_capacity(parts.len());
+        for (vb, out) in parts {
+            ws.push(vb.get((*out, in_dim), "weight")?);
+            if bias {
+                bs.push(vb.get(*out, "bias")?);
+            }
+        }
         let weight = Tensor::cat(&ws, 0)?;
         let bias = if bias {
-            let bs: Vec<&Tensor> = ls.iter().map(|l| l.bias.as_ref().unwrap()).collect();
             Some(Tensor::cat(&bs, 0)?)
         } else {
             None
@@ -110,7 +226,7 @@ impl Linear {
     }
 
     pub fn out_dim(&self) -> usize {
-        self.weight.dim(0).unwrap_or(0)
+        self.weight.dims().0
     }
 }
 
@@ -126,22 +242,39 @@ impl Module for Linear {
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.out_dim());
+        let weight = match &self.weight {
+            Matrix::Dense(w) => w,
+            Matrix::Q8(q) => {
+                let y = q8_forward(q, &x2, self.bias_f32.as_deref().map(|b| b.as_slice()))?;
+                return y.reshape(out_dims);
+            }
+        };
         // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
         // and computes each row exactly as it would alone, so a sequence's logits do not depend
         // on the batch it runs in; gemm's small-m path is several times slower here.
-        if let Some(y) = crate::kernels::cpu::small_matmul_t(&x2, &self.weight, self.bias.as_ref())?
-        {
+        if let Some(y) = crate::kernels::cpu::small_matmul_t(&x2, weight, self.bias.as_ref())? {
             return y.reshape(out_dims);
         }
         // Prefill and vision rows: AMX bf16 tiles when switched on (see `amx`).
         if let Some(y) = self.forward_amx(&x2)? {
             return y.reshape(out_dims);
         }
-        let mut y = x2.matmul(&self.weight.t()?)?;
+        let mut y = x2.matmul(&weight.t()?)?;
         if let Some(b) = &self.bias {
             y = y.broadcast_add(b)?;
         }
         y.reshape(out_dims)
+    }
+}
+
+/// `h [rows, k] W^T` for an LM head (f32 logits `[rows, n]`).
+pub fn head_logits(head: &Matrix, h2: &Tensor) -> Result<Tensor> {
+    match head {
+        Matrix::Dense(w) => match crate::kernels::cpu::small_matmul_t(h2, w, None)? {
+            Some(l) => Ok(l),
+            None => h2.matmul(&w.t()?)?.to_dtype(DType::F32),
+        },
+        Matrix::Q8(q) => q8_forward(q, h2, None),
     }
 }
 

@@ -4,7 +4,7 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
-use super::nn::{Linear, RmsNorm, activation, attend};
+use super::nn::{Linear, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits};
 use super::vision::apply_rope;
 
 /// 3-D (t, h, w) positions of a prompt, and the offset that decode steps add.
@@ -189,11 +189,13 @@ pub struct RopeTables {
 /// The language model.
 pub struct TextModel {
     cfg: TextConfig,
-    embed_tokens: Tensor,
+    embed_tokens: Matrix,
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
-    lm_head: Tensor,
+    /// The LM head; with a tied head the same matrix as `embed_tokens` (shared, not copied).
+    lm_head: Matrix,
     tied: bool,
+    weights: WeightFormat,
     inv_freq: Vec<f32>,
     device: Device,
     dtype: DType,
@@ -203,8 +205,22 @@ impl TextModel {
     /// `vb` points at the text model's root (`model` or `model.language_model`); `lm_head` is
     /// `None` for a tied head.
     pub fn load(vb: VarBuilder, lm_head: Option<VarBuilder>, cfg: &TextConfig) -> Result<Self> {
+        Self::load_with(vb, lm_head, cfg, WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the decoder's linears, the LM head and the token embedding in
+    /// `weights` (int8: each quantized as it is read, its dense copy dropped at once).
+    pub fn load_with(
+        vb: VarBuilder,
+        lm_head: Option<VarBuilder>,
+        cfg: &TextConfig,
+        weights: WeightFormat,
+    ) -> Result<Self> {
         let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
-        let embed_tokens = vb.pp("embed_tokens").get((cfg.vocab_size, hs), "weight")?;
+        let q = |l: Linear| l.into_format(weights);
+        let embed_tokens =
+            Matrix::Dense(vb.pp("embed_tokens").get((cfg.vocab_size, hs), "weight")?)
+                .into_format(weights)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
             let l = vb.pp("layers").pp(i);
@@ -218,7 +234,7 @@ impl TextModel {
                     cfg.rms_norm_eps,
                 )?,
                 self_attn: Attention {
-                    qkv: Linear::load_fused(
+                    qkv: q(Linear::load_fused(
                         &[
                             (a.pp("q_proj"), cfg.num_attention_heads * hd),
                             (a.pp("k_proj"), cfg.num_key_value_heads * hd),
@@ -226,22 +242,32 @@ impl TextModel {
                         ],
                         hs,
                         true,
-                    )?,
-                    o_proj: Linear::load(&a.pp("o_proj"), cfg.num_attention_heads * hd, hs, false)?,
+                    )?)?,
+                    o_proj: q(Linear::load(
+                        &a.pp("o_proj"),
+                        cfg.num_attention_heads * hd,
+                        hs,
+                        false,
+                    )?)?,
                     heads: cfg.num_attention_heads,
                     kv_heads: cfg.num_key_value_heads,
                     head_dim: hd,
                 },
                 mlp: Mlp {
-                    gate_up: Linear::load_fused(
+                    gate_up: q(Linear::load_fused(
                         &[
                             (m.pp("gate_proj"), cfg.intermediate_size),
                             (m.pp("up_proj"), cfg.intermediate_size),
                         ],
                         hs,
                         false,
-                    )?,
-                    down_proj: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, false)?,
+                    )?)?,
+                    down_proj: q(Linear::load(
+                        &m.pp("down_proj"),
+                        cfg.intermediate_size,
+                        hs,
+                        false,
+                    )?)?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
                 },
@@ -249,7 +275,10 @@ impl TextModel {
         }
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
-            Some(h) => (h.get((cfg.vocab_size, hs), "weight")?, false),
+            Some(h) => (
+                Matrix::Dense(h.get((cfg.vocab_size, hs), "weight")?).into_format(weights)?,
+                false,
+            ),
             None => (embed_tokens.clone(), true),
         };
         // Default RoPE: inv_freq_j = theta^(-2j / head_dim), computed in f32 as transformers.
@@ -263,6 +292,7 @@ impl TextModel {
             norm,
             lm_head,
             tied,
+            weights,
             inv_freq,
             device: vb.device().clone(),
             dtype: vb.dtype(),
@@ -282,14 +312,39 @@ impl TextModel {
         self.dtype
     }
 
+    /// How the decoder's linears, LM head and embedding are held.
+    pub fn weight_format(&self) -> WeightFormat {
+        self.weights
+    }
+
+    /// Bytes of weights one decode step reads: every decoder linear and the LM head (norms,
+    /// biases and the one embedding row are left out).
+    pub fn decode_weight_bytes(&self) -> usize {
+        let layers: usize = self
+            .layers
+            .iter()
+            .map(|l| {
+                [
+                    &l.self_attn.qkv,
+                    &l.self_attn.o_proj,
+                    &l.mlp.gate_up,
+                    &l.mlp.down_proj,
+                ]
+                .iter()
+                .map(|lin| lin.weight().bytes())
+                .sum::<usize>()
+            })
+            .sum();
+        layers + self.lm_head.bytes()
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }
 
     /// Token embeddings `[len, hidden]`.
     pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
-        let t = Tensor::new(ids, &self.device)?;
-        self.embed_tokens.index_select(&t, 0)
+        self.embed_tokens.rows(ids, &self.device)
     }
 
     /// M-RoPE tables for explicit 3-D positions: frequency `j` takes its position from axis t
@@ -371,10 +426,7 @@ impl TextModel {
         let hs = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let h2 = h.contiguous()?.reshape((rows, hs))?;
-        let l = match crate::kernels::cpu::small_matmul_t(&h2, &self.lm_head, None)? {
-            Some(l) => l,
-            None => h2.matmul(&self.lm_head.t()?)?.to_dtype(DType::F32)?,
-        };
+        let l = head_logits(&self.lm_head, &h2)?;
         let mut out = dims[..dims.len() - 1].to_vec();
         out.push(self.cfg.vocab_size);
         l.reshape(out)

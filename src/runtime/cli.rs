@@ -27,6 +27,9 @@ pub struct GenerateArgs {
     /// Weight dtype: f32, bf16 or f16.
     #[arg(long, default_value = "f32")]
     pub dtype: String,
+    /// Language-model weights: dense (as --dtype) or int8 (quantized at load; CPU, f32).
+    #[arg(long, value_enum, default_value = "dense")]
+    pub weights: super::WeightFormat,
     /// Device: cpu, or cuda / cuda:N with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -66,7 +69,7 @@ pub fn generation_json(g: &Generation) -> serde_json::Value {
 pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
     let dtype = parse_dtype(&args.dtype)?;
     let device = parse_device(&args.device)?;
-    let model = Qwen25VL::load(&args.model, dtype, &device)
+    let model = Qwen25VL::load_with(&args.model, dtype, &device, args.weights)
         .with_context(|| format!("loading the model from {}", args.model.display()))?;
     let image = image::open(&args.image)
         .with_context(|| format!("reading {}", args.image.display()))?

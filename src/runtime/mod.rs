@@ -35,6 +35,7 @@ pub use decode::PickPath;
 pub use generation::{Allowed, GenerateOptions, Generation, LogitsProcessor, Sampling, Timings};
 pub use processor::{ImageProcessor, PreprocessorConfig, ProcessedImage};
 
+pub use crate::model::WeightFormat;
 use crate::model::{Config, Gelu, Qwen25VLModel, RopeIndex};
 use crate::{Error, Result};
 use loader::{ChatTemplate, TensorPrefixes, cerr, load_err};
@@ -126,6 +127,24 @@ impl Qwen25VL {
     /// Loads a checkpoint directory (config.json, preprocessor_config.json, tokenizer.json,
     /// safetensors, chat template) with weights in `dtype` on `device`.
     pub fn load(dir: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        Self::load_with(dir, dtype, device, WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the language model's linears, LM head and token embedding held in
+    /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint and needs
+    /// `device` cpu and `dtype` f32.
+    pub fn load_with(
+        dir: &Path,
+        dtype: DType,
+        device: &Device,
+        weights: WeightFormat,
+    ) -> Result<Self> {
+        if weights == WeightFormat::Int8 && (!device.is_cpu() || dtype != DType::F32) {
+            return Err(Error::config(
+                "weights",
+                "int8 weights need --device cpu and --dtype f32",
+            ));
+        }
         let config = Config::from_file(&dir.join("config.json"))?;
         let pp = dir.join("preprocessor_config.json");
         let pre = if pp.exists() {
@@ -157,11 +176,12 @@ impl Qwen25VL {
                 }
             }
         };
-        let model = Qwen25VLModel::load(
+        let model = Qwen25VLModel::load_with(
             vb.pp(&prefixes.vision),
             vb.pp(&prefixes.text),
             head,
             &config,
+            weights,
         )
         .map_err(load_err(format!("model {}", dir.display())))?;
         let tokenizer = loader::load_tokenizer(dir)?;

@@ -35,8 +35,18 @@ impl VlmPlanner {
         dtype: candle_core::DType,
         device: &candle_core::Device,
     ) -> Result<Self> {
+        Self::load_with(dir, dtype, device, crate::runtime::WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the language model's weights in `weights` (`--weights`).
+    pub fn load_with(
+        dir: &Path,
+        dtype: candle_core::DType,
+        device: &candle_core::Device,
+        weights: crate::runtime::WeightFormat,
+    ) -> Result<Self> {
         let cfg = VlmConfig::load(dir)?;
-        let model = Qwen25VL::load(dir, dtype, device)?;
+        let model = Qwen25VL::load_with(dir, dtype, device, weights)?;
         let tok = model.tokenizer();
         let stop = tok
             .token_to_id("<|im_end|>")

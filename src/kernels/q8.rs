@@ -1,0 +1,667 @@
+//! Weight-only int8 quantization (the layout of GGUF's Q8_0) for the text decoder's linears and
+//! LM head, and the few-row mat-vec that reads it (`--weights int8`).
+//!
+//! A weight `[n, k]` becomes, per output row, blocks of [`QK`] = 32 input values that share one
+//! f16 scale `d = max |w| / 127`, each value `round(w / d)` in `-127..=127`: 34 bytes per 32
+//! values (1.0625 bytes per weight instead of 4). Decode steps read every weight once per token,
+//! so they run at about a quarter of the f32 bytes.
+//!
+//! Few-row products ([`Q8Matrix::matvec`], up to [`super::cpu::MAX_ROWS`] rows) quantize the
+//! activations the same way (per row, per 32 values, f32 scale, as llama.cpp's Q8_0 x Q8_0 dot)
+//! and take exact int8 x int8 -> int32 block dots: on AVX-512 VNNI `vpdpbusd` (64 products per
+//! instruction; the weight is offset to unsigned by `+128` and the offset's contribution,
+//! `128 * sum(x_q)`, is folded into the accumulator's initial value), elsewhere a portable
+//! scalar loop over the same integers. Each block dot is scaled by `d_w * d_x` in f32. Many-row
+//! products ([`Q8Matrix::matmul`], prefill) dequantize a band of weight rows at a time into an
+//! f32 buffer and multiply it with `gemm`; the full f32 weight is never resident.
+//!
+//! Inside every 64-value chunk (two blocks) values are stored in the order the VNNI kernel
+//! wants: its 32-bit lane `L` (four consecutive bytes) holds values `4 (L / 2) .. + 4` of block
+//! `L % 2`, so even lanes sum block 0, odd lanes block 1, and the two scales of a chunk
+//! broadcast as one 32-bit pair. Activations are packed in the same order; dequantization
+//! undoes it.
+
+use half::f16;
+use rayon::prelude::*;
+
+/// Values per scale.
+pub const QK: usize = 32;
+/// Values per kernel step: two blocks, one 512-bit register of int8.
+const CHUNK: usize = 64;
+
+/// Position in the original row of the value stored at `p` of a 64-value chunk.
+#[inline]
+const fn orig(p: usize) -> usize {
+    let lane = p / 4;
+    (lane % 2) * QK + (lane / 2) * 4 + p % 4
+}
+
+/// Block (0 or 1) of the value stored at `p` of a chunk.
+#[inline]
+const fn block_of(p: usize) -> usize {
+    (p / 4) % 2
+}
+
+/// Quantizes one block: returns the f16 scale and writes `round(v / d)`.
+#[inline]
+fn quantize_block(v: &[f32], q: &mut [i8; QK]) -> f16 {
+    let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
+    let d = f16::from_f32(amax / 127.0);
+    let df = d.to_f32();
+    let id = if df > 0.0 { 1.0 / df } else { 0.0 };
+    for (i, qv) in q.iter_mut().enumerate() {
+        let x = v.get(i).copied().unwrap_or(0.0);
+        *qv = (x * id).round().clamp(-127.0, 127.0) as i8;
+    }
+    d
+}
+
+/// A `[n, k]` weight in Q8 blocks (see the module docs), `k` zero-padded to 64.
+#[derive(Debug)]
+pub struct Q8Matrix {
+    n: usize,
+    k: usize,
+    /// `k` rounded up to [`CHUNK`].
+    kp: usize,
+    /// `[n][kp]` int8, in the chunk order of the module docs.
+    qs: Vec<i8>,
+    /// `[n][kp / 32]` scales (bits of f16).
+    scales: Vec<u16>,
+}
+
+impl Q8Matrix {
+    /// Quantizes a row-major `[n, k]` f32 matrix.
+    pub fn quantize(w: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(w.len(), n * k, "weight of {n} x {k}");
+        let kp = k.div_ceil(CHUNK) * CHUNK;
+        let nb = kp / QK;
+        let mut qs = vec![0i8; n * kp];
+        let mut scales = vec![0u16; n * nb];
+        qs.par_chunks_mut(kp)
+            .zip(scales.par_chunks_mut(nb))
+            .enumerate()
+            .for_each(|(j, (qrow, srow))| {
+                let row = &w[j * k..(j + 1) * k];
+                let mut q = [0i8; QK];
+                for (c, qc) in qrow.chunks_exact_mut(CHUNK).enumerate() {
+                    let mut blocks = [[0i8; QK]; 2];
+                    for (h, blk) in blocks.iter_mut().enumerate() {
+                        let b0 = (c * CHUNK + h * QK).min(k);
+                        let b1 = (b0 + QK).min(k);
+                        srow[c * 2 + h] = quantize_block(&row[b0..b1], &mut q).to_bits();
+                        *blk = q;
+                    }
+                    for (p, v) in qc.iter_mut().enumerate() {
+                        let o = orig(p);
+                        *v = blocks[o / QK][o % QK];
+                    }
+                }
+            });
+        Q8Matrix {
+            n,
+            k,
+            kp,
+            qs,
+            scales,
+        }
+    }
+
+    /// `(n, k)`.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.n, self.k)
+    }
+
+    /// Bytes held (and read once per decode step): int8 values and f16 scales.
+    pub fn bytes(&self) -> usize {
+        self.qs.len() + 2 * self.scales.len()
+    }
+
+    /// Writes rows `j0..j0 + out.len() / k` dequantized into `out` (row-major, `k` wide).
+    pub fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
+        let (k, kp, nb) = (self.k, self.kp, self.kp / QK);
+        for (jj, orow) in out.chunks_exact_mut(k).enumerate() {
+            let j = j0 + jj;
+            let qrow = &self.qs[j * kp..(j + 1) * kp];
+            let srow = &self.scales[j * nb..(j + 1) * nb];
+            for (c, qc) in qrow.chunks_exact(CHUNK).enumerate() {
+                let d = [
+                    f16::from_bits(srow[2 * c]).to_f32(),
+                    f16::from_bits(srow[2 * c + 1]).to_f32(),
+                ];
+                for (p, &q) in qc.iter().enumerate() {
+                    let o = c * CHUNK + orig(p);
+                    if o < k {
+                        orow[o] = q as f32 * d[block_of(p)];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Row `j` dequantized (e.g. a token embedding).
+    pub fn row(&self, j: usize) -> Vec<f32> {
+        let mut v = vec![0f32; self.k];
+        self.dequantize_rows(j, &mut v);
+        v
+    }
+
+    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the quantized-activation kernel for up to
+    /// [`super::cpu::MAX_ROWS`] rows, dequantized bands and gemm above.
+    pub fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        if rows <= super::cpu::MAX_ROWS {
+            self.matvec(x, rows, bias)
+        } else {
+            self.matmul(x, rows, bias)
+        }
+    }
+
+    /// The few-row product on the best kernel this CPU has.
+    pub fn matvec(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.matvec_with(x, rows, bias, vnni_available())
+    }
+
+    /// [`Self::matvec`] with the VNNI kernel allowed or not (tests compare both).
+    pub fn matvec_with(
+        &self,
+        x: &[f32],
+        rows: usize,
+        bias: Option<&[f32]>,
+        vnni: bool,
+    ) -> Vec<f32> {
+        assert_eq!(x.len(), rows * self.k, "activations of {rows} x {}", self.k);
+        assert!((1..=super::cpu::MAX_ROWS).contains(&rows), "{rows} rows");
+        let xb = quantize_activations(x, rows, self.k, self.kp);
+        let (n, kp, nb, nc) = (self.n, self.kp, self.kp / QK, self.kp / CHUNK);
+        let mut out_t = vec![0f32; n * rows]; // [n, rows]
+        // ~64 KiB of weights per task (as the f32 mat-vec), in whole pairs of rows.
+        let chunk = ((65536 / kp.max(1)).clamp(2, 1024) / 2) * 2;
+        out_t
+            .par_chunks_mut(chunk * rows)
+            .enumerate()
+            .for_each(|(ci, o)| {
+                let j0 = ci * chunk;
+                let m = o.len() / rows;
+                let w = &self.qs[j0 * kp..(j0 + m) * kp];
+                let s = &self.scales[j0 * nb..(j0 + m) * nb];
+                if !(vnni && vnni_rows(&xb, nc, rows, w, s, kp, o)) {
+                    scalar_rows(&xb, nc, rows, w, s, kp, o);
+                }
+                if let Some(b) = bias {
+                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
+                        for v in oo.iter_mut() {
+                            *v += b[j0 + jj];
+                        }
+                    }
+                }
+            });
+        untranspose(out_t, rows, n)
+    }
+
+    /// The many-row product: bands of weight rows dequantized into a per-task f32 buffer and
+    /// multiplied by `gemm` (single-threaded per band, bands in parallel).
+    pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        let (n, k) = (self.n, self.k);
+        assert_eq!(x.len(), rows * k, "activations of {rows} x {k}");
+        // ~256 KiB of f32 weights per band (in L2 while gemm streams over the rows).
+        let band = (65536 / k.max(1)).clamp(16, 256);
+        let mut out_t = vec![0f32; n * rows]; // [n, rows]
+        out_t
+            .par_chunks_mut(band * rows)
+            .enumerate()
+            .for_each(|(bi, o)| {
+                let j0 = bi * band;
+                let m = o.len() / rows;
+                let mut wf = vec![0f32; m * k];
+                self.dequantize_rows(j0, &mut wf);
+                gemm_wxt(&wf, m, k, x, rows, o);
+                if let Some(b) = bias {
+                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
+                        for v in oo.iter_mut() {
+                            *v += b[j0 + jj];
+                        }
+                    }
+                }
+            });
+        untranspose(out_t, rows, n)
+    }
+}
+
+/// `out [m, rows] = w [m, k] x [rows, k]^T`, all row-major.
+fn gemm_wxt(w: &[f32], m: usize, k: usize, x: &[f32], rows: usize, out: &mut [f32]) {
+    assert!(w.len() >= m * k && x.len() >= rows * k && out.len() >= m * rows);
+    // SAFETY: `gemm` reads `m x k` of `w` (row stride k), `k x rows` of `x^T` (element
+    // (kk, r) at `r k + kk`) and writes `m x rows` of `out` (row stride rows), all in bounds
+    // by the assert; the three buffers do not overlap (`out` is a unique borrow).
+    unsafe {
+        gemm::gemm(
+            m,
+            rows,
+            k,
+            out.as_mut_ptr(),
+            1,
+            rows as isize,
+            false,
+            w.as_ptr(),
+            1,
+            k as isize,
+            x.as_ptr(),
+            k as isize,
+            1,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// `[n, rows]` -> `[rows, n]`.
+fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
+    if rows == 1 {
+        return out_t;
+    }
+    let mut out = vec![0f32; rows * n];
+    for i in 0..n {
+        for r in 0..rows {
+            out[r * n + i] = out_t[i * rows + r];
+        }
+    }
+    out
+}
+
+/// One activation row's 64-value chunk, packed: int8 values (chunk order), the two block
+/// scales spread over the 16 lanes (even lanes block 0, odd block 1) and the VNNI offset
+/// correction `-16 sum(q)` of each lane's block (8 lanes per block: `-128 sum(q)` in all).
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct XBlock {
+    q: [i8; CHUNK],
+    s: [f32; 16],
+    c: [i32; 16],
+}
+
+/// Activations `[rows, k]` quantized per 32 values into `[kp / 64][rows]` blocks.
+fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> Vec<XBlock> {
+    let nc = kp / CHUNK;
+    let zero = XBlock {
+        q: [0; CHUNK],
+        s: [0.0; 16],
+        c: [0; 16],
+    };
+    let mut out = vec![zero; nc * rows];
+    for r in 0..rows {
+        let row = &x[r * k..(r + 1) * k];
+        for c in 0..nc {
+            let b = &mut out[c * rows + r];
+            let mut blocks = [[0i8; QK]; 2];
+            let mut d = [0f32; 2];
+            let mut sum = [0i32; 2];
+            for h in 0..2 {
+                let b0 = (c * CHUNK + h * QK).min(k);
+                let b1 = (b0 + QK).min(k);
+                let v = &row[b0..b1];
+                let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
+                d[h] = amax / 127.0;
+                let id = if amax > 0.0 { 127.0 / amax } else { 0.0 };
+                for (i, q) in blocks[h].iter_mut().enumerate() {
+                    let xv = v.get(i).copied().unwrap_or(0.0);
+                    *q = (xv * id).round().clamp(-127.0, 127.0) as i8;
+                    sum[h] += *q as i32;
+                }
+            }
+            for (p, q) in b.q.iter_mut().enumerate() {
+                let o = orig(p);
+                *q = blocks[o / QK][o % QK];
+            }
+            for l in 0..16 {
+                b.s[l] = d[l % 2];
+                b.c[l] = -16 * sum[l % 2];
+            }
+        }
+    }
+    out
+}
+
+/// Portable kernel: `o[j * rows + r] = sum_blocks d_w d_x (w_q . x_q)` for every weight row
+/// `j` of `w` (`kp` values each, scales `s`), exact integer block dots.
+fn scalar_rows(
+    xb: &[XBlock],
+    nc: usize,
+    rows: usize,
+    w: &[i8],
+    s: &[u16],
+    kp: usize,
+    o: &mut [f32],
+) {
+    let nb = kp / QK;
+    for (j, oj) in o.chunks_mut(rows).enumerate() {
+        let wr = &w[j * kp..(j + 1) * kp];
+        let sr = &s[j * nb..(j + 1) * nb];
+        for (r, out) in oj.iter_mut().enumerate() {
+            let mut acc = 0f32;
+            for c in 0..nc {
+                let xc = &xb[c * rows + r];
+                let wc = &wr[c * CHUNK..(c + 1) * CHUNK];
+                let mut isum = [0i32; 2];
+                for p in 0..CHUNK {
+                    isum[block_of(p)] += wc[p] as i32 * xc.q[p] as i32;
+                }
+                for (h, &is) in isum.iter().enumerate() {
+                    let dw = f16::from_bits(sr[2 * c + h]).to_f32();
+                    acc += dw * xc.s[h] * is as f32;
+                }
+            }
+            *out = acc;
+        }
+    }
+}
+
+/// Whether the AVX-512 VNNI kernel can run here (std caches the probe).
+pub fn vnni_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// [`scalar_rows`] on the VNNI kernels; `false` when they do not apply.
+fn vnni_rows(
+    xb: &[XBlock],
+    nc: usize,
+    rows: usize,
+    w: &[i8],
+    s: &[u16],
+    kp: usize,
+    o: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if vnni_available() && (1..=8).contains(&rows) {
+        let nb = kp / QK;
+        let m = o.len() / rows;
+        assert!(xb.len() >= nc * rows && w.len() >= m * kp && s.len() >= m * nb);
+        let mut j = 0;
+        while j < m {
+            let g = if m - j >= 2 { 2 } else { 1 };
+            let mut sums = [0f32; 16];
+            macro_rules! go {
+                ($f1:ident, $f2:ident) => {{
+                    // SAFETY: the features are present; the assert above bounds every read:
+                    // `nc` chunks of `rows` blocks, `kp` bytes and `nb` scales per weight row.
+                    if g == 1 {
+                        let a = unsafe {
+                            vnni::$f1(
+                                xb.as_ptr(),
+                                nc,
+                                [w[j * kp..].as_ptr()],
+                                [s[j * nb..].as_ptr()],
+                            )
+                        };
+                        for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
+                            *d = *v;
+                        }
+                    } else {
+                        let pw = [w[j * kp..].as_ptr(), w[(j + 1) * kp..].as_ptr()];
+                        let ps = [s[j * nb..].as_ptr(), s[(j + 1) * nb..].as_ptr()];
+                        let a = unsafe { vnni::$f2(xb.as_ptr(), nc, pw, ps) };
+                        for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
+                            *d = *v;
+                        }
+                    }
+                }};
+            }
+            match rows {
+                1 => go!(k1x1, k1x2),
+                2 => go!(k2x1, k2x2),
+                3 => go!(k3x1, k3x2),
+                4 => go!(k4x1, k4x2),
+                5 => go!(k5x1, k5x2),
+                6 => go!(k6x1, k6x2),
+                7 => go!(k7x1, k7x2),
+                _ => go!(k8x1, k8x2),
+            }
+            o[j * rows..(j + g) * rows].copy_from_slice(&sums[..g * rows]);
+            j += g;
+        }
+        return true;
+    }
+    let _ = (xb, nc, rows, w, s, kp, o);
+    false
+}
+
+/// The AVX-512 VNNI kernels, written out per `(R, W)` by a macro so that every accumulator
+/// index is a literal (all `W x R` accumulators stay in registers).
+#[cfg(target_arch = "x86_64")]
+mod vnni {
+    use super::XBlock;
+    use std::arch::x86_64::*;
+
+    /// Software prefetch distance along each weight row, bytes.
+    const PF: usize = 512;
+
+    macro_rules! dot_w {
+        ($acc:ident, $wv:ident, $sv:ident, $xq:ident, $ci:ident, $sx:ident, $r:literal, [$($j:literal)+]) => {
+            $(
+                let d = _mm512_dpbusd_epi32($ci, $wv[$j], $xq);
+                $acc[$j][$r] = _mm512_fmadd_ps(
+                    _mm512_cvtepi32_ps(d),
+                    _mm512_mul_ps($sv[$j], $sx),
+                    $acc[$j][$r],
+                );
+            )+
+        };
+    }
+
+    macro_rules! reduce_w {
+        ($out:ident, $acc:ident, $r:literal, [$($j:literal)+]) => {
+            $( $out[$j][$r] = _mm512_reduce_add_ps($acc[$j][$r]); )+
+        };
+    }
+
+    macro_rules! kernel {
+        ($name:ident, $R:literal, [$($r:literal)+], $W:literal, $ws:tt, [$($j:literal)+]) => {
+            /// `W x R` block-scaled int8 dots over `nc` 64-value chunks.
+            ///
+            /// # Safety
+            /// AVX-512F/BW/VNNI; `xb` has `nc * R` blocks, every `pw[j]` `64 nc` bytes and
+            /// every `ps[j]` `2 nc` scales.
+            #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+            pub unsafe fn $name(
+                xb: *const XBlock,
+                nc: usize,
+                pw: [*const i8; $W],
+                ps: [*const u16; $W],
+            ) -> [[f32; $R]; $W] {
+                let mut acc = [[_mm512_setzero_ps(); $R]; $W];
+                let flip = _mm512_set1_epi8(-128);
+                // SAFETY: chunk `c` reads bytes `64 c ..` of each weight row, scales `2 c`,
+                // `2 c + 1` and blocks `c R ..` of `xb`, all in bounds by the contract.
+                unsafe {
+                    for c in 0..nc {
+                        $( _mm_prefetch::<_MM_HINT_T0>(pw[$j].wrapping_add(c * 64 + PF)); )+
+                        // w + 128 as unsigned bytes (vpdpbusd's first operand).
+                        let wv = [$( _mm512_xor_si512(
+                            _mm512_loadu_si512(pw[$j].add(c * 64) as *const _), flip) ),+];
+                        // The chunk's two f16 scales, alternating over the 16 lanes.
+                        let sv = [$( _mm512_cvtph_ps(_mm256_set1_epi32(
+                            (ps[$j].add(2 * c) as *const i32).read_unaligned())) ),+];
+                        let x0 = xb.add(c * $R);
+                        $(
+                            let xr = x0.add($r);
+                            let xq = _mm512_load_si512((*xr).q.as_ptr() as *const _);
+                            let ci = _mm512_load_si512((*xr).c.as_ptr() as *const _);
+                            let sx = _mm512_load_ps((*xr).s.as_ptr());
+                            dot_w!(acc, wv, sv, xq, ci, sx, $r, $ws);
+                        )+
+                    }
+                }
+                let mut out = [[0f32; $R]; $W];
+                $( reduce_w!(out, acc, $r, $ws); )+
+                out
+            }
+        };
+    }
+
+    kernel!(k1x1, 1, [0], 1, [0], [0]);
+    kernel!(k1x2, 1, [0], 2, [0 1], [0 1]);
+    kernel!(k2x1, 2, [0 1], 1, [0], [0]);
+    kernel!(k2x2, 2, [0 1], 2, [0 1], [0 1]);
+    kernel!(k3x1, 3, [0 1 2], 1, [0], [0]);
+    kernel!(k3x2, 3, [0 1 2], 2, [0 1], [0 1]);
+    kernel!(k4x1, 4, [0 1 2 3], 1, [0], [0]);
+    kernel!(k4x2, 4, [0 1 2 3], 2, [0 1], [0 1]);
+    kernel!(k5x1, 5, [0 1 2 3 4], 1, [0], [0]);
+    kernel!(k5x2, 5, [0 1 2 3 4], 2, [0 1], [0 1]);
+    kernel!(k6x1, 6, [0 1 2 3 4 5], 1, [0], [0]);
+    kernel!(k6x2, 6, [0 1 2 3 4 5], 2, [0 1], [0 1]);
+    kernel!(k7x1, 7, [0 1 2 3 4 5 6], 1, [0], [0]);
+    kernel!(k7x2, 7, [0 1 2 3 4 5 6], 2, [0 1], [0 1]);
+    kernel!(k8x1, 8, [0 1 2 3 4 5 6 7], 1, [0], [0]);
+    kernel!(k8x2, 8, [0 1 2 3 4 5 6 7], 2, [0 1], [0 1]);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+            })
+            .collect()
+    }
+
+    fn f32_ref(
+        x: &[f32],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        rows: usize,
+        k: usize,
+        n: usize,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; rows * n];
+        for r in 0..rows {
+            for j in 0..n {
+                let mut s = 0f64;
+                for i in 0..k {
+                    s += x[r * k + i] as f64 * w[j * k + i] as f64;
+                }
+                out[r * n + j] = s as f32 + bias.map_or(0.0, |b| b[j]);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn dequantize_round_trips_within_half_a_step() {
+        let (n, k) = (5, 100); // k not a multiple of 32 or 64: padded blocks
+        let w = rand_vec(n * k, 1, 0.1);
+        let q = Q8Matrix::quantize(&w, n, k);
+        assert_eq!(q.dims(), (n, k));
+        assert_eq!(q.bytes(), n * 128 + n * 4 * 2);
+        let mut d = vec![0f32; n * k];
+        q.dequantize_rows(0, &mut d);
+        for j in 0..n {
+            for b in 0..k.div_ceil(QK) {
+                let blk = &w[j * k + b * QK..j * k + (b * QK + QK).min(k)];
+                let amax = blk.iter().fold(0f32, |a, &x| a.max(x.abs()));
+                for (i, &v) in blk.iter().enumerate() {
+                    let got = d[j * k + b * QK + i];
+                    // half a step of amax / 127, plus the f16 rounding of the scale
+                    assert!(
+                        (got - v).abs() <= amax / 254.0 * 1.01 + 1e-7,
+                        "{got} vs {v}"
+                    );
+                }
+            }
+        }
+        assert_eq!(q.row(3), d[3 * k..4 * k].to_vec());
+    }
+
+    #[test]
+    fn vnni_kernel_matches_the_scalar_kernel() {
+        if !vnni_available() {
+            eprintln!("no AVX-512 VNNI here: only the scalar kernel runs");
+        }
+        for (rows, k, n) in [
+            (1, 64, 3),
+            (1, 1024, 77),
+            (3, 96, 9),
+            (8, 520, 33),
+            (5, 2816, 20),
+        ]
+        .into_iter()
+        .chain((1..=8).map(|r| (r, 320, 7)))
+        {
+            let w = rand_vec(n * k, 7 + rows as u64, 0.05);
+            let x = rand_vec(rows * k, 11 + k as u64, 2.0);
+            let b = rand_vec(n, 3, 1.0);
+            let q = Q8Matrix::quantize(&w, n, k);
+            let fast = q.matvec_with(&x, rows, Some(&b), true);
+            let slow = q.matvec_with(&x, rows, Some(&b), false);
+            for (a, s) in fast.iter().zip(&slow) {
+                // Same integers, same scales; only the f32 summation order differs.
+                assert!(
+                    (a - s).abs() <= 1e-5 * (1.0 + s.abs()),
+                    "{rows}x{k}x{n}: {a} vs {s}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn quantized_products_match_f32_within_the_quantization_error() {
+        for (rows, k, n) in [
+            (1, 1024, 64),
+            (4, 300, 50),
+            (8, 2048, 16),
+            (40, 256, 70),
+            (9, 96, 300),
+        ] {
+            let w = rand_vec(n * k, 5, 0.05);
+            let x = rand_vec(rows * k, 9, 1.0);
+            let b = rand_vec(n, 4, 1.0);
+            let want = f32_ref(&x, &w, Some(&b), rows, k, n);
+            let q = Q8Matrix::quantize(&w, n, k);
+            let got = q.forward(&x, rows, Some(&b));
+            // Relative to the typical |x . w| = sqrt(k) * |x| |w| / 3: the int8 rounding of
+            // both sides adds ~0.4 % each of that (random signs); allow 2 %.
+            let scale = (k as f32).sqrt() * 1.0 * 0.05 / 3.0;
+            let err = want
+                .iter()
+                .zip(&got)
+                .fold(0f32, |a, (p, q)| a.max((p - q).abs()));
+            assert!(err <= 0.02 * scale, "{rows}x{k}x{n}: {err} (scale {scale})");
+            if rows > super::super::cpu::MAX_ROWS {
+                // The dequantize + gemm path uses f32 activations: about half the error.
+                let deq = {
+                    let mut d = vec![0f32; n * k];
+                    q.dequantize_rows(0, &mut d);
+                    f32_ref(&x, &d, Some(&b), rows, k, n)
+                };
+                let e2 = deq
+                    .iter()
+                    .zip(&got)
+                    .fold(0f32, |a, (p, q)| a.max((p - q).abs()));
+                assert!(
+                    e2 <= 1e-4 * (1.0 + scale),
+                    "gemm vs dequantized reference {e2}"
+                );
+            }
+        }
+    }
+}
