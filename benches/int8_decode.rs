@@ -4,14 +4,15 @@
 //!
 //!     cargo bench --bench int8_decode [-- DIR] [--repeats N] [--kernel-only | --model-only]
 //!
-//! DIR (default `target/medium-random`) is written once if it holds no checkpoint.
+//! DIR (default `target/medium_random`, as `benches/batching.rs`) is written once if it holds no checkpoint.
 //!
 //! Prints:
 //! - copy bandwidth (`copy_from_slice` over all cores; read + written bytes) on a 1 GiB buffer
 //!   and read bandwidth on buffers the size of the weights in question (the 480 MiB L3 of some
 //!   hosts holds a medium model: then the bound is the cache's, not DRAM's);
 //! - kernel: ms per call and weight GB/s of the int8 mat-vec for 1 / 2 / 4 / 8 rows and of the
-//!   f32 one for 1 row, on a 16384 x 8192 matrix (int8 142 MB, f32 537 MB), and the % of the
+//!   f32 one for 1 / 8 rows, on 65536 x 2048 and 16384 x 8192 matrices (int8 142 MB, f32
+//!   537 MB each), and the % of the
 //!   bound `weight bytes / copy bandwidth`;
 //! - model: prefill ms (one 448 x 448 image, ~290 prompt tokens) and decode ms per token
 //!   (median of the repeats), the decode weight bytes per token, the bound and its %, and
@@ -110,8 +111,7 @@ fn random(n: usize, seed: u64, scale: f32) -> Vec<f32> {
     v
 }
 
-fn kernel_bench(copy_bw: f64) {
-    let (n, k) = (16384usize, 8192usize);
+fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
     let w = random(n * k, 1, 0.05);
     let q = Q8Matrix::quantize(&w, n, k);
     let read_bw_q8 = read_bandwidth(q.bytes());
@@ -128,21 +128,28 @@ fn kernel_bench(copy_bw: f64) {
             "pct_of_read_bound": 100.0 * q.bytes() as f64 / read_bw_q8 / t,
         }));
     }
-    let x = random(k, 3, 1.0);
-    let t32 = best(5, || {
-        std::hint::black_box(cpu::matvec_rows(&x, &w, None, 1, k, n));
-    });
     let f32_bytes = (n * k * 4) as f64;
     let read_bw_f32 = read_bandwidth(n * k * 4);
+    let mut f32_out = Vec::new();
+    for rows in [1usize, 8] {
+        let x = random(rows * k, 3, 1.0);
+        let t = best(5, || {
+            std::hint::black_box(cpu::matvec_rows(&x, &w, None, rows, k, n));
+        });
+        f32_out.push(serde_json::json!({
+            "rows": rows, "ms": t * 1e3, "weight_gb_s": f32_bytes / t / 1e9,
+            "pct_of_copy_bound": 100.0 * f32_bytes / copy_bw / t,
+        }));
+    }
     let v = serde_json::json!({
         "kernel": format!("{n} x {k}"),
         "vnni": bevvlm::kernels::q8::vnni_available(),
         "int8_bytes": q.bytes(),
         "read_gb_s_int8_size": read_bw_q8 / 1e9,
         "int8": rows_out,
-        "f32_rows1": {"ms": t32 * 1e3, "weight_gb_s": f32_bytes / t32 / 1e9,
-            "pct_of_copy_bound": 100.0 * f32_bytes / copy_bw / t32,
-            "read_gb_s_f32_size": read_bw_f32 / 1e9},
+        "f32_bytes": f32_bytes,
+        "read_gb_s_f32_size": read_bw_f32 / 1e9,
+        "f32": f32_out,
     });
     println!("{v}");
 }
@@ -276,7 +283,7 @@ fn main() {
         }
     }
     let dir = dir.unwrap_or_else(|| {
-        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/target/medium-random"))
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/target/medium_random"))
     });
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let copy_bw = copy_bandwidth(1 << 30);
@@ -286,7 +293,8 @@ fn main() {
             "loadavg_before": load.trim(), "copy_gb_s_1gib": copy_bw / 1e9})
     );
     if kernel {
-        kernel_bench(copy_bw);
+        kernel_bench(copy_bw, 65536, 2048);
+        kernel_bench(copy_bw, 16384, 8192);
     }
     if model {
         model_bench(&dir, repeats, copy_bw);

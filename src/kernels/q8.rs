@@ -128,6 +128,17 @@ impl Q8Matrix {
                     f16::from_bits(srow[2 * c]).to_f32(),
                     f16::from_bits(srow[2 * c + 1]).to_f32(),
                 ];
+                if (c + 1) * CHUNK <= k {
+                    // A whole chunk: lane `l` (4 values) goes to block `l % 2`.
+                    let dst = &mut orow[c * CHUNK..(c + 1) * CHUNK];
+                    for (l, q4) in qc.chunks_exact(4).enumerate() {
+                        let (h, at) = (l % 2, (l % 2) * QK + (l / 2) * 4);
+                        for (o, &q) in dst[at..at + 4].iter_mut().zip(q4) {
+                            *o = q as f32 * d[h];
+                        }
+                    }
+                    continue;
+                }
                 for (p, &q) in qc.iter().enumerate() {
                     let o = c * CHUNK + orig(p);
                     if o < k {
@@ -173,8 +184,9 @@ impl Q8Matrix {
         let xb = quantize_activations(x, rows, self.k, self.kp);
         let (n, kp, nb, nc) = (self.n, self.kp, self.kp / QK, self.kp / CHUNK);
         let mut out_t = vec![0f32; n * rows]; // [n, rows]
-        // ~64 KiB of weights per task (as the f32 mat-vec), in whole pairs of rows.
-        let chunk = ((65536 / kp.max(1)).clamp(2, 1024) / 2) * 2;
+        // ~64 KiB of weights per task (as the f32 mat-vec), in whole kernel groups.
+        let g = vnni_group(rows);
+        let chunk = (65536 / kp.max(1)).clamp(g, 1024) / g * g;
         out_t
             .par_chunks_mut(chunk * rows)
             .enumerate()
@@ -197,54 +209,76 @@ impl Q8Matrix {
         untranspose(out_t, rows, n)
     }
 
-    /// The many-row product: bands of weight rows dequantized into a per-task f32 buffer and
-    /// multiplied by `gemm` (single-threaded per band, bands in parallel).
+    /// The many-row product: bands of weight rows dequantized (in parallel) into one f32
+    /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of
+    /// the output. The buffer is reused: the dense weight is never resident.
     pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         let (n, k) = (self.n, self.k);
         assert_eq!(x.len(), rows * k, "activations of {rows} x {k}");
-        // ~256 KiB of f32 weights per band (in L2 while gemm streams over the rows).
-        let band = (65536 / k.max(1)).clamp(16, 256);
-        let mut out_t = vec![0f32; n * rows]; // [n, rows]
-        out_t
-            .par_chunks_mut(band * rows)
-            .enumerate()
-            .for_each(|(bi, o)| {
-                let j0 = bi * band;
-                let m = o.len() / rows;
-                let mut wf = vec![0f32; m * k];
-                self.dequantize_rows(j0, &mut wf);
-                gemm_wxt(&wf, m, k, x, rows, o);
-                if let Some(b) = bias {
-                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[j0 + jj];
-                        }
-                    }
+        let band = ((1usize << 20) / k.max(1))
+            .clamp(16, n.max(16))
+            .div_ceil(16)
+            * 16;
+        let mut out = vec![0f32; rows * n];
+        let mut wf = vec![0f32; band.min(n) * k];
+        let threads = rayon::current_num_threads();
+        let mut j0 = 0;
+        while j0 < n {
+            let m = band.min(n - j0);
+            let buf = &mut wf[..m * k];
+            buf.par_chunks_mut(k * 16)
+                .enumerate()
+                .for_each(|(i, c)| self.dequantize_rows(j0 + i * 16, c));
+            gemm_xwt(x, rows, k, buf, m, &mut out[j0..], n, threads);
+            j0 += m;
+        }
+        if let Some(b) = bias {
+            for row in out.chunks_exact_mut(n) {
+                for (v, bb) in row.iter_mut().zip(b) {
+                    *v += bb;
                 }
-            });
-        untranspose(out_t, rows, n)
+            }
+        }
+        out
     }
 }
 
-/// `out [m, rows] = w [m, k] x [rows, k]^T`, all row-major.
-fn gemm_wxt(w: &[f32], m: usize, k: usize, x: &[f32], rows: usize, out: &mut [f32]) {
-    assert!(w.len() >= m * k && x.len() >= rows * k && out.len() >= m * rows);
-    // SAFETY: `gemm` reads `m x k` of `w` (row stride k), `k x rows` of `x^T` (element
-    // (kk, r) at `r k + kk`) and writes `m x rows` of `out` (row stride rows), all in bounds
-    // by the assert; the three buffers do not overlap (`out` is a unique borrow).
+/// `out[r][j] = x[r] . w[j]` for `x [rows, k]`, `w [m, k]` (row-major), `out` a `[rows, m]`
+/// block of a row-major matrix with row stride `ld`.
+#[allow(clippy::too_many_arguments)]
+fn gemm_xwt(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    m: usize,
+    out: &mut [f32],
+    ld: usize,
+    threads: usize,
+) {
+    assert!(w.len() >= m * k && x.len() >= rows * k && m <= ld);
+    assert!(rows > 0 && out.len() >= (rows - 1) * ld + m);
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: `gemm` reads `rows x k` of `x` (row stride k), `k x m` of `w^T` (element
+    // (kk, j) at `j k + kk`) and writes `rows x m` of `out` at row stride `ld`, all in bounds
+    // by the asserts; `out` is a unique borrow, so it overlaps neither input.
     unsafe {
         gemm::gemm(
-            m,
             rows,
+            m,
             k,
             out.as_mut_ptr(),
             1,
-            rows as isize,
+            ld as isize,
             false,
-            w.as_ptr(),
+            x.as_ptr(),
             1,
             k as isize,
-            x.as_ptr(),
+            w.as_ptr(),
             k as isize,
             1,
             0.0f32,
@@ -252,7 +286,7 @@ fn gemm_wxt(w: &[f32], m: usize, k: usize, x: &[f32], rows: usize, out: &mut [f3
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            par,
         );
     }
 }
@@ -271,53 +305,63 @@ fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
     out
 }
 
-/// One activation row's 64-value chunk, packed: int8 values (chunk order), the two block
-/// scales spread over the 16 lanes (even lanes block 0, odd block 1) and the VNNI offset
-/// correction `-16 sum(q)` of each lane's block (8 lanes per block: `-128 sum(q)` in all).
+/// One activation row's 64-value chunk of int8 values (chunk order), cache-line aligned.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-struct XBlock {
-    q: [i8; CHUNK],
-    s: [f32; 16],
-    c: [i32; 16],
+struct Q64([i8; CHUNK]);
+
+/// The two block scales of a [`Q64`] and the VNNI offset correction `-16 sum(q)` of each
+/// block (a block spans 8 of the 16 lanes: `-128 sum(q)` in all). Broadcast as 64-bit pairs
+/// they alternate over the lanes like the blocks do.
+#[repr(C, align(16))]
+#[derive(Clone, Copy)]
+struct XMeta {
+    s: [f32; 2],
+    c: [i32; 2],
 }
 
-/// Activations `[rows, k]` quantized per 32 values into `[kp / 64][rows]` blocks.
-fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> Vec<XBlock> {
+/// Activations quantized per 32 values, laid out `[kp / 64][rows]`.
+struct XAct {
+    q: Vec<Q64>,
+    m: Vec<XMeta>,
+}
+
+/// Quantizes activations `[rows, k]` (see [`XAct`]).
+fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> XAct {
     let nc = kp / CHUNK;
-    let zero = XBlock {
-        q: [0; CHUNK],
-        s: [0.0; 16],
-        c: [0; 16],
+    let mut out = XAct {
+        q: vec![Q64([0; CHUNK]); nc * rows],
+        m: vec![
+            XMeta {
+                s: [0.0; 2],
+                c: [0; 2]
+            };
+            nc * rows
+        ],
     };
-    let mut out = vec![zero; nc * rows];
     for r in 0..rows {
         let row = &x[r * k..(r + 1) * k];
         for c in 0..nc {
-            let b = &mut out[c * rows + r];
             let mut blocks = [[0i8; QK]; 2];
-            let mut d = [0f32; 2];
-            let mut sum = [0i32; 2];
-            for h in 0..2 {
+            let meta = &mut out.m[c * rows + r];
+            for (h, blk) in blocks.iter_mut().enumerate() {
                 let b0 = (c * CHUNK + h * QK).min(k);
                 let b1 = (b0 + QK).min(k);
                 let v = &row[b0..b1];
                 let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
-                d[h] = amax / 127.0;
                 let id = if amax > 0.0 { 127.0 / amax } else { 0.0 };
-                for (i, q) in blocks[h].iter_mut().enumerate() {
+                let mut sum = 0i32;
+                for (i, q) in blk.iter_mut().enumerate() {
                     let xv = v.get(i).copied().unwrap_or(0.0);
                     *q = (xv * id).round().clamp(-127.0, 127.0) as i8;
-                    sum[h] += *q as i32;
+                    sum += *q as i32;
                 }
+                meta.s[h] = amax / 127.0;
+                meta.c[h] = -16 * sum;
             }
-            for (p, q) in b.q.iter_mut().enumerate() {
+            for (p, q) in out.q[c * rows + r].0.iter_mut().enumerate() {
                 let o = orig(p);
                 *q = blocks[o / QK][o % QK];
-            }
-            for l in 0..16 {
-                b.s[l] = d[l % 2];
-                b.c[l] = -16 * sum[l % 2];
             }
         }
     }
@@ -326,15 +370,7 @@ fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> Vec<XBlo
 
 /// Portable kernel: `o[j * rows + r] = sum_blocks d_w d_x (w_q . x_q)` for every weight row
 /// `j` of `w` (`kp` values each, scales `s`), exact integer block dots.
-fn scalar_rows(
-    xb: &[XBlock],
-    nc: usize,
-    rows: usize,
-    w: &[i8],
-    s: &[u16],
-    kp: usize,
-    o: &mut [f32],
-) {
+fn scalar_rows(xb: &XAct, nc: usize, rows: usize, w: &[i8], s: &[u16], kp: usize, o: &mut [f32]) {
     let nb = kp / QK;
     for (j, oj) in o.chunks_mut(rows).enumerate() {
         let wr = &w[j * kp..(j + 1) * kp];
@@ -342,15 +378,15 @@ fn scalar_rows(
         for (r, out) in oj.iter_mut().enumerate() {
             let mut acc = 0f32;
             for c in 0..nc {
-                let xc = &xb[c * rows + r];
+                let (xq, xm) = (&xb.q[c * rows + r].0, &xb.m[c * rows + r]);
                 let wc = &wr[c * CHUNK..(c + 1) * CHUNK];
                 let mut isum = [0i32; 2];
                 for p in 0..CHUNK {
-                    isum[block_of(p)] += wc[p] as i32 * xc.q[p] as i32;
+                    isum[block_of(p)] += wc[p] as i32 * xq[p] as i32;
                 }
                 for (h, &is) in isum.iter().enumerate() {
                     let dw = f16::from_bits(sr[2 * c + h]).to_f32();
-                    acc += dw * xc.s[h] * is as f32;
+                    acc += dw * xm.s[h] * is as f32;
                 }
             }
             *out = acc;
@@ -372,9 +408,19 @@ pub fn vnni_available() -> bool {
     }
 }
 
+/// Weight rows per VNNI kernel call for `rows` activation rows: as many as the 32 vector
+/// registers hold accumulators for (the activations are re-read once per group).
+const fn vnni_group(rows: usize) -> usize {
+    match rows {
+        1..=4 => 4,
+        5..=6 => 3,
+        _ => 2,
+    }
+}
+
 /// [`scalar_rows`] on the VNNI kernels; `false` when they do not apply.
 fn vnni_rows(
-    xb: &[XBlock],
+    xb: &XAct,
     nc: usize,
     rows: usize,
     w: &[i8],
@@ -386,31 +432,30 @@ fn vnni_rows(
     if vnni_available() && (1..=8).contains(&rows) {
         let nb = kp / QK;
         let m = o.len() / rows;
-        assert!(xb.len() >= nc * rows && w.len() >= m * kp && s.len() >= m * nb);
+        assert!(xb.q.len() >= nc * rows && xb.m.len() >= nc * rows);
+        assert!(w.len() >= m * kp && s.len() >= m * nb);
+        let g = vnni_group(rows);
+        let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
         let mut j = 0;
         while j < m {
-            let g = if m - j >= 2 { 2 } else { 1 };
-            let mut sums = [0f32; 16];
+            let gg = if m - j >= g { g } else { 1 };
+            let mut sums = [0f32; 32];
             macro_rules! go {
-                ($f1:ident, $f2:ident) => {{
-                    // SAFETY: the features are present; the assert above bounds every read:
-                    // `nc` chunks of `rows` blocks, `kp` bytes and `nb` scales per weight row.
-                    if g == 1 {
+                ($f1:ident, $fg:ident) => {{
+                    // SAFETY: the features are present; the asserts above bound every read:
+                    // `nc` chunks of `rows` activation blocks, `kp` bytes and `nb` scales per
+                    // weight row, rows `j .. j + gg` of `m`.
+                    if gg == 1 {
                         let a = unsafe {
-                            vnni::$f1(
-                                xb.as_ptr(),
-                                nc,
-                                [w[j * kp..].as_ptr()],
-                                [s[j * nb..].as_ptr()],
-                            )
+                            vnni::$f1(xq, xm, nc, [w[j * kp..].as_ptr()], [s[j * nb..].as_ptr()])
                         };
                         for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
                             *d = *v;
                         }
                     } else {
-                        let pw = [w[j * kp..].as_ptr(), w[(j + 1) * kp..].as_ptr()];
-                        let ps = [s[j * nb..].as_ptr(), s[(j + 1) * nb..].as_ptr()];
-                        let a = unsafe { vnni::$f2(xb.as_ptr(), nc, pw, ps) };
+                        let pw = std::array::from_fn(|i| w[(j + i) * kp..].as_ptr());
+                        let ps = std::array::from_fn(|i| s[(j + i) * nb..].as_ptr());
+                        let a = unsafe { vnni::$fg(xq, xm, nc, pw, ps) };
                         for (d, v) in sums.iter_mut().zip(a.iter().flatten()) {
                             *d = *v;
                         }
@@ -418,17 +463,17 @@ fn vnni_rows(
                 }};
             }
             match rows {
-                1 => go!(k1x1, k1x2),
-                2 => go!(k2x1, k2x2),
-                3 => go!(k3x1, k3x2),
-                4 => go!(k4x1, k4x2),
-                5 => go!(k5x1, k5x2),
-                6 => go!(k6x1, k6x2),
+                1 => go!(k1x1, k1x4),
+                2 => go!(k2x1, k2x4),
+                3 => go!(k3x1, k3x4),
+                4 => go!(k4x1, k4x4),
+                5 => go!(k5x1, k5x3),
+                6 => go!(k6x1, k6x3),
                 7 => go!(k7x1, k7x2),
                 _ => go!(k8x1, k8x2),
             }
-            o[j * rows..(j + g) * rows].copy_from_slice(&sums[..g * rows]);
-            j += g;
+            o[j * rows..(j + gg) * rows].copy_from_slice(&sums[..gg * rows]);
+            j += gg;
         }
         return true;
     }
@@ -440,7 +485,7 @@ fn vnni_rows(
 /// index is a literal (all `W x R` accumulators stay in registers).
 #[cfg(target_arch = "x86_64")]
 mod vnni {
-    use super::XBlock;
+    use super::{Q64, XMeta};
     use std::arch::x86_64::*;
 
     /// Software prefetch distance along each weight row, bytes.
@@ -470,11 +515,12 @@ mod vnni {
             /// `W x R` block-scaled int8 dots over `nc` 64-value chunks.
             ///
             /// # Safety
-            /// AVX-512F/BW/VNNI; `xb` has `nc * R` blocks, every `pw[j]` `64 nc` bytes and
-            /// every `ps[j]` `2 nc` scales.
+            /// AVX-512F/BW/VNNI; `xq` and `xm` have `nc * R` blocks, every `pw[j]` `64 nc`
+            /// bytes and every `ps[j]` `2 nc` scales.
             #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
             pub unsafe fn $name(
-                xb: *const XBlock,
+                xq: *const Q64,
+                xm: *const XMeta,
                 nc: usize,
                 pw: [*const i8; $W],
                 ps: [*const u16; $W],
@@ -482,7 +528,7 @@ mod vnni {
                 let mut acc = [[_mm512_setzero_ps(); $R]; $W];
                 let flip = _mm512_set1_epi8(-128);
                 // SAFETY: chunk `c` reads bytes `64 c ..` of each weight row, scales `2 c`,
-                // `2 c + 1` and blocks `c R ..` of `xb`, all in bounds by the contract.
+                // `2 c + 1` and blocks `c R ..` of `xq` / `xm`, all in bounds by the contract.
                 unsafe {
                     for c in 0..nc {
                         $( _mm_prefetch::<_MM_HINT_T0>(pw[$j].wrapping_add(c * 64 + PF)); )+
@@ -492,13 +538,15 @@ mod vnni {
                         // The chunk's two f16 scales, alternating over the 16 lanes.
                         let sv = [$( _mm512_cvtph_ps(_mm256_set1_epi32(
                             (ps[$j].add(2 * c) as *const i32).read_unaligned())) ),+];
-                        let x0 = xb.add(c * $R);
+                        let (q0, m0) = (xq.add(c * $R), xm.add(c * $R));
                         $(
-                            let xr = x0.add($r);
-                            let xq = _mm512_load_si512((*xr).q.as_ptr() as *const _);
-                            let ci = _mm512_load_si512((*xr).c.as_ptr() as *const _);
-                            let sx = _mm512_load_ps((*xr).s.as_ptr());
-                            dot_w!(acc, wv, sv, xq, ci, sx, $r, $ws);
+                            let xv = _mm512_load_si512((*q0.add($r)).0.as_ptr() as *const _);
+                            let mr = m0.add($r);
+                            // (s0, s1) and (c0, c1) broadcast as pairs: even lanes block 0.
+                            let sx = _mm512_castpd_ps(_mm512_set1_pd(
+                                ((*mr).s.as_ptr() as *const f64).read()));
+                            let ci = _mm512_set1_epi64(((*mr).c.as_ptr() as *const i64).read());
+                            dot_w!(acc, wv, sv, xv, ci, sx, $r, $ws);
                         )+
                     }
                 }
@@ -510,17 +558,17 @@ mod vnni {
     }
 
     kernel!(k1x1, 1, [0], 1, [0], [0]);
-    kernel!(k1x2, 1, [0], 2, [0 1], [0 1]);
+    kernel!(k1x4, 1, [0], 4, [0 1 2 3], [0 1 2 3]);
     kernel!(k2x1, 2, [0 1], 1, [0], [0]);
-    kernel!(k2x2, 2, [0 1], 2, [0 1], [0 1]);
+    kernel!(k2x4, 2, [0 1], 4, [0 1 2 3], [0 1 2 3]);
     kernel!(k3x1, 3, [0 1 2], 1, [0], [0]);
-    kernel!(k3x2, 3, [0 1 2], 2, [0 1], [0 1]);
+    kernel!(k3x4, 3, [0 1 2], 4, [0 1 2 3], [0 1 2 3]);
     kernel!(k4x1, 4, [0 1 2 3], 1, [0], [0]);
-    kernel!(k4x2, 4, [0 1 2 3], 2, [0 1], [0 1]);
+    kernel!(k4x4, 4, [0 1 2 3], 4, [0 1 2 3], [0 1 2 3]);
     kernel!(k5x1, 5, [0 1 2 3 4], 1, [0], [0]);
-    kernel!(k5x2, 5, [0 1 2 3 4], 2, [0 1], [0 1]);
+    kernel!(k5x3, 5, [0 1 2 3 4], 3, [0 1 2], [0 1 2]);
     kernel!(k6x1, 6, [0 1 2 3 4 5], 1, [0], [0]);
-    kernel!(k6x2, 6, [0 1 2 3 4 5], 2, [0 1], [0 1]);
+    kernel!(k6x3, 6, [0 1 2 3 4 5], 3, [0 1 2], [0 1 2]);
     kernel!(k7x1, 7, [0 1 2 3 4 5 6], 1, [0], [0]);
     kernel!(k7x2, 7, [0 1 2 3 4 5 6], 2, [0 1], [0 1]);
     kernel!(k8x1, 8, [0 1 2 3 4 5 6 7], 1, [0], [0]);
