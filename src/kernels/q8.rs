@@ -57,16 +57,28 @@ fn quantize_block(v: &[f32], q: &mut [i8; QK]) -> f16 {
 }
 
 /// A `[n, k]` weight in Q8 blocks (see the module docs), `k` zero-padded to 64.
-#[derive(Debug)]
 pub struct Q8Matrix {
     n: usize,
     k: usize,
     /// `k` rounded up to [`CHUNK`].
     kp: usize,
-    /// `[n][kp]` int8, in the chunk order of the module docs.
-    qs: Vec<i8>,
+    /// `[n][kp / 64]` chunks of int8 (cache-line aligned), in the chunk order of the module
+    /// docs.
+    qs: Vec<Q64>,
     /// `[n][kp / 32]` scales (bits of f16).
     scales: Vec<u16>,
+}
+
+impl std::fmt::Debug for Q8Matrix {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Q8Matrix({} x {}, {} bytes)",
+            self.n,
+            self.k,
+            self.bytes()
+        )
+    }
 }
 
 impl Q8Matrix {
@@ -75,15 +87,15 @@ impl Q8Matrix {
         assert_eq!(w.len(), n * k, "weight of {n} x {k}");
         let kp = k.div_ceil(CHUNK) * CHUNK;
         let nb = kp / QK;
-        let mut qs = vec![0i8; n * kp];
+        let mut qs = vec![Q64([0; CHUNK]); n * kp / CHUNK];
         let mut scales = vec![0u16; n * nb];
-        qs.par_chunks_mut(kp)
+        qs.par_chunks_mut(kp / CHUNK)
             .zip(scales.par_chunks_mut(nb))
             .enumerate()
             .for_each(|(j, (qrow, srow))| {
                 let row = &w[j * k..(j + 1) * k];
                 let mut q = [0i8; QK];
-                for (c, qc) in qrow.chunks_exact_mut(CHUNK).enumerate() {
+                for (c, qc) in qrow.iter_mut().enumerate() {
                     let mut blocks = [[0i8; QK]; 2];
                     for (h, blk) in blocks.iter_mut().enumerate() {
                         let b0 = (c * CHUNK + h * QK).min(k);
@@ -91,7 +103,7 @@ impl Q8Matrix {
                         srow[c * 2 + h] = quantize_block(&row[b0..b1], &mut q).to_bits();
                         *blk = q;
                     }
-                    for (p, v) in qc.iter_mut().enumerate() {
+                    for (p, v) in qc.0.iter_mut().enumerate() {
                         let o = orig(p);
                         *v = blocks[o / QK][o % QK];
                     }
@@ -106,6 +118,13 @@ impl Q8Matrix {
         }
     }
 
+    /// The int8 values, `[n][kp]`.
+    fn int8(&self) -> &[i8] {
+        // SAFETY: `Q64` is `repr(C)` over `[i8; 64]` (size 64, no padding), so its slice is
+        // `64 len` initialised `i8`s at the same address, borrowed for the same lifetime.
+        unsafe { std::slice::from_raw_parts(self.qs.as_ptr() as *const i8, self.qs.len() * CHUNK) }
+    }
+
     /// `(n, k)`.
     pub fn dims(&self) -> (usize, usize) {
         (self.n, self.k)
@@ -113,7 +132,7 @@ impl Q8Matrix {
 
     /// Bytes held (and read once per decode step): int8 values and f16 scales.
     pub fn bytes(&self) -> usize {
-        self.qs.len() + 2 * self.scales.len()
+        self.qs.len() * CHUNK + 2 * self.scales.len()
     }
 
     /// Writes rows `j0..j0 + out.len() / k` dequantized into `out` (row-major, `k` wide).
@@ -121,7 +140,7 @@ impl Q8Matrix {
         let (k, kp, nb) = (self.k, self.kp, self.kp / QK);
         for (jj, orow) in out.chunks_exact_mut(k).enumerate() {
             let j = j0 + jj;
-            let qrow = &self.qs[j * kp..(j + 1) * kp];
+            let qrow = &self.int8()[j * kp..(j + 1) * kp];
             let srow = &self.scales[j * nb..(j + 1) * nb];
             for (c, qc) in qrow.chunks_exact(CHUNK).enumerate() {
                 let d = [
@@ -184,16 +203,16 @@ impl Q8Matrix {
         let xb = quantize_activations(x, rows, self.k, self.kp);
         let (n, kp, nb, nc) = (self.n, self.kp, self.kp / QK, self.kp / CHUNK);
         let mut out_t = vec![0f32; n * rows]; // [n, rows]
-        // ~64 KiB of weights per task (as the f32 mat-vec), in whole kernel groups.
+        // ~128 KiB of weights per task, in whole kernel groups.
         let g = vnni_group(rows);
-        let chunk = (65536 / kp.max(1)).clamp(g, 1024) / g * g;
+        let chunk = (131072 / kp.max(1)).clamp(g, 4096) / g * g;
         out_t
             .par_chunks_mut(chunk * rows)
             .enumerate()
             .for_each(|(ci, o)| {
                 let j0 = ci * chunk;
                 let m = o.len() / rows;
-                let w = &self.qs[j0 * kp..(j0 + m) * kp];
+                let w = &self.int8()[j0 * kp..(j0 + m) * kp];
                 let s = &self.scales[j0 * nb..(j0 + m) * nb];
                 if !(vnni && vnni_rows(&xb, nc, rows, w, s, kp, o)) {
                     scalar_rows(&xb, nc, rows, w, s, kp, o);
@@ -488,8 +507,8 @@ mod vnni {
     use super::{Q64, XMeta};
     use std::arch::x86_64::*;
 
-    /// Software prefetch distance along each weight row, bytes.
-    const PF: usize = 512;
+    /// Software prefetch distance along each weight row, in 64-byte chunks.
+    const PF: usize = 8;
 
     macro_rules! dot_w {
         ($acc:ident, $wv:ident, $sv:ident, $xq:ident, $ci:ident, $sx:ident, $r:literal, [$($j:literal)+]) => {
@@ -516,7 +535,7 @@ mod vnni {
             ///
             /// # Safety
             /// AVX-512F/BW/VNNI; `xq` and `xm` have `nc * R` blocks, every `pw[j]` `64 nc`
-            /// bytes and every `ps[j]` `2 nc` scales.
+            /// bytes (64-byte aligned) and every `ps[j]` `2 nc` scales.
             #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
             pub unsafe fn $name(
                 xq: *const Q64,
@@ -531,10 +550,14 @@ mod vnni {
                 // `2 c + 1` and blocks `c R ..` of `xq` / `xm`, all in bounds by the contract.
                 unsafe {
                     for c in 0..nc {
-                        $( _mm_prefetch::<_MM_HINT_T0>(pw[$j].wrapping_add(c * 64 + PF)); )+
+                        // What this call reads PF chunks on, or, near the end of the rows,
+                        // what the next group of W rows (right after them in memory) reads first.
+                        let ahead = c + PF;
+                        let skip = if ahead >= nc { ($W - 1) * nc * 64 } else { 0 };
+                        $( _mm_prefetch::<_MM_HINT_T0>(pw[$j].wrapping_add(ahead * 64 + skip)); )+
                         // w + 128 as unsigned bytes (vpdpbusd's first operand).
                         let wv = [$( _mm512_xor_si512(
-                            _mm512_loadu_si512(pw[$j].add(c * 64) as *const _), flip) ),+];
+                            _mm512_load_si512(pw[$j].add(c * 64) as *const _), flip) ),+];
                         // The chunk's two f16 scales, alternating over the 16 lanes.
                         let sv = [$( _mm512_cvtph_ps(_mm256_set1_epi32(
                             (ps[$j].add(2 * c) as *const i32).read_unaligned())) ),+];
@@ -667,6 +690,22 @@ mod tests {
                     (a - s).abs() <= 1e-5 * (1.0 + s.abs()),
                     "{rows}x{k}x{n}: {a} vs {s}"
                 );
+            }
+        }
+    }
+
+    /// Each row is quantized and summed the same way whatever the other rows: a sequence's
+    /// decode logits do not depend on its batch (as with the f32 mat-vec).
+    #[test]
+    fn rows_do_not_depend_on_the_batch() {
+        let (n, k) = (37, 576);
+        let q = Q8Matrix::quantize(&rand_vec(n * k, 21, 0.05), n, k);
+        let x = rand_vec(8 * k, 22, 1.0);
+        for vnni in [false, true] {
+            let all = q.matvec_with(&x, 8, None, vnni);
+            for rows in 1..=8 {
+                let some = q.matvec_with(&x[..rows * k], rows, None, vnni);
+                assert_eq!(some, all[..rows * n].to_vec(), "{rows} rows, vnni {vnni}");
             }
         }
     }
