@@ -209,6 +209,7 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
     let mut pre = [vec![], vec![]];
     let mut dec = [vec![], vec![]];
     let mut tokens = [vec![], vec![]];
+    let mut prompt_tokens = 0;
     for (_, m) in &models {
         let _ = m.generate(&img, PROMPT, &opts()).expect("warm-up");
     }
@@ -218,9 +219,14 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
             pre[i].push(g.timings.prefill_ms);
             dec[i].push(g.timings.decode_ms / (NEW_TOKENS - 1) as f64);
             tokens[i] = g.token_ids;
+            prompt_tokens = g.prompt_token_ids.len();
         }
     }
+    // The bandwidth again after the runs: on a shared machine it moves; the bound uses the mean.
+    let copy_after = copy_bandwidth(1 << 30);
+    let copy_bw = 0.5 * (copy_bw + copy_after);
     let mut out = serde_json::Map::new();
+    out.insert("copy_gb_s_1gib_after".into(), (copy_after / 1e9).into());
     for (i, (name, m)) in models.iter().enumerate() {
         let bytes = m.network().language_model.decode_weight_bytes();
         let d = median(dec[i].clone());
@@ -255,6 +261,7 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
     );
     out.insert("common_token_prefix".into(), same.into());
     out.insert("repeats".into(), repeats.into());
+    out.insert("prompt_tokens".into(), prompt_tokens.into());
     println!("{}", serde_json::Value::Object(out));
 }
 
