@@ -12,8 +12,9 @@
 //!   (= transformers) token while the f32 top-1 / top-2 margin exceeds twice the measured max
 //!   |int8 - f32| logit difference of that step (then no rounding can flip it); comparison stops
 //!   at the first step whose margin is below that (a near-tie). The tiny random models have
-//!   small margins (~0.1 of logits ~3), so only the first few tokens are compared; the count
-//!   is printed, and the f32 path's tokens are checked against transformers in full;
+//!   small margins (~0.1 of logits ~3): all 20 tokens of `tied_224x168` are compared, none of
+//!   the other two cases (their first margin is already too small); the count is printed, and
+//!   the f32 path's tokens are checked against transformers in full;
 //! - the decode weight bytes of int8 are under 30 % of f32's.
 
 use std::path::{Path, PathBuf};
