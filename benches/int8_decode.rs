@@ -14,6 +14,7 @@
 //!   f32 one for 1 / 8 rows, on 65536 x 2048 and 16384 x 8192 matrices (int8 142 MB, f32
 //!   537 MB each), and the % of the
 //!   bound `weight bytes / copy bandwidth`;
+//! - shapes: the medium model's four decoder linears alone, 1 row, int8 and f32;
 //! - model: prefill ms (one 448 x 448 image, ~290 prompt tokens) and decode ms per token
 //!   (median of the repeats), the decode weight bytes per token, the bound and its %, and
 //!   each format's resident memory after loading (VmRSS) and peak (VmHWM), measured in child
@@ -152,6 +153,39 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
         "f32": f32_out,
     });
     println!("{v}");
+}
+
+/// The medium model's decoder linears one at a time (1 row): where a decode step's time goes.
+fn shapes_bench() {
+    let mut out = Vec::new();
+    let (mut t8, mut t32) = (0.0, 0.0);
+    for (name, n, k) in [
+        ("qkv", 1280usize, 1024usize),
+        ("o_proj", 1024, 1024),
+        ("gate_up", 5632, 1024),
+        ("down", 1024, 2816),
+    ] {
+        let w = random(n * k, 5, 0.05);
+        let q = Q8Matrix::quantize(&w, n, k);
+        let x = random(k, 6, 1.0);
+        let a = best(50, || {
+            std::hint::black_box(q.matvec(&x, 1, None));
+        });
+        let b = best(50, || {
+            std::hint::black_box(cpu::matvec_rows(&x, &w, None, 1, k, n));
+        });
+        t8 += a;
+        t32 += b;
+        out.push(
+            serde_json::json!({"linear": name, "int8_us": a * 1e6, "f32_us": b * 1e6,
+            "int8_gb_s": q.bytes() as f64 / a / 1e9, "f32_gb_s": (n * k * 4) as f64 / b / 1e9}),
+        );
+    }
+    println!(
+        "{}",
+        serde_json::json!({"medium_linears_1_row": out,
+            "per_layer_int8_us": t8 * 1e6, "per_layer_f32_us": t32 * 1e6})
+    );
 }
 
 fn load(dir: &Path, w: WeightFormat) -> Qwen25VL {
@@ -302,6 +336,7 @@ fn main() {
     if kernel {
         kernel_bench(copy_bw, 65536, 2048);
         kernel_bench(copy_bw, 16384, 8192);
+        shapes_bench();
     }
     if model {
         model_bench(&dir, repeats, copy_bw);
