@@ -1,5 +1,6 @@
-//! Dynamic batching on (`max_batch_size` 8) versus off (1), through the real server and the
-//! real gRPC client path, at closed-loop concurrency 1 and 8, plus an open-loop overload level
+//! Batching settings through the real server and the real gRPC client path: continuous
+//! batching (requests join the running decode batch, `max_batch_size` 8), static batches (8,
+//! with and without the eager dispatch) and batching off (1), at closed-loop concurrency 1 and 8, plus an open-loop overload level
 //! at 4x the sustainable rate.
 //!
 //!     cargo bench --bench batching [-- OPTIONS]
@@ -21,7 +22,7 @@
 //! `--level-s` [5] and `--warmup-s` [1] (per closed-loop level), `--overload-s` [4],
 //! `--timeout-ms` [2000] (grpc-timeout of the overload requests), `--queue-capacity` [64],
 //! `--max-queue-delay-ms` [5], `--grid` [100], `--channels` [64], `--scenes` [16],
-//! `--json-out FILE`, `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
+//! `--json-out FILE`, `--only continuous,static,...` (a subset of the settings), `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
 //! --cpu-matmul amx-bf16`).
 //!
 //! Printed: per setting and concurrency, throughput (OK/s), p50 and p99 latency of OK
@@ -105,6 +106,8 @@ struct Args {
     channels: usize,
     scenes: usize,
     json_out: Option<PathBuf>,
+    /// Settings to run (all when empty).
+    only: Vec<String>,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -124,6 +127,7 @@ fn parse_args() -> anyhow::Result<Args> {
         channels: 64,
         scenes: 16,
         json_out: None,
+        only: Vec::new(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -153,6 +157,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--channels" => a.channels = val()?.parse()?,
             "--scenes" => a.scenes = val()?.parse()?,
             "--json-out" => a.json_out = Some(val()?.into()),
+            "--only" => a.only = val()?.split(',').map(|s| s.trim().to_string()).collect(),
             other => {
                 anyhow::bail!("unknown option {other} (see the header of benches/batching.rs)")
             }
@@ -250,13 +255,20 @@ async fn run(a: Args) -> anyhow::Result<()> {
     );
 
     let mut settings = Vec::new();
-    // "always-wait": batching on with the Triton rule without the eager dispatch (a partial batch waits
-    // the queue delay even when nothing else is coming), the previous default, as a baseline.
-    for (name, max_batch_size, eager) in [
-        ("batching on", 8, true),
-        ("always-wait", 8, false),
-        ("batching off", 1, true),
+    // "continuous": requests join the running decode batch between steps (the default where
+    // the planner decodes step by step; the simulated cost model only has whole batches, so
+    // there it is the static batcher). "static": Triton-style batches that run to the end
+    // with the eager dispatch. "always-wait": static without the eager dispatch (a partial
+    // batch waits the queue delay even when nothing else is coming), an older default.
+    for (name, max_batch_size, eager, continuous) in [
+        ("continuous", 8, true, true),
+        ("static", 8, true, false),
+        ("always-wait", 8, false, false),
+        ("batching off", 1, true, false),
     ] {
+        if !a.only.is_empty() && !a.only.iter().any(|o| o == name) {
+            continue;
+        }
         let cfg = ServerConfig {
             grpc_addr: ([127, 0, 0, 1], 0).into(),
             metrics_addr: Some(([127, 0, 0, 1], 0).into()),
@@ -268,6 +280,7 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 max_queue_delay: Duration::from_millis(a.max_queue_delay_ms),
                 queue_capacity: a.queue_capacity,
                 eager,
+                continuous,
                 ..Default::default()
             },
             ..Default::default()
@@ -361,15 +374,17 @@ async fn run(a: Args) -> anyhow::Result<()> {
             .find(|s| s.name == name)
             .and_then(|s| s.c1.latency_ok.p50_ms)
     };
-    if let (Some(on), Some(wait), Some(off)) = (
-        c1_p50("batching on"),
+    if let (Some(cont), Some(stat), Some(wait), Some(off)) = (
+        c1_p50("continuous"),
+        c1_p50("static"),
         c1_p50("always-wait"),
         c1_p50("batching off"),
     ) {
         println!(
-            "c=1 p50 vs batching off: batching on {:.2}x, always-wait {:.2}x (a lone request's \
-             cost of batching)",
-            on / off,
+            "c=1 p50 vs batching off: continuous {:.2}x, static {:.2}x, always-wait {:.2}x (a \
+             lone request's cost of batching)",
+            cont / off,
+            stat / off,
             wait / off
         );
     }
@@ -419,6 +434,9 @@ async fn run(a: Args) -> anyhow::Result<()> {
                 .collect();
             parts.push(format!("expired={}", report::fmt_num(d.expired)));
             parts.push(format!("cancelled={}", report::fmt_num(d.cancelled)));
+            for (reason, n) in &d.withdrawn {
+                parts.push(format!("withdrawn[{reason}]={}", report::fmt_num(*n)));
+            }
             for (code, ms) in &d.refusal_p99_ms {
                 parts.push(format!("server-p99[{code}]={ms:.2}ms"));
             }

@@ -33,6 +33,8 @@ pub enum PlannerKind {
 /// How the VLM's many-row CPU matmuls (vision tower, prefill) run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum CpuMatmul {
+    /// AMX bf16 where the CPU has it (Sapphire Rapids or later), f32 elsewhere.
+    Auto,
     /// f32 throughout (matches the `transformers` reference to 1e-4).
     F32,
     /// Intel AMX bf16 tiles with f32 accumulation (Sapphire Rapids or later); decode steps
@@ -96,6 +98,15 @@ pub struct PlannerArgs {
     /// Largest batch the planner runs in one forward pass (1 = no batching).
     #[arg(long, env = "BEVVLM_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,
+    /// Static batches (Triton semantics: a batch runs to its end while new requests wait)
+    /// instead of continuous batching (requests join the running decode batch between
+    /// steps); planners without step-wise decoding always run static batches.
+    #[arg(long, env = "BEVVLM_STATIC_BATCHING")]
+    pub static_batching: bool,
+    /// Continuous batching: no new request joins while the running sequences hold this many
+    /// tokens in their KV caches (0 = no limit; `--max-batch-size` bounds the sequences).
+    #[arg(long, env = "BEVVLM_MAX_BATCH_TOKENS", default_value_t = 0)]
+    pub max_batch_tokens: usize,
     /// Longest the oldest queued request waits for a fuller batch, milliseconds.
     #[arg(long, env = "BEVVLM_MAX_QUEUE_DELAY_MS", default_value_t = 5)]
     pub max_queue_delay_ms: u64,
@@ -118,8 +129,9 @@ pub struct PlannerArgs {
     /// refused with RESOURCE_EXHAUSTED (so stalled uploads cannot hold the server).
     #[arg(long, env = "BEVVLM_MAX_UPLOADS_PER_CONNECTION", default_value_t = 32)]
     pub max_uploads_per_connection: usize,
-    /// Vision-tower and prefill matmuls on CPU: f32, or amx-bf16 (2-4x faster on AMX CPUs).
-    #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "f32")]
+    /// Vision-tower and prefill matmuls on CPU: auto (AMX bf16 where the CPU has it, else
+    /// f32), f32, or amx-bf16 (an error without AMX).
+    #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "auto")]
     pub cpu_matmul: CpuMatmul,
     /// Language-model weights: dense (as --dtype), or int8 (Q8_0-like blocks quantized at
     /// load, ~4x fewer bytes per decode step and in memory; CPU and --dtype f32 only).
@@ -163,9 +175,18 @@ impl PlannerArgs {
                     .context("--planner vlm needs --model DIR (no embedded model found)")?;
                 let dtype = crate::runtime::parse_dtype(&self.dtype)?;
                 let device = crate::runtime::parse_device(&self.device)?;
-                crate::kernels::amx::set_enabled(self.cpu_matmul == CpuMatmul::AmxBf16)
+                let amx = match self.cpu_matmul {
+                    CpuMatmul::Auto => crate::kernels::amx::available(),
+                    CpuMatmul::F32 => false,
+                    CpuMatmul::AmxBf16 => true,
+                };
+                crate::kernels::amx::set_enabled(amx)
                     .map_err(anyhow::Error::msg)
                     .context("--cpu-matmul amx-bf16")?;
+                tracing::info!(
+                    cpu_matmul = if amx { "amx-bf16" } else { "f32" },
+                    "vision and prefill matmuls"
+                );
                 let t = std::time::Instant::now();
                 let vlm = VlmPlanner::load_with(&dir, dtype, &device, self.weights)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;
@@ -213,6 +234,8 @@ impl PlannerArgs {
                 max_batch_size: self.max_batch_size.max(1),
                 max_queue_delay: Duration::from_millis(self.max_queue_delay_ms),
                 queue_capacity: self.queue_capacity.max(1),
+                continuous: !self.static_batching,
+                max_batch_tokens: self.max_batch_tokens,
                 ..Default::default()
             },
             compute_threads: self.compute_threads,

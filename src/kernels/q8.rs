@@ -176,13 +176,26 @@ impl Q8Matrix {
     }
 
     /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the quantized-activation kernel for up to
-    /// [`super::cpu::MAX_ROWS`] rows, dequantized bands and gemm above.
+    /// [`super::cpu::MAX_CHUNKED_ROWS`] rows (in passes of at most [`super::cpu::MAX_ROWS`],
+    /// as the f32 mat-vec: each row's result is the same whatever the pass), dequantized bands
+    /// and gemm above.
     pub fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        if rows <= super::cpu::MAX_ROWS {
-            self.matvec(x, rows, bias)
-        } else {
-            self.matmul(x, rows, bias)
+        use super::cpu::{MAX_CHUNKED_ROWS, MAX_ROWS};
+        if rows > MAX_CHUNKED_ROWS {
+            return self.matmul(x, rows, bias);
         }
+        if rows <= MAX_ROWS {
+            return self.matvec(x, rows, bias);
+        }
+        let (k, passes) = (self.k, rows.div_ceil(MAX_ROWS));
+        let mut out = Vec::with_capacity(rows * self.n);
+        let mut r0 = 0;
+        for p in 0..passes {
+            let rr = (rows - r0).div_ceil(passes - p);
+            out.extend(self.matvec(&x[r0 * k..(r0 + rr) * k], rr, bias));
+            r0 += rr;
+        }
+        out
     }
 
     /// The few-row product on the best kernel this CPU has.
@@ -708,6 +721,16 @@ mod tests {
                 assert_eq!(some, all[..rows * n].to_vec(), "{rows} rows, vnni {vnni}");
             }
         }
+        // Up to 32 rows go in passes of at most 8: row r is still the same.
+        let x = rand_vec(32 * k, 23, 1.0);
+        let all = q.forward(&x, 32, None);
+        for (r, want) in all.chunks(n).enumerate() {
+            assert_eq!(
+                q.forward(&x[r * k..(r + 1) * k], 1, None),
+                want.to_vec(),
+                "row {r}"
+            );
+        }
     }
 
     #[test]
@@ -733,7 +756,7 @@ mod tests {
                 .zip(&got)
                 .fold(0f32, |a, (p, q)| a.max((p - q).abs()));
             assert!(err <= 0.02 * scale, "{rows}x{k}x{n}: {err} (scale {scale})");
-            if rows > super::super::cpu::MAX_ROWS {
+            if rows > super::super::cpu::MAX_CHUNKED_ROWS {
                 // The dequantize + gemm path uses f32 activations: about half the error.
                 let deq = {
                     let mut d = vec![0f32; n * k];
