@@ -6,6 +6,7 @@
 //!   attention (candle tensors in, `None` when a layout does not fit);
 //! - [`amx`]: the opt-in Intel AMX bf16 tile matmul of the many-row linears;
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
+//! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
 //! - [`ragged`]: the decode attention of a running batch whose sequences keep their own
 //!   caches (continuous batching).
 //!
@@ -14,4 +15,5 @@
 pub mod amx;
 pub mod cpu;
 pub mod pca;
+pub mod q8;
 pub mod ragged;
