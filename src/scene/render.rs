@@ -269,13 +269,17 @@ fn tap(t: f64, n: usize) -> Option<Tap> {
     })
 }
 
-/// Resamples the PCA image into `out` (RGBA, opaque). The maps from pixels to grid indices are
-/// separable (grid axes are EGO axes), so one tap table per image axis suffices.
-fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
+/// The grid taps of every image column and row. The maps from pixels to grid indices are
+/// separable (grid axes are EGO axes): image column u -> EGO x, image row v -> EGO y.
+#[allow(clippy::type_complexity)]
+fn taps(
+    pca: &PcaImage,
+    grid: &GridFrame,
+    frame: &ImageFrame,
+) -> (Vec<Option<Tap>>, Vec<Option<Tap>>) {
     let (rows, cols) = (pca.rows, pca.cols);
     let row_from_x = grid.row_dir.is_x();
-    // Image column u -> EGO x; image row v -> EGO y.
-    let col_taps: Vec<Option<Tap>> = (0..frame.width)
+    let col_taps = (0..frame.width)
         .map(|u| {
             let x = frame.pixel_to_ego([u as f64 + 0.5, 0.0])[0];
             let rc = ego_to_grid(grid, rows, cols, [x, 0.0]);
@@ -286,7 +290,7 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
             }
         })
         .collect();
-    let row_taps: Vec<Option<Tap>> = (0..frame.height)
+    let row_taps = (0..frame.height)
         .map(|v| {
             let y = frame.pixel_to_ego([0.0, v as f64 + 0.5])[1];
             let rc = ego_to_grid(grid, rows, cols, [0.0, y]);
@@ -297,6 +301,15 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
             }
         })
         .collect();
+    (col_taps, row_taps)
+}
+
+/// Resamples the PCA image into `out` (RGBA, opaque). The maps from pixels to grid indices are
+/// separable (grid axes are EGO axes), so one tap table per image axis suffices.
+fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
+    let (rows, cols) = (pca.rows, pca.cols);
+    let row_from_x = grid.row_dir.is_x();
+    let (col_taps, row_taps) = taps(pca, grid, frame);
     let rgb = &pca.rgb;
     let w = frame.width as usize;
     // The blend is separable and exact in integers: with weights a (the grid axis that is fixed
@@ -591,30 +604,9 @@ mod tests {
 
     /// The four-tap blend `resample` replaced (separable since issue 16), as the reference.
     fn resample_four_tap(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
-        let (rows, cols) = (pca.rows, pca.cols);
+        let cols = pca.cols;
         let row_from_x = grid.row_dir.is_x();
-        let col_taps: Vec<Option<Tap>> = (0..frame.width)
-            .map(|u| {
-                let x = frame.pixel_to_ego([u as f64 + 0.5, 0.0])[0];
-                let rc = ego_to_grid(grid, rows, cols, [x, 0.0]);
-                if row_from_x {
-                    tap(rc[0], rows)
-                } else {
-                    tap(rc[1], cols)
-                }
-            })
-            .collect();
-        let row_taps: Vec<Option<Tap>> = (0..frame.height)
-            .map(|v| {
-                let y = frame.pixel_to_ego([0.0, v as f64 + 0.5])[1];
-                let rc = ego_to_grid(grid, rows, cols, [0.0, y]);
-                if row_from_x {
-                    tap(rc[1], cols)
-                } else {
-                    tap(rc[0], rows)
-                }
-            })
-            .collect();
+        let (col_taps, row_taps) = taps(pca, grid, frame);
         let w = frame.width as usize;
         for (v, line) in out.chunks_exact_mut(w * 4).enumerate() {
             for (u, px) in line.chunks_exact_mut(4).enumerate() {

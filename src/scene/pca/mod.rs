@@ -403,6 +403,31 @@ pub fn project_raw(t: &Checked, basis: &PcaBasis) -> Result<PcaImage> {
     Ok(finish(proj, &stats, basis, true, t.rows, t.cols).0)
 }
 
+/// The frozen basis (its channel count checked), or one fitted on `grid` alone; and whether
+/// it was frozen.
+fn basis_or_fit<'b>(
+    grid: &BevGrid,
+    basis: Option<&'b PcaBasis>,
+) -> Result<(std::borrow::Cow<'b, PcaBasis>, bool)> {
+    let (c, n) = (grid.channels, grid.rows * grid.cols);
+    Ok(match basis {
+        Some(b) => {
+            check_channels(c, b)?;
+            (std::borrow::Cow::Borrowed(b), true)
+        }
+        None => {
+            let f = fit_core(&[grid], per_frame_samples(n, c));
+            let fitted = PcaBasis {
+                mean: f.mean.iter().map(|&v| v as f32).collect(),
+                components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
+                lo: [0.0; 3],
+                hi: [0.0; 3],
+            };
+            (std::borrow::Cow::Owned(fitted), false)
+        }
+    })
+}
+
 /// The projection as it was before the fused path (issue 16): one thread, 4-lane SSE2 sums
 /// ([`kernels::pixel`]) over a decoded grid. Kept as the baseline of `benches/scene_pipeline.rs`
 /// and the reference the equivalence tests compare [`project`] / [`project_raw`] with; not
@@ -412,23 +437,8 @@ pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<Pca
     check_grid(grid, "bev")?;
     let c = grid.channels;
     let n = grid.rows * grid.cols;
-    let owned;
-    let (b, frozen) = match basis {
-        Some(b) => {
-            check_channels(c, b)?;
-            (b, true)
-        }
-        None => {
-            let f = fit_core(&[grid], per_frame_samples(n, c));
-            owned = PcaBasis {
-                mean: f.mean.iter().map(|&v| v as f32).collect(),
-                components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
-                lo: [0.0; 3],
-                hi: [0.0; 3],
-            };
-            (&owned, false)
-        }
-    };
+    let (b, frozen) = basis_or_fit(grid, basis)?;
+    let b: &PcaBasis = &b;
     let mut stats = ProjStats {
         proj_sum: [0.0; 3],
         proj_sq: [0.0; 3],
@@ -493,25 +503,9 @@ fn project_impl(
     basis: Option<&PcaBasis>,
 ) -> Result<(PcaImage, Option<[Vec<f64>; 3]>)> {
     check_grid(grid, "bev")?;
-    let c = grid.channels;
     let n = grid.rows * grid.cols;
-    let owned;
-    let (b, frozen) = match basis {
-        Some(b) => {
-            check_channels(c, b)?;
-            (b, true)
-        }
-        None => {
-            let f = fit_core(&[grid], per_frame_samples(n, c));
-            owned = PcaBasis {
-                mean: f.mean.iter().map(|&v| v as f32).collect(),
-                components: f.components.map(|v| v.iter().map(|&x| x as f32).collect()),
-                lo: [0.0; 3],
-                hi: [0.0; 3],
-            };
-            (&owned, false)
-        }
-    };
+    let (b, frozen) = basis_or_fit(grid, basis)?;
+    let b: &PcaBasis = &b;
 
     let mut proj = vec![0f32; 3 * n];
     let (stats, _) = project_all(&Pixels::Grid(grid), b, &mut proj);
