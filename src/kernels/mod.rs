@@ -4,7 +4,8 @@
 //!
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
-//! - [`amx`]: the opt-in Intel AMX bf16 tile matmul of the many-row linears;
+//! - [`amx`]: the Intel AMX bf16 tile matmul of the many-row linears (the server turns it on
+//!   where the CPU has it);
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
 //! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
 //! - [`ragged`]: the decode attention of a running batch whose sequences keep their own
