@@ -9,7 +9,7 @@
 //! whole batch: it waits at most for the step in progress.
 //!
 //! When nothing is live the rules of the static batcher apply, so a lone request starts at
-//! once ([`BatcherConfig::eager`]) and the queue delay is only spent while a fuller first
+//! once ([`super::BatcherConfig::eager`]) and the queue delay is only spent while a fuller first
 //! batch can still form; while sequences are live, queued requests join at the next step.
 
 use std::collections::HashMap;

@@ -1,6 +1,9 @@
-//! Dynamic request batching (Triton semantics) in front of one compute resource.
+//! Request batching in front of one compute resource: a bounded, priority-levelled queue
+//! (FIFO within a level) drained either by static batches (this file, Triton semantics) or by
+//! the continuous-batching scheduler ([`continuous`]: requests join a running decode batch
+//! between steps), which shares the queue, its expiry and its service-time estimate.
 //!
-//! One background task owns a bounded, priority-levelled queue (FIFO within a level). It sends a
+//! Static batches: one background task owns the queue. It sends a
 //! batch at once when `max_batch_size` requests are waiting, otherwise when the **oldest** has
 //! waited `max_queue_delay` — or, with [`BatcherConfig::eager`], at once when no request is on
 //! its way ([`Batcher::incoming`]: admitted and being prepared), since waiting then only delays
@@ -12,8 +15,10 @@
 //! expired request is never computed.
 //!
 //! The batcher is generic over the job and result types; the engine plugs in "prepared frame ->
-//! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool. It
-//! also estimates the service time (an EWMA of batch compute times) that admission uses.
+//! planner output" and runs [`crate::planner::Planner::plan_batch`] on the blocking pool (or the
+//! planner's [`crate::planner::PlanSession`] on the scheduler thread). It also estimates the
+//! service time (an EWMA of batch compute times; continuous: of a request's join-to-finish
+//! time) that admission uses.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};

@@ -386,7 +386,7 @@ pub fn project(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<PcaImage> {
 /// [`project`] with a frozen basis, straight from a checked tensor's little-endian bytes (any
 /// dtype, HWC or CHW): the decoded `f32` grid is never materialised (CHW is transposed one
 /// block of pixels at a time into a small buffer). The result is bit-identical to decoding
-/// with [`tensor::decode`](super::tensor::decode) and calling [`project`] (same kernel, same
+/// with [`tensor::decode`] and calling [`project`] (same kernel, same
 /// summation order). A non-finite value is the `bev.data` error `decode` gives; a channel
 /// count other than the basis's is an internal error, as in [`project`] (requests are checked
 /// first).
