@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, watch};
 
-use super::{Done, Shared, oldest, prune, take};
+use super::{Done, Shared, oldest, prune, take, wake_time};
 use crate::error::{Error, Result};
 
 /// The running batch a [`Driver`] schedules. Jobs are named by the driver's ids; every call
@@ -69,7 +69,8 @@ impl<J, R> Driver<J, R> {
             let (joining, wake_at) = {
                 let mut q = sh.queue.lock().expect("queue lock");
                 let now = Instant::now();
-                prune(&mut q, &sh.metrics, now, sh.budget_needed(0));
+                let need = sh.budget_needed(0);
+                prune(&mut q, &sh.metrics, now, need);
                 let running = st.live();
                 let mut free = cfg.max_batch_size.saturating_sub(running);
                 // The token budget: nobody joins a batch whose caches already hold it (a
@@ -88,14 +89,7 @@ impl<J, R> Driver<J, R> {
                     if running > 0 || q.len >= free || due <= now || q.closed || nothing_coming {
                         joining = take(&mut q, free);
                     } else {
-                        let first_deadline = q
-                            .levels
-                            .iter()
-                            .flat_map(|l| l.iter().filter_map(|e| e.deadline))
-                            .min();
-                        let need = sh.budget_needed(0);
-                        let doomed = first_deadline.map(|d| d.checked_sub(need).unwrap_or(d));
-                        wake_at = Some(doomed.map_or(due, |d| d.min(due)));
+                        wake_at = Some(wake_time(&q, due, need));
                     }
                 }
                 sh.metrics.queue_depth.set(q.len as i64);
@@ -174,9 +168,10 @@ impl<J, R> Driver<J, R> {
     fn withdraw(&self, st: &mut dyn Stepper<J, R>, live: &mut HashMap<u64, Live<R>>) {
         let now = Instant::now();
         let margin = self.shared.cfg.deadline_margin;
+        let expired = |l: &Live<R>| l.deadline.is_some_and(|d| d <= now + margin);
         let gone: Vec<u64> = live
             .iter()
-            .filter(|(_, l)| l.reply.is_closed() || l.deadline.is_some_and(|d| d <= now + margin))
+            .filter(|(_, l)| expired(l) || l.reply.is_closed())
             .map(|(&id, _)| id)
             .collect();
         if gone.is_empty() {
@@ -184,21 +179,16 @@ impl<J, R> Driver<J, R> {
         }
         for id in &gone {
             let l = live.remove(id).expect("listed above");
-            if l.deadline.is_some_and(|d| d <= now + margin) {
-                self.shared
-                    .metrics
-                    .withdrawn
-                    .with_label_values(&["expired"])
-                    .inc();
+            let reason = if expired(&l) { "expired" } else { "cancelled" };
+            self.shared
+                .metrics
+                .withdrawn
+                .with_label_values(&[reason])
+                .inc();
+            if reason == "expired" {
                 let _ = l.reply.send(Err(Error::DeadlineExceeded(
                     "the deadline passed while the plan was being generated".into(),
                 )));
-            } else {
-                self.shared
-                    .metrics
-                    .withdrawn
-                    .with_label_values(&["cancelled"])
-                    .inc();
             }
         }
         let answered = guarded(st, live, |st| st.remove(&gone));

@@ -421,6 +421,19 @@ fn oldest<J, R>(q: &Queue<J, R>) -> Option<Instant> {
         .min()
 }
 
+/// When a queue task waiting for a fuller batch must look again: when the batch is `due`, or
+/// earlier when a queued request becomes doomed (its deadline nearer than `need`), so that
+/// expiries are answered promptly.
+fn wake_time<J, R>(q: &Queue<J, R>, due: Instant, need: Duration) -> Instant {
+    let first_deadline = q
+        .levels
+        .iter()
+        .flat_map(|l| l.iter().filter_map(|e| e.deadline))
+        .min();
+    let first_doomed = first_deadline.map(|d| d.checked_sub(need).unwrap_or(d));
+    first_doomed.map_or(due, |d| d.min(due))
+}
+
 /// Takes up to `n` entries, highest priority first, FIFO within a level.
 fn take<J, R>(q: &mut Queue<J, R>, n: usize) -> Vec<Entry<J, R>> {
     let mut out = Vec::with_capacity(n.min(q.len));
@@ -468,14 +481,7 @@ where
                             shared.metrics.queue_depth.set(q.len as i64);
                             break b;
                         }
-                        // Also wake for the earliest deadline so expiries are answered promptly.
-                        let first_deadline = q
-                            .levels
-                            .iter()
-                            .flat_map(|l| l.iter().filter_map(|e| e.deadline))
-                            .min();
-                        let first_doomed = first_deadline.map(|d| d.checked_sub(need).unwrap_or(d));
-                        Some(first_doomed.map_or(due, |d| d.min(due)))
+                        Some(wake_time(&q, due, need))
                     }
                 }
             };

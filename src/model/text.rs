@@ -160,24 +160,6 @@ impl KvCache {
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }
-
-    /// Keeps only the batch rows `keep` (in that order), e.g. to retire finished sequences.
-    pub fn retain_rows(&mut self, keep: &[usize]) -> Result<()> {
-        let idx: Vec<u32> = keep.iter().map(|&r| r as u32).collect();
-        for layer in &mut self.layers {
-            let (Some(k), Some(v)) = (layer.k()?, layer.v()?) else {
-                continue;
-            };
-            let i = Tensor::new(idx.as_slice(), k.device())?;
-            let k = k.contiguous()?.index_select(&i, 0)?;
-            let v = v.contiguous()?.index_select(&i, 0)?;
-            let mut fresh =
-                candle_nn::kv_cache::KvCache::new(2, layer.k_cache().max_seq_len().max(1));
-            fresh.append(&k, &v)?;
-            *layer = fresh;
-        }
-        Ok(())
-    }
 }
 
 /// One sequence's key/value cache of all layers for ragged decoding

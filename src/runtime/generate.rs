@@ -187,7 +187,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         let x = Tensor::stack(&rows, 0).map_err(cerr)?;
         let tables = text.rope_tables(&positions).map_err(cerr)?;
         let mask = text.attention_mask(&pads, lmax, 0).map_err(cerr)?;
-        let mut cache = net.new_cache(lmax + self.opts.max_new_tokens + 1);
+        // Only the prefill writes this batched cache (it is split into per-sequence ones).
+        let mut cache = net.new_cache(lmax);
         let h = net
             .forward(&x, &tables, mask.as_ref(), &mut cache)
             .map_err(cerr)?;
@@ -342,8 +343,11 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                 }
             }
         }
-        let gone = self.retire_rows(&drop)?;
-        Ok(gone.into_iter().map(|(s, ..)| s.tag).collect())
+        Ok(self
+            .retire_rows(&drop)
+            .into_iter()
+            .map(|(s, ..)| s.tag)
+            .collect())
     }
 
     /// Drops every live sequence (after an error).
@@ -362,7 +366,7 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         if !done.iter().any(|&d| d) {
             return Ok(Vec::new());
         }
-        let gone = self.retire_rows(done)?;
+        let gone = self.retire_rows(done);
         let mut out = Vec::with_capacity(gone.len());
         for (s, token_ids, step_logits) in gone {
             let text = self
@@ -396,7 +400,7 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
     /// Takes the marked sequences out (their caches are dropped; the pending logits are the
     /// caller's business).
     #[allow(clippy::type_complexity)]
-    fn retire_rows(&mut self, gone: &[bool]) -> Result<Vec<(Seq<T>, Vec<u32>, Vec<Vec<f32>>)>> {
+    fn retire_rows(&mut self, gone: &[bool]) -> Vec<(Seq<T>, Vec<u32>, Vec<Vec<f32>>)> {
         let mut out = Vec::new();
         let seqs = std::mem::take(&mut self.seqs);
         let generated = std::mem::take(&mut self.generated);
@@ -427,7 +431,7 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         if self.seqs.is_empty() {
             self.logits = None;
         }
-        Ok(out)
+        out
     }
 
     /// One ragged decoder forward over every live sequence's new tokens in `feed` (one row

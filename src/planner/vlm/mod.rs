@@ -101,15 +101,22 @@ impl VlmPlanner {
 
     /// Turns a generation into the answer: parsed and kinematically sane, or the baseline
     /// with the reason. The timings include the prompt's preparation.
-    fn output(&self, frame: &FrameFacts, prepared: &PreparedPrompt, g: Generation) -> PlanOutput {
+    /// `lane_follow` gives the fallback trajectory, only asked for when it is used.
+    fn output(
+        &self,
+        status: Option<&EgoStatus>,
+        lane_follow: impl FnOnce() -> Trajectory,
+        prepared: &PreparedPrompt,
+        g: Generation,
+    ) -> PlanOutput {
         let mut t = g.timings;
         prepared.add_timings_to(&mut t);
         let (trajectory, fallback) = match format::parse_waypoints(&g.text) {
-            Ok(t) => match kinematics::check(&t, frame.status.as_ref(), &self.cfg.kinematics) {
+            Ok(t) => match kinematics::check(&t, status, &self.cfg.kinematics) {
                 Ok(()) => (t, None),
-                Err(reason) => (frame.lane_follow, Some(reason)),
+                Err(reason) => (lane_follow(), Some(reason)),
             },
-            Err(e) => (frame.lane_follow, Some(e.to_string())),
+            Err(e) => (lane_follow(), Some(e.to_string())),
         };
         PlanOutput {
             trajectory,
@@ -137,6 +144,16 @@ impl VlmPlanner {
         // an x, the `)` after a y, the `(` of the next waypoint, the closing `]`).
         self.model
             .generate_prepared_batch(prepared, &self.options(), procs)
+    }
+
+    /// [`output`](Self::output) for a frame whose scene is at hand.
+    fn output_for(&self, scene: &Scene, prepared: &PreparedPrompt, g: Generation) -> PlanOutput {
+        self.output(
+            scene.status.as_ref(),
+            || LaneFollow::trajectory(scene),
+            prepared,
+            g,
+        )
     }
 
     fn options(&self) -> GenerateOptions {
@@ -191,7 +208,7 @@ impl Planner for VlmPlanner {
         match self.generate(&refs) {
             Ok(gens) => {
                 for ((&k, p), g) in idx.iter().zip(&prepared).zip(gens) {
-                    out[k] = Some(Ok(self.output(&FrameFacts::of(inputs[k].scene), p, g)));
+                    out[k] = Some(Ok(self.output_for(inputs[k].scene, p, g)));
                 }
             }
             Err(e) if refs.len() > 1 => {
@@ -208,7 +225,7 @@ impl Planner for VlmPlanner {
                                     Error::Internal("a batch of one generated nothing".into())
                                 })
                             })
-                            .map(|g| self.output(&FrameFacts::of(inputs[k].scene), p, g)),
+                            .map(|g| self.output_for(inputs[k].scene, p, g)),
                     );
                 }
             }
@@ -232,9 +249,9 @@ impl Planner for VlmPlanner {
     }
 }
 
-/// What turning a generation into a plan needs of its frame: the ego status (for the
-/// kinematic check) and the lane-follow baseline's trajectory (the fallback), so that a
-/// frame in a running batch does not keep its scene (the BEV tensor) alive.
+/// What turning a generation into a plan needs of a frame in a running batch: the ego status
+/// (for the kinematic check) and the lane-follow baseline's trajectory (the fallback), so that
+/// it does not keep its scene (the BEV tensor) alive.
 struct FrameFacts {
     status: Option<EgoStatus>,
     lane_follow: Trajectory,
@@ -287,7 +304,12 @@ impl VlmSession<'_> {
             match self.frames.remove(&f.tag) {
                 Some(fr) => out.push((
                     f.tag,
-                    Ok(self.planner.output(&fr.facts, &fr.prompt, f.generation)),
+                    Ok(self.planner.output(
+                        fr.facts.status.as_ref(),
+                        || fr.facts.lane_follow,
+                        &fr.prompt,
+                        f.generation,
+                    )),
                 )),
                 None => tracing::error!(id = f.tag, "a finished sequence without its frame"),
             }

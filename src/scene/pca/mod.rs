@@ -439,14 +439,7 @@ pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<Pca
     let n = grid.rows * grid.cols;
     let (b, frozen) = basis_or_fit(grid, basis)?;
     let b: &PcaBasis = &b;
-    let mut stats = ProjStats {
-        proj_sum: [0.0; 3],
-        proj_sq: [0.0; 3],
-        proj_cross: [0.0; 3],
-        sq: 0.0,
-        chan_sum: vec![0.0; c],
-        n,
-    };
+    let mut stats = ProjStats::new(c, n);
     let mut proj = vec![0f32; 3 * n];
     let m = &b.mean[..];
     let w = [
@@ -467,19 +460,9 @@ pub fn project_reference(grid: &BevGrid, basis: Option<&PcaBasis>) -> Result<Pca
             let p = [p0, p1, p2];
             o.copy_from_slice(&p);
             row_sq += q as f64;
-            let d = p.map(|v| v as f64);
-            for (k, &v) in d.iter().enumerate() {
-                stats.proj_sum[k] += v;
-                stats.proj_sq[k] += v * v;
-            }
-            stats.proj_cross[0] += d[0] * d[1];
-            stats.proj_cross[1] += d[0] * d[2];
-            stats.proj_cross[2] += d[1] * d[2];
+            stats.add_projection(p);
         }
-        stats.sq += row_sq;
-        for (s, r) in stats.chan_sum.iter_mut().zip(&row_chan) {
-            *s += *r as f64;
-        }
+        stats.add_row(row_sq, &row_chan);
     }
     Ok(finish(proj, &stats, b, frozen, grid.rows, grid.cols).0)
 }
@@ -678,6 +661,51 @@ struct ProjStats {
 }
 
 impl ProjStats {
+    /// Empty sums for `c` channels over `n` pixels.
+    fn new(c: usize, n: usize) -> Self {
+        ProjStats {
+            proj_sum: [0.0; 3],
+            proj_sq: [0.0; 3],
+            proj_cross: [0.0; 3],
+            sq: 0.0,
+            chan_sum: vec![0.0; c],
+            n,
+        }
+    }
+
+    /// One pixel's three projections.
+    fn add_projection(&mut self, p: [f32; 3]) {
+        let d = p.map(|v| v as f64);
+        for (k, &v) in d.iter().enumerate() {
+            self.proj_sum[k] += v;
+            self.proj_sq[k] += v * v;
+        }
+        self.proj_cross[0] += d[0] * d[1];
+        self.proj_cross[1] += d[0] * d[2];
+        self.proj_cross[2] += d[1] * d[2];
+    }
+
+    /// One row's sum of `|x - mean|^2` and its per-channel `f32` sums of `x - mean`.
+    fn add_row(&mut self, row_sq: f64, row_chan: &[f32]) {
+        self.sq += row_sq;
+        for (s, r) in self.chan_sum.iter_mut().zip(row_chan) {
+            *s += *r as f64;
+        }
+    }
+
+    /// Adds another part's sums (the pixel count stays this one's).
+    fn merge(&mut self, o: &ProjStats) {
+        for k in 0..3 {
+            self.proj_sum[k] += o.proj_sum[k];
+            self.proj_sq[k] += o.proj_sq[k];
+            self.proj_cross[k] += o.proj_cross[k];
+        }
+        self.sq += o.sq;
+        for (s, v) in self.chan_sum.iter_mut().zip(&o.chan_sum) {
+            *s += v;
+        }
+    }
+
     /// Total variance of the frame: `E|x - m|^2 - |E[x - m]|^2` (any `m`; the basis mean keeps
     /// the cancellation small).
     fn total_variance(&self) -> f64 {
@@ -750,16 +778,6 @@ impl Pixels<'_> {
 /// order, so the result does not depend on the number of threads.
 const ROWS_PER_TASK: usize = 4;
 
-/// One task's share of [`ProjStats`].
-struct Partial {
-    proj_sum: [f64; 3],
-    proj_sq: [f64; 3],
-    proj_cross: [f64; 3],
-    sq: f64,
-    chan_sum: Vec<f64>,
-    suspect: bool,
-}
-
 /// Projects every pixel onto the three components (`out`: 3 values per pixel) in one pass over
 /// the pixels, gathering what the explained variance needs. The per-pixel work is
 /// [`kernels::project_pixels`] (16-lane, reading `f32`, `f16` or `bf16` directly), one row at
@@ -775,18 +793,13 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
         &b.components[1][..],
         &b.components[2][..],
     ];
-    let parts: Vec<Partial> = out
+    // One task's sums (pixel count unused) and whether it saw a non-finite `|x - mean|^2`.
+    let parts: Vec<(ProjStats, bool)> = out
         .par_chunks_mut(ROWS_PER_TASK * cols * 3)
         .enumerate()
         .map(|(task, out_rows)| {
-            let mut part = Partial {
-                proj_sum: [0.0; 3],
-                proj_sq: [0.0; 3],
-                proj_cross: [0.0; 3],
-                sq: 0.0,
-                chan_sum: vec![0.0; c],
-                suspect: false,
-            };
+            let mut part = ProjStats::new(c, 0);
+            let mut suspect = false;
             let mut row_chan = vec![0f32; c];
             let mut pix = vec![[0f32; 4]; cols];
             let mut scratch = Vec::new();
@@ -800,45 +813,20 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
                 for (o, &[p0, p1, p2, q]) in out_row.chunks_exact_mut(3).zip(&pix) {
                     let p = [p0, p1, p2];
                     o.copy_from_slice(&p);
-                    part.suspect |= !q.is_finite();
+                    suspect |= !q.is_finite();
                     row_sq += q as f64;
-                    let d = p.map(|v| v as f64);
-                    for (k, &v) in d.iter().enumerate() {
-                        part.proj_sum[k] += v;
-                        part.proj_sq[k] += v * v;
-                    }
-                    part.proj_cross[0] += d[0] * d[1];
-                    part.proj_cross[1] += d[0] * d[2];
-                    part.proj_cross[2] += d[1] * d[2];
+                    part.add_projection(p);
                 }
-                part.sq += row_sq;
-                for (s, r) in part.chan_sum.iter_mut().zip(&row_chan) {
-                    *s += *r as f64;
-                }
+                part.add_row(row_sq, &row_chan);
             }
-            part
+            (part, suspect)
         })
         .collect();
-    let mut stats = ProjStats {
-        proj_sum: [0.0; 3],
-        proj_sq: [0.0; 3],
-        proj_cross: [0.0; 3],
-        sq: 0.0,
-        chan_sum: vec![0.0; c],
-        n: rows * cols,
-    };
+    let mut stats = ProjStats::new(c, rows * cols);
     let mut suspect = false;
-    for p in &parts {
-        for k in 0..3 {
-            stats.proj_sum[k] += p.proj_sum[k];
-            stats.proj_sq[k] += p.proj_sq[k];
-            stats.proj_cross[k] += p.proj_cross[k];
-        }
-        stats.sq += p.sq;
-        for (s, v) in stats.chan_sum.iter_mut().zip(&p.chan_sum) {
-            *s += v;
-        }
-        suspect |= p.suspect;
+    for (p, s) in &parts {
+        stats.merge(p);
+        suspect |= s;
     }
     (stats, suspect)
 }
