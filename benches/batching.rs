@@ -23,7 +23,9 @@
 //! `--timeout-ms` [2000] (grpc-timeout of the overload requests), `--queue-capacity` [64],
 //! `--max-queue-delay-ms` [5], `--grid` [100], `--channels` [64], `--scenes` [16],
 //! `--json-out FILE`, `--only continuous,static,...` (a subset of the settings), `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
-//! --cpu-matmul amx-bf16`).
+//! --cpu-matmul amx-bf16`), `--prefill-chunk-tokens N` [the serve default] (continuous
+//! batching's chunked prefill, as `serve --prefill-chunk-tokens`; 0 = a joiner's prompt at
+//! once).
 //!
 //! Printed: per setting and concurrency, throughput (OK/s), p50 and p99 latency of OK
 //! responses, mean batch size and the server's mean queue wait and planner-call time (from its
@@ -108,6 +110,8 @@ struct Args {
     json_out: Option<PathBuf>,
     /// Settings to run (all when empty).
     only: Vec<String>,
+    /// Chunked prefill of the VLM planner's running batch (tokens per step, 0 = off).
+    prefill_chunk: usize,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -128,6 +132,7 @@ fn parse_args() -> anyhow::Result<Args> {
         scenes: 16,
         json_out: None,
         only: Vec::new(),
+        prefill_chunk: bevvlm::planner::vlm::DEFAULT_PREFILL_CHUNK,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -158,6 +163,7 @@ fn parse_args() -> anyhow::Result<Args> {
             "--scenes" => a.scenes = val()?.parse()?,
             "--json-out" => a.json_out = Some(val()?.into()),
             "--only" => a.only = val()?.split(',').map(|s| s.trim().to_string()).collect(),
+            "--prefill-chunk-tokens" => a.prefill_chunk = val()?.parse()?,
             other => {
                 anyhow::bail!("unknown option {other} (see the header of benches/batching.rs)")
             }
@@ -181,8 +187,9 @@ fn planner(a: &Args) -> anyhow::Result<(Arc<dyn Planner>, RenderConfig, Option<P
         Some(dir) => {
             let dtype = bevvlm::runtime::parse_dtype(&a.dtype)?;
             let device = bevvlm::runtime::parse_device(&a.device)?;
-            let vlm = bevvlm::planner::vlm::VlmPlanner::load(dir, dtype, &device)
+            let mut vlm = bevvlm::planner::vlm::VlmPlanner::load(dir, dtype, &device)
                 .with_context(|| format!("loading {}", dir.display()))?;
+            vlm.set_prefill_chunk(a.prefill_chunk);
             let render = vlm.render_config();
             let basis = vlm.pca_basis_path();
             Ok((Arc::new(vlm), render, basis))
@@ -246,6 +253,12 @@ async fn run(a: Args) -> anyhow::Result<()> {
         a.max_queue_delay_ms,
         g = a.grid,
     );
+    if a.model.is_some() {
+        println!(
+            "  continuous batching prefill chunk {} tokens per step (0 = whole prompt at join)",
+            a.prefill_chunk
+        );
+    }
     println!(
         "  closed loop {} s per level after {} s warm-up; client and server in one process; nproc {}; commit {}",
         report::fmt_num(a.level_s),

@@ -145,6 +145,7 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
     let v = serde_json::json!({
         "kernel": format!("{n} x {k}"),
         "vnni": bevvlm::kernels::q8::vnni_available(),
+        "avx2": bevvlm::kernels::q8::avx2_available(),
         "int8_bytes": q.bytes(),
         "read_gb_s_int8_size": read_bw_q8 / 1e9,
         "int8": rows_out,

@@ -139,9 +139,10 @@ fn batch_matches_one_by_one() {
     check(&a, &b[0], "batch of one");
 }
 
-/// Continuous batching: sequences join a running batch at different steps (so their cache
-/// rows are padded on either side as lengths change) and leave as they finish; each produces
-/// exactly the tokens it produces alone, step logits within 1e-3.
+/// Continuous batching: sequences join a running batch at different steps and leave as they
+/// finish; each produces exactly the tokens it produces alone, first and step logits within
+/// 1e-3. Joins prefill at once (one padded prefill) or chunked (5 prompt tokens per step
+/// beside the decoding sequences, so prompts arrive over many steps).
 #[test]
 fn sequences_joining_and_leaving_a_running_batch_match_alone() {
     use bevvlm::runtime::{Joining, RunningBatch};
@@ -181,8 +182,13 @@ fn sequences_joining_and_leaving_a_running_batch_match_alone() {
         &[(0, &[0, 2]), (1, &[1]), (6, &[3])],
         &[(0, &[3]), (3, &[0]), (3, &[1]), (12, &[2])],
     ];
-    for schedule in schedules {
-        let mut batch = RunningBatch::new(&m, opts.clone());
+    for (schedule, chunk) in schedules.iter().flat_map(|s| [0usize, 5].map(|c| (*s, c))) {
+        let opts = GenerateOptions {
+            prefill_chunk: chunk,
+            ..opts.clone()
+        };
+        let mut batch = RunningBatch::new(&m, opts);
+        let mut spread = false;
         let mut out: Vec<Option<Generation>> = vec![None; 4];
         let mut step = 0;
         let mut pending = schedule.to_vec();
@@ -201,14 +207,35 @@ fn sequences_joining_and_leaving_a_running_batch_match_alone() {
                     .collect();
                 batch.join(joining).unwrap();
             }
-            for f in batch.step().unwrap() {
+            let decoding = batch.len() - batch.prefilling();
+            let finished = batch.step().unwrap();
+            // Decoders that went on through this step's forward (only decoders finish).
+            let went_on = decoding - finished.len();
+            for f in finished {
                 out[f.tag] = Some(f.generation);
+            }
+            if chunk > 0 && went_on > 0 {
+                // While others decode, a step carries at most `chunk` prompt tokens.
+                assert!(
+                    batch.last_step_tokens() <= went_on + chunk,
+                    "step {step}: {} tokens with {went_on} decoding",
+                    batch.last_step_tokens()
+                );
+                spread |= batch.prefilling() > 0;
             }
             step += 1;
         }
+        assert!(
+            chunk == 0 || spread,
+            "schedule {schedule:?}: no prefill spanned steps"
+        );
         for (i, g) in out.iter().enumerate() {
             let g = g.as_ref().expect("finished");
-            check(&alone[i], g, &format!("schedule {schedule:?} item {i}"));
+            check(
+                &alone[i],
+                g,
+                &format!("schedule {schedule:?} prefill chunk {chunk} item {i}"),
+            );
         }
     }
 }

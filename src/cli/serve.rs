@@ -107,6 +107,12 @@ pub struct PlannerArgs {
     /// tokens in their KV caches (0 = no limit; `--max-batch-size` bounds the sequences).
     #[arg(long, env = "BEVVLM_MAX_BATCH_TOKENS", default_value_t = 0)]
     pub max_batch_tokens: usize,
+    /// Continuous batching: prompt tokens of joining requests fed per decoder step while
+    /// others decode (chunked prefill; a lone request's prompt still goes in one forward).
+    /// Bounds how long a join holds up the running batch; 0 prefills a joiner at once.
+    #[arg(long, env = "BEVVLM_PREFILL_CHUNK_TOKENS",
+          default_value_t = crate::planner::vlm::DEFAULT_PREFILL_CHUNK)]
+    pub prefill_chunk_tokens: usize,
     /// Longest the oldest queued request waits for a fuller batch, milliseconds.
     #[arg(long, env = "BEVVLM_MAX_QUEUE_DELAY_MS", default_value_t = 5)]
     pub max_queue_delay_ms: u64,
@@ -188,8 +194,9 @@ impl PlannerArgs {
                     "vision and prefill matmuls"
                 );
                 let t = std::time::Instant::now();
-                let vlm = VlmPlanner::load_with(&dir, dtype, &device, self.weights)
+                let mut vlm = VlmPlanner::load_with(&dir, dtype, &device, self.weights)
                     .with_context(|| format!("loading the model from {}", dir.display()))?;
+                vlm.set_prefill_chunk(self.prefill_chunk_tokens);
                 let cfg = vlm.config().clone();
                 tracing::info!(model = %dir.display(), model_id = %cfg.model_id,
                     weights = ?self.weights, secs = t.elapsed().as_secs_f64(), "model loaded");

@@ -10,8 +10,10 @@
 //! activations the same way (per row, per 32 values, f32 scale, as llama.cpp's Q8_0 x Q8_0 dot)
 //! and take exact int8 x int8 -> int32 block dots: on AVX-512 VNNI `vpdpbusd` (64 products per
 //! instruction; the weight is offset to unsigned by `+128` and the offset's contribution,
-//! `128 * sum(x_q)`, is folded into the accumulator's initial value), elsewhere a portable
-//! scalar loop over the same integers. Each block dot is scaled by `d_w * d_x` in f32. Many-row
+//! `128 * sum(x_q)`, is folded into the accumulator's initial value); on AVX2 (e.g. AMD Zen
+//! 2/3, no AVX-512) `vpmaddubsw` + `vpmaddwd` on `|w|` and `x` carrying the sign of `w` (as
+//! llama.cpp's AVX2 Q8_0 dot: products of magnitudes <= 127, so the 16-bit pair sums cannot
+//! saturate); elsewhere a portable scalar loop over the same integers. Each block dot is scaled by `d_w * d_x` in f32. Many-row
 //! products ([`Q8Matrix::matmul`], prefill) dequantize a band of weight rows at a time into an
 //! f32 buffer and multiply it with `gemm`; the full f32 weight is never resident.
 //!
@@ -200,16 +202,17 @@ impl Q8Matrix {
 
     /// The few-row product on the best kernel this CPU has.
     pub fn matvec(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        self.matvec_with(x, rows, bias, vnni_available())
+        self.matvec_with(x, rows, bias, true)
     }
 
-    /// [`Self::matvec`] with the VNNI kernel allowed or not (tests compare both).
+    /// [`Self::matvec`] with the SIMD kernels (AVX-512 VNNI, else AVX2) allowed or not
+    /// (tests compare both).
     pub fn matvec_with(
         &self,
         x: &[f32],
         rows: usize,
         bias: Option<&[f32]>,
-        vnni: bool,
+        simd: bool,
     ) -> Vec<f32> {
         assert_eq!(x.len(), rows * self.k, "activations of {rows} x {}", self.k);
         assert!((1..=super::cpu::MAX_ROWS).contains(&rows), "{rows} rows");
@@ -227,7 +230,10 @@ impl Q8Matrix {
                 let m = o.len() / rows;
                 let w = &self.int8()[j0 * kp..(j0 + m) * kp];
                 let s = &self.scales[j0 * nb..(j0 + m) * nb];
-                if !(vnni && vnni_rows(&xb, nc, rows, w, s, kp, o)) {
+                if !(simd
+                    && (vnni_rows(&xb, nc, rows, w, s, kp, o)
+                        || avx2_rows(&xb, nc, rows, w, s, kp, o)))
+                {
                     scalar_rows(&xb, nc, rows, w, s, kp, o);
                 }
                 if let Some(b) = bias {
@@ -513,6 +519,127 @@ fn vnni_rows(
     false
 }
 
+/// Whether the AVX2 kernel can run here (std caches the probe).
+pub fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// [`scalar_rows`] on the AVX2 kernel; `false` when it does not apply.
+fn avx2_rows(
+    xb: &XAct,
+    nc: usize,
+    rows: usize,
+    w: &[i8],
+    s: &[u16],
+    kp: usize,
+    o: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if avx2_available() && (1..=8).contains(&rows) {
+        let nb = kp / QK;
+        let m = o.len() / rows;
+        assert!(xb.q.len() >= nc * rows && xb.m.len() >= nc * rows);
+        assert!(w.len() >= m * kp && s.len() >= m * nb);
+        let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
+        for j in 0..m {
+            let (pw, ps) = (w[j * kp..].as_ptr(), s[j * nb..].as_ptr());
+            let oj = &mut o[j * rows..(j + 1) * rows];
+            macro_rules! go {
+                ($r:literal) => {{
+                    // SAFETY: the features are present; the asserts above bound every read:
+                    // `nc` chunks of `rows` activation blocks, `kp` bytes and `nb` scales of
+                    // weight row `j < m`.
+                    let a = unsafe { avx2::rows::<$r>(xq, xm, nc, pw, ps) };
+                    oj.copy_from_slice(&a);
+                }};
+            }
+            match rows {
+                1 => go!(1),
+                2 => go!(2),
+                3 => go!(3),
+                4 => go!(4),
+                5 => go!(5),
+                6 => go!(6),
+                7 => go!(7),
+                _ => go!(8),
+            }
+        }
+        return true;
+    }
+    let _ = (xb, nc, rows, w, s, kp, o);
+    false
+}
+
+/// The AVX2 kernel: one weight row against `R` activation rows.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Q64, XMeta};
+    use std::arch::x86_64::*;
+
+    /// Block-scaled int8 dots of one weight row with `R` activation rows over `nc` chunks.
+    ///
+    /// # Safety
+    /// AVX2, FMA and F16C; `xq` and `xm` have `nc * R` blocks, `pw` `64 nc` bytes (64-byte
+    /// aligned) and `ps` `2 nc` scales.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn rows<const R: usize>(
+        xq: *const Q64,
+        xm: *const XMeta,
+        nc: usize,
+        pw: *const i8,
+        ps: *const u16,
+    ) -> [f32; R] {
+        let mut acc = [_mm256_setzero_ps(); R];
+        let ones = _mm256_set1_epi16(1);
+        // SAFETY: chunk `c` reads bytes `64 c .. 64 c + 64` of the weight row, scales `2 c`,
+        // `2 c + 1` and blocks `c R ..` of `xq` / `xm`, all in bounds by the contract.
+        unsafe {
+            for c in 0..nc {
+                let w0 = _mm256_load_si256(pw.add(c * 64) as *const __m256i);
+                let w1 = _mm256_load_si256(pw.add(c * 64 + 32) as *const __m256i);
+                let a0 = _mm256_sign_epi8(w0, w0);
+                let a1 = _mm256_sign_epi8(w1, w1);
+                // The chunk's two f16 scales, alternating over the 8 lanes like the blocks.
+                let sw = _mm256_cvtph_ps(_mm_set1_epi32(
+                    (ps.add(2 * c) as *const i32).read_unaligned(),
+                ));
+                let (q0, m0) = (xq.add(c * R), xm.add(c * R));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xp = (*q0.add(r)).0.as_ptr();
+                    let x0 = _mm256_load_si256(xp as *const __m256i);
+                    let x1 = _mm256_load_si256(xp.add(32) as *const __m256i);
+                    // |w| * (x with w's sign): the products of w and x, in 16-bit pair sums.
+                    let p0 = _mm256_maddubs_epi16(a0, _mm256_sign_epi8(x0, w0));
+                    let p1 = _mm256_maddubs_epi16(a1, _mm256_sign_epi8(x1, w1));
+                    let d =
+                        _mm256_add_epi32(_mm256_madd_epi16(p0, ones), _mm256_madd_epi16(p1, ones));
+                    let sx = _mm256_castpd_ps(_mm256_set1_pd(
+                        ((*m0.add(r)).s.as_ptr() as *const f64).read(),
+                    ));
+                    *a = _mm256_fmadd_ps(_mm256_cvtepi32_ps(d), _mm256_mul_ps(sw, sx), *a);
+                }
+            }
+            let mut out = [0f32; R];
+            for (o, a) in out.iter_mut().zip(acc) {
+                let h = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+                let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+                let h = _mm_add_ss(h, _mm_shuffle_ps::<1>(h, h));
+                *o = _mm_cvtss_f32(h);
+            }
+            out
+        }
+    }
+}
+
 /// The AVX-512 VNNI kernels, written out per `(R, W)` by a macro so that every accumulator
 /// index is a literal (all `W x R` accumulators stay in registers).
 #[cfg(target_arch = "x86_64")]
@@ -677,9 +804,9 @@ mod tests {
     }
 
     #[test]
-    fn vnni_kernel_matches_the_scalar_kernel() {
-        if !vnni_available() {
-            eprintln!("no AVX-512 VNNI here: only the scalar kernel runs");
+    fn simd_kernels_match_the_scalar_kernel() {
+        if !vnni_available() && !avx2_available() {
+            eprintln!("no AVX-512 VNNI or AVX2 here: only the scalar kernel runs");
         }
         for (rows, k, n) in [
             (1, 64, 3),

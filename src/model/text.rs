@@ -204,6 +204,21 @@ impl SeqCache {
         Ok(SeqCache { layers })
     }
 
+    /// An empty cache of `layers` layers with room for `room` positions: host buffers where
+    /// the CPU f32 kernel applies (`host`), else candle caches.
+    fn empty(layers: usize, kv_heads: usize, head_dim: usize, host: bool, room: usize) -> Self {
+        let layer = || {
+            if host {
+                LayerKv::Host(HostKv::from_heads(&[], &[], kv_heads, 0, head_dim, room))
+            } else {
+                LayerKv::Device(candle_nn::kv_cache::KvCache::new(2, room.max(1)))
+            }
+        };
+        SeqCache {
+            layers: (0..layers).map(|_| layer()).collect(),
+        }
+    }
+
     /// Positions cached (the sequence's tokens so far).
     pub fn len(&self) -> usize {
         match self.layers.first() {
@@ -484,6 +499,19 @@ impl TextModel {
             x = (x + layer.mlp.forward(&h)?)?;
         }
         self.norm.forward(&x)
+    }
+
+    /// An empty cache for one sequence of [`Self::forward_ragged`], with room for `room`
+    /// positions (it grows past them).
+    pub fn new_seq_cache(&self, room: usize) -> Result<SeqCache> {
+        let host = crate::kernels::cpu::cpu_kernels_apply(self.device.location(), self.dtype);
+        Ok(SeqCache::empty(
+            self.cfg.num_hidden_layers,
+            self.cfg.num_key_value_heads,
+            self.cfg.head_dim,
+            host,
+            room,
+        ))
     }
 
     /// LM-head logits (f32) of hidden states `[.., hidden]`.

@@ -5,7 +5,8 @@
 use super::{ModelTimings, PlanInput, PlanOutput, Planner, PlannerInfo};
 use crate::Result;
 use crate::scene::{
-    EgoStatus, MapClass, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT, trajectory_from_xy,
+    Command, EgoStatus, MapClass, MapElement, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT,
+    trajectory_from_xy,
 };
 
 /// Constant velocity: `p(t) = v * t` with the EGO-frame velocity from `ego_status`; a frame
@@ -46,7 +47,10 @@ impl Planner for ConstantVelocity {
 
 /// Lane following: projects the ego onto the best-matching lane centerline (near the ego,
 /// pointing roughly forward) and travels along it at the current speed and longitudinal
-/// acceleration (never reversing). Without a usable centerline it is constant velocity.
+/// acceleration (never reversing). Where several centerlines start under the ego (a junction's
+/// exits overlap at its entry), the route command picks among them: the one ending farthest
+/// left for `Left`, farthest right for `Right`, the least lateral for `Straight` or no command.
+/// Without a usable centerline it is constant velocity.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct LaneFollow;
 
@@ -54,6 +58,10 @@ pub struct LaneFollow;
 const MAX_LATERAL_M: f64 = 3.0;
 /// ... and so are those pointing more than this away from the ego heading (rad).
 const MAX_HEADING_RAD: f64 = std::f64::consts::FRAC_PI_3;
+/// Centerlines within this of the nearest one count as branches of the same lane (m).
+const BRANCH_TOLERANCE_M: f64 = 0.5;
+/// Arc length ahead at which branches are compared by their lateral position (m).
+const BRANCH_LOOKAHEAD_M: f64 = 30.0;
 
 impl LaneFollow {
     pub const MODEL_ID: &'static str = "baseline/lane-follow";
@@ -103,16 +111,31 @@ impl LaneFollow {
         let status = scene.status.unwrap_or_default();
         let speed = status.velocity[0].max(0.0).hypot(status.velocity[1]);
         let accel = status.acceleration[0];
-        let best = scene
+        let candidates: Vec<_> = scene
             .map
             .iter()
             .filter(|e| e.class == MapClass::LaneCenterline)
             .filter_map(|e| Self::closest(&e.points).map(|c| (e, c)))
             .filter(|(_, c)| c.2 <= MAX_LATERAL_M && c.3.abs() <= MAX_HEADING_RAD)
-            .min_by(|a, b| a.1.2.total_cmp(&b.1.2));
-        let Some((lane, (seg, u, _, _))) = best else {
+            .collect();
+        let Some(nearest) = candidates.iter().map(|(_, c)| c.2).min_by(f64::total_cmp) else {
             return ConstantVelocity::trajectory(scene.status.as_ref());
         };
+        // Lateral position of each branch a fixed distance ahead; the command ranks them.
+        let lateral = |(e, c): &(&MapElement, (usize, f64, f64, f64))| {
+            Self::advance(&e.points, c.0, c.1, BRANCH_LOOKAHEAD_M)[1]
+        };
+        let rank = |y: f64| match scene.command {
+            Some(Command::Left) => -y,
+            Some(Command::Right) => y,
+            Some(Command::Straight) | None => y.abs(),
+        };
+        let (lane, (seg, u, _, _)) = candidates
+            .iter()
+            .filter(|(_, c)| c.2 <= nearest + BRANCH_TOLERANCE_M)
+            .min_by(|a, b| rank(lateral(a)).total_cmp(&rank(lateral(b))))
+            .copied()
+            .expect("the nearest candidate is within the tolerance of itself");
         let mut xy = [[0.0; 2]; NUM_WAYPOINTS];
         let mut s_prev = 0.0f64;
         for (i, p) in xy.iter_mut().enumerate() {
@@ -148,7 +171,7 @@ impl Planner for LaneFollow {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::{BevGrid, Extent, GridFrame, MapElement};
+    use crate::scene::{BevGrid, Extent, GridFrame};
 
     fn scene(map: Vec<MapElement>, v: f64) -> Scene {
         Scene {
@@ -205,6 +228,35 @@ mod tests {
         }
         // 15 m of arc at 3 s: angle 0.75 rad.
         assert!((t[5].x - 20.0 * 0.75f64.sin()).abs() < 0.05);
+    }
+
+    /// A junction: three exits start at the ego; the command chooses the branch.
+    #[test]
+    fn lane_follow_takes_the_branch_the_command_asks_for() {
+        let arc = |sign: f64| -> Vec<[f64; 2]> {
+            (0..=90)
+                .map(|d| {
+                    let a = (d as f64).to_radians();
+                    [15.0 * a.sin(), sign * (15.0 - 15.0 * a.cos())]
+                })
+                .collect()
+        };
+        let straight: Vec<[f64; 2]> = (0..=40).map(|i| [i as f64, 0.0]).collect();
+        let lane = |points| MapElement {
+            class: MapClass::LaneCenterline,
+            points,
+        };
+        // The left and right exits come first so that a nearest-only choice would take one.
+        let mut s = scene(vec![lane(arc(1.0)), lane(arc(-1.0)), lane(straight)], 8.0);
+        let end_y = |s: &Scene| LaneFollow::trajectory(s)[5].y;
+        s.command = Some(Command::Left);
+        assert!(end_y(&s) > 5.0, "left: {}", end_y(&s));
+        s.command = Some(Command::Right);
+        assert!(end_y(&s) < -5.0, "right: {}", end_y(&s));
+        s.command = Some(Command::Straight);
+        assert!(end_y(&s).abs() < 1e-9);
+        s.command = None;
+        assert!(end_y(&s).abs() < 1e-9);
     }
 
     #[test]

@@ -90,6 +90,7 @@ pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
         return_step_logits: false,
         // No logits processor here, so nothing is ever forced.
         jump_forward: false,
+        prefill_chunk: 0,
     };
     let g = model.generate(&image, &args.prompt, &opts)?;
     if args.json {

@@ -3,8 +3,10 @@
 //!
 //! [`RunningBatch`] holds the live sequences, each with its own KV cache ([`SeqCache`]: no
 //! padding, nothing shared), M-RoPE offset, logits processor (grammar state), sampler and
-//! counters. [`RunningBatch::join`] runs the vision tower and one left-padded prefill for
-//! newly arrived prompts and splits the result into their own caches;
+//! counters. [`RunningBatch::join`] runs the vision tower for newly arrived prompts and either
+//! one left-padded prefill, split into their own caches, or (chunked prefill,
+//! [`GenerateOptions::prefill_chunk`]) nothing more: their prompts then go through the next
+//! steps' ragged forwards beside the decoding sequences' tokens, a bounded number per step;
 //! [`RunningBatch::step`] picks one token per live sequence (plus, with jump-forward, the
 //! tokens its grammar forces after it), retires the finished ones (dropping their caches;
 //! nobody else is copied) and runs one ragged decoder forward
@@ -44,12 +46,42 @@ pub struct Finished<T> {
     pub generation: Generation,
 }
 
+/// A joined prompt not yet (wholly) in its cache (chunked prefill).
+struct Prefill {
+    /// The prompt's input embeddings `[len, hidden]` (text rows and image rows).
+    embeds: Tensor,
+    /// Its M-RoPE positions (temporal, height, width).
+    positions: [Vec<i64>; 3],
+    /// Prompt tokens already in the cache.
+    fed: usize,
+    /// When the sequence joined (its prefill time is measured from here).
+    since: Instant,
+}
+
+impl Prefill {
+    fn left(&self) -> usize {
+        self.positions[0].len() - self.fed
+    }
+}
+
+/// What one sequence runs through the next forward.
+enum Feed {
+    /// Decoding: the picked token and any the grammar forces after it.
+    Tokens(Vec<u32>),
+    /// Prefilling: `len` prompt tokens from `start`.
+    Prompt { start: usize, len: usize },
+}
+
 /// Per-sequence state besides the parallel vectors [`pick_tokens`](decode::pick_tokens)
 /// reads.
 struct Seq<T> {
     tag: T,
     /// M-RoPE position of a text token = its index in the sequence + delta.
     delta: i64,
+    /// Its row of the pending logits (`None`: it has none, it is still prefilling).
+    logit_row: Option<usize>,
+    /// `Some` while its prompt is not wholly cached (chunked prefill).
+    prefill: Option<Prefill>,
     prompt_ids: Vec<u32>,
     first_logits: Vec<f32>,
     stopped: bool,
@@ -61,8 +93,8 @@ struct Seq<T> {
     decoding_since: Instant,
 }
 
-/// The live sequences of a continuously batched generation (see the module docs). Row `i`
-/// of the pending logits is sequence `i`.
+/// The live sequences of a continuously batched generation (see the module docs). Each
+/// decoding sequence has a row of the pending logits (`Seq::logit_row`).
 pub struct RunningBatch<'m, T, P> {
     model: &'m Qwen25VL,
     opts: GenerateOptions,
@@ -70,7 +102,8 @@ pub struct RunningBatch<'m, T, P> {
     jump: bool,
     /// One per live sequence.
     caches: Vec<SeqCache>,
-    /// `[rows, vocab]`: each live sequence's next-token logits.
+    /// `[rows, vocab]`: the next-token logits of the sequences fed by the last forward (or
+    /// join); stale rows of sequences that left stay until the next forward.
     logits: Option<Tensor>,
     seqs: Vec<Seq<T>>,
     generated: Vec<Vec<u32>>,
@@ -116,9 +149,20 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         self.seqs.is_empty()
     }
 
-    /// Tokens cached over all live sequences (what the batch holds in memory).
+    /// Tokens cached over all live sequences (what the batch holds in memory), counting the
+    /// whole prompt of a sequence still prefilling.
     pub fn cached_tokens(&self) -> usize {
-        self.caches.iter().map(SeqCache::len).sum()
+        let left: usize = self
+            .seqs
+            .iter()
+            .filter_map(|s| s.prefill.as_ref().map(Prefill::left))
+            .sum();
+        self.caches.iter().map(SeqCache::len).sum::<usize>() + left
+    }
+
+    /// Live sequences whose prompt is not yet wholly cached (chunked prefill).
+    pub fn prefilling(&self) -> usize {
+        self.seqs.iter().filter(|s| s.prefill.is_some()).count()
     }
 
     /// Tokens the last decoder step ran through the model (0 before the first).
@@ -131,12 +175,16 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         self.seqs.iter().map(|s| &s.tag)
     }
 
-    /// Adds prompts: one vision pass over their images, one left-padded prefill (per-sequence
-    /// M-RoPE positions, padding masked), split into one cache per sequence. Their first
-    /// token is picked at the next [`step`](Self::step). On error the batch is unchanged.
+    /// Adds prompts: one vision pass over their images, then either one left-padded prefill
+    /// (per-sequence M-RoPE positions, padding masked), split into one cache per sequence,
+    /// whose first tokens are picked at the next [`step`](Self::step); or, with chunked
+    /// prefill, empty caches that the next steps fill. On error the batch is unchanged.
     pub fn join(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
         if joining.is_empty() {
             return Ok(());
+        }
+        if self.opts.prefill_chunk > 0 {
+            return self.join_chunked(joining);
         }
         let model = self.model;
         let net = &model.model;
@@ -205,6 +253,11 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
             caches.push(SeqCache::from_batch_row(&cache, row, pad, CACHE_ROOM).map_err(cerr)?);
         }
         drop(cache);
+        let base = self
+            .logits
+            .as_ref()
+            .map_or(Ok(0), |l| l.dim(0))
+            .map_err(cerr)?;
         let logits = match self.logits.take() {
             Some(run) => match Tensor::cat(&[&run, &logits], 0) {
                 Ok(l) => l,
@@ -219,10 +272,14 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         self.caches.extend(caches);
         let prefill_ms = t1.elapsed().as_secs_f64() * 1e3;
         let now = Instant::now();
-        for ((j, delta), first_logits) in joining.into_iter().zip(deltas).zip(first) {
+        for (i, ((j, delta), first_logits)) in
+            joining.into_iter().zip(deltas).zip(first).enumerate()
+        {
             self.seqs.push(Seq {
                 tag: j.tag,
                 delta,
+                logit_row: Some(base + i),
+                prefill: None,
                 prompt_ids: j.prompt.input_ids.clone(),
                 first_logits,
                 stopped: false,
@@ -240,9 +297,65 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         Ok(())
     }
 
-    /// One iteration: picks each live sequence's next token (and, with jump-forward, the
+    /// Chunked-prefill join: the vision pass, the prompts' input embeddings and M-RoPE
+    /// positions, an empty cache each; [`step`](Self::step) feeds the prompts.
+    fn join_chunked(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
+        let model = self.model;
+        let net = &model.model;
+        let m = model.config().vision.spatial_merge_size;
+        let t0 = Instant::now();
+        let images: Vec<&ProcessedImage> = joining.iter().map(|j| &j.prompt.image).collect();
+        let all_embeds = model.encode_images(&images)?;
+        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut ready = Vec::with_capacity(joining.len());
+        let mut off = 0usize;
+        for j in &joining {
+            let p = j.prompt;
+            let n = p.image.num_tokens(m);
+            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
+            off += n;
+            let embeds = net.input_embeddings(&p.input_ids, &img).map_err(cerr)?;
+            let ri = model.rope_index(&p.input_ids, &[p.image.grid_thw])?;
+            let cache = net
+                .language_model
+                .new_seq_cache(p.input_ids.len() + CACHE_ROOM)
+                .map_err(cerr)?;
+            ready.push((embeds, ri, cache));
+        }
+        let now = Instant::now();
+        for (j, (embeds, ri, cache)) in joining.into_iter().zip(ready) {
+            self.seqs.push(Seq {
+                tag: j.tag,
+                delta: ri.delta,
+                logit_row: None,
+                prefill: Some(Prefill {
+                    embeds,
+                    positions: ri.positions,
+                    fed: 0,
+                    since: now,
+                }),
+                prompt_ids: j.prompt.input_ids.clone(),
+                first_logits: Vec::new(),
+                stopped: false,
+                decode_steps: 0,
+                forced_tokens: 0,
+                vision_ms,
+                prefill_ms: 0.0,
+                decoding_since: now,
+            });
+            self.caches.push(cache);
+            self.generated.push(Vec::new());
+            self.processors.push(j.processor);
+            self.samplers.push(Sampler::new(&self.opts.sampling));
+            self.step_logits.push(Vec::new());
+        }
+        Ok(())
+    }
+
+    /// One iteration: picks each decoding sequence's next token (and, with jump-forward, the
     /// tokens its grammar forces after it), retires the sequences that finished and runs one
-    /// ragged decoder forward for the others. Returns the finished ones.
+    /// ragged decoder forward for the others, with the next chunks of the prompts still
+    /// prefilling. Returns the finished ones.
     ///
     /// On error every live sequence is lost (the batch is emptied); the caller answers them.
     pub fn step(&mut self) -> Result<Vec<Finished<T>>> {
@@ -260,15 +373,30 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
             return Ok(Vec::new());
         }
         let max_new = self.opts.max_new_tokens;
-        let mut done = vec![max_new == 0; n];
-        // Per row: the tokens its next forward runs (the picked one, then any forced ones).
-        let mut feed: Vec<Vec<u32>> = vec![Vec::new(); n];
-        if max_new > 0 {
+        let decoding: Vec<usize> = (0..n).filter(|&s| self.seqs[s].prefill.is_none()).collect();
+        let mut done = vec![false; n];
+        let mut feed: Vec<Option<Feed>> = (0..n).map(|_| None).collect();
+        if max_new == 0 {
+            decoding.iter().for_each(|&s| done[s] = true);
+        } else if !decoding.is_empty() {
             let logits = self
                 .logits
                 .as_ref()
                 .ok_or_else(|| Error::Internal("a live batch without logits".into()))?;
-            let rows: Vec<usize> = (0..n).collect();
+            let rows: Vec<u32> = decoding
+                .iter()
+                .map(|&s| self.seqs[s].logit_row.map(|r| r as u32))
+                .collect::<Option<_>>()
+                .ok_or_else(|| Error::Internal("a decoding sequence without logits".into()))?;
+            let whole = rows.len() == logits.dim(0).map_err(cerr)?
+                && rows.iter().enumerate().all(|(i, &r)| r as usize == i);
+            let picked_from = if whole {
+                logits.clone()
+            } else {
+                Tensor::new(rows.as_slice(), logits.device())
+                    .and_then(|i| logits.index_select(&i, 0))
+                    .map_err(cerr)?
+            };
             let mut procs: Vec<Option<&mut dyn LogitsProcessor>> = self
                 .processors
                 .iter_mut()
@@ -276,8 +404,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                 .collect();
             let toks = decode::pick_tokens(
                 self.model.pick_path,
-                logits,
-                &rows,
+                &picked_from,
+                &decoding,
                 &self.generated,
                 &mut procs,
                 &mut self.samplers,
@@ -287,9 +415,9 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
             )
             .map_err(cerr)?;
             drop(procs);
-            for (s, tok) in toks.into_iter().enumerate() {
+            for (&s, tok) in decoding.iter().zip(toks) {
+                let mut fed = vec![tok];
                 self.generated[s].push(tok);
-                feed[s].push(tok);
                 (done[s], self.seqs[s].stopped) = ends(&self.generated[s], &self.stops, max_new);
                 // Jump-forward: tokens the grammar forces ride along in the same forward.
                 while self.jump && !done[s] {
@@ -302,13 +430,31 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                     };
                     self.generated[s].push(forced);
                     self.seqs[s].forced_tokens += 1;
-                    feed[s].push(forced);
+                    fed.push(forced);
                     (done[s], self.seqs[s].stopped) =
                         ends(&self.generated[s], &self.stops, max_new);
                 }
+                feed[s] = Some(Feed::Tokens(fed));
             }
         }
-        let feed: Vec<Vec<u32>> = feed
+        // Prompt chunks, oldest joiner first: a bounded number of tokens while others decode,
+        // everything at once while nobody does (no one to hold up).
+        let decoders = decoding.iter().filter(|&&s| !done[s]).count();
+        let mut budget = if decoders > 0 {
+            self.opts.prefill_chunk.max(1)
+        } else {
+            usize::MAX
+        };
+        for (s, seq) in self.seqs.iter().enumerate() {
+            let Some(p) = &seq.prefill else { continue };
+            let len = p.left().min(budget);
+            if len == 0 {
+                break;
+            }
+            budget -= len;
+            feed[s] = Some(Feed::Prompt { start: p.fed, len });
+        }
+        let feed: Vec<Option<Feed>> = feed
             .into_iter()
             .zip(&done)
             .filter(|(_, d)| !**d)
@@ -329,20 +475,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         if !drop.iter().any(|&d| d) {
             return Ok(Vec::new());
         }
-        let keep: Vec<usize> = (0..drop.len()).filter(|&i| !drop[i]).collect();
-        if let Some(l) = self.logits.take()
-            && !keep.is_empty()
-        {
-            let idx: Vec<u32> = keep.iter().map(|&i| i as u32).collect();
-            let r = Tensor::new(idx.as_slice(), l.device()).and_then(|i| l.index_select(&i, 0));
-            match r {
-                Ok(l) => self.logits = Some(l),
-                Err(e) => {
-                    self.clear();
-                    return Err(cerr(e));
-                }
-            }
-        }
+        // The others keep their logits rows (`Seq::logit_row`); the stale ones stay until the
+        // next forward replaces the tensor.
         Ok(self
             .retire_rows(&drop)
             .into_iter()
@@ -434,30 +568,83 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         out
     }
 
-    /// One ragged decoder forward over every live sequence's new tokens in `feed` (one row
-    /// each, in batch order); leaves the next logits (of each sequence's last token).
-    fn forward(&mut self, feed: Vec<Vec<u32>>) -> Result<()> {
+    /// One ragged decoder forward over what `feed` holds for each live sequence (one entry
+    /// each, in batch order; `None`: nothing this step, a prefill waiting its turn); leaves
+    /// the next logits of every fed sequence (of its last token) and moves the sequences
+    /// whose prompt is now cached to decoding.
+    fn forward(&mut self, feed: Vec<Option<Feed>>) -> Result<()> {
         let net = &self.model.model;
         let text = &net.language_model;
         let vocab = self.model.config().text.vocab_size;
-        let n = self.seqs.len();
-        if feed.len() != n || feed.iter().any(Vec::is_empty) {
-            return Err(Error::Internal(
-                "a decode step without a token per sequence".into(),
-            ));
+        if feed.len() != self.seqs.len() {
+            return Err(Error::Internal("a step without a feed per sequence".into()));
         }
-        let segs: Vec<usize> = feed.iter().map(Vec::len).collect();
-        let mut pos: Vec<i64> = Vec::with_capacity(segs.iter().sum());
-        for ((s, c), &len) in self.seqs.iter().zip(&self.caches).zip(&segs) {
-            let p0 = c.len() as i64 + s.delta;
-            pos.extend((0..len as i64).map(|i| p0 + i));
+        let fed: Vec<usize> = (0..feed.len()).filter(|&s| feed[s].is_some()).collect();
+        if fed.is_empty() {
+            return Err(Error::Internal("a step that feeds nothing".into()));
         }
-        let toks: Vec<u32> = feed.into_iter().flatten().collect();
-        let tables = text
-            .rope_tables(&[pos.clone(), pos.clone(), pos])
-            .map_err(cerr)?;
-        let x = text.embed(&toks).map_err(cerr)?;
-        let mut caches: Vec<&mut SeqCache> = self.caches.iter_mut().collect();
+        let mut segs: Vec<usize> = Vec::with_capacity(fed.len());
+        let mut pos: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        let mut toks: Vec<u32> = Vec::new();
+        let mut prompts = false;
+        for &s in &fed {
+            match &feed[s] {
+                Some(Feed::Tokens(t)) => {
+                    let p0 = self.caches[s].len() as i64 + self.seqs[s].delta;
+                    for a in &mut pos {
+                        a.extend((0..t.len() as i64).map(|i| p0 + i));
+                    }
+                    toks.extend_from_slice(t);
+                    segs.push(t.len());
+                }
+                Some(Feed::Prompt { start, len }) => {
+                    let p = self.seqs[s]
+                        .prefill
+                        .as_ref()
+                        .ok_or_else(|| Error::Internal("a prompt feed without a prefill".into()))?;
+                    for (a, pa) in pos.iter_mut().zip(&p.positions) {
+                        a.extend_from_slice(&pa[*start..start + len]);
+                    }
+                    segs.push(*len);
+                    prompts = true;
+                }
+                None => unreachable!("only fed sequences are listed"),
+            }
+        }
+        let x = if prompts {
+            // Rows in batch order: token embeddings of decoders, prompt rows of prefills.
+            let mut parts = Vec::with_capacity(fed.len());
+            for &s in &fed {
+                parts.push(match &feed[s] {
+                    Some(Feed::Tokens(t)) => text.embed(t),
+                    Some(Feed::Prompt { start, len }) => match &self.seqs[s].prefill {
+                        Some(p) => p.embeds.narrow(0, *start, *len),
+                        None => unreachable!("checked above"),
+                    },
+                    None => unreachable!("only fed sequences are listed"),
+                });
+            }
+            let parts = parts.into_iter().collect::<candle_core::Result<Vec<_>>>();
+            parts
+                .and_then(|p| {
+                    let p = p
+                        .iter()
+                        .map(|t| t.to_dtype(candle_core::DType::F32))
+                        .collect::<candle_core::Result<Vec<_>>>()?;
+                    Tensor::cat(&p, 0)
+                })
+                .map_err(cerr)?
+        } else {
+            text.embed(&toks).map_err(cerr)?
+        };
+        let tables = text.rope_tables(&pos).map_err(cerr)?;
+        let mut caches: Vec<&mut SeqCache> = self
+            .caches
+            .iter_mut()
+            .zip(&feed)
+            .filter(|(_, f)| f.is_some())
+            .map(|(c, _)| c)
+            .collect();
         let h = text
             .forward_ragged(&x, &tables, &segs, &mut caches)
             .map_err(cerr)?;
@@ -471,13 +658,40 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         let last = Tensor::new(last.as_slice(), h.device())
             .and_then(|i| h.index_select(&i, 0))
             .map_err(cerr)?;
-        self.logits = Some(
-            net.logits(&last)
-                .and_then(|l| l.reshape((n, vocab)))
-                .map_err(cerr)?,
-        );
-        self.seqs.iter_mut().for_each(|s| s.decode_steps += 1);
-        self.last_step_tokens = toks.len();
+        let logits = net
+            .logits(&last)
+            .and_then(|l| l.reshape((fed.len(), vocab)))
+            .map_err(cerr)?;
+        let now = Instant::now();
+        for seq in self.seqs.iter_mut() {
+            seq.logit_row = None;
+        }
+        for (row, &s) in fed.iter().enumerate() {
+            let seq = &mut self.seqs[s];
+            seq.logit_row = Some(row);
+            match &feed[s] {
+                Some(Feed::Tokens(_)) => seq.decode_steps += 1,
+                Some(Feed::Prompt { len, .. }) => {
+                    let Some(p) = seq.prefill.as_mut() else {
+                        unreachable!("checked above")
+                    };
+                    p.fed += len;
+                    if p.left() == 0 {
+                        seq.first_logits = logits
+                            .get(row)
+                            .and_then(|r| r.to_dtype(candle_core::DType::F32))
+                            .and_then(|r| r.to_vec1())
+                            .map_err(cerr)?;
+                        seq.prefill_ms = p.since.elapsed().as_secs_f64() * 1e3;
+                        seq.decoding_since = now;
+                        seq.prefill = None;
+                    }
+                }
+                None => unreachable!("only fed sequences are listed"),
+            }
+        }
+        self.logits = Some(logits);
+        self.last_step_tokens = segs.iter().sum();
         Ok(())
     }
 }

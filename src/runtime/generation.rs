@@ -66,6 +66,13 @@ pub struct GenerateOptions {
     /// applied to every sequence of a batch (each feeds its own number of tokens), under
     /// greedy decoding, without `return_step_logits`.
     pub jump_forward: bool,
+    /// Chunked prefill in a [`RunningBatch`](super::RunningBatch): a joining prompt is not
+    /// prefilled at once but fed through the running batch's ragged forwards, at most this
+    /// many prompt tokens per step over all joiners while other sequences decode (so a long
+    /// prompt delays their next token by a bounded amount); with nobody decoding, the whole
+    /// prompt goes in one forward. 0: each join prefills its prompts at once (one padded
+    /// forward).
+    pub prefill_chunk: usize,
 }
 
 impl Default for GenerateOptions {
@@ -76,6 +83,7 @@ impl Default for GenerateOptions {
             stop_tokens: None,
             return_step_logits: false,
             jump_forward: false,
+            prefill_chunk: 0,
         }
     }
 }

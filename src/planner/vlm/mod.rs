@@ -24,6 +24,9 @@ use crate::scene::{EgoStatus, Scene, Trajectory};
 use config::VlmConfig;
 use grammar::{GrammarState, WaypointGrammar};
 
+/// Default of [`VlmPlanner::set_prefill_chunk`] (`--prefill-chunk-tokens`).
+pub const DEFAULT_PREFILL_CHUNK: usize = 64;
+
 /// A loaded VLM planner.
 pub struct VlmPlanner {
     model: Qwen25VL,
@@ -31,6 +34,9 @@ pub struct VlmPlanner {
     grammar: WaypointGrammar,
     dir: PathBuf,
     jump_forward: bool,
+    /// Prompt tokens a running batch feeds per step while others decode (0: whole prompts
+    /// at join); see [`GenerateOptions::prefill_chunk`].
+    prefill_chunk: usize,
 }
 
 impl VlmPlanner {
@@ -66,7 +72,15 @@ impl VlmPlanner {
             grammar,
             dir: dir.to_path_buf(),
             jump_forward: true,
+            prefill_chunk: DEFAULT_PREFILL_CHUNK,
         })
+    }
+
+    /// Chunked prefill in the running batch (`--prefill-chunk-tokens`): at most `tokens`
+    /// prompt tokens per step go through the decoder beside the decoding sequences' tokens;
+    /// 0 prefills a joining prompt at once, holding up the decode of the others.
+    pub fn set_prefill_chunk(&mut self, tokens: usize) {
+        self.prefill_chunk = tokens;
     }
 
     /// Jump-forward decoding (on by default): tokens the grammar forces skip their own decoder
@@ -243,7 +257,13 @@ impl Planner for VlmPlanner {
     fn session(&self) -> Option<Box<dyn PlanSession + '_>> {
         Some(Box::new(VlmSession {
             planner: self,
-            batch: RunningBatch::new(&self.model, self.options()),
+            batch: RunningBatch::new(
+                &self.model,
+                GenerateOptions {
+                    prefill_chunk: self.prefill_chunk,
+                    ..self.options()
+                },
+            ),
             frames: HashMap::new(),
         }))
     }
