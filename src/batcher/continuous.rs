@@ -131,6 +131,7 @@ impl<J, R> Driver<J, R> {
                 let ids: Vec<u64> = jobs.iter().map(|j| j.0).collect();
                 let answered = guarded(st, &mut live, |st| st.join(jobs));
                 let size = st.live();
+                sh.metrics.live_sequences.set(size as i64);
                 for id in ids {
                     if let Some(l) = live.get_mut(&id) {
                         l.batch_size = size;
@@ -141,6 +142,8 @@ impl<J, R> Driver<J, R> {
             if st.live() > 0 {
                 sh.metrics.batch_size.observe(st.live() as f64);
                 let answered = guarded(st, &mut live, |st| st.step());
+                // The gauge is right before anyone hears of the step's results.
+                sh.metrics.live_sequences.set(st.live() as i64);
                 self.answer(&mut live, answered);
             }
             self.withdraw(st, &mut live);
@@ -192,6 +195,7 @@ impl<J, R> Driver<J, R> {
             }
         }
         let answered = guarded(st, live, |st| st.remove(&gone));
+        self.shared.metrics.live_sequences.set(st.live() as i64);
         self.answer(live, answered);
     }
 }
