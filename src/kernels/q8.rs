@@ -230,11 +230,16 @@ impl Q8Matrix {
                 let m = o.len() / rows;
                 let w = &self.int8()[j0 * kp..(j0 + m) * kp];
                 let s = &self.scales[j0 * nb..(j0 + m) * nb];
-                if !(simd
-                    && (vnni_rows(&xb, nc, rows, w, s, kp, o)
-                        || avx2_rows(&xb, nc, rows, w, s, kp, o)))
-                {
-                    scalar_rows(&xb, nc, rows, w, s, kp, o);
+                let band = Band {
+                    xb: &xb,
+                    nc,
+                    rows,
+                    w,
+                    s,
+                    kp,
+                };
+                if !(simd && (vnni_rows(&band, o) || avx2_rows(&band, o))) {
+                    scalar_rows(&band, o);
                 }
                 if let Some(b) = bias {
                     for (jj, oo) in o.chunks_mut(rows).enumerate() {
@@ -406,9 +411,40 @@ fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> XAct {
     out
 }
 
+/// What a kernel call multiplies: quantized activations `xb` (`nc` 64-value chunks of `rows`
+/// rows) and a band of weight rows `w` (`kp` int8 values each) with their scales `s`.
+#[derive(Clone, Copy)]
+struct Band<'a> {
+    xb: &'a XAct,
+    nc: usize,
+    rows: usize,
+    w: &'a [i8],
+    s: &'a [u16],
+    kp: usize,
+}
+
+impl Band<'_> {
+    /// Checks what the SIMD kernels read unchecked, for `m` weight rows; returns `m` and the
+    /// scales per weight row.
+    fn checked(&self, m: usize) -> (usize, usize) {
+        let nb = self.kp / QK;
+        assert!(self.xb.q.len() >= self.nc * self.rows && self.xb.m.len() >= self.nc * self.rows);
+        assert!(self.w.len() >= m * self.kp && self.s.len() >= m * nb);
+        (m, nb)
+    }
+}
+
 /// Portable kernel: `o[j * rows + r] = sum_blocks d_w d_x (w_q . x_q)` for every weight row
 /// `j` of `w` (`kp` values each, scales `s`), exact integer block dots.
-fn scalar_rows(xb: &XAct, nc: usize, rows: usize, w: &[i8], s: &[u16], kp: usize, o: &mut [f32]) {
+fn scalar_rows(band: &Band<'_>, o: &mut [f32]) {
+    let Band {
+        xb,
+        nc,
+        rows,
+        w,
+        s,
+        kp,
+    } = *band;
     let nb = kp / QK;
     for (j, oj) in o.chunks_mut(rows).enumerate() {
         let wr = &w[j * kp..(j + 1) * kp];
@@ -457,21 +493,18 @@ const fn vnni_group(rows: usize) -> usize {
 }
 
 /// [`scalar_rows`] on the VNNI kernels; `false` when they do not apply.
-fn vnni_rows(
-    xb: &XAct,
-    nc: usize,
-    rows: usize,
-    w: &[i8],
-    s: &[u16],
-    kp: usize,
-    o: &mut [f32],
-) -> bool {
+fn vnni_rows(band: &Band<'_>, o: &mut [f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if vnni_available() && (1..=8).contains(&rows) {
-        let nb = kp / QK;
-        let m = o.len() / rows;
-        assert!(xb.q.len() >= nc * rows && xb.m.len() >= nc * rows);
-        assert!(w.len() >= m * kp && s.len() >= m * nb);
+    if vnni_available() && (1..=8).contains(&band.rows) {
+        let Band {
+            xb,
+            nc,
+            rows,
+            w,
+            s,
+            kp,
+        } = *band;
+        let (m, nb) = band.checked(o.len() / rows);
         let g = vnni_group(rows);
         let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
         let mut j = 0;
@@ -515,7 +548,7 @@ fn vnni_rows(
         }
         return true;
     }
-    let _ = (xb, nc, rows, w, s, kp, o);
+    let _ = (band, o);
     false
 }
 
@@ -534,21 +567,18 @@ pub fn avx2_available() -> bool {
 }
 
 /// [`scalar_rows`] on the AVX2 kernel; `false` when it does not apply.
-fn avx2_rows(
-    xb: &XAct,
-    nc: usize,
-    rows: usize,
-    w: &[i8],
-    s: &[u16],
-    kp: usize,
-    o: &mut [f32],
-) -> bool {
+fn avx2_rows(band: &Band<'_>, o: &mut [f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if avx2_available() && (1..=8).contains(&rows) {
-        let nb = kp / QK;
-        let m = o.len() / rows;
-        assert!(xb.q.len() >= nc * rows && xb.m.len() >= nc * rows);
-        assert!(w.len() >= m * kp && s.len() >= m * nb);
+    if avx2_available() && (1..=8).contains(&band.rows) {
+        let Band {
+            xb,
+            nc,
+            rows,
+            w,
+            s,
+            kp,
+        } = *band;
+        let (m, nb) = band.checked(o.len() / rows);
         let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
         for j in 0..m {
             let (pw, ps) = (w[j * kp..].as_ptr(), s[j * nb..].as_ptr());
@@ -575,7 +605,7 @@ fn avx2_rows(
         }
         return true;
     }
-    let _ = (xb, nc, rows, w, s, kp, o);
+    let _ = (band, o);
     false
 }
 

@@ -26,7 +26,7 @@ use super::decode;
 use super::generation::{Allowed, Generation, LogitsProcessor, Sampler, Sampling, Timings};
 use super::loader::cerr;
 use super::{GenerateOptions, PreparedPrompt, ProcessedImage, Qwen25VL};
-use crate::model::SeqCache;
+use crate::model::{RopeIndex, SeqCache};
 use crate::{Error, Result};
 
 /// Room (tokens) a sequence's cache gets beyond its prompt when it joins (it grows when
@@ -175,6 +175,35 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         self.seqs.iter().map(|s| &s.tag)
     }
 
+    /// The vision tower over the joiners' images (one pass), then each prompt's input
+    /// embeddings `[len, hidden]` (text and image rows) and M-RoPE index; and the vision
+    /// time, ms.
+    fn embed_prompts(
+        &self,
+        joining: &[Joining<'_, T, P>],
+    ) -> Result<(Vec<(Tensor, RopeIndex)>, f64)> {
+        let model = self.model;
+        let m = model.config().vision.spatial_merge_size;
+        let t0 = Instant::now();
+        let images: Vec<&ProcessedImage> = joining.iter().map(|j| &j.prompt.image).collect();
+        let all_embeds = model.encode_images(&images)?;
+        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut out = Vec::with_capacity(joining.len());
+        let mut off = 0usize;
+        for j in joining {
+            let p = j.prompt;
+            let n = p.image.num_tokens(m);
+            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
+            off += n;
+            let e = model
+                .model
+                .input_embeddings(&p.input_ids, &img)
+                .map_err(cerr)?;
+            out.push((e, model.rope_index(&p.input_ids, &[p.image.grid_thw])?));
+        }
+        Ok((out, vision_ms))
+    }
+
     /// Adds prompts: one vision pass over their images, then either one left-padded prefill
     /// (per-sequence M-RoPE positions, padding masked), split into one cache per sequence,
     /// whose first tokens are picked at the next [`step`](Self::step); or, with chunked
@@ -192,13 +221,9 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         let cfg = model.config();
         let vocab = cfg.text.vocab_size;
         let b = joining.len();
-        let t0 = Instant::now();
-        let images: Vec<&ProcessedImage> = joining.iter().map(|j| &j.prompt.image).collect();
-        let all_embeds = model.encode_images(&images)?;
-        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let (embedded, vision_ms) = self.embed_prompts(&joining)?;
 
         let t1 = Instant::now();
-        let m = cfg.vision.spatial_merge_size;
         let lmax = joining
             .iter()
             .map(|j| j.prompt.input_ids.len())
@@ -209,14 +234,8 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         let mut positions: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
         let mut pads = Vec::with_capacity(b);
         let mut deltas = Vec::with_capacity(b);
-        let mut off = 0usize;
-        for j in &joining {
+        for (j, (e, ri)) in joining.iter().zip(embedded) {
             let p = j.prompt;
-            let n = p.image.num_tokens(m);
-            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
-            off += n;
-            let e = net.input_embeddings(&p.input_ids, &img).map_err(cerr)?;
-            let ri = model.rope_index(&p.input_ids, &[p.image.grid_thw])?;
             let pad = lmax - p.input_ids.len();
             let e = if pad > 0 {
                 let z = Tensor::zeros((pad, hidden), e.dtype(), &model.device).map_err(cerr)?;
@@ -300,27 +319,12 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
     /// Chunked-prefill join: the vision pass, the prompts' input embeddings and M-RoPE
     /// positions, an empty cache each; [`step`](Self::step) feeds the prompts.
     fn join_chunked(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
-        let model = self.model;
-        let net = &model.model;
-        let m = model.config().vision.spatial_merge_size;
-        let t0 = Instant::now();
-        let images: Vec<&ProcessedImage> = joining.iter().map(|j| &j.prompt.image).collect();
-        let all_embeds = model.encode_images(&images)?;
-        let vision_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let text = &self.model.model.language_model;
+        let (embedded, vision_ms) = self.embed_prompts(&joining)?;
         let mut ready = Vec::with_capacity(joining.len());
-        let mut off = 0usize;
-        for j in &joining {
-            let p = j.prompt;
-            let n = p.image.num_tokens(m);
-            let img = all_embeds.narrow(0, off, n).map_err(cerr)?;
-            off += n;
-            let embeds = net.input_embeddings(&p.input_ids, &img).map_err(cerr)?;
-            let ri = model.rope_index(&p.input_ids, &[p.image.grid_thw])?;
-            let cache = net
-                .language_model
-                .new_seq_cache(p.input_ids.len() + CACHE_ROOM)
-                .map_err(cerr)?;
-            ready.push((embeds, ri, cache));
+        for (j, (embeds, ri)) in joining.iter().zip(embedded) {
+            let room = j.prompt.input_ids.len() + CACHE_ROOM;
+            ready.push((embeds, ri, text.new_seq_cache(room).map_err(cerr)?));
         }
         let now = Instant::now();
         for (j, (embeds, ri, cache)) in joining.into_iter().zip(ready) {
