@@ -423,7 +423,13 @@ struct Band<'a> {
     kp: usize,
 }
 
-impl Band<'_> {
+impl<'a> Band<'a> {
+    /// Its fields, in declaration order.
+    #[allow(clippy::type_complexity)]
+    fn parts(&self) -> (&'a XAct, usize, usize, &'a [i8], &'a [u16], usize) {
+        (self.xb, self.nc, self.rows, self.w, self.s, self.kp)
+    }
+
     /// Checks what the SIMD kernels read unchecked, for `m` weight rows; returns `m` and the
     /// scales per weight row.
     fn checked(&self, m: usize) -> (usize, usize) {
@@ -437,14 +443,7 @@ impl Band<'_> {
 /// Portable kernel: `o[j * rows + r] = sum_blocks d_w d_x (w_q . x_q)` for every weight row
 /// `j` of `w` (`kp` values each, scales `s`), exact integer block dots.
 fn scalar_rows(band: &Band<'_>, o: &mut [f32]) {
-    let Band {
-        xb,
-        nc,
-        rows,
-        w,
-        s,
-        kp,
-    } = *band;
+    let (xb, nc, rows, w, s, kp) = band.parts();
     let nb = kp / QK;
     for (j, oj) in o.chunks_mut(rows).enumerate() {
         let wr = &w[j * kp..(j + 1) * kp];
@@ -496,14 +495,7 @@ const fn vnni_group(rows: usize) -> usize {
 fn vnni_rows(band: &Band<'_>, o: &mut [f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
     if vnni_available() && (1..=8).contains(&band.rows) {
-        let Band {
-            xb,
-            nc,
-            rows,
-            w,
-            s,
-            kp,
-        } = *band;
+        let (xb, nc, rows, w, s, kp) = band.parts();
         let (m, nb) = band.checked(o.len() / rows);
         let g = vnni_group(rows);
         let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
@@ -570,14 +562,7 @@ pub fn avx2_available() -> bool {
 fn avx2_rows(band: &Band<'_>, o: &mut [f32]) -> bool {
     #[cfg(target_arch = "x86_64")]
     if avx2_available() && (1..=8).contains(&band.rows) {
-        let Band {
-            xb,
-            nc,
-            rows,
-            w,
-            s,
-            kp,
-        } = *band;
+        let (xb, nc, rows, w, s, kp) = band.parts();
         let (m, nb) = band.checked(o.len() / rows);
         let (xq, xm) = (xb.q.as_ptr(), xb.m.as_ptr());
         for j in 0..m {

@@ -14,8 +14,14 @@ PY=${PY:-/work/venv-train/bin/python}
 "$B" export-sft --synth-count 12000 --seed 1000 --out "$D/sft_train" --model-config models/default/bevvlm.json \
     --pca-basis models/default/pca_basis.safetensors --jobs 2
 # 2. Training: warm start from the shipped model, auxiliary waypoint regression on (weight 0.3),
-#    cosine schedule over 2200 steps (the 150-min time limit is only a guard; the run was paused with SIGSTOP while code was built), 2 CPU threads.
+#    cosine schedule over the steps (the 150-min time limit is only a guard; the run was paused
+#    with SIGSTOP while code was built and benchmarked), 2 CPU threads. Steps 1-700 ran with
+#    --steps 2200; the run was then stopped and resumed from its step-700 checkpoint with
+#    --steps 1500 (same flags plus --resume; the cosine jumps from 30 % to 45 % of its course)
+#    because the steps took 1.6-2.1 s instead of the expected 1.5 s on this AMD EPYC.
 nohup "$PY" tools/train/train.py --base models/default --data "$D/sft_train" --val "$D/sft_val" \
     --eval-count 50 --eval-every 1500 --out "$D/run" --bevvlm-json models/default/bevvlm.json \
     --steps 2200 --max-time-min 150 --batch-size 16 --lr 1e-3 --warmup 50 --aux-weight 0.3 \
-    --save-every 100 --snapshot-every 500 --threads 2 --seed 1 > "$D/run.log" 2>&1 &
+    --save-every 100 --snapshot-every 500 --threads 2 --seed 1 > "$D/run.log" 2>&1
+# 3. (as run) after step 700:
+# nohup "$PY" tools/train/train.py ...the same flags but --steps 1500... --resume > "$D/run_part2.log" 2>&1 &
