@@ -147,7 +147,6 @@ impl<J, R> Driver<J, R> {
                 self.answer(&mut live, answered);
             }
             self.withdraw(st, &mut live);
-            sh.metrics.live_sequences.set(st.live() as i64);
         }
     }
 

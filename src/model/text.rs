@@ -503,15 +503,15 @@ impl TextModel {
 
     /// An empty cache for one sequence of [`Self::forward_ragged`], with room for `room`
     /// positions (it grows past them).
-    pub fn new_seq_cache(&self, room: usize) -> Result<SeqCache> {
+    pub fn new_seq_cache(&self, room: usize) -> SeqCache {
         let host = crate::kernels::cpu::cpu_kernels_apply(self.device.location(), self.dtype);
-        Ok(SeqCache::empty(
+        SeqCache::empty(
             self.cfg.num_hidden_layers,
             self.cfg.num_key_value_heads,
             self.cfg.head_dim,
             host,
             room,
-        ))
+        )
     }
 
     /// LM-head logits (f32) of hidden states `[.., hidden]`.

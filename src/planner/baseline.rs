@@ -5,8 +5,7 @@
 use super::{ModelTimings, PlanInput, PlanOutput, Planner, PlannerInfo};
 use crate::Result;
 use crate::scene::{
-    Command, EgoStatus, MapClass, MapElement, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT,
-    trajectory_from_xy,
+    Command, EgoStatus, MapClass, NUM_WAYPOINTS, Scene, Trajectory, WAYPOINT_DT, trajectory_from_xy,
 };
 
 /// Constant velocity: `p(t) = v * t` with the EGO-frame velocity from `ego_status`; a frame
@@ -122,20 +121,26 @@ impl LaneFollow {
             return ConstantVelocity::trajectory(scene.status.as_ref());
         };
         // Lateral position of each branch a fixed distance ahead; the command ranks them.
-        let lateral = |(e, c): &(&MapElement, (usize, f64, f64, f64))| {
-            Self::advance(&e.points, c.0, c.1, BRANCH_LOOKAHEAD_M)[1]
-        };
         let rank = |y: f64| match scene.command {
             Some(Command::Left) => -y,
             Some(Command::Right) => y,
             Some(Command::Straight) | None => y.abs(),
         };
-        let (lane, (seg, u, _, _)) = candidates
+        let Some((lane, (seg, u, _, _))) = candidates
             .iter()
             .filter(|(_, c)| c.2 <= nearest + BRANCH_TOLERANCE_M)
-            .min_by(|a, b| rank(lateral(a)).total_cmp(&rank(lateral(b))))
-            .copied()
-            .expect("the nearest candidate is within the tolerance of itself");
+            .map(|&(e, c)| {
+                (
+                    rank(Self::advance(&e.points, c.0, c.1, BRANCH_LOOKAHEAD_M)[1]),
+                    e,
+                    c,
+                )
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, e, c)| (e, c))
+        else {
+            return ConstantVelocity::trajectory(scene.status.as_ref());
+        };
         let mut xy = [[0.0; 2]; NUM_WAYPOINTS];
         let mut s_prev = 0.0f64;
         for (i, p) in xy.iter_mut().enumerate() {
@@ -171,7 +176,7 @@ impl Planner for LaneFollow {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::{BevGrid, Extent, GridFrame};
+    use crate::scene::{BevGrid, Extent, GridFrame, MapElement};
 
     fn scene(map: Vec<MapElement>, v: f64) -> Scene {
         Scene {

@@ -321,13 +321,9 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
     fn join_chunked(&mut self, joining: Vec<Joining<'_, T, P>>) -> Result<()> {
         let text = &self.model.model.language_model;
         let (embedded, vision_ms) = self.embed_prompts(&joining)?;
-        let mut ready = Vec::with_capacity(joining.len());
-        for (j, (embeds, ri)) in joining.iter().zip(embedded) {
-            let room = j.prompt.input_ids.len() + CACHE_ROOM;
-            ready.push((embeds, ri, text.new_seq_cache(room).map_err(cerr)?));
-        }
         let now = Instant::now();
-        for (j, (embeds, ri, cache)) in joining.into_iter().zip(ready) {
+        for (j, (embeds, ri)) in joining.into_iter().zip(embedded) {
+            let cache = text.new_seq_cache(j.prompt.input_ids.len() + CACHE_ROOM);
             self.seqs.push(Seq {
                 tag: j.tag,
                 delta: ri.delta,
@@ -587,10 +583,13 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
         if fed.is_empty() {
             return Err(Error::Internal("a step that feeds nothing".into()));
         }
+        // One pass in batch order: positions, segment lengths, and the rows' inputs (token
+        // ids of decoders; with any prompt chunk in the step, embeddings of every row).
+        let prompts = feed.iter().any(|f| matches!(f, Some(Feed::Prompt { .. })));
         let mut segs: Vec<usize> = Vec::with_capacity(fed.len());
         let mut pos: [Vec<i64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
         let mut toks: Vec<u32> = Vec::new();
-        let mut prompts = false;
+        let mut parts: Vec<Tensor> = Vec::new();
         for &s in &fed {
             match &feed[s] {
                 Some(Feed::Tokens(t)) => {
@@ -598,7 +597,11 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                     for a in &mut pos {
                         a.extend((0..t.len() as i64).map(|i| p0 + i));
                     }
-                    toks.extend_from_slice(t);
+                    if prompts {
+                        parts.push(text.embed(t).map_err(cerr)?);
+                    } else {
+                        toks.extend_from_slice(t);
+                    }
                     segs.push(t.len());
                 }
                 Some(Feed::Prompt { start, len }) => {
@@ -609,34 +612,18 @@ impl<'m, T, P: LogitsProcessor> RunningBatch<'m, T, P> {
                     for (a, pa) in pos.iter_mut().zip(&p.positions) {
                         a.extend_from_slice(&pa[*start..start + len]);
                     }
+                    parts.push(p.embeds.narrow(0, *start, *len).map_err(cerr)?);
                     segs.push(*len);
-                    prompts = true;
                 }
                 None => unreachable!("only fed sequences are listed"),
             }
         }
         let x = if prompts {
-            // Rows in batch order: token embeddings of decoders, prompt rows of prefills.
-            let mut parts = Vec::with_capacity(fed.len());
-            for &s in &fed {
-                parts.push(match &feed[s] {
-                    Some(Feed::Tokens(t)) => text.embed(t),
-                    Some(Feed::Prompt { start, len }) => match &self.seqs[s].prefill {
-                        Some(p) => p.embeds.narrow(0, *start, *len),
-                        None => unreachable!("checked above"),
-                    },
-                    None => unreachable!("only fed sequences are listed"),
-                });
-            }
-            let parts = parts.into_iter().collect::<candle_core::Result<Vec<_>>>();
             parts
-                .and_then(|p| {
-                    let p = p
-                        .iter()
-                        .map(|t| t.to_dtype(candle_core::DType::F32))
-                        .collect::<candle_core::Result<Vec<_>>>()?;
-                    Tensor::cat(&p, 0)
-                })
+                .iter()
+                .map(|t| t.to_dtype(candle_core::DType::F32))
+                .collect::<candle_core::Result<Vec<_>>>()
+                .and_then(|p| Tensor::cat(&p, 0))
                 .map_err(cerr)?
         } else {
             text.embed(&toks).map_err(cerr)?
