@@ -1,5 +1,5 @@
-//! `--weights int8` against f32: the decode kernel alone on a large matrix, then the whole
-//! model (the random-weight medium checkpoint of `benches/batching.rs`, text 1024 x 8 layers,
+//! `--weights int8` and `--weights bf16` against f32: the decode kernels alone on a large
+//! matrix, then the whole model (the random-weight medium checkpoint of `benches/batching.rs`, text 1024 x 8 layers,
 //! MLP 2816), both measured in the same run, alternating.
 //!
 //!     cargo bench --bench int8_decode [-- DIR] [--repeats N] [--kernel-only | --model-only]
@@ -10,8 +10,8 @@
 //! - copy bandwidth (`copy_from_slice` over all cores; read + written bytes) on a 1 GiB buffer
 //!   and read bandwidth on buffers the size of the weights in question (the 480 MiB L3 of some
 //!   hosts holds a medium model: then the bound is the cache's, not DRAM's);
-//! - kernel: ms per call and weight GB/s of the int8 mat-vec for 1 / 2 / 4 / 8 rows and of the
-//!   f32 one for 1 / 8 rows, on 65536 x 2048 and 16384 x 8192 matrices (int8 142 MB, f32
+//! - kernel: ms per call and weight GB/s of the int8 and bf16 mat-vecs for 1 / 2 / 4 / 8 rows
+//!   and of the f32 one for 1 / 8 rows, on 65536 x 2048 and 16384 x 8192 matrices (int8 142 MB, f32
 //!   537 MB each), and the % of the
 //!   bound `weight bytes / copy bandwidth`;
 //! - shapes: the medium model's four decoder linears alone, 1 row, int8 and f32;
@@ -28,7 +28,7 @@ mod medium_random;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use bevvlm::kernels::{cpu, q8::Q8Matrix};
+use bevvlm::kernels::{bf16::Bf16Matrix, cpu, q8::Q8Matrix};
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, WeightFormat};
 use candle_core::{DType, Device};
 use rayon::prelude::*;
@@ -129,6 +129,21 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
             "pct_of_read_bound": 100.0 * q.bytes() as f64 / read_bw_q8 / t,
         }));
     }
+    let b = Bf16Matrix::from_f32(&w, n, k);
+    let read_bw_bf16 = read_bandwidth(b.bytes());
+    let mut bf16_out = Vec::new();
+    for rows in [1usize, 2, 4, 8] {
+        let x = random(rows * k, 4 + rows as u64, 1.0);
+        let t = best(10, || {
+            std::hint::black_box(b.matvec(&x, rows, None));
+        });
+        bf16_out.push(serde_json::json!({
+            "rows": rows, "ms": t * 1e3, "weight_gb_s": b.bytes() as f64 / t / 1e9,
+            "pct_of_copy_bound": 100.0 * b.bytes() as f64 / copy_bw / t,
+            "pct_of_read_bound": 100.0 * b.bytes() as f64 / read_bw_bf16 / t,
+        }));
+    }
+    drop(b);
     let f32_bytes = (n * k * 4) as f64;
     let read_bw_f32 = read_bandwidth(n * k * 4);
     let mut f32_out = Vec::new();
@@ -149,6 +164,10 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
         "int8_bytes": q.bytes(),
         "read_gb_s_int8_size": read_bw_q8 / 1e9,
         "int8": rows_out,
+        "bf16_avx2": bevvlm::kernels::bf16::avx2_available(),
+        "bf16_bytes": n * k * 2,
+        "read_gb_s_bf16_size": read_bw_bf16 / 1e9,
+        "bf16": bf16_out,
         "f32_bytes": f32_bytes,
         "read_gb_s_f32_size": read_bw_f32 / 1e9,
         "f32": f32_out,
@@ -235,15 +254,18 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
         eprintln!("writing the medium random checkpoint to {}", dir.display());
         medium_random::make_medium_random(dir).expect("write checkpoint");
     }
-    let rss = serde_json::json!({"f32": rss_of(dir, "f32"), "int8": rss_of(dir, "int8")});
+    let rss = serde_json::json!({"f32": rss_of(dir, "f32"), "bf16": rss_of(dir, "bf16"),
+        "int8": rss_of(dir, "int8")});
     let models = [
         ("f32", load(dir, WeightFormat::Dense)),
+        ("bf16", load(dir, WeightFormat::Bf16)),
         ("int8", load(dir, WeightFormat::Int8)),
     ];
     let img = image();
-    let mut pre = [vec![], vec![]];
-    let mut dec = [vec![], vec![]];
-    let mut tokens = [vec![], vec![]];
+    let mut pre = [vec![], vec![], vec![]];
+    let mut dec = [vec![], vec![], vec![]];
+    let mut vis = [vec![], vec![], vec![]];
+    let mut tokens = [vec![], vec![], vec![]];
     let mut prompt_tokens = 0;
     for (_, m) in &models {
         let _ = m.generate(&img, PROMPT, &opts()).expect("warm-up");
@@ -252,6 +274,7 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
         for (i, (_, m)) in models.iter().enumerate() {
             let g = m.generate(&img, PROMPT, &opts()).expect("generate");
             pre[i].push(g.timings.prefill_ms);
+            vis[i].push(g.timings.vision_ms);
             dec[i].push(g.timings.decode_ms / (NEW_TOKENS - 1) as f64);
             tokens[i] = g.token_ids;
             prompt_tokens = g.prompt_token_ids.len();
@@ -270,6 +293,7 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
         out.insert(
             name.to_string(),
             serde_json::json!({
+                "vision_ms": median(vis[i].clone()),
                 "prefill_ms": median(pre[i].clone()),
                 "decode_ms_per_token": d,
                 "decode_weight_bytes": bytes,
@@ -281,20 +305,21 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
             }),
         );
     }
-    let same = tokens[0]
-        .iter()
-        .zip(&tokens[1])
-        .take_while(|(a, b)| a == b)
-        .count();
-    out.insert(
-        "decode_speedup".into(),
-        (median(dec[0].clone()) / median(dec[1].clone())).into(),
-    );
-    out.insert(
-        "prefill_ratio_int8_over_f32".into(),
-        (median(pre[1].clone()) / median(pre[0].clone())).into(),
-    );
-    out.insert("common_token_prefix".into(), same.into());
+    let prefix = |a: &[u32], b: &[u32]| a.iter().zip(b).take_while(|(x, y)| x == y).count();
+    for (i, name) in [(1, "bf16"), (2, "int8")] {
+        out.insert(
+            format!("decode_speedup_{name}"),
+            (median(dec[0].clone()) / median(dec[i].clone())).into(),
+        );
+        out.insert(
+            format!("prefill_ratio_{name}_over_f32"),
+            (median(pre[i].clone()) / median(pre[0].clone())).into(),
+        );
+        out.insert(
+            format!("common_token_prefix_{name}"),
+            prefix(&tokens[0], &tokens[i]).into(),
+        );
+    }
     out.insert("repeats".into(), repeats.into());
     out.insert("prompt_tokens".into(), prompt_tokens.into());
     println!("{}", serde_json::Value::Object(out));
@@ -310,10 +335,10 @@ fn main() {
             "--rss-child" => {
                 let w = args.next().expect("format");
                 let d = PathBuf::from(args.next().expect("dir"));
-                let w = if w == "int8" {
-                    WeightFormat::Int8
-                } else {
-                    WeightFormat::Dense
+                let w = match w.as_str() {
+                    "int8" => WeightFormat::Int8,
+                    "bf16" => WeightFormat::Bf16,
+                    _ => WeightFormat::Dense,
                 };
                 return rss_child(&d, w);
             }

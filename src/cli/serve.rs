@@ -66,7 +66,8 @@ pub struct PlannerArgs {
     /// embedded model shipped in the repository (models/default).
     #[arg(long, env = "BEVVLM_MODEL")]
     pub model: Option<PathBuf>,
-    /// Weight dtype for the VLM: f32, bf16 or f16 (f32 is fastest on CPU).
+    /// Activation and dense-weight dtype for the VLM: f32, or bf16 / f16 on a GPU (refused on
+    /// the CPU, where candle's half-precision ops are 5-15x slower; see --weights bf16).
     #[arg(long, env = "BEVVLM_DTYPE", default_value = "f32")]
     pub dtype: String,
     /// Device for the VLM: cpu, or cuda / cuda:N (needs a build with `--features cuda`).
@@ -139,8 +140,10 @@ pub struct PlannerArgs {
     /// f32), f32, or amx-bf16 (an error without AMX).
     #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "auto")]
     pub cpu_matmul: CpuMatmul,
-    /// Language-model weights: dense (as --dtype), or int8 (Q8_0-like blocks quantized at
-    /// load, ~4x fewer bytes per decode step and in memory; CPU and --dtype f32 only).
+    /// Weights: dense (as --dtype); int8 (the language model in Q8_0-like blocks quantized at
+    /// load, ~4x fewer bytes per decode step and in memory); bf16 (the checkpoint's bf16
+    /// values held as they are, vision tower included, f32 arithmetic: half of f32's memory
+    /// and decode bytes). int8 and bf16: CPU and --dtype f32 only.
     #[arg(long, env = "BEVVLM_WEIGHTS", value_enum, default_value = "dense")]
     pub weights: crate::runtime::WeightFormat,
 }
@@ -181,6 +184,7 @@ impl PlannerArgs {
                     .context("--planner vlm needs --model DIR (no embedded model found)")?;
                 let dtype = crate::runtime::parse_dtype(&self.dtype)?;
                 let device = crate::runtime::parse_device(&self.device)?;
+                crate::runtime::check_cli_dtype(dtype, &device)?;
                 let amx = match self.cpu_matmul {
                     CpuMatmul::Auto => crate::kernels::amx::available(),
                     CpuMatmul::F32 => false,

@@ -558,6 +558,32 @@ pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Optio
     with_strided_f32(t, |data, start, _| f(&data[start..start + n]))
 }
 
+/// `f` over the rows of `x [rows, k]` in passes of at most [`MAX_ROWS`], as even as possible
+/// (11 rows: 6 + 5), the results concatenated (none for no rows): what every few-row kernel
+/// does above 8 rows.
+pub(crate) fn in_row_passes(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    f: impl Fn(&[f32], usize) -> Vec<f32>,
+) -> Vec<f32> {
+    if rows == 0 {
+        return Vec::new();
+    }
+    if rows <= MAX_ROWS {
+        return f(x, rows);
+    }
+    let passes = rows.div_ceil(MAX_ROWS);
+    let mut out = Vec::new();
+    let mut r0 = 0;
+    for p in 0..passes {
+        let rr = (rows - r0).div_ceil(passes - p);
+        out.extend(f(&x[r0 * k..(r0 + rr) * k], rr));
+        r0 += rr;
+    }
+    out
+}
+
 /// `x [rows, k] @ w[n, k]^T + bias` with the fast kernel when it applies (CPU, f32,
 /// contiguous, at most [`MAX_CHUNKED_ROWS`] rows); `None` otherwise.
 pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
@@ -570,19 +596,8 @@ pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<O
     if k != k2 {
         return Ok(None);
     }
-    // Passes of at most MAX_ROWS rows, as even as possible (11 rows: 6 + 5).
-    let passes = rows.div_ceil(MAX_ROWS).max(1);
-    let per = rows.div_ceil(passes).max(1);
     let run = |xs: &[f32], ws: &[f32], bs: Option<&[f32]>| {
-        let mut out = Vec::with_capacity(rows * n);
-        for (i, part) in xs.chunks(per * k).enumerate() {
-            let r = part.len() / k.max(1);
-            if r == 0 && i > 0 {
-                break;
-            }
-            out.extend(matvec_rows(part, ws, bs, r, k, n));
-        }
-        out
+        in_row_passes(xs, rows, k, |part, r| matvec_rows(part, ws, bs, r, k, n))
     };
     let out = cpu_f32_slice(x, |xs| {
         cpu_f32_slice(w, |ws| match bias {

@@ -2,6 +2,7 @@
 //! that detect the CPU's features at run time (or need none: SSE2 is the x86_64 baseline) and
 //! fall back to portable code.
 //!
+//! - [`bf16`]: the bf16 weights of `--weights bf16` (f32 arithmetic) and their AVX2 mat-vec;
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
 //! - [`amx`]: the Intel AMX bf16 tile matmul of the many-row linears (the server turns it on
@@ -14,6 +15,7 @@
 //! Callers outside this module contain no `unsafe` for these kernels.
 
 pub mod amx;
+pub mod bf16;
 pub mod cpu;
 pub mod pca;
 pub mod q8;

@@ -182,22 +182,10 @@ impl Q8Matrix {
     /// as the f32 mat-vec: each row's result is the same whatever the pass), dequantized bands
     /// and gemm above.
     pub fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        use super::cpu::{MAX_CHUNKED_ROWS, MAX_ROWS};
-        if rows > MAX_CHUNKED_ROWS {
+        if rows > super::cpu::MAX_CHUNKED_ROWS {
             return self.matmul(x, rows, bias);
         }
-        if rows <= MAX_ROWS {
-            return self.matvec(x, rows, bias);
-        }
-        let (k, passes) = (self.k, rows.div_ceil(MAX_ROWS));
-        let mut out = Vec::with_capacity(rows * self.n);
-        let mut r0 = 0;
-        for p in 0..passes {
-            let rr = (rows - r0).div_ceil(passes - p);
-            out.extend(self.matvec(&x[r0 * k..(r0 + rr) * k], rr, bias));
-            r0 += rr;
-        }
-        out
+        super::cpu::in_row_passes(x, rows, self.k, |xs, rr| self.matvec(xs, rr, bias))
     }
 
     /// The few-row product on the best kernel this CPU has.
@@ -289,7 +277,7 @@ impl Q8Matrix {
 /// `out[r][j] = x[r] . w[j]` for `x [rows, k]`, `w [m, k]` (row-major), `out` a `[rows, m]`
 /// block of a row-major matrix with row stride `ld`.
 #[allow(clippy::too_many_arguments)]
-fn gemm_xwt(
+pub(super) fn gemm_xwt(
     x: &[f32],
     rows: usize,
     k: usize,
@@ -335,7 +323,7 @@ fn gemm_xwt(
 }
 
 /// `[n, rows]` -> `[rows, n]`.
-fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
+pub(super) fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
     if rows == 1 {
         return out_t;
     }

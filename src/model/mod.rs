@@ -52,8 +52,8 @@ impl Qwen25VLModel {
         Self::load_with(visual, text, lm_head, config, WeightFormat::Dense)
     }
 
-    /// [`Self::load`] with the language model's weights in `weights` (the vision tower stays
-    /// dense).
+    /// [`Self::load`] with the language model's weights in `weights` (the vision tower's
+    /// linears too for bf16; int8 leaves the tower dense).
     pub fn load_with(
         visual: VarBuilder,
         text: VarBuilder,
@@ -62,7 +62,7 @@ impl Qwen25VLModel {
         weights: WeightFormat,
     ) -> Result<Self> {
         Ok(Qwen25VLModel {
-            visual: VisionModel::load(visual, &config.vision)?,
+            visual: VisionModel::load_with(visual, &config.vision, weights)?,
             language_model: TextModel::load_with(text, lm_head, &config.text, weights)?,
             config: config.clone(),
         })

@@ -4,6 +4,7 @@ use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::{Arc, OnceLock};
 
+use crate::kernels::bf16::Bf16Matrix;
 use crate::kernels::q8::Q8Matrix;
 
 /// How the text decoder's linears, LM head and token embedding are held (`--weights`).
@@ -15,19 +16,58 @@ pub enum WeightFormat {
     /// Int8 blocks of 32 values with an f16 scale each (GGUF Q8_0-like), quantized at load
     /// time; the dense copy is dropped. CPU and f32 only.
     Int8,
+    /// bf16 values held once (a bf16 checkpoint's as they are, f32 ones rounded), computed in
+    /// f32: half the memory and decode bytes of f32, without candle's slow bf16 CPU ops. Also
+    /// the vision tower's linears. CPU and f32 activations only.
+    Bf16,
 }
 
-/// A `[rows, cols]` weight matrix: dense (model dtype, any device) or int8 blocks (CPU).
+impl WeightFormat {
+    /// The `--weights` value.
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightFormat::Dense => "dense",
+            WeightFormat::Int8 => "int8",
+            WeightFormat::Bf16 => "bf16",
+        }
+    }
+
+    /// The dtype the weights are read from the checkpoint in (`None`: the model dtype).
+    pub fn read_dtype(self) -> Option<DType> {
+        match self {
+            WeightFormat::Bf16 => Some(DType::BF16),
+            _ => None,
+        }
+    }
+}
+
+/// A `[rows, cols]` weight matrix: dense (model dtype, any device), int8 blocks or bf16 (CPU,
+/// f32 arithmetic).
 #[derive(Debug, Clone)]
 pub enum Matrix {
     Dense(Tensor),
     Q8(Arc<Q8Matrix>),
+    Bf16(Arc<Bf16Matrix>),
 }
 
 impl Matrix {
-    /// The same matrix in `format` (dense is kept as is; int8 quantizes an f32 CPU tensor).
+    /// The same matrix in `format` (dense is kept as is; int8 quantizes an f32 CPU tensor;
+    /// bf16 takes a bf16 CPU tensor's values as they are and rounds an f32 one).
     pub fn into_format(self, format: WeightFormat) -> Result<Self> {
         match (self, format) {
+            (Matrix::Dense(w), WeightFormat::Bf16) => {
+                if !w.device().is_cpu() {
+                    candle_core::bail!("bf16 weights need tensors on the CPU");
+                }
+                let (n, k) = w.dims2()?;
+                let flat = w.contiguous()?.flatten_all()?;
+                drop(w);
+                let m = match flat.dtype() {
+                    DType::BF16 => Bf16Matrix::from_bf16(flat.to_vec1::<half::bf16>()?, n, k),
+                    _ => Bf16Matrix::from_f32(&flat.to_dtype(DType::F32)?.to_vec1::<f32>()?, n, k),
+                };
+                Ok(Matrix::Bf16(Arc::new(m)))
+            }
             (Matrix::Dense(w), WeightFormat::Int8) => {
                 if !crate::kernels::cpu::cpu_kernels_apply(w.device().location(), w.dtype()) {
                     candle_core::bail!("int8 weights need f32 tensors on the CPU");
@@ -46,6 +86,7 @@ impl Matrix {
         match self {
             Matrix::Dense(w) => w.dims2().unwrap_or((0, 0)),
             Matrix::Q8(q) => q.dims(),
+            Matrix::Bf16(b) => b.dims(),
         }
     }
 
@@ -54,6 +95,7 @@ impl Matrix {
         match self {
             Matrix::Dense(w) => w.elem_count() * w.dtype().size_in_bytes(),
             Matrix::Q8(q) => q.bytes(),
+            Matrix::Bf16(b) => b.bytes(),
         }
     }
 
@@ -61,34 +103,69 @@ impl Matrix {
     pub fn rows(&self, ids: &[u32], device: &Device) -> Result<Tensor> {
         match self {
             Matrix::Dense(w) => w.index_select(&Tensor::new(ids, device)?, 0),
-            Matrix::Q8(q) => {
-                let (n, k) = q.dims();
-                let mut data = vec![0f32; ids.len() * k];
-                for (&id, out) in ids.iter().zip(data.chunks_exact_mut(k)) {
-                    if id as usize >= n {
-                        candle_core::bail!("row {id} out of range of {n}");
-                    }
-                    q.dequantize_rows(id as usize, out);
-                }
-                Tensor::from_vec(data, (ids.len(), k), device)
-            }
+            Matrix::Q8(q) => host_rows(q.dims(), ids, device, |j, out| q.dequantize_rows(j, out)),
+            Matrix::Bf16(b) => host_rows(b.dims(), ids, device, |j, out| b.dequantize_rows(j, out)),
         }
     }
 }
 
-/// `x [rows, k] W^T (+ bias)` on the int8 kernels; `x` must be an f32 CPU tensor.
-fn q8_forward(q: &Q8Matrix, x2: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
+/// Rows `ids` of an `(n, k)` host matrix whose row `j` `row` writes as f32.
+fn host_rows(
+    (n, k): (usize, usize),
+    ids: &[u32],
+    device: &Device,
+    row: impl Fn(usize, &mut [f32]),
+) -> Result<Tensor> {
+    let mut data = vec![0f32; ids.len() * k];
+    for (&id, out) in ids.iter().zip(data.chunks_exact_mut(k)) {
+        if id as usize >= n {
+            candle_core::bail!("row {id} out of range of {n}");
+        }
+        row(id as usize, out);
+    }
+    Tensor::from_vec(data, (ids.len(), k), device)
+}
+
+/// `vb`'s `weight` of `shape`, read in the dtype `format` holds it in (bf16: as stored, no f32
+/// copy on the way), else in the model dtype.
+pub fn get_weight(vb: &VarBuilder, shape: (usize, usize), format: WeightFormat) -> Result<Tensor> {
+    match format.read_dtype() {
+        Some(d) if d != vb.dtype() => vb.clone().set_dtype(d).get(shape, "weight"),
+        _ => vb.get(shape, "weight"),
+    }
+}
+
+/// `x [rows, k] W^T (+ bias)` on a host matrix's kernels (`forward(x, rows, bias)`, `(n, k)`
+/// its dims); `x` must be a CPU tensor.
+fn host_forward(
+    (n, k2): (usize, usize),
+    x2: &Tensor,
+    bias: Option<&[f32]>,
+    forward: impl FnOnce(&[f32], usize, Option<&[f32]>) -> Vec<f32>,
+) -> Result<Tensor> {
     let (rows, k) = x2.dims2()?;
-    let (n, k2) = q.dims();
     if k != k2 {
-        candle_core::bail!("int8 linear of {n} x {k2} applied to {rows} x {k}");
+        candle_core::bail!("linear of {n} x {k2} applied to {rows} x {k}");
     }
     let x2 = x2.to_dtype(DType::F32)?.contiguous()?;
-    let y = crate::kernels::cpu::cpu_f32_slice(&x2, |xs| q.forward(xs, rows, bias));
+    let y = crate::kernels::cpu::cpu_f32_slice(&x2, |xs| forward(xs, rows, bias));
     let Some(y) = y else {
-        candle_core::bail!("int8 weights need activations on the CPU");
+        candle_core::bail!("int8 / bf16 weights need activations on the CPU");
     };
     Tensor::from_vec(y, (rows, n), x2.device())
+}
+
+/// `x2 W^T (+ bias)` for the host formats; `None` for a dense matrix.
+fn host_matrix_forward(m: &Matrix, x2: &Tensor, bias: Option<&[f32]>) -> Option<Result<Tensor>> {
+    match m {
+        Matrix::Dense(_) => None,
+        Matrix::Q8(q) => Some(host_forward(q.dims(), x2, bias, |x, r, b| {
+            q.forward(x, r, b)
+        })),
+        Matrix::Bf16(w) => Some(host_forward(w.dims(), x2, bias, |x, r, b| {
+            w.forward(x, r, b)
+        })),
+    }
 }
 
 /// What the AMX path keeps per layer.
@@ -126,18 +203,23 @@ impl Linear {
         &self.weight
     }
 
-    /// The same layer with its weight in `format` (int8: quantized, the dense copy dropped).
+    /// The same layer with its weight in `format` (int8: quantized, the dense copy dropped;
+    /// bf16: the values kept once), the bias in f32.
     pub fn into_format(self, format: WeightFormat) -> Result<Self> {
         if format == WeightFormat::Dense {
             return Ok(self);
         }
-        let bias_f32 = match &self.bias {
-            Some(b) => Some(Arc::new(b.to_dtype(DType::F32)?.to_vec1::<f32>()?)),
+        let bias = match self.bias {
+            Some(b) => Some(b.to_dtype(DType::F32)?),
+            None => None,
+        };
+        let bias_f32 = match &bias {
+            Some(b) => Some(Arc::new(b.to_vec1::<f32>()?)),
             None => None,
         };
         Ok(Linear {
             weight: self.weight.into_format(format)?,
-            bias: self.bias,
+            bias,
             bias_f32,
             amx: Arc::default(),
         })
@@ -196,33 +278,53 @@ impl Linear {
     }
 
     pub fn load(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
-        let weight = vb.get((out_dim, in_dim), "weight")?;
-        let bias = if bias {
-            Some(vb.get(out_dim, "bias")?)
-        } else {
-            None
-        };
-        Ok(Linear::new(weight, bias))
+        Self::load_as(vb, in_dim, out_dim, bias, WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the weight in `format` (read from the checkpoint in the dtype it is
+    /// held in; the bias in the model dtype, then f32 for the host formats).
+    pub fn load_as(
+        vb: &VarBuilder,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        format: WeightFormat,
+    ) -> Result<Self> {
+        Self::load_fused_as(&[(vb.clone(), out_dim)], in_dim, bias, format)
     }
 
     /// Several linears with the same input, stacked along the output (e.g. q/k/v, gate/up):
     /// one matmul instead of several.
     pub fn load_fused(parts: &[(VarBuilder, usize)], in_dim: usize, bias: bool) -> Result<Self> {
+        Self::load_fused_as(parts, in_dim, bias, WeightFormat::Dense)
+    }
+
+    /// [`Self::load_fused`] with the weight in `format`.
+    pub fn load_fused_as(
+        parts: &[(VarBuilder, usize)],
+        in_dim: usize,
+        bias: bool,
+        format: WeightFormat,
+    ) -> Result<Self> {
         let mut ws = Vec::with_capacity(parts.len());
         let mut bs = Vec::with_capacity(parts.len());
         for (vb, out) in parts {
-            ws.push(vb.get((*out, in_dim), "weight")?);
+            ws.push(get_weight(vb, (*out, in_dim), format)?);
             if bias {
                 bs.push(vb.get(*out, "bias")?);
             }
         }
-        let weight = Tensor::cat(&ws, 0)?;
-        let bias = if bias {
-            Some(Tensor::cat(&bs, 0)?)
+        let weight = if ws.len() == 1 {
+            ws.pop().expect("one part")
         } else {
-            None
+            Tensor::cat(&ws, 0)?
         };
-        Ok(Linear::new(weight, bias))
+        let bias = match bs.len() {
+            0 => None,
+            1 => bs.pop(),
+            _ => Some(Tensor::cat(&bs, 0)?),
+        };
+        Linear::new(weight, bias).into_format(format)
     }
 
     pub fn out_dim(&self) -> usize {
@@ -242,12 +344,12 @@ impl Module for Linear {
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.out_dim());
-        let weight = match &self.weight {
-            Matrix::Dense(w) => w,
-            Matrix::Q8(q) => {
-                let y = q8_forward(q, &x2, self.bias_f32.as_deref().map(|b| b.as_slice()))?;
-                return y.reshape(out_dims);
-            }
+        let bias_f32 = self.bias_f32.as_deref().map(|b| b.as_slice());
+        if let Some(y) = host_matrix_forward(&self.weight, &x2, bias_f32) {
+            return y?.reshape(out_dims);
+        }
+        let Matrix::Dense(weight) = &self.weight else {
+            unreachable!("host formats are handled above")
         };
         // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
         // and computes each row as it would alone (up to f32 rounding), so a sequence's
@@ -275,7 +377,7 @@ pub fn head_logits(head: &Matrix, h2: &Tensor) -> Result<Tensor> {
             Some(l) => Ok(l),
             None => h2.matmul(&w.t()?)?.to_dtype(DType::F32),
         },
-        Matrix::Q8(q) => q8_forward(q, h2, None),
+        m => host_matrix_forward(m, h2, None).expect("a host format"),
     }
 }
 

@@ -4,7 +4,9 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
-use super::nn::{Linear, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits};
+use super::nn::{
+    Linear, Matrix, RmsNorm, WeightFormat, activation, attend, get_weight, head_logits,
+};
 use super::vision::apply_rope;
 use crate::kernels::ragged::{self, Heads, HostKv};
 
@@ -263,7 +265,8 @@ impl TextModel {
     }
 
     /// [`Self::load`] with the decoder's linears, the LM head and the token embedding in
-    /// `weights` (int8: each quantized as it is read, its dense copy dropped at once).
+    /// `weights` (int8: each quantized as it is read, its dense copy dropped at once; bf16:
+    /// each read as stored and kept so).
     pub fn load_with(
         vb: VarBuilder,
         lm_head: Option<VarBuilder>,
@@ -271,10 +274,12 @@ impl TextModel {
         weights: WeightFormat,
     ) -> Result<Self> {
         let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
-        let q = |l: Linear| l.into_format(weights);
-        let embed_tokens =
-            Matrix::Dense(vb.pp("embed_tokens").get((cfg.vocab_size, hs), "weight")?)
-                .into_format(weights)?;
+        let embed_tokens = Matrix::Dense(get_weight(
+            &vb.pp("embed_tokens"),
+            (cfg.vocab_size, hs),
+            weights,
+        )?)
+        .into_format(weights)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
             let l = vb.pp("layers").pp(i);
@@ -288,7 +293,7 @@ impl TextModel {
                     cfg.rms_norm_eps,
                 )?,
                 self_attn: Attention {
-                    qkv: q(Linear::load_fused(
+                    qkv: Linear::load_fused_as(
                         &[
                             (a.pp("q_proj"), cfg.num_attention_heads * hd),
                             (a.pp("k_proj"), cfg.num_key_value_heads * hd),
@@ -296,32 +301,36 @@ impl TextModel {
                         ],
                         hs,
                         true,
-                    )?)?,
-                    o_proj: q(Linear::load(
+                        weights,
+                    )?,
+                    o_proj: Linear::load_as(
                         &a.pp("o_proj"),
                         cfg.num_attention_heads * hd,
                         hs,
                         false,
-                    )?)?,
+                        weights,
+                    )?,
                     heads: cfg.num_attention_heads,
                     kv_heads: cfg.num_key_value_heads,
                     head_dim: hd,
                 },
                 mlp: Mlp {
-                    gate_up: q(Linear::load_fused(
+                    gate_up: Linear::load_fused_as(
                         &[
                             (m.pp("gate_proj"), cfg.intermediate_size),
                             (m.pp("up_proj"), cfg.intermediate_size),
                         ],
                         hs,
                         false,
-                    )?)?,
-                    down_proj: q(Linear::load(
+                        weights,
+                    )?,
+                    down_proj: Linear::load_as(
                         &m.pp("down_proj"),
                         cfg.intermediate_size,
                         hs,
                         false,
-                    )?)?,
+                        weights,
+                    )?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
                 },
@@ -330,7 +339,8 @@ impl TextModel {
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
             Some(h) => (
-                Matrix::Dense(h.get((cfg.vocab_size, hs), "weight")?).into_format(weights)?,
+                Matrix::Dense(get_weight(&h, (cfg.vocab_size, hs), weights)?)
+                    .into_format(weights)?,
                 false,
             ),
             None => (embed_tokens.clone(), true),

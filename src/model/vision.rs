@@ -9,7 +9,7 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::VisionConfig;
-use super::nn::{Gelu, Linear, RmsNorm, activation, sdpa_bidirectional};
+use super::nn::{Gelu, Linear, RmsNorm, WeightFormat, activation, sdpa_bidirectional};
 
 /// Applies rotate-half rotary embeddings in f32 to `x` of shape `[b, heads, len, head_dim]`.
 pub(crate) fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
@@ -209,6 +209,17 @@ impl VisionAttention {
 
 impl VisionModel {
     pub fn load(vb: VarBuilder, cfg: &VisionConfig) -> Result<Self> {
+        Self::load_with(vb, cfg, WeightFormat::Dense)
+    }
+
+    /// [`Self::load`] with the blocks' and merger's linears in `weights` where that applies to
+    /// the vision tower: bf16 (held as stored, computed in f32). Int8 is a decode format and
+    /// leaves the tower dense, as are the patch embedding and the norms.
+    pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, weights: WeightFormat) -> Result<Self> {
+        let f = match weights {
+            WeightFormat::Bf16 => WeightFormat::Bf16,
+            WeightFormat::Dense | WeightFormat::Int8 => WeightFormat::Dense,
+        };
         let hs = cfg.hidden_size;
         let pd = cfg.patch_dim();
         let pw = vb.pp("patch_embed").pp("proj");
@@ -233,21 +244,28 @@ impl VisionModel {
                 norm1: RmsNorm::load(&b.pp("norm1"), hs, 1e-6)?,
                 norm2: RmsNorm::load(&b.pp("norm2"), hs, 1e-6)?,
                 attn: VisionAttention {
-                    qkv: Linear::load(&a.pp("qkv"), hs, 3 * hs, true)?,
-                    proj: Linear::load(&a.pp("proj"), hs, hs, true)?,
+                    qkv: Linear::load_as(&a.pp("qkv"), hs, 3 * hs, true, f)?,
+                    proj: Linear::load_as(&a.pp("proj"), hs, hs, true, f)?,
                     num_heads: cfg.num_heads,
                     head_dim: cfg.head_dim(),
                 },
                 mlp: VisionMlp {
-                    gate_up: Linear::load_fused(
+                    gate_up: Linear::load_fused_as(
                         &[
                             (m.pp("gate_proj"), cfg.intermediate_size),
                             (m.pp("up_proj"), cfg.intermediate_size),
                         ],
                         hs,
                         true,
+                        f,
                     )?,
-                    down_proj: Linear::load(&m.pp("down_proj"), cfg.intermediate_size, hs, true)?,
+                    down_proj: Linear::load_as(
+                        &m.pp("down_proj"),
+                        cfg.intermediate_size,
+                        hs,
+                        true,
+                        f,
+                    )?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
                 },
@@ -257,8 +275,8 @@ impl VisionModel {
         let mg = vb.pp("merger");
         let merger = Merger {
             ln_q: RmsNorm::load(&mg.pp("ln_q"), hs, 1e-6)?,
-            fc1: Linear::load(&mg.pp("mlp").pp(0), hs * unit, hs * unit, true)?,
-            fc2: Linear::load(&mg.pp("mlp").pp(2), hs * unit, cfg.out_hidden_size, true)?,
+            fc1: Linear::load_as(&mg.pp("mlp").pp(0), hs * unit, hs * unit, true, f)?,
+            fc2: Linear::load_as(&mg.pp("mlp").pp(2), hs * unit, cfg.out_hidden_size, true, f)?,
             unit,
         };
         // Qwen2_5_VisionRotaryEmbedding(head_dim / 2): inv_freq_i = 10000^(-2i / dim), in f32.

@@ -24,10 +24,12 @@ pub struct GenerateArgs {
     /// Print one JSON object (token_ids, text, prompt_token_ids, first_logits, timings).
     #[arg(long)]
     pub json: bool,
-    /// Weight dtype: f32, bf16 or f16.
+    /// Activation and dense-weight dtype: f32, or bf16 / f16 on a GPU (refused on the CPU,
+    /// where candle's half-precision ops are slow; see --weights bf16).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
-    /// Language-model weights: dense (as --dtype) or int8 (quantized at load; CPU, f32).
+    /// Weights: dense (as --dtype), int8 (language model quantized at load) or bf16 (held as
+    /// stored, f32 arithmetic); int8 and bf16 need the CPU and --dtype f32.
     #[arg(long, value_enum, default_value = "dense")]
     pub weights: super::WeightFormat,
     /// Device: cpu, or cuda / cuda:N with the `cuda` feature.
@@ -69,6 +71,7 @@ pub fn generation_json(g: &Generation) -> serde_json::Value {
 pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
     let dtype = parse_dtype(&args.dtype)?;
     let device = parse_device(&args.device)?;
+    super::check_cli_dtype(dtype, &device)?;
     let model = Qwen25VL::load_with(&args.model, dtype, &device, args.weights)
         .with_context(|| format!("loading the model from {}", args.model.display()))?;
     let image = image::open(&args.image)

@@ -54,6 +54,25 @@ pub fn parse_dtype(s: &str) -> Result<DType> {
     }
 }
 
+/// Refuses, for the command line, half-precision activations on the CPU: candle's CPU bf16 /
+/// f16 ops run 5-15x slower than f32 (issue 16: 7.3 s vs 0.48 s per decode token at 3B), so
+/// nobody would serve that way; `--weights bf16` gives bf16 memory with f32 arithmetic. The
+/// library still loads them (the parity tests check their numerics, as a GPU computes them).
+pub fn check_cli_dtype(dtype: DType, device: &Device) -> Result<()> {
+    if device.is_cpu() && dtype != DType::F32 {
+        return Err(Error::config(
+            "dtype",
+            format!(
+                "--dtype {} on the CPU runs candle's generic half-precision ops, 5-15x slower \
+                 than f32; use --dtype f32 with --weights bf16 (the checkpoint's bf16 weights \
+                 held as they are, f32 arithmetic) or --weights int8, or --dtype bf16 on a GPU",
+                dtype.as_str()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Parses a device name: `cpu`, `cuda` / `cuda:N` (with the `cuda` feature).
 pub fn parse_device(s: &str) -> Result<Device> {
     let s = s.to_ascii_lowercase();
@@ -132,18 +151,23 @@ impl Qwen25VL {
     }
 
     /// [`Self::load`] with the language model's linears, LM head and token embedding held in
-    /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint and needs
-    /// `device` cpu and `dtype` f32.
+    /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint, bf16 keeps
+    /// the checkpoint's bf16 values (the vision tower's linears too); both need `device` cpu
+    /// and `dtype` f32 (the activations' dtype).
     pub fn load_with(
         dir: &Path,
         dtype: DType,
         device: &Device,
         weights: WeightFormat,
     ) -> Result<Self> {
-        if weights == WeightFormat::Int8 && (!device.is_cpu() || dtype != DType::F32) {
+        if weights != WeightFormat::Dense && (!device.is_cpu() || dtype != DType::F32) {
             return Err(Error::config(
                 "weights",
-                "int8 weights need --device cpu and --dtype f32",
+                format!(
+                    "{} weights need --device cpu and --dtype f32 (f32 arithmetic on the CPU \
+                     kernels; on a GPU use --weights dense with --dtype bf16)",
+                    weights.name()
+                ),
             ));
         }
         let config = Config::from_file(&dir.join("config.json"))?;
@@ -377,5 +401,22 @@ impl Qwen25VL {
         self.generate_prepared_batch(&[prepared], opts, vec![logits_processor])?
             .pop()
             .ok_or_else(|| Error::Planner("model: a batch of one generated nothing".into()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_precision_on_the_cpu_is_refused_with_the_alternative() {
+        assert!(check_cli_dtype(DType::F32, &Device::Cpu).is_ok());
+        for d in [DType::BF16, DType::F16] {
+            let msg = check_cli_dtype(d, &Device::Cpu).unwrap_err().to_string();
+            assert!(
+                msg.contains("dtype") && msg.contains("--weights bf16"),
+                "{msg}"
+            );
+        }
     }
 }
