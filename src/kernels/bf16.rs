@@ -46,17 +46,37 @@ impl Bf16Matrix {
         Bf16Matrix { n, k, data }
     }
 
+    /// A copy of row-major bf16 values (in parallel).
+    pub fn copy_of(src: &[bf16], n: usize, k: usize) -> Self {
+        assert_eq!(src.len(), n * k, "weight of {n} x {k}");
+        let data = super::par_filled(n * k, |start, out| {
+            for (o, &v) in out.iter_mut().zip(&src[start..]) {
+                o.write(v);
+            }
+        });
+        Bf16Matrix { n, k, data }
+    }
+
+    /// The rows of `parts` (all `k` wide) stacked in order, as one matrix.
+    pub fn concat(parts: Vec<Bf16Matrix>) -> Self {
+        let k = parts.first().map_or(0, |p| p.k);
+        assert!(parts.iter().all(|p| p.k == k), "parts of different widths");
+        let n = parts.iter().map(|p| p.n).sum();
+        let mut data = Vec::with_capacity(n * k);
+        for p in parts {
+            data.extend_from_slice(&p.data);
+        }
+        Bf16Matrix { n, k, data }
+    }
+
     /// Rounds a row-major f32 matrix to bf16 (round to nearest even).
     pub fn from_f32(w: &[f32], n: usize, k: usize) -> Self {
         assert_eq!(w.len(), n * k, "weight of {n} x {k}");
-        let mut data = vec![bf16::ZERO; n * k];
-        data.par_chunks_mut(1 << 16)
-            .zip(w.par_chunks(1 << 16))
-            .for_each(|(d, s)| {
-                for (o, &v) in d.iter_mut().zip(s) {
-                    *o = bf16::from_f32(v);
-                }
-            });
+        let data = super::par_filled(n * k, |start, out| {
+            for (o, &v) in out.iter_mut().zip(&w[start..]) {
+                o.write(bf16::from_f32(v));
+            }
+        });
         Bf16Matrix { n, k, data }
     }
 
@@ -385,6 +405,18 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn concat_stacks_rows() {
+        let (a, b) = (data(3 * 10, 1), data(2 * 10, 2));
+        let c = Bf16Matrix::concat(vec![
+            Bf16Matrix::from_f32(&a, 3, 10),
+            Bf16Matrix::from_f32(&b, 2, 10),
+        ]);
+        let whole = Bf16Matrix::from_f32(&[a, b].concat(), 5, 10);
+        assert_eq!(c.dims(), (5, 10));
+        assert_eq!(c.data, whole.data);
     }
 
     #[test]

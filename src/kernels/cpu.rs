@@ -549,6 +549,24 @@ fn all_cpu_f32(ts: &[&Tensor]) -> bool {
         .all(|t| cpu_kernels_apply(t.device().location(), t.dtype()))
 }
 
+/// The data of a contiguous CPU tensor of element type `T` (`None`: another dtype, device or
+/// layout), borrowed: no copy.
+pub(crate) fn cpu_slice<T: candle_core::WithDType, R>(
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> R,
+) -> Option<R> {
+    if !t.is_contiguous() || t.dtype() != T::DTYPE {
+        return None;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        return None;
+    };
+    let data = cpu.as_slice::<T>().ok()?;
+    let start = layout.start_offset();
+    Some(f(data.get(start..start + t.elem_count())?))
+}
+
 /// The f32 data of a contiguous CPU tensor.
 pub(crate) fn cpu_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
     if !t.is_contiguous() {

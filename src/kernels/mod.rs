@@ -20,3 +20,38 @@ pub mod cpu;
 pub mod pca;
 pub mod q8;
 pub mod ragged;
+
+/// A `Vec` of `n` values written in parallel by `fill(start, chunk)` (each chunk of up to
+/// 64 Ki values once, `start` its first index), without zeroing it first; a large one is
+/// asked for transparent huge pages. Loading a multi-GB checkpoint spent ~15 % of its time
+/// zeroing buffers it then overwrote, and as much again in 4 KiB page faults.
+pub(crate) fn par_filled<T: Send + Copy>(
+    n: usize,
+    fill: impl Fn(usize, &mut [std::mem::MaybeUninit<T>]) + Sync,
+) -> Vec<T> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    let bytes = n * std::mem::size_of::<T>();
+    #[cfg(target_os = "linux")]
+    if bytes >= 4 << 20 {
+        // SAFETY: advice on memory this Vec owns (its whole capacity); MADV_HUGEPAGE changes
+        // no contents, and failure (e.g. THP off) is harmless.
+        unsafe {
+            let p = v.as_mut_ptr() as usize;
+            let start = p.div_ceil(4096) * 4096;
+            let end = (p + bytes) / 4096 * 4096;
+            if end > start {
+                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(i, c)| fill(i * CHUNK, c));
+    // SAFETY: the loop above wrote every one of the first `n` values (`fill` must initialise
+    // its whole chunk; callers below write each element exactly once).
+    unsafe { v.set_len(n) };
+    v
+}

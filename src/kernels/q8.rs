@@ -120,6 +120,27 @@ impl Q8Matrix {
         }
     }
 
+    /// The rows of `parts` (all `k` wide) stacked in order, as one matrix: the same blocks as
+    /// quantizing the stacked f32 rows (each row is quantized on its own).
+    pub fn concat(parts: Vec<Q8Matrix>) -> Self {
+        let (k, kp) = parts.first().map_or((0, 0), |p| (p.k, p.kp));
+        assert!(parts.iter().all(|p| p.k == k), "parts of different widths");
+        let n = parts.iter().map(|p| p.n).sum();
+        let mut qs = Vec::with_capacity(n * kp / CHUNK);
+        let mut scales = Vec::with_capacity(n * kp / QK);
+        for p in parts {
+            qs.extend_from_slice(&p.qs);
+            scales.extend_from_slice(&p.scales);
+        }
+        Q8Matrix {
+            n,
+            k,
+            kp,
+            qs,
+            scales,
+        }
+    }
+
     /// The int8 values, `[n][kp]`.
     fn int8(&self) -> &[i8] {
         // SAFETY: `Q64` is `repr(C)` over `[i8; 64]` (size 64, no padding), so its slice is
@@ -778,6 +799,20 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn concat_is_quantizing_the_stacked_rows() {
+        let k = 100;
+        let (a, b) = (rand_vec(3 * k, 1, 1.0), rand_vec(2 * k, 2, 1.0));
+        let c = Q8Matrix::concat(vec![
+            Q8Matrix::quantize(&a, 3, k),
+            Q8Matrix::quantize(&b, 2, k),
+        ]);
+        let whole = Q8Matrix::quantize(&[a, b].concat(), 5, k);
+        assert_eq!(c.dims(), whole.dims());
+        assert_eq!(c.scales, whole.scales);
+        assert_eq!(c.int8(), whole.int8());
     }
 
     #[test]

@@ -68,6 +68,12 @@ impl Qwen25VLModel {
         })
     }
 
+    /// Bytes of every weight matrix held (vision tower and language model): what the process
+    /// must keep resident, norms and biases aside.
+    pub fn weight_bytes(&self) -> usize {
+        self.visual.weight_bytes() + self.language_model.weight_bytes()
+    }
+
     pub fn config(&self) -> &Config {
         &self.config
     }

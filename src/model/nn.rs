@@ -60,11 +60,16 @@ impl Matrix {
                     candle_core::bail!("bf16 weights need tensors on the CPU");
                 }
                 let (n, k) = w.dims2()?;
-                let flat = w.contiguous()?.flatten_all()?;
-                drop(w);
-                let m = match flat.dtype() {
-                    DType::BF16 => Bf16Matrix::from_bf16(flat.to_vec1::<half::bf16>()?, n, k),
-                    _ => Bf16Matrix::from_f32(&flat.to_dtype(DType::F32)?.to_vec1::<f32>()?, n, k),
+                let w = w.contiguous()?;
+                use crate::kernels::cpu::cpu_slice;
+                let m = match w.dtype() {
+                    DType::BF16 => cpu_slice(&w, |d: &[half::bf16]| Bf16Matrix::copy_of(d, n, k)),
+                    _ => cpu_slice(&w.to_dtype(DType::F32)?, |d: &[f32]| {
+                        Bf16Matrix::from_f32(d, n, k)
+                    }),
+                };
+                let Some(m) = m else {
+                    candle_core::bail!("bf16 weights need a host tensor");
                 };
                 Ok(Matrix::Bf16(Arc::new(m)))
             }
@@ -73,11 +78,35 @@ impl Matrix {
                     candle_core::bail!("int8 weights need f32 tensors on the CPU");
                 }
                 let (n, k) = w.dims2()?;
-                let data = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                drop(w);
-                Ok(Matrix::Q8(Arc::new(Q8Matrix::quantize(&data, n, k))))
+                let w = w.contiguous()?;
+                // Quantized from the tensor's own storage: no f32 copy.
+                let q = crate::kernels::cpu::cpu_slice(&w, |d: &[f32]| Q8Matrix::quantize(d, n, k));
+                let Some(q) = q else {
+                    candle_core::bail!("int8 weights need a host tensor");
+                };
+                Ok(Matrix::Q8(Arc::new(q)))
             }
             (m, _) => Ok(m),
+        }
+    }
+
+    /// The rows of `parts` stacked in order (all in one format, `cols` wide).
+    pub fn concat(parts: Vec<Matrix>) -> Result<Self> {
+        let mut dense = Vec::new();
+        let mut q8 = Vec::new();
+        let mut b16 = Vec::new();
+        for p in parts {
+            match p {
+                Matrix::Dense(t) => dense.push(t),
+                Matrix::Q8(q) => q8.push(Arc::try_unwrap(q).map_err(|_| shared())?),
+                Matrix::Bf16(b) => b16.push(Arc::try_unwrap(b).map_err(|_| shared())?),
+            }
+        }
+        match (dense.is_empty(), q8.is_empty(), b16.is_empty()) {
+            (false, true, true) => Ok(Matrix::Dense(Tensor::cat(&dense, 0)?)),
+            (true, false, true) => Ok(Matrix::Q8(Arc::new(Q8Matrix::concat(q8)))),
+            (true, true, false) => Ok(Matrix::Bf16(Arc::new(Bf16Matrix::concat(b16)))),
+            _ => candle_core::bail!("matrices of different formats cannot be stacked"),
         }
     }
 
@@ -107,6 +136,10 @@ impl Matrix {
             Matrix::Bf16(b) => host_rows(b.dims(), ids, device, |j, out| b.dequantize_rows(j, out)),
         }
     }
+}
+
+fn shared() -> candle_core::Error {
+    candle_core::Error::Msg("a shared matrix cannot be stacked".into())
 }
 
 /// Rows `ids` of an `(n, k)` host matrix whose row `j` `row` writes as f32.
@@ -309,7 +342,9 @@ impl Linear {
         let mut ws = Vec::with_capacity(parts.len());
         let mut bs = Vec::with_capacity(parts.len());
         for (vb, out) in parts {
-            ws.push(get_weight(vb, (*out, in_dim), format)?);
+            // Host formats convert each part as it is read (its dense copy dropped at once)
+            // and stack the converted rows: no dense copy of the whole fused matrix.
+            ws.push(Matrix::Dense(get_weight(vb, (*out, in_dim), format)?).into_format(format)?);
             if bias {
                 bs.push(vb.get(*out, "bias")?);
             }
@@ -317,14 +352,20 @@ impl Linear {
         let weight = if ws.len() == 1 {
             ws.pop().expect("one part")
         } else {
-            Tensor::cat(&ws, 0)?
+            Matrix::concat(ws)?
         };
         let bias = match bs.len() {
             0 => None,
             1 => bs.pop(),
             _ => Some(Tensor::cat(&bs, 0)?),
         };
-        Linear::new(weight, bias).into_format(format)
+        Linear {
+            weight,
+            bias,
+            bias_f32: None,
+            amx: Arc::default(),
+        }
+        .into_format(format)
     }
 
     pub fn out_dim(&self) -> usize {

@@ -381,6 +381,17 @@ impl TextModel {
         self.weights
     }
 
+    /// Bytes of all weight matrices held: the decode step's plus the embedding when it is not
+    /// the (tied) head.
+    pub fn weight_bytes(&self) -> usize {
+        let embed = if self.tied {
+            0
+        } else {
+            self.embed_tokens.bytes()
+        };
+        self.decode_weight_bytes() + embed
+    }
+
     /// Bytes of weights one decode step reads: every decoder linear and the LM head (norms,
     /// biases and the one embedding row are left out).
     pub fn decode_weight_bytes(&self) -> usize {

@@ -208,6 +208,21 @@ impl VisionAttention {
 }
 
 impl VisionModel {
+    /// Bytes of the tower's weight matrices (linears and the patch embedding; norms and biases
+    /// left out).
+    pub fn weight_bytes(&self) -> usize {
+        let lin = |l: &Linear| l.weight().bytes();
+        let blocks: usize = self
+            .blocks
+            .iter()
+            .map(|b| {
+                lin(&b.attn.qkv) + lin(&b.attn.proj) + lin(&b.mlp.gate_up) + lin(&b.mlp.down_proj)
+            })
+            .sum();
+        let patch = self.patch_embed.elem_count() * self.patch_embed.dtype().size_in_bytes();
+        blocks + lin(&self.merger.fc1) + lin(&self.merger.fc2) + patch
+    }
+
     pub fn load(vb: VarBuilder, cfg: &VisionConfig) -> Result<Self> {
         Self::load_with(vb, cfg, WeightFormat::Dense)
     }

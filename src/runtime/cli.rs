@@ -72,8 +72,10 @@ pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
     let dtype = parse_dtype(&args.dtype)?;
     let device = parse_device(&args.device)?;
     super::check_cli_dtype(dtype, &device)?;
+    let t_load = std::time::Instant::now();
     let model = Qwen25VL::load_with(&args.model, dtype, &device, args.weights)
         .with_context(|| format!("loading the model from {}", args.model.display()))?;
+    let load_s = t_load.elapsed().as_secs_f64();
     let image = image::open(&args.image)
         .with_context(|| format!("reading {}", args.image.display()))?
         .to_rgb8();
@@ -101,7 +103,8 @@ pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
     } else {
         println!("{}", g.text);
         eprintln!(
-            "{} prompt tokens, {} generated; vision {:.1} ms, prefill {:.1} ms, decode {:.1} ms",
+            "loaded in {load_s:.1} s; {} prompt tokens, {} generated; vision {:.1} ms, prefill \
+             {:.1} ms, decode {:.1} ms",
             g.prompt_token_ids.len(),
             g.token_ids.len(),
             g.timings.vision_ms,

@@ -114,17 +114,17 @@ pub fn detect_prefixes(names: &HashSet<String>) -> Result<TensorPrefixes> {
 
 /// Memory-maps the checkpoint's safetensors and returns the var builder (tensors converted to
 /// `dtype` on `device` as they are read) and the set of tensor names.
-#[allow(unsafe_code)]
 pub fn mmap_var_builder(
     dir: &Path,
     dtype: DType,
     device: &Device,
 ) -> Result<(VarBuilder<'static>, HashSet<String>)> {
     let files = safetensors_files(dir)?;
-    // SAFETY: the files are memory-mapped read-only; they must not change while the model lives.
-    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files) }
+    // SAFETY: the files are memory-mapped read-only; they must not change while the model loads.
+    #[allow(unsafe_code)]
+    let st = unsafe { super::mmap::MmapWeights::open(&files) }
         .map_err(load_err(dir.display().to_string()))?;
-    let names: HashSet<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+    let names: HashSet<String> = st.names().cloned().collect();
     let vb = VarBuilder::from_backend(Box::new(st), dtype, device.clone());
     Ok((vb, names))
 }

@@ -15,13 +15,15 @@
 //! Errors: an unusable checkpoint, config, tokenizer or chat template is [`Error::Config`];
 //! a failure while running the network is [`Error::Planner`]. Neither is the client's fault.
 
-#![deny(unsafe_code)] // but for the checkpoint's memory map (`loader::mmap_var_builder`)
+#![deny(unsafe_code)] // but for the checkpoint's memory map (`mmap`)
 
 pub mod cli;
 pub mod decode;
 mod generate;
 pub mod generation;
 pub mod loader;
+#[allow(unsafe_code)]
+pub mod mmap;
 pub mod processor;
 #[doc(hidden)]
 pub mod testing;

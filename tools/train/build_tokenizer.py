@@ -110,7 +110,11 @@ def corpus(templates):
     return out
 
 
-def build(out: Path, templates) -> dict:
+def build(out: Path, templates, vocab_size: int = VOCAB, special_base: int = SPECIAL_BASE) -> dict:
+    """Writes the tokenizer (and `<out>.ids.json`). `vocab_size` / `special_base` default to the
+    embedded model's 1024 / 990; Qwen2.5's are 151936 / 151643 (the paper-scale bench's)."""
+    specials = [(t, special_base + i) for i, t in enumerate(SPECIAL_NAMES)]
+    ids_of = {t: i for t, i in specials}
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer = pre_tokenizers.Sequence(
         [
@@ -120,7 +124,7 @@ def build(out: Path, templates) -> dict:
     )
     tok.decoder = decoders.ByteLevel()
     trainer = trainers.BpeTrainer(
-        vocab_size=SPECIAL_BASE,
+        vocab_size=min(special_base, 4096),
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
         special_tokens=[],
@@ -128,14 +132,14 @@ def build(out: Path, templates) -> dict:
     tok.train_from_iterator(corpus(templates), trainer=trainer)
     data = json.loads(tok.to_str())
     vocab = data["model"]["vocab"]
-    assert max(vocab.values()) < SPECIAL_BASE, max(vocab.values())
-    for text, i in SPECIALS:
+    assert max(vocab.values()) < special_base, max(vocab.values())
+    for text, i in specials:
         vocab[text] = i
     used = set(vocab.values())
-    for i in range(VOCAB):
+    for i in range(vocab_size):
         if i not in used:
             vocab[f"~t{i}~"] = i
-    assert sorted(vocab.values()) == list(range(VOCAB))
+    assert sorted(vocab.values()) == list(range(vocab_size))
     data["added_tokens"] = [
         {
             "id": i,
@@ -146,13 +150,13 @@ def build(out: Path, templates) -> dict:
             "normalized": False,
             "special": True,
         }
-        for text, i in SPECIALS
+        for text, i in specials
     ]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(data, ensure_ascii=False))
 
     check = Tokenizer.from_file(str(out))
-    for text, i in SPECIALS:
+    for text, i in specials:
         assert check.token_to_id(text) == i, text
     # One token per digit and per punctuation character; exact round trip.
     s = "[(12.34,-0.50),(0.00,3.75)]"
@@ -163,18 +167,18 @@ def build(out: Path, templates) -> dict:
         p = t.format(speed="12.3", vx="12.3", vy="0.0", accel="-1.5", yaw_rate="0.05", command="turn left")
         assert check.decode(check.encode(p).ids) == p, p
     ids = {
-        "vocab_size": VOCAB,
-        "pad_token_id": IDS["<|endoftext|>"],
-        "bos_token_id": IDS["<|endoftext|>"],
-        "eos_token_id": IDS["<|im_end|>"],
-        "eos_token_ids": [IDS["<|im_end|>"], IDS["<|endoftext|>"]],
-        "im_start_token_id": IDS["<|im_start|>"],
-        "vision_start_token_id": IDS["<|vision_start|>"],
-        "vision_end_token_id": IDS["<|vision_end|>"],
-        "vision_token_id": IDS["<|vision_pad|>"],
-        "image_token_id": IDS["<|image_pad|>"],
-        "video_token_id": IDS["<|video_pad|>"],
-        "special_tokens": [t for t, _ in SPECIALS],
+        "vocab_size": vocab_size,
+        "pad_token_id": ids_of["<|endoftext|>"],
+        "bos_token_id": ids_of["<|endoftext|>"],
+        "eos_token_id": ids_of["<|im_end|>"],
+        "eos_token_ids": [ids_of["<|im_end|>"], ids_of["<|endoftext|>"]],
+        "im_start_token_id": ids_of["<|im_start|>"],
+        "vision_start_token_id": ids_of["<|vision_start|>"],
+        "vision_end_token_id": ids_of["<|vision_end|>"],
+        "vision_token_id": ids_of["<|vision_pad|>"],
+        "image_token_id": ids_of["<|image_pad|>"],
+        "video_token_id": ids_of["<|video_pad|>"],
+        "special_tokens": [t for t, _ in specials],
     }
     Path(str(out) + ".ids.json").write_text(json.dumps(ids, indent=2) + "\n")
     return ids
@@ -185,13 +189,16 @@ def main() -> None:
     ap.add_argument("--out", default="tools/train/tokenizer.json")
     ap.add_argument("--bevvlm-json", help="also cover this bevvlm.json's prompt_template")
     ap.add_argument("--corpus", nargs="*", default=[], help="extra text files (one template per line)")
+    ap.add_argument("--vocab-size", type=int, default=VOCAB)
+    ap.add_argument("--special-base", type=int, default=SPECIAL_BASE,
+                    help="id of <|endoftext|>, the first special token (Qwen2.5: 151643)")
     args = ap.parse_args()
     templates = [DEFAULT_PROMPT, SHORT_PROMPT] + EXTRA
     if args.bevvlm_json:
         templates.append(json.loads(Path(args.bevvlm_json).read_text())["prompt_template"])
     for f in args.corpus:
         templates += [l for l in Path(f).read_text().splitlines() if l.strip()]
-    ids = build(Path(args.out), templates)
+    ids = build(Path(args.out), templates, args.vocab_size, args.special_base)
     tok = Tokenizer.from_file(args.out)
     sample = SHORT_PROMPT.format(speed="8.4", vx="8.4", vy="0.0", accel="-0.3", yaw_rate="0.00", command="go straight")
     print(f"wrote {args.out}: vocab {ids['vocab_size']}, {len(tok.encode(sample).ids)} tokens for {sample!r}")

@@ -93,6 +93,11 @@ impl VlmPlanner {
         &self.cfg
     }
 
+    /// The loaded Qwen2.5-VL (e.g. for its weight bytes).
+    pub fn model(&self) -> &Qwen25VL {
+        &self.model
+    }
+
     /// The frozen PCA basis the model was trained with, if its directory names one.
     pub fn pca_basis_path(&self) -> Option<PathBuf> {
         self.cfg.pca_basis_path(&self.dir)
