@@ -87,6 +87,12 @@ impl Q8Matrix {
     /// Quantizes a row-major `[n, k]` f32 matrix.
     pub fn quantize(w: &[f32], n: usize, k: usize) -> Self {
         assert_eq!(w.len(), n * k, "weight of {n} x {k}");
+        Self::quantize_rows(n, k, |j, row| row.copy_from_slice(&w[j * k..(j + 1) * k]))
+    }
+
+    /// Quantizes an `[n, k]` matrix whose row `j` `row(j, out)` writes as f32 (e.g. widened
+    /// from bf16), rows in parallel.
+    pub fn quantize_rows(n: usize, k: usize, row: impl Fn(usize, &mut [f32]) + Sync) -> Self {
         let kp = k.div_ceil(CHUNK) * CHUNK;
         let nb = kp / QK;
         let mut qs = vec![Q64([0; CHUNK]); n * kp / CHUNK];
@@ -94,23 +100,27 @@ impl Q8Matrix {
         qs.par_chunks_mut(kp / CHUNK)
             .zip(scales.par_chunks_mut(nb))
             .enumerate()
-            .for_each(|(j, (qrow, srow))| {
-                let row = &w[j * k..(j + 1) * k];
-                let mut q = [0i8; QK];
-                for (c, qc) in qrow.iter_mut().enumerate() {
-                    let mut blocks = [[0i8; QK]; 2];
-                    for (h, blk) in blocks.iter_mut().enumerate() {
-                        let b0 = (c * CHUNK + h * QK).min(k);
-                        let b1 = (b0 + QK).min(k);
-                        srow[c * 2 + h] = quantize_block(&row[b0..b1], &mut q).to_bits();
-                        *blk = q;
+            .for_each_init(
+                || vec![0f32; k],
+                |buf, (j, (qrow, srow))| {
+                    row(j, buf);
+                    let row = &buf[..];
+                    let mut q = [0i8; QK];
+                    for (c, qc) in qrow.iter_mut().enumerate() {
+                        let mut blocks = [[0i8; QK]; 2];
+                        for (h, blk) in blocks.iter_mut().enumerate() {
+                            let b0 = (c * CHUNK + h * QK).min(k);
+                            let b1 = (b0 + QK).min(k);
+                            srow[c * 2 + h] = quantize_block(&row[b0..b1], &mut q).to_bits();
+                            *blk = q;
+                        }
+                        for (p, v) in qc.0.iter_mut().enumerate() {
+                            let o = orig(p);
+                            *v = blocks[o / QK][o % QK];
+                        }
                     }
-                    for (p, v) in qc.0.iter_mut().enumerate() {
-                        let o = orig(p);
-                        *v = blocks[o / QK][o % QK];
-                    }
-                }
-            });
+                },
+            );
         Q8Matrix {
             n,
             k,

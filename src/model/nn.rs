@@ -32,13 +32,32 @@ impl WeightFormat {
         }
     }
 
-    /// The dtype the weights are read from the checkpoint in (`None`: the model dtype).
-    pub fn read_dtype(self) -> Option<DType> {
-        match self {
-            WeightFormat::Bf16 => Some(DType::BF16),
+    /// The dtype the weights are read from the checkpoint in (`None`: the model dtype), given
+    /// the dtype the checkpoint stores them in: bf16 always for bf16; int8 quantizes a bf16
+    /// checkpoint's own values (an f32 one is read in f32: no rounding before quantizing).
+    pub fn read_dtype(self, stored: Option<DType>) -> Option<DType> {
+        match (self, stored) {
+            (WeightFormat::Bf16, _) => Some(DType::BF16),
+            (WeightFormat::Int8, Some(DType::BF16)) => Some(DType::BF16),
             _ => None,
         }
     }
+}
+
+/// How matrices are read and held: the format, and the dtype the checkpoint stores them in
+/// (decides what int8 quantizes from).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Load {
+    pub format: WeightFormat,
+    pub stored: Option<DType>,
+}
+
+impl Load {
+    /// Dense, as the model dtype.
+    pub const DENSE: Load = Load {
+        format: WeightFormat::Dense,
+        stored: None,
+    };
 }
 
 /// A `[rows, cols]` weight matrix: dense (model dtype, any device), int8 blocks or bf16 (CPU,
@@ -74,13 +93,25 @@ impl Matrix {
                 Ok(Matrix::Bf16(Arc::new(m)))
             }
             (Matrix::Dense(w), WeightFormat::Int8) => {
-                if !crate::kernels::cpu::cpu_kernels_apply(w.device().location(), w.dtype()) {
-                    candle_core::bail!("int8 weights need f32 tensors on the CPU");
+                if !w.device().is_cpu() {
+                    candle_core::bail!("int8 weights need tensors on the CPU");
                 }
                 let (n, k) = w.dims2()?;
                 let w = w.contiguous()?;
-                // Quantized from the tensor's own storage: no f32 copy.
-                let q = crate::kernels::cpu::cpu_slice(&w, |d: &[f32]| Q8Matrix::quantize(d, n, k));
+                // Quantized from the tensor's own storage (f32, or a bf16 checkpoint's values
+                // widened one row at a time): no f32 copy of the matrix.
+                use crate::kernels::cpu::cpu_slice;
+                let q = match w.dtype() {
+                    DType::F32 => cpu_slice(&w, |d: &[f32]| Q8Matrix::quantize(d, n, k)),
+                    DType::BF16 => cpu_slice(&w, |d: &[half::bf16]| {
+                        Q8Matrix::quantize_rows(n, k, |j, row| {
+                            for (o, v) in row.iter_mut().zip(&d[j * k..(j + 1) * k]) {
+                                *o = v.to_f32();
+                            }
+                        })
+                    }),
+                    other => candle_core::bail!("int8 weights from {other:?} tensors"),
+                };
                 let Some(q) = q else {
                     candle_core::bail!("int8 weights need a host tensor");
                 };
@@ -159,10 +190,15 @@ fn host_rows(
     Tensor::from_vec(data, (ids.len(), k), device)
 }
 
-/// `vb`'s `weight` of `shape`, read in the dtype `format` holds it in (bf16: as stored, no f32
-/// copy on the way), else in the model dtype.
-pub fn get_weight(vb: &VarBuilder, shape: (usize, usize), format: WeightFormat) -> Result<Tensor> {
-    match format.read_dtype() {
+/// `vb`'s `weight` of `shape`, read in the dtype `format` wants from a checkpoint storing
+/// `stored` (bf16: as stored, no f32 copy on the way), else in the model dtype.
+pub fn get_weight(
+    vb: &VarBuilder,
+    shape: (usize, usize),
+    format: WeightFormat,
+    stored: Option<DType>,
+) -> Result<Tensor> {
+    match format.read_dtype(stored) {
         Some(d) if d != vb.dtype() => vb.clone().set_dtype(d).get(shape, "weight"),
         _ => vb.get(shape, "weight"),
     }
@@ -311,7 +347,7 @@ impl Linear {
     }
 
     pub fn load(vb: &VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
-        Self::load_as(vb, in_dim, out_dim, bias, WeightFormat::Dense)
+        Self::load_as(vb, in_dim, out_dim, bias, Load::DENSE)
     }
 
     /// [`Self::load`] with the weight in `format` (read from the checkpoint in the dtype it is
@@ -321,15 +357,15 @@ impl Linear {
         in_dim: usize,
         out_dim: usize,
         bias: bool,
-        format: WeightFormat,
+        how: Load,
     ) -> Result<Self> {
-        Self::load_fused_as(&[(vb.clone(), out_dim)], in_dim, bias, format)
+        Self::load_fused_as(&[(vb.clone(), out_dim)], in_dim, bias, how)
     }
 
     /// Several linears with the same input, stacked along the output (e.g. q/k/v, gate/up):
     /// one matmul instead of several.
     pub fn load_fused(parts: &[(VarBuilder, usize)], in_dim: usize, bias: bool) -> Result<Self> {
-        Self::load_fused_as(parts, in_dim, bias, WeightFormat::Dense)
+        Self::load_fused_as(parts, in_dim, bias, Load::DENSE)
     }
 
     /// [`Self::load_fused`] with the weight in `format`.
@@ -337,14 +373,16 @@ impl Linear {
         parts: &[(VarBuilder, usize)],
         in_dim: usize,
         bias: bool,
-        format: WeightFormat,
+        how: Load,
     ) -> Result<Self> {
+        let format = how.format;
         let mut ws = Vec::with_capacity(parts.len());
         let mut bs = Vec::with_capacity(parts.len());
         for (vb, out) in parts {
             // Host formats convert each part as it is read (its dense copy dropped at once)
             // and stack the converted rows: no dense copy of the whole fused matrix.
-            ws.push(Matrix::Dense(get_weight(vb, (*out, in_dim), format)?).into_format(format)?);
+            let w = get_weight(vb, (*out, in_dim), format, how.stored)?;
+            ws.push(Matrix::Dense(w).into_format(format)?);
             if bias {
                 bs.push(vb.get(*out, "bias")?);
             }

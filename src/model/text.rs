@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
 use super::nn::{
-    Linear, Matrix, RmsNorm, WeightFormat, activation, attend, get_weight, head_logits,
+    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, get_weight, head_logits,
 };
 use super::vision::apply_rope;
 use crate::kernels::ragged::{self, Heads, HostKv};
@@ -274,10 +274,15 @@ impl TextModel {
         weights: WeightFormat,
     ) -> Result<Self> {
         let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
+        let how = Load {
+            format: weights,
+            stored: cfg.stored_dtype,
+        };
         let embed_tokens = Matrix::Dense(get_weight(
             &vb.pp("embed_tokens"),
             (cfg.vocab_size, hs),
             weights,
+            cfg.stored_dtype,
         )?)
         .into_format(weights)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
@@ -301,14 +306,14 @@ impl TextModel {
                         ],
                         hs,
                         true,
-                        weights,
+                        how,
                     )?,
                     o_proj: Linear::load_as(
                         &a.pp("o_proj"),
                         cfg.num_attention_heads * hd,
                         hs,
                         false,
-                        weights,
+                        how,
                     )?,
                     heads: cfg.num_attention_heads,
                     kv_heads: cfg.num_key_value_heads,
@@ -322,14 +327,14 @@ impl TextModel {
                         ],
                         hs,
                         false,
-                        weights,
+                        how,
                     )?,
                     down_proj: Linear::load_as(
                         &m.pp("down_proj"),
                         cfg.intermediate_size,
                         hs,
                         false,
-                        weights,
+                        how,
                     )?,
                     intermediate: cfg.intermediate_size,
                     act: cfg.hidden_act.clone(),
@@ -339,8 +344,13 @@ impl TextModel {
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
             Some(h) => (
-                Matrix::Dense(get_weight(&h, (cfg.vocab_size, hs), weights)?)
-                    .into_format(weights)?,
+                Matrix::Dense(get_weight(
+                    &h,
+                    (cfg.vocab_size, hs),
+                    weights,
+                    cfg.stored_dtype,
+                )?)
+                .into_format(weights)?,
                 false,
             ),
             None => (embed_tokens.clone(), true),

@@ -9,7 +9,7 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::VisionConfig;
-use super::nn::{Gelu, Linear, RmsNorm, WeightFormat, activation, sdpa_bidirectional};
+use super::nn::{Gelu, Linear, Load, RmsNorm, WeightFormat, activation, sdpa_bidirectional};
 
 /// Applies rotate-half rotary embeddings in f32 to `x` of shape `[b, heads, len, head_dim]`.
 pub(crate) fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
@@ -231,9 +231,12 @@ impl VisionModel {
     /// the vision tower: bf16 (held as stored, computed in f32). Int8 is a decode format and
     /// leaves the tower dense, as are the patch embedding and the norms.
     pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, weights: WeightFormat) -> Result<Self> {
-        let f = match weights {
-            WeightFormat::Bf16 => WeightFormat::Bf16,
-            WeightFormat::Dense | WeightFormat::Int8 => WeightFormat::Dense,
+        let f = Load {
+            format: match weights {
+                WeightFormat::Bf16 => WeightFormat::Bf16,
+                WeightFormat::Dense | WeightFormat::Int8 => WeightFormat::Dense,
+            },
+            stored: None,
         };
         let hs = cfg.hidden_size;
         let pd = cfg.patch_dim();

@@ -104,6 +104,15 @@ impl MmapWeights {
         self.index.keys()
     }
 
+    /// The dtype most of the 2-D tensors (the matrices) are stored in, by element count.
+    pub fn matrix_dtype(&self) -> Option<DType> {
+        let mut count: HashMap<DType, usize> = HashMap::new();
+        for e in self.index.values().filter(|e| e.shape.len() == 2) {
+            *count.entry(e.dtype).or_default() += e.shape.iter().product::<usize>();
+        }
+        count.into_iter().max_by_key(|&(_, n)| n).map(|(d, _)| d)
+    }
+
     /// The stored dtype of `name`.
     pub fn stored_dtype(&self, name: &str) -> Option<DType> {
         self.index.get(name).map(|e| e.dtype)
@@ -246,6 +255,8 @@ mod tests {
             }
             assert_eq!(w.stored_dtype(name), Some(t.dtype()));
         }
+        // Three 37 x 129 matrices of different dtypes: a tie, any of them.
+        assert!(w.matrix_dtype().is_some());
         assert!(w.load("missing", DType::F32, &dev).is_err());
         std::fs::remove_dir_all(&dir).ok();
     }

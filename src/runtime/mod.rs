@@ -172,7 +172,7 @@ impl Qwen25VL {
                 ),
             ));
         }
-        let config = Config::from_file(&dir.join("config.json"))?;
+        let mut config = Config::from_file(&dir.join("config.json"))?;
         let pp = dir.join("preprocessor_config.json");
         let pre = if pp.exists() {
             PreprocessorConfig::from_file(&pp)?
@@ -188,7 +188,8 @@ impl Qwen25VL {
                 "patch / merge / temporal sizes differ from config.json's vision_config",
             ));
         }
-        let (vb, names) = loader::mmap_var_builder(dir, dtype, device)?;
+        let (vb, names, stored) = loader::mmap_var_builder(dir, dtype, device)?;
+        config.text.stored_dtype = stored;
         let prefixes = loader::detect_prefixes(&names)?;
         let head = if config.text.tie_word_embeddings {
             None
