@@ -6,6 +6,7 @@
 #
 #   tools/qwen/paper_scale.sh [DIR] [ROUNDS]
 #
+# PYTHON (default .venv/bin/python, with tools/qwen/requirements.txt) runs the Python side.
 # DIR (default target/paper_3b) is written on the first run (ARCH=3b|7b, ~5 min and 7.5 /
 # 16 GB for 3b / 7b). WEIGHTS (default int8,bf16) picks the candle formats, TORCH (default
 # bf16; e.g. "bf16 f32") the PyTorch dtypes, PLANS (default 2) the plans per candle process
@@ -15,7 +16,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 DIR=${1:-target/paper_3b}
 ROUNDS=${2:-1}
-PY=${PYTHON:-/work/venv-train/bin/python}
+PY=${PYTHON:-.venv/bin/python}
 WEIGHTS=${WEIGHTS:-int8,bf16}
 TORCH=${TORCH:-bf16}
 PLANS=${PLANS:-2}
@@ -50,20 +51,19 @@ med = {i: {k: statistics.median(r[k] for r in rs) for k in keys} for i, rs in by
 base = med.get("pytorch-bf16")
 print(f"whole plan: {plan['generated_tokens']} generated tokens, prompt: {plan['prompt']!r}; "
       f"rounds: {len(by.get('pytorch-bf16', runs))}")
-print("| impl | load (s) | vision (s) | prefill (s) | decode / token (ms) | end to end (s) | peak RSS (GB) | weights (GB) |")
-print("|---|---|---|---|---|---|---|---|")
+print("| impl | load (s) | vision (s) | prefill (s) | decode / token (ms) | end to end (s) | peak RSS (GiB) | weight matrices (GiB) | peak / weights |")
+print("|---|---|---|---|---|---|---|---|---|")
 for i, m in med.items():
     def cell(k, scale=1.0, fmt="{:.1f}"):
         v = fmt.format(m[k] * scale)
-        if base and i != "pytorch-bf16" and k != "peak_rss_mb":
+        if base and i != "pytorch-bf16":
             v += f" ({m[k] / base[k]:.2f}x)"
         return v
     w = by[i][0].get("weight_bytes")
+    peak = m["peak_rss_mb"] / 1024
+    wcells = f"{w / 2**30:.2f} | {peak / (w / 2**30):.2f}x" if w else "- | -"
     print(f"| {i} | {cell('load_s')} | {cell('vision_s')} | {cell('prefill_s')} | "
-          f"{cell('decode_per_token_s', 1000, '{:.0f}')} | {cell('e2e_s')} | {m['peak_rss_mb'] / 1024:.1f} | "
-          f"{w / 1e9:.2f} |" if w else
-          f"| {i} | {cell('load_s')} | {cell('vision_s')} | {cell('prefill_s')} | "
-          f"{cell('decode_per_token_s', 1000, '{:.0f}')} | {cell('e2e_s')} | {m['peak_rss_mb'] / 1024:.1f} | - |")
+          f"{cell('decode_per_token_s', 1000, '{:.0f}')} | {cell('e2e_s')} | {peak:.1f} | {wcells} |")
 for i, rs in by.items():
     if i.startswith("candle"):
         r = rs[0]
