@@ -12,7 +12,7 @@
 //!   happened);
 //! - the decode step reads exactly half the bytes of f32.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, Sampling, WeightFormat};
@@ -23,21 +23,9 @@ const BF16_REL: f32 = 0.04;
 /// The same weights through two f32 code paths (summation order only).
 const SAME_MATH_REL: f32 = 2e-5;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen")
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-fn max_value(a: &[f32]) -> f32 {
-    a.iter().fold(0f32, |m, x| m.max(x.abs()))
-}
+#[path = "common/numerics.rs"]
+mod numerics;
+use numerics::{fixtures, max_abs, max_value};
 
 /// A copy of checkpoint `src` in `dst` whose 2-D `*.weight` tensors (the matrices
 /// `--weights bf16` holds) are rounded to bf16 and stored back as f32.

@@ -17,8 +17,6 @@
 //!   the f32 path's tokens are checked against transformers in full;
 //! - the decode weight bytes of int8 are under 30 % of f32's.
 
-use std::path::{Path, PathBuf};
-
 use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, Sampling, WeightFormat};
 use candle_core::{DType, Device};
@@ -26,21 +24,9 @@ use candle_core::{DType, Device};
 /// Int8 logit error bound, relative to the largest |reference logit| of the compared rows.
 const INT8_REL: f32 = 0.04;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen")
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-fn max_value(a: &[f32]) -> f32 {
-    a.iter().fold(0f32, |m, x| m.max(x.abs()))
-}
+#[path = "common/numerics.rs"]
+mod numerics;
+use numerics::{fixtures, max_abs, max_value};
 
 /// (index of the largest, largest - second largest).
 fn top2(l: &[f32]) -> (usize, f32) {

@@ -18,7 +18,7 @@ use half::bf16;
 use rayon::prelude::*;
 
 use super::cpu::{MAX_CHUNKED_ROWS, MAX_ROWS};
-use super::q8::{gemm_xwt, untranspose};
+use super::q8::{banded_matmul, untranspose};
 
 /// A row-major `[n, k]` weight in bf16.
 pub struct Bf16Matrix {
@@ -156,36 +156,12 @@ impl Bf16Matrix {
         untranspose(out_t, rows, n)
     }
 
-    /// The many-row product: bands of weight rows widened (in parallel) into one f32 buffer
-    /// of ~4 MiB, each band multiplied by `gemm` into its columns of the output.
+    /// The many-row product: bands of weight rows widened into f32 and multiplied with gemm
+    /// (exactly the f32 gemm of the bf16 values).
     pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        let (n, k) = (self.n, self.k);
-        assert_eq!(x.len(), rows * k, "activations of {rows} x {k}");
-        let band = ((1usize << 20) / k.max(1))
-            .clamp(16, n.max(16))
-            .div_ceil(16)
-            * 16;
-        let mut out = vec![0f32; rows * n];
-        let mut wf = vec![0f32; band.min(n) * k];
-        let threads = rayon::current_num_threads();
-        let mut j0 = 0;
-        while j0 < n {
-            let m = band.min(n - j0);
-            let buf = &mut wf[..m * k];
-            buf.par_chunks_mut(k * 16)
-                .enumerate()
-                .for_each(|(i, c)| self.dequantize_rows(j0 + i * 16, c));
-            gemm_xwt(x, rows, k, buf, m, &mut out[j0..], n, threads);
-            j0 += m;
-        }
-        if let Some(b) = bias {
-            for row in out.chunks_exact_mut(n) {
-                for (v, bb) in row.iter_mut().zip(b) {
-                    *v += bb;
-                }
-            }
-        }
-        out
+        banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
+            self.dequantize_rows(j, out)
+        })
     }
 }
 

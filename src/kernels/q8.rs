@@ -271,38 +271,52 @@ impl Q8Matrix {
         untranspose(out_t, rows, n)
     }
 
-    /// The many-row product: bands of weight rows dequantized (in parallel) into one f32
-    /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of
-    /// the output. The buffer is reused: the dense weight is never resident.
+    /// The many-row product: bands of weight rows dequantized into f32 and multiplied with
+    /// gemm ([`banded_matmul`]); the dense weight is never resident.
     pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        let (n, k) = (self.n, self.k);
-        assert_eq!(x.len(), rows * k, "activations of {rows} x {k}");
-        let band = ((1usize << 20) / k.max(1))
-            .clamp(16, n.max(16))
-            .div_ceil(16)
-            * 16;
-        let mut out = vec![0f32; rows * n];
-        let mut wf = vec![0f32; band.min(n) * k];
-        let threads = rayon::current_num_threads();
-        let mut j0 = 0;
-        while j0 < n {
-            let m = band.min(n - j0);
-            let buf = &mut wf[..m * k];
-            buf.par_chunks_mut(k * 16)
-                .enumerate()
-                .for_each(|(i, c)| self.dequantize_rows(j0 + i * 16, c));
-            gemm_xwt(x, rows, k, buf, m, &mut out[j0..], n, threads);
-            j0 += m;
-        }
-        if let Some(b) = bias {
-            for row in out.chunks_exact_mut(n) {
-                for (v, bb) in row.iter_mut().zip(b) {
-                    *v += bb;
-                }
+        banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
+            self.dequantize_rows(j, out)
+        })
+    }
+}
+
+/// `x [rows, k] W^T (+ bias)` for an `(n, k)` weight held in another format: bands of weight
+/// rows written as f32 by `rows_f32(j0, out)` (in parallel, 16 rows per task) into one reused
+/// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of the
+/// output.
+pub(super) fn banded_matmul(
+    (n, k): (usize, usize),
+    x: &[f32],
+    rows: usize,
+    bias: Option<&[f32]>,
+    rows_f32: impl Fn(usize, &mut [f32]) + Sync,
+) -> Vec<f32> {
+    assert_eq!(x.len(), rows * k, "activations of {rows} x {k}");
+    let band = ((1usize << 20) / k.max(1))
+        .clamp(16, n.max(16))
+        .div_ceil(16)
+        * 16;
+    let mut out = vec![0f32; rows * n];
+    let mut wf = vec![0f32; band.min(n) * k];
+    let threads = rayon::current_num_threads();
+    let mut j0 = 0;
+    while j0 < n {
+        let m = band.min(n - j0);
+        let buf = &mut wf[..m * k];
+        buf.par_chunks_mut(k * 16)
+            .enumerate()
+            .for_each(|(i, c)| rows_f32(j0 + i * 16, c));
+        gemm_xwt(x, rows, k, buf, m, &mut out[j0..], n, threads);
+        j0 += m;
+    }
+    if let Some(b) = bias {
+        for row in out.chunks_exact_mut(n) {
+            for (v, bb) in row.iter_mut().zip(b) {
+                *v += bb;
             }
         }
-        out
     }
+    out
 }
 
 /// `out[r][j] = x[r] . w[j]` for `x [rows, k]`, `w [m, k]` (row-major), `out` a `[rows, m]`

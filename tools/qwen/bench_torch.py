@@ -106,6 +106,62 @@ def make(out: Path) -> None:
     print(f"wrote {out}")
 
 
+def timed_generation(model, processor, text: str, img, dtype, n_new: int) -> dict:
+    """One image + chat-templated `text` through `model`, greedy, exactly `n_new` tokens (no
+    early stop), timed the way the Rust side reports its stages: vision = preprocessing + tower,
+    prefill = the prompt up to the first token, decode = the `n_new - 1` steps after it."""
+    inner = model.model
+    t0 = time.perf_counter()
+    inputs = processor(text=[text], images=[img], return_tensors="pt")
+    ids = inputs["input_ids"]
+    grid = inputs["image_grid_thw"]
+    with torch.inference_mode():
+        img_emb = inner.visual(inputs["pixel_values"].to(dtype), grid_thw=grid)
+        t1 = time.perf_counter()
+        emb = inner.get_input_embeddings()(ids)
+        mask = (ids == model.config.image_token_id).unsqueeze(-1).expand_as(emb)
+        emb = emb.masked_scatter(mask, img_emb.to(emb.dtype))
+        pos, delta = inner.get_rope_index(ids, grid, None, attention_mask=inputs["attention_mask"])
+        out = model(
+            inputs_embeds=emb,
+            position_ids=pos,
+            attention_mask=inputs["attention_mask"],
+            use_cache=True,
+            logits_to_keep=1,
+        )
+        tok = out.logits[:, -1, :].argmax(-1, keepdim=True)
+        t2 = time.perf_counter()
+        pkv = out.past_key_values
+        tokens = [int(tok)]
+        seq = ids.shape[1]
+        mask_all = inputs["attention_mask"]
+        for _ in range(n_new - 1):
+            p = torch.full((3, 1, 1), seq, dtype=torch.long) + delta.reshape(1, 1, 1)
+            mask_all = torch.cat([mask_all, torch.ones((1, 1), dtype=mask_all.dtype)], dim=1)
+            out = model(
+                input_ids=tok,
+                position_ids=p,
+                past_key_values=pkv,
+                attention_mask=mask_all,
+                cache_position=torch.tensor([seq]),
+                use_cache=True,
+            )
+            pkv = out.past_key_values
+            tok = out.logits[:, -1, :].argmax(-1, keepdim=True)
+            tokens.append(int(tok))
+            seq += 1
+        t3 = time.perf_counter()
+    return {
+        "vision_s": t1 - t0,
+        "prefill_s": t2 - t1,
+        "decode_s": t3 - t2,
+        "decode_per_token_s": (t3 - t2) / max(1, n_new - 1),
+        "e2e_s": t3 - t0,
+        "prompt_tokens": int(ids.shape[1]),
+        "tokens": tokens,
+    }
+
+
 def run(model_dir: Path, dtype_name: str, repeats: int, attn: str) -> dict:
     dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype_name]
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(
@@ -117,59 +173,9 @@ def run(model_dir: Path, dtype_name: str, repeats: int, attn: str) -> dict:
     prompt = (model_dir / "bench_prompt.txt").read_text()
     messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
     text = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-    inner = model.model
 
     def once() -> dict:
-        t0 = time.perf_counter()
-        inputs = processor(text=[text], images=[img], return_tensors="pt")
-        ids = inputs["input_ids"]
-        grid = inputs["image_grid_thw"]
-        with torch.inference_mode():
-            img_emb = inner.visual(inputs["pixel_values"].to(dtype), grid_thw=grid)
-            t1 = time.perf_counter()
-            emb = inner.get_input_embeddings()(ids)
-            mask = (ids == model.config.image_token_id).unsqueeze(-1).expand_as(emb)
-            emb = emb.masked_scatter(mask, img_emb.to(emb.dtype))
-            pos, delta = inner.get_rope_index(ids, grid, None, attention_mask=inputs["attention_mask"])
-            out = model(
-                inputs_embeds=emb,
-                position_ids=pos,
-                attention_mask=inputs["attention_mask"],
-                use_cache=True,
-                logits_to_keep=1,
-            )
-            logits = out.logits[:, -1, :]
-            tok = logits.argmax(-1, keepdim=True)
-            t2 = time.perf_counter()
-            pkv = out.past_key_values
-            tokens = [int(tok)]
-            seq = ids.shape[1]
-            mask_all = inputs["attention_mask"]
-            for _ in range(NEW_TOKENS - 1):
-                p = torch.full((3, 1, 1), seq, dtype=torch.long) + delta.reshape(1, 1, 1)
-                mask_all = torch.cat([mask_all, torch.ones((1, 1), dtype=mask_all.dtype)], dim=1)
-                out = model(
-                    input_ids=tok,
-                    position_ids=p,
-                    past_key_values=pkv,
-                    attention_mask=mask_all,
-                    cache_position=torch.tensor([seq]),
-                    use_cache=True,
-                )
-                pkv = out.past_key_values
-                tok = out.logits[:, -1, :].argmax(-1, keepdim=True)
-                tokens.append(int(tok))
-                seq += 1
-            t3 = time.perf_counter()
-        return {
-            "vision_s": t1 - t0,
-            "prefill_s": t2 - t1,
-            "decode_s": t3 - t2,
-            "decode_per_token_s": (t3 - t2) / (NEW_TOKENS - 1),
-            "e2e_s": t3 - t0,
-            "prompt_tokens": int(ids.shape[1]),
-            "tokens": tokens,
-        }
+        return timed_generation(model, processor, text, img, dtype, NEW_TOKENS)
 
     def generate_once() -> float:
         t0 = time.perf_counter()

@@ -39,6 +39,7 @@ from PIL import Image  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tools" / "train"))
+sys.path.insert(0, str(ROOT / "tools" / "qwen"))
 
 ARCH = {
     "3b": dict(
@@ -131,6 +132,7 @@ def peak_rss_mb() -> float:
 
 
 def run(model_dir: Path, plan: dict, dtype_name: str, repeats: int) -> dict:
+    from bench_torch import timed_generation
     from transformers import Qwen2_5_VLForConditionalGeneration, Qwen2_5_VLProcessor, Qwen2VLImageProcessor
 
     dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype_name]
@@ -142,40 +144,7 @@ def run(model_dir: Path, plan: dict, dtype_name: str, repeats: int) -> dict:
     n_new = int(plan["generated_tokens"])
     messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": plan["prompt"]}]}]
     text = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-    inner = model.model
-
-    def once() -> dict:
-        t0 = time.perf_counter()
-        inputs = processor(text=[text], images=[img], return_tensors="pt")
-        ids = inputs["input_ids"]
-        grid = inputs["image_grid_thw"]
-        with torch.inference_mode():
-            img_emb = inner.visual(inputs["pixel_values"].to(dtype), grid_thw=grid)
-            t1 = time.perf_counter()
-            emb = inner.get_input_embeddings()(ids)
-            mask = (ids == model.config.image_token_id).unsqueeze(-1).expand_as(emb)
-            emb = emb.masked_scatter(mask, img_emb.to(emb.dtype))
-            pos, delta = inner.get_rope_index(ids, grid, None, attention_mask=inputs["attention_mask"])
-            out = model(inputs_embeds=emb, position_ids=pos, attention_mask=inputs["attention_mask"],
-                        use_cache=True, logits_to_keep=1)
-            tok = out.logits[:, -1, :].argmax(-1, keepdim=True)
-            t2 = time.perf_counter()
-            pkv = out.past_key_values
-            seq = ids.shape[1]
-            mask_all = inputs["attention_mask"]
-            for _ in range(n_new - 1):
-                p = torch.full((3, 1, 1), seq, dtype=torch.long) + delta.reshape(1, 1, 1)
-                mask_all = torch.cat([mask_all, torch.ones((1, 1), dtype=mask_all.dtype)], dim=1)
-                out = model(input_ids=tok, position_ids=p, past_key_values=pkv, attention_mask=mask_all,
-                            cache_position=torch.tensor([seq]), use_cache=True)
-                pkv = out.past_key_values
-                tok = out.logits[:, -1, :].argmax(-1, keepdim=True)
-                seq += 1
-            t3 = time.perf_counter()
-        return {"vision_s": t1 - t0, "prefill_s": t2 - t1, "decode_per_token_s": (t3 - t2) / max(1, n_new - 1),
-                "e2e_s": t3 - t0, "prompt_tokens": int(ids.shape[1])}
-
-    runs = [once() for _ in range(max(1, repeats))]
+    runs = [timed_generation(model, processor, text, img, dtype, n_new) for _ in range(max(1, repeats))]
     return {
         "impl": f"pytorch-{dtype_name}",
         "torch": torch.__version__,
@@ -184,7 +153,7 @@ def run(model_dir: Path, plan: dict, dtype_name: str, repeats: int) -> dict:
         "generated_tokens": n_new,
         "prompt_tokens": runs[0]["prompt_tokens"],
         **{k: statistics.median(r[k] for r in runs) for k in ["vision_s", "prefill_s", "decode_per_token_s", "e2e_s"]},
-        "runs": runs,
+        "runs": [{k: v for k, v in r.items() if k != "tokens"} for r in runs],
         "peak_rss_mb": peak_rss_mb(),
     }
 
