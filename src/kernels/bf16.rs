@@ -17,8 +17,8 @@
 use half::bf16;
 use rayon::prelude::*;
 
-use super::cpu::{MAX_CHUNKED_ROWS, MAX_ROWS};
-use super::q8::{banded_matmul, untranspose};
+use super::cpu::MAX_ROWS;
+use super::q8::{HostMatrix, banded_matmul, untranspose};
 
 /// A row-major `[n, k]` weight in bf16.
 pub struct Bf16Matrix {
@@ -98,14 +98,10 @@ impl Bf16Matrix {
         }
     }
 
-    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the mat-vec kernel for up to
-    /// [`MAX_CHUNKED_ROWS`] rows (in passes of at most [`MAX_ROWS`]), widened bands and gemm
-    /// above.
+    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]` ([`HostMatrix::forward`]): the mat-vec
+    /// kernel for few rows, widened bands and gemm above.
     pub fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        if rows > MAX_CHUNKED_ROWS {
-            return self.matmul(x, rows, bias);
-        }
-        super::cpu::in_row_passes(x, rows, self.k, |xs, rr| self.matvec(xs, rr, bias))
+        HostMatrix::forward(self, x, rows, bias)
     }
 
     /// The few-row product on the best kernel this CPU has.
@@ -162,6 +158,18 @@ impl Bf16Matrix {
         banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
             self.dequantize_rows(j, out)
         })
+    }
+}
+
+impl HostMatrix for Bf16Matrix {
+    fn cols(&self) -> usize {
+        self.k
+    }
+    fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.matvec(x, rows, bias)
+    }
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.matmul(x, rows, bias)
     }
 }
 

@@ -208,15 +208,10 @@ impl Q8Matrix {
         v
     }
 
-    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the quantized-activation kernel for up to
-    /// [`super::cpu::MAX_CHUNKED_ROWS`] rows (in passes of at most [`super::cpu::MAX_ROWS`],
-    /// as the f32 mat-vec: each row's result is the same whatever the pass), dequantized bands
-    /// and gemm above.
+    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]` ([`HostMatrix::forward`]): the
+    /// quantized-activation kernel for few rows, dequantized bands and gemm above.
     pub fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        if rows > super::cpu::MAX_CHUNKED_ROWS {
-            return self.matmul(x, rows, bias);
-        }
-        super::cpu::in_row_passes(x, rows, self.k, |xs, rr| self.matvec(xs, rr, bias))
+        HostMatrix::forward(self, x, rows, bias)
     }
 
     /// The few-row product on the best kernel this CPU has.
@@ -277,6 +272,39 @@ impl Q8Matrix {
         banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
             self.dequantize_rows(j, out)
         })
+    }
+}
+
+impl HostMatrix for Q8Matrix {
+    fn cols(&self) -> usize {
+        self.k
+    }
+    fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.matvec(x, rows, bias)
+    }
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.matmul(x, rows, bias)
+    }
+}
+
+/// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
+/// one: `forward` picks between them as the f32 mat-vec does.
+pub trait HostMatrix {
+    /// `k`, the input width.
+    fn cols(&self) -> usize;
+    /// At most [`super::cpu::MAX_ROWS`] rows.
+    fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
+    /// Any number of rows (prefill).
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
+
+    /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the few-row kernel for up to
+    /// [`super::cpu::MAX_CHUNKED_ROWS`] rows (in passes of at most [`super::cpu::MAX_ROWS`]:
+    /// each row's result is the same whatever the pass), the many-row one above.
+    fn forward(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        if rows > super::cpu::MAX_CHUNKED_ROWS {
+            return self.many_rows(x, rows, bias);
+        }
+        super::cpu::in_row_passes(x, rows, self.cols(), |xs, rr| self.few_rows(xs, rr, bias))
     }
 }
 
