@@ -162,8 +162,14 @@ impl Bf16Matrix {
 }
 
 impl HostMatrix for Bf16Matrix {
-    fn cols(&self) -> usize {
-        self.k
+    fn dims(&self) -> (usize, usize) {
+        Bf16Matrix::dims(self)
+    }
+    fn bytes(&self) -> usize {
+        Bf16Matrix::bytes(self)
+    }
+    fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
+        Bf16Matrix::dequantize_rows(self, j0, out)
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)

@@ -276,8 +276,14 @@ impl Q8Matrix {
 }
 
 impl HostMatrix for Q8Matrix {
-    fn cols(&self) -> usize {
-        self.k
+    fn dims(&self) -> (usize, usize) {
+        Q8Matrix::dims(self)
+    }
+    fn bytes(&self) -> usize {
+        Q8Matrix::bytes(self)
+    }
+    fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
+        Q8Matrix::dequantize_rows(self, j0, out)
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
@@ -290,8 +296,12 @@ impl HostMatrix for Q8Matrix {
 /// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
 /// one: `forward` picks between them as the f32 mat-vec does.
 pub trait HostMatrix {
-    /// `k`, the input width.
-    fn cols(&self) -> usize;
+    /// `(n, k)`: output rows, input width.
+    fn dims(&self) -> (usize, usize);
+    /// Bytes held (and read once per decode step).
+    fn bytes(&self) -> usize;
+    /// Writes rows `j0..j0 + out.len() / k` as f32 into `out` (row-major).
+    fn dequantize_rows(&self, j0: usize, out: &mut [f32]);
     /// At most [`super::cpu::MAX_ROWS`] rows.
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
     /// Any number of rows (prefill).
@@ -304,7 +314,7 @@ pub trait HostMatrix {
         if rows > super::cpu::MAX_CHUNKED_ROWS {
             return self.many_rows(x, rows, bias);
         }
-        super::cpu::in_row_passes(x, rows, self.cols(), |xs, rr| self.few_rows(xs, rr, bias))
+        super::cpu::in_row_passes(x, rows, self.dims().1, |xs, rr| self.few_rows(xs, rr, bias))
     }
 }
 

@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 use std::sync::{Arc, OnceLock};
 
 use crate::kernels::bf16::Bf16Matrix;
-use crate::kernels::q8::Q8Matrix;
+use crate::kernels::q8::{HostMatrix, Q8Matrix};
 
 /// How the text decoder's linears, LM head and token embedding are held (`--weights`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -31,17 +31,6 @@ impl WeightFormat {
             WeightFormat::Bf16 => "bf16",
         }
     }
-
-    /// The dtype the weights are read from the checkpoint in (`None`: the model dtype), given
-    /// the dtype the checkpoint stores them in: bf16 always for bf16; int8 quantizes a bf16
-    /// checkpoint's own values (an f32 one is read in f32: no rounding before quantizing).
-    pub fn read_dtype(self, stored: Option<DType>) -> Option<DType> {
-        match (self, stored) {
-            (WeightFormat::Bf16, _) => Some(DType::BF16),
-            (WeightFormat::Int8, Some(DType::BF16)) => Some(DType::BF16),
-            _ => None,
-        }
-    }
 }
 
 /// How matrices are read and held: the format, and the dtype the checkpoint stores them in
@@ -58,6 +47,17 @@ impl Load {
         format: WeightFormat::Dense,
         stored: None,
     };
+
+    /// The dtype the matrices are read from the checkpoint in (`None`: the model dtype):
+    /// bf16 always for bf16; int8 quantizes a bf16 checkpoint's own values (an f32 one is read
+    /// in f32: no rounding before quantizing).
+    pub fn read_dtype(self) -> Option<DType> {
+        match (self.format, self.stored) {
+            (WeightFormat::Bf16, _) => Some(DType::BF16),
+            (WeightFormat::Int8, Some(DType::BF16)) => Some(DType::BF16),
+            _ => None,
+        }
+    }
 }
 
 /// A `[rows, cols]` weight matrix: dense (model dtype, any device), int8 blocks or bf16 (CPU,
@@ -141,12 +141,20 @@ impl Matrix {
         }
     }
 
+    /// The int8 / bf16 matrix behind the host kernels; `None` for a dense tensor.
+    fn host(&self) -> Option<&dyn HostMatrix> {
+        match self {
+            Matrix::Dense(_) => None,
+            Matrix::Q8(q) => Some(q.as_ref()),
+            Matrix::Bf16(b) => Some(b.as_ref()),
+        }
+    }
+
     /// `(rows, cols)`.
     pub fn dims(&self) -> (usize, usize) {
         match self {
             Matrix::Dense(w) => w.dims2().unwrap_or((0, 0)),
-            Matrix::Q8(q) => q.dims(),
-            Matrix::Bf16(b) => b.dims(),
+            m => m.host().expect("a host format").dims(),
         }
     }
 
@@ -154,8 +162,7 @@ impl Matrix {
     pub fn bytes(&self) -> usize {
         match self {
             Matrix::Dense(w) => w.elem_count() * w.dtype().size_in_bytes(),
-            Matrix::Q8(q) => q.bytes(),
-            Matrix::Bf16(b) => b.bytes(),
+            m => m.host().expect("a host format").bytes(),
         }
     }
 
@@ -163,8 +170,7 @@ impl Matrix {
     pub fn rows(&self, ids: &[u32], device: &Device) -> Result<Tensor> {
         match self {
             Matrix::Dense(w) => w.index_select(&Tensor::new(ids, device)?, 0),
-            Matrix::Q8(q) => host_rows(q.dims(), ids, device, |j, out| q.dequantize_rows(j, out)),
-            Matrix::Bf16(b) => host_rows(b.dims(), ids, device, |j, out| b.dequantize_rows(j, out)),
+            m => host_rows(m.host().expect("a host format"), ids, device),
         }
     }
 }
@@ -173,68 +179,41 @@ fn shared() -> candle_core::Error {
     candle_core::Error::Msg("a shared matrix cannot be stacked".into())
 }
 
-/// Rows `ids` of an `(n, k)` host matrix whose row `j` `row` writes as f32.
-fn host_rows(
-    (n, k): (usize, usize),
-    ids: &[u32],
-    device: &Device,
-    row: impl Fn(usize, &mut [f32]),
-) -> Result<Tensor> {
+/// Rows `ids` of a host matrix, as f32.
+fn host_rows(m: &dyn HostMatrix, ids: &[u32], device: &Device) -> Result<Tensor> {
+    let (n, k) = m.dims();
     let mut data = vec![0f32; ids.len() * k];
     for (&id, out) in ids.iter().zip(data.chunks_exact_mut(k)) {
         if id as usize >= n {
             candle_core::bail!("row {id} out of range of {n}");
         }
-        row(id as usize, out);
+        m.dequantize_rows(id as usize, out);
     }
     Tensor::from_vec(data, (ids.len(), k), device)
 }
 
-/// `vb`'s `weight` of `shape`, read in the dtype `format` wants from a checkpoint storing
-/// `stored` (bf16: as stored, no f32 copy on the way), else in the model dtype.
-pub fn get_weight(
-    vb: &VarBuilder,
-    shape: (usize, usize),
-    format: WeightFormat,
-    stored: Option<DType>,
-) -> Result<Tensor> {
-    match format.read_dtype(stored) {
+/// `vb`'s `weight` of `shape`, read in the dtype `how` wants (bf16: as stored, no f32 copy on
+/// the way), else in the model dtype.
+pub fn get_weight(vb: &VarBuilder, shape: (usize, usize), how: Load) -> Result<Tensor> {
+    match how.read_dtype() {
         Some(d) if d != vb.dtype() => vb.clone().set_dtype(d).get(shape, "weight"),
         _ => vb.get(shape, "weight"),
     }
 }
 
-/// `x [rows, k] W^T (+ bias)` on a host matrix's kernels (`forward(x, rows, bias)`, `(n, k)`
-/// its dims); `x` must be a CPU tensor.
-fn host_forward(
-    (n, k2): (usize, usize),
-    x2: &Tensor,
-    bias: Option<&[f32]>,
-    forward: impl FnOnce(&[f32], usize, Option<&[f32]>) -> Vec<f32>,
-) -> Result<Tensor> {
+/// `x2 [rows, k] W^T (+ bias)` on a host matrix's kernels; `x2` must be a CPU tensor.
+fn host_forward(m: &dyn HostMatrix, x2: &Tensor, bias: Option<&[f32]>) -> Result<Tensor> {
     let (rows, k) = x2.dims2()?;
+    let (n, k2) = m.dims();
     if k != k2 {
         candle_core::bail!("linear of {n} x {k2} applied to {rows} x {k}");
     }
     let x2 = x2.to_dtype(DType::F32)?.contiguous()?;
-    let y = crate::kernels::cpu::cpu_f32_slice(&x2, |xs| forward(xs, rows, bias));
+    let y = crate::kernels::cpu::cpu_f32_slice(&x2, |xs| m.forward(xs, rows, bias));
     let Some(y) = y else {
         candle_core::bail!("int8 / bf16 weights need activations on the CPU");
     };
     Tensor::from_vec(y, (rows, n), x2.device())
-}
-
-/// `x2 W^T (+ bias)` for the host formats; `None` for a dense matrix.
-fn host_matrix_forward(m: &Matrix, x2: &Tensor, bias: Option<&[f32]>) -> Option<Result<Tensor>> {
-    match m {
-        Matrix::Dense(_) => None,
-        Matrix::Q8(q) => Some(host_forward(q.dims(), x2, bias, |x, r, b| {
-            q.forward(x, r, b)
-        })),
-        Matrix::Bf16(w) => Some(host_forward(w.dims(), x2, bias, |x, r, b| {
-            w.forward(x, r, b)
-        })),
-    }
 }
 
 /// What the AMX path keeps per layer.
@@ -381,7 +360,7 @@ impl Linear {
         for (vb, out) in parts {
             // Host formats convert each part as it is read (its dense copy dropped at once)
             // and stack the converted rows: no dense copy of the whole fused matrix.
-            let w = get_weight(vb, (*out, in_dim), format, how.stored)?;
+            let w = get_weight(vb, (*out, in_dim), how)?;
             ws.push(Matrix::Dense(w).into_format(format)?);
             if bias {
                 bs.push(vb.get(*out, "bias")?);
@@ -423,12 +402,13 @@ impl Module for Linear {
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.out_dim());
-        let bias_f32 = self.bias_f32.as_deref().map(|b| b.as_slice());
-        if let Some(y) = host_matrix_forward(&self.weight, &x2, bias_f32) {
-            return y?.reshape(out_dims);
-        }
-        let Matrix::Dense(weight) = &self.weight else {
-            unreachable!("host formats are handled above")
+        let weight = match &self.weight {
+            Matrix::Dense(w) => w,
+            m => {
+                let h = m.host().expect("a host format");
+                let bias = self.bias_f32.as_deref().map(|b| b.as_slice());
+                return host_forward(h, &x2, bias)?.reshape(out_dims);
+            }
         };
         // Decode steps (a few rows): the mat-vec kernel. It reads the weights once for all rows
         // and computes each row as it would alone (up to f32 rounding), so a sequence's
@@ -456,7 +436,7 @@ pub fn head_logits(head: &Matrix, h2: &Tensor) -> Result<Tensor> {
             Some(l) => Ok(l),
             None => h2.matmul(&w.t()?)?.to_dtype(DType::F32),
         },
-        m => host_matrix_forward(m, h2, None).expect("a host format"),
+        m => host_forward(m.host().expect("a host format"), h2, None),
     }
 }
 

@@ -281,8 +281,7 @@ impl TextModel {
         let embed_tokens = Matrix::Dense(get_weight(
             &vb.pp("embed_tokens"),
             (cfg.vocab_size, hs),
-            weights,
-            cfg.stored_dtype,
+            how,
         )?)
         .into_format(weights)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
@@ -344,13 +343,7 @@ impl TextModel {
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
             Some(h) => (
-                Matrix::Dense(get_weight(
-                    &h,
-                    (cfg.vocab_size, hs),
-                    weights,
-                    cfg.stored_dtype,
-                )?)
-                .into_format(weights)?,
+                Matrix::Dense(get_weight(&h, (cfg.vocab_size, hs), how)?).into_format(weights)?,
                 false,
             ),
             None => (embed_tokens.clone(), true),
