@@ -119,6 +119,7 @@ fn child(dir: &Path, weights: &str, plans: usize, plan_out: Option<&Path>) -> an
             "rss_after_load_mb": rss_after_load,
             "peak_rss_mb": status_mb("VmHWM:"),
             "weight_bytes": net.weight_bytes(),
+            "mapped_weight_bytes": net.mapped_weight_bytes(),
             "vision_weight_bytes": net.visual.weight_bytes(),
             "decode_weight_bytes": net.language_model.decode_weight_bytes(),
         })

@@ -30,6 +30,12 @@ use numerics::{fixtures, max_abs, max_value};
 /// A copy of checkpoint `src` in `dst` whose 2-D `*.weight` tensors (the matrices
 /// `--weights bf16` holds) are rounded to bf16 and stored back as f32.
 fn rounded_copy(src: &Path, dst: &Path) {
+    copy_matrices(src, dst, DType::F32)
+}
+
+/// [`rounded_copy`] with the rounded matrices stored as `stored` (bf16: as Hugging Face
+/// ships a checkpoint).
+fn copy_matrices(src: &Path, dst: &Path, stored: DType) {
     std::fs::create_dir_all(dst).unwrap();
     for e in std::fs::read_dir(src).unwrap() {
         let p = e.unwrap().path();
@@ -41,10 +47,7 @@ fn rounded_copy(src: &Path, dst: &Path) {
                 .map(|(k, t)| {
                     let matrix = t.rank() == 2 && k.ends_with(".weight");
                     let t = if matrix {
-                        t.to_dtype(DType::BF16)
-                            .unwrap()
-                            .to_dtype(DType::F32)
-                            .unwrap()
+                        t.to_dtype(DType::BF16).unwrap().to_dtype(stored).unwrap()
                     } else {
                         t
                     };
@@ -169,6 +172,56 @@ fn bf16_tied_224x168_partial_windows() {
 #[test]
 fn bf16_untied_sharded_renamed_112x224() {
     check("untied_112x224");
+}
+
+/// A checkpoint that stores its matrices in bf16 (as Hugging Face ships Qwen2.5-VL):
+/// `--weights bf16` computes from the mapped file's bytes (no copy; q/k/v, which are not side
+/// by side in the file, are stacked into a copy) and `--weights int8` quantizes straight from
+/// them. Both give the same bits as the same values read from an f32 file.
+#[test]
+fn a_bf16_checkpoint_is_used_in_place() {
+    let case = "tied_112x112";
+    let dir = fixtures().join("cases").join(case);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap()).unwrap();
+    let image = image::open(dir.join("image.png")).unwrap().to_rgb8();
+    let ckpt = fixtures().join(meta["checkpoint"].as_str().unwrap());
+    let prompt = meta["prompt"].as_str().unwrap();
+    let tmp = std::env::temp_dir().join(format!("bevvlm-inplace-{}", std::process::id()));
+    let (as_bf16, as_f32) = (tmp.join("bf16"), tmp.join("f32"));
+    copy_matrices(&ckpt, &as_bf16, DType::BF16);
+    rounded_copy(&ckpt, &as_f32);
+    let load = |d: &Path, w| Qwen25VL::load_with(d, DType::F32, &Device::Cpu, w).unwrap();
+    let opts = GenerateOptions {
+        max_new_tokens: meta["max_new_tokens"].as_u64().unwrap() as usize,
+        sampling: Sampling::Greedy,
+        stop_tokens: Some(vec![]),
+        return_step_logits: true,
+        ..Default::default()
+    };
+    for w in [WeightFormat::Bf16, WeightFormat::Int8] {
+        let (mapped, read) = (load(&as_bf16, w), load(&as_f32, w));
+        let (m, r) = (mapped.network(), read.network());
+        assert_eq!(m.weight_bytes(), r.weight_bytes(), "{w:?}");
+        assert_eq!(
+            r.mapped_weight_bytes(),
+            0,
+            "{w:?}: an f32 file is converted"
+        );
+        if w == WeightFormat::Bf16 {
+            let (inp, all) = (m.mapped_weight_bytes(), m.weight_bytes());
+            assert!(inp > all / 2 && inp < all, "{inp} of {all} bytes in place");
+        } else {
+            assert_eq!(m.mapped_weight_bytes(), 0, "int8 holds its own blocks");
+        }
+        let (a, b) = (
+            mapped.generate(&image, prompt, &opts).unwrap(),
+            read.generate(&image, prompt, &opts).unwrap(),
+        );
+        assert_eq!(a.token_ids, b.token_ids, "{w:?}");
+        assert_eq!(a.step_logits, b.step_logits, "{w:?}: the same bits");
+    }
+    std::fs::remove_dir_all(&tmp).ok();
 }
 
 #[test]

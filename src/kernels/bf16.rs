@@ -13,6 +13,12 @@
 //! - many-row products (prefill, the vision tower) widen a band of weight rows into one reused
 //!   ~4 MiB f32 buffer and multiply it with `gemm`: exactly the f32 gemm of the bf16-rounded
 //!   weights, with the full f32 weight never resident.
+//!
+//! A bf16 checkpoint's matrices need not be copied at all: [`Bf16Matrix::mapped`] computes
+//! from the memory-mapped safetensors bytes themselves (row-major `[out, in]` bf16 is exactly
+//! this layout), so loading is a header parse and the weights are the page cache's pages.
+
+use std::sync::Arc;
 
 use half::bf16;
 use rayon::prelude::*;
@@ -24,7 +30,21 @@ use super::q8::{HostMatrix, banded_matmul, untranspose};
 pub struct Bf16Matrix {
     n: usize,
     k: usize,
-    data: Vec<bf16>,
+    store: Store,
+}
+
+/// Bytes that stay put while shared (a read-only file map); `Send + Sync` for the kernels.
+pub type SharedBytes = Arc<dyn AsRef<[u8]> + Send + Sync>;
+
+/// Where the values live.
+enum Store {
+    Owned(Vec<bf16>),
+    /// `n * k` little-endian bf16 values at byte `start` of `bytes` (2-byte aligned; checked
+    /// at construction).
+    Mapped {
+        bytes: SharedBytes,
+        start: usize,
+    },
 }
 
 impl std::fmt::Debug for Bf16Matrix {
@@ -43,7 +63,51 @@ impl Bf16Matrix {
     /// Takes row-major bf16 values as they are (no rounding).
     pub fn from_bf16(data: Vec<bf16>, n: usize, k: usize) -> Self {
         assert_eq!(data.len(), n * k, "weight of {n} x {k}");
-        Bf16Matrix { n, k, data }
+        Bf16Matrix {
+            n,
+            k,
+            store: Store::Owned(data),
+        }
+    }
+
+    /// The `n * k` bf16 values at byte `start` of `bytes`, used in place (no copy). `None`
+    /// where they cannot be read as `bf16` there: out of range, an odd address (safetensors
+    /// does not promise alignment), or a big-endian host.
+    pub fn mapped(bytes: SharedBytes, start: usize, n: usize, k: usize) -> Option<Self> {
+        let b: &[u8] = (*bytes).as_ref();
+        let len = n.checked_mul(k)?.checked_mul(2)?;
+        let end = start.checked_add(len)?;
+        let aligned = (b.as_ptr() as usize + start).is_multiple_of(std::mem::align_of::<bf16>());
+        if end > b.len() || !aligned {
+            return None;
+        }
+        if cfg!(target_endian = "big") {
+            return None;
+        }
+        Some(Bf16Matrix {
+            n,
+            k,
+            store: Store::Mapped { bytes, start },
+        })
+    }
+
+    /// Whether the values are read in place from shared bytes (a mapped checkpoint).
+    pub fn is_mapped(&self) -> bool {
+        matches!(self.store, Store::Mapped { .. })
+    }
+
+    /// The row-major values.
+    fn data(&self) -> &[bf16] {
+        match &self.store {
+            Store::Owned(v) => v,
+            Store::Mapped { bytes, start } => {
+                let b = &(**bytes).as_ref()[*start..*start + 2 * self.n * self.k];
+                // SAFETY: `mapped` checked range and 2-byte alignment and a little-endian
+                // host; `bf16` is a `u16` (repr(transparent)) whose every bit pattern is a
+                // value, and the bytes are immutable while `bytes` is alive.
+                unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<bf16>(), self.n * self.k) }
+            }
+        }
     }
 
     /// A copy of row-major bf16 values (in parallel).
@@ -54,19 +118,42 @@ impl Bf16Matrix {
                 o.write(v);
             }
         });
-        Bf16Matrix { n, k, data }
+        Self::from_bf16(data, n, k)
     }
 
-    /// The rows of `parts` (all `k` wide) stacked in order, as one matrix.
+    /// The rows of `parts` (all `k` wide) stacked in order, as one matrix. Mapped parts that
+    /// lie back to back in the same bytes stay in place (e.g. `gate_proj` then `up_proj`,
+    /// which safetensors' sorted names put side by side); otherwise the rows are copied.
     pub fn concat(parts: Vec<Bf16Matrix>) -> Self {
         let k = parts.first().map_or(0, |p| p.k);
         assert!(parts.iter().all(|p| p.k == k), "parts of different widths");
         let n = parts.iter().map(|p| p.n).sum();
-        let mut data = Vec::with_capacity(n * k);
-        for p in parts {
-            data.extend_from_slice(&p.data);
+        if let Some(m) = Self::adjacent(&parts, n, k) {
+            return m;
         }
-        Bf16Matrix { n, k, data }
+        let mut data = Vec::with_capacity(n * k);
+        for p in &parts {
+            data.extend_from_slice(p.data());
+        }
+        Self::from_bf16(data, n, k)
+    }
+
+    /// `parts` as one mapped matrix, if each starts where the previous one ends in the same
+    /// bytes.
+    fn adjacent(parts: &[Bf16Matrix], n: usize, k: usize) -> Option<Self> {
+        let Some(Store::Mapped { bytes, start }) = parts.first().map(|p| &p.store) else {
+            return None;
+        };
+        let mut end = *start;
+        for p in parts {
+            match &p.store {
+                Store::Mapped { bytes: b, start: s } if Arc::ptr_eq(b, bytes) && *s == end => {
+                    end += 2 * p.n * p.k;
+                }
+                _ => return None,
+            }
+        }
+        Self::mapped(bytes.clone(), *start, n, k)
     }
 
     /// Rounds a row-major f32 matrix to bf16 (round to nearest even).
@@ -77,7 +164,7 @@ impl Bf16Matrix {
                 o.write(bf16::from_f32(v));
             }
         });
-        Bf16Matrix { n, k, data }
+        Self::from_bf16(data, n, k)
     }
 
     /// `(n, k)`.
@@ -87,12 +174,12 @@ impl Bf16Matrix {
 
     /// Bytes held (and read once per decode step).
     pub fn bytes(&self) -> usize {
-        2 * self.data.len()
+        2 * self.n * self.k
     }
 
     /// Writes rows `j0..j0 + out.len() / k` widened to f32 into `out` (row-major).
     pub fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
-        let src = &self.data[j0 * self.k..j0 * self.k + out.len()];
+        let src = &self.data()[j0 * self.k..j0 * self.k + out.len()];
         for (o, &b) in out.iter_mut().zip(src) {
             *o = widen(b);
         }
@@ -124,13 +211,14 @@ impl Bf16Matrix {
         // ~128 KiB of weights per task, in groups of 4 rows.
         let chunk = (65536 / k.max(1)).clamp(4, 4096) / 4 * 4;
         let simd = simd && avx2_available();
+        let data = self.data();
         out_t
             .par_chunks_mut(chunk * rows)
             .enumerate()
             .for_each(|(ci, o)| {
                 let j0 = ci * chunk;
                 let m = o.len() / rows;
-                let w = &self.data[j0 * k..(j0 + m) * k];
+                let w = &data[j0 * k..(j0 + m) * k];
                 if simd {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: AVX2 and FMA were detected at run time; `w` holds `m` rows of
@@ -349,7 +437,7 @@ mod tests {
             for j in 0..n {
                 let mut s = bias.map_or(0.0, |b| b[j] as f64);
                 for t in 0..k {
-                    s += widen(w.data[j * k + t]) as f64 * x[r * k + t] as f64;
+                    s += widen(w.data()[j * k + t]) as f64 * x[r * k + t] as f64;
                 }
                 out[r * n + j] = s;
             }
@@ -406,7 +494,50 @@ mod tests {
         ]);
         let whole = Bf16Matrix::from_f32(&[a, b].concat(), 5, 10);
         assert_eq!(c.dims(), (5, 10));
-        assert_eq!(c.data, whole.data);
+        assert_eq!(c.data(), whole.data());
+    }
+
+    /// `values` as little-endian bytes behind `pad` leading bytes.
+    fn shared(values: &[bf16], pad: usize) -> SharedBytes {
+        let mut b = vec![0u8; pad];
+        for v in values {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        Arc::new(b)
+    }
+
+    #[test]
+    fn a_mapped_matrix_computes_what_an_owned_one_does() {
+        let (n, k) = (37, 203);
+        let owned = Bf16Matrix::from_f32(&data(n * k, 11), n, k);
+        let bytes = shared(owned.data(), 6);
+        let m = Bf16Matrix::mapped(bytes.clone(), 6, n, k).expect("aligned");
+        assert!(m.is_mapped() && !owned.is_mapped());
+        assert_eq!(m.data(), owned.data());
+        assert_eq!(m.bytes(), owned.bytes());
+        for rows in [1usize, 3, 8, 40] {
+            let x = data(rows * k, rows as u32);
+            assert_eq!(m.forward(&x, rows, None), owned.forward(&x, rows, None));
+        }
+        // Out of range, or an odd byte offset (a Vec<u8>'s buffer is at least 2-aligned).
+        assert!(Bf16Matrix::mapped(bytes.clone(), 8, n, k).is_none());
+        assert!(Bf16Matrix::mapped(bytes, 5, n, k - 1).is_none());
+    }
+
+    #[test]
+    fn adjacent_mapped_parts_stay_in_place_others_are_copied() {
+        let (a, b) = (data(3 * 10, 1), data(2 * 10, 2));
+        let whole = Bf16Matrix::from_f32(&[a.clone(), b.clone()].concat(), 5, 10);
+        let bytes = shared(whole.data(), 0);
+        let part = |start, n| Bf16Matrix::mapped(bytes.clone(), start, n, 10).unwrap();
+        let c = Bf16Matrix::concat(vec![part(0, 3), part(60, 2)]);
+        assert!(c.is_mapped());
+        assert_eq!(c.data(), whole.data());
+        // Out of order: copied, in the order asked for.
+        let c = Bf16Matrix::concat(vec![part(60, 2), part(0, 3)]);
+        assert!(!c.is_mapped());
+        let swapped = Bf16Matrix::from_f32(&[b, a].concat(), 5, 10);
+        assert_eq!(c.data(), swapped.data());
     }
 
     #[test]

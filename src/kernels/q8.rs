@@ -44,16 +44,32 @@ const fn block_of(p: usize) -> usize {
     (p / 4) % 2
 }
 
-/// Quantizes one block: returns the f16 scale and writes `round(v / d)`.
+/// Quantizes one block: returns the f16 scale and writes `round(v / d)` (halves away from
+/// zero, as `f32::round`). Written so the compiler vectorizes it (a fixed 32-value block,
+/// eight running maxima, rounding by truncation and a compare instead of a `roundf` call per
+/// value): it is most of an int8 load's time. Same bits as the plain form (tested).
 #[inline]
 fn quantize_block(v: &[f32], q: &mut [i8; QK]) -> f16 {
-    let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
+    let mut x = [0f32; QK];
+    x[..v.len()].copy_from_slice(v);
+    let mut m = [0f32; 8];
+    for c in x.chunks_exact(8) {
+        for (mi, &xi) in m.iter_mut().zip(c) {
+            let a = xi.abs();
+            // NaN compares false and is skipped, as `f32::max` skips it.
+            *mi = if a > *mi { a } else { *mi };
+        }
+    }
+    let amax = m.iter().fold(0f32, |a, &b| if b > a { b } else { a });
     let d = f16::from_f32(amax / 127.0);
     let df = d.to_f32();
     let id = if df > 0.0 { 1.0 / df } else { 0.0 };
-    for (i, qv) in q.iter_mut().enumerate() {
-        let x = v.get(i).copied().unwrap_or(0.0);
-        *qv = (x * id).round().clamp(-127.0, 127.0) as i8;
+    for (qv, &xv) in q.iter_mut().zip(&x) {
+        // Clamped first (NaN stays NaN and becomes 0 below), so the integer part fits.
+        let y = (xv * id).clamp(-127.0, 127.0);
+        let t = y as i32;
+        let f = y - t as f32; // exact: |y| < 2^23
+        *qv = (t + (f >= 0.5) as i32 - (f <= -0.5) as i32) as i8;
     }
     d
 }
@@ -827,6 +843,52 @@ mod vnni {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The form `quantize_block` replaced: `f32::round` per value.
+    fn quantize_block_plain(v: &[f32], q: &mut [i8; QK]) -> f16 {
+        let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
+        let d = f16::from_f32(amax / 127.0);
+        let df = d.to_f32();
+        let id = if df > 0.0 { 1.0 / df } else { 0.0 };
+        for (i, qv) in q.iter_mut().enumerate() {
+            let x = v.get(i).copied().unwrap_or(0.0);
+            *qv = (x * id).round().clamp(-127.0, 127.0) as i8;
+        }
+        d
+    }
+
+    #[test]
+    fn quantize_block_gives_the_plain_forms_bits() {
+        let mut s = 7u32;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            s as f32 / u32::MAX as f32 * 2.0 - 1.0
+        };
+        let mut blocks: Vec<Vec<f32>> = Vec::new();
+        for len in [32usize, 31, 7, 1, 0] {
+            for scale in [1.0f32, 1e-3, 3e4, 1e-9, 1e-30] {
+                blocks.push((0..len).map(|_| rnd() * scale).collect());
+            }
+        }
+        // Exact halves after scaling: amax 127 gives d = 1, so 0.5, 2.5, -3.5 are ties.
+        let mut ties = vec![127.0f32, 0.5, -0.5, 2.5, -3.5, 126.5, -126.5, 0.49999997];
+        ties.resize(32, 1.5);
+        blocks.push(ties);
+        blocks.push(vec![f32::NAN, 1.0, -2.0, 0.0]);
+        blocks.push(vec![f32::INFINITY, 1.0, -2.0]);
+        blocks.push(vec![-0.0; 32]);
+        for b in &blocks {
+            let (mut got, mut want) = ([0i8; QK], [0i8; QK]);
+            let (dg, dw) = (
+                quantize_block(b, &mut got),
+                quantize_block_plain(b, &mut want),
+            );
+            assert_eq!(dg.to_bits(), dw.to_bits(), "{b:?}");
+            assert_eq!(got, want, "{b:?}");
+        }
+    }
 
     fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         let mut s = seed

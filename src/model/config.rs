@@ -36,11 +36,6 @@ pub struct TextConfig {
     pub mrope_section: [usize; 3],
     pub tie_word_embeddings: bool,
     pub use_sliding_window: bool,
-    /// The dtype the checkpoint's files store the matrices in (set by the loader from the
-    /// tensors themselves, not from config.json, whose `dtype` fields disagree between
-    /// writers): `--weights int8` quantizes a bf16 checkpoint from its bf16 values (exact,
-    /// and without an f32 copy of each matrix on the way).
-    pub stored_dtype: Option<candle_core::DType>,
 }
 
 /// The vision tower's hyper-parameters.
@@ -226,7 +221,6 @@ impl TextConfig {
             mrope_section,
             tie_word_embeddings,
             use_sliding_window: get_bool(text, "use_sliding_window").unwrap_or(false),
-            stored_dtype: None,
         })
     }
 }

@@ -26,7 +26,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 pub use config::{Config, TextConfig, VisionConfig};
-pub use nn::{Gelu, WeightFormat};
+pub use nn::{Gelu, InPlace, Load, WeightFormat};
 pub use text::{KvCache, RopeIndex, RopeTables, SeqCache, TextModel};
 pub use vision::VisionModel;
 
@@ -49,21 +49,21 @@ impl Qwen25VLModel {
         lm_head: Option<VarBuilder>,
         config: &Config,
     ) -> Result<Self> {
-        Self::load_with(visual, text, lm_head, config, WeightFormat::Dense)
+        Self::load_with(visual, text, lm_head, config, Load::DENSE)
     }
 
-    /// [`Self::load`] with the language model's weights in `weights` (the vision tower's
-    /// linears too for bf16; int8 leaves the tower dense).
+    /// [`Self::load`] with the language model's weights held as `how` says (the vision
+    /// tower's linears too for bf16; int8 leaves the tower dense).
     pub fn load_with(
         visual: VarBuilder,
         text: VarBuilder,
         lm_head: Option<VarBuilder>,
         config: &Config,
-        weights: WeightFormat,
+        how: Load,
     ) -> Result<Self> {
         Ok(Qwen25VLModel {
-            visual: VisionModel::load_with(visual, &config.vision, weights)?,
-            language_model: TextModel::load_with(text, lm_head, &config.text, weights)?,
+            visual: VisionModel::load_with(visual, &config.vision, how)?,
+            language_model: TextModel::load_with(text, lm_head, &config.text, how)?,
             config: config.clone(),
         })
     }
@@ -72,6 +72,11 @@ impl Qwen25VLModel {
     /// must keep resident, norms and biases aside.
     pub fn weight_bytes(&self) -> usize {
         self.visual.weight_bytes() + self.language_model.weight_bytes()
+    }
+
+    /// Of [`Self::weight_bytes`], those used in place from the mapped checkpoint.
+    pub fn mapped_weight_bytes(&self) -> usize {
+        self.visual.mapped_weight_bytes() + self.language_model.mapped_weight_bytes()
     }
 
     pub fn config(&self) -> &Config {

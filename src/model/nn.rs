@@ -33,19 +33,34 @@ impl WeightFormat {
     }
 }
 
-/// How matrices are read and held: the format, and the dtype the checkpoint stores them in
-/// (decides what int8 quantizes from).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Load {
-    pub format: WeightFormat,
-    pub stored: Option<DType>,
+/// Matrices a loader can hand over without copying them: a memory-mapped checkpoint's bf16
+/// tensors, used in place by `--weights bf16`.
+pub trait InPlace: Sync + std::fmt::Debug {
+    /// Tensor `name` as a `[n, k]` bf16 matrix over the stored bytes, if it is stored so,
+    /// kept as the weight (its pages made resident).
+    fn bf16(&self, name: &str, n: usize, k: usize) -> Option<Bf16Matrix>;
+
+    /// Calls `f` with a passing view of tensor `name` as [`Self::bf16`] would give it (e.g.
+    /// to quantize it), then releases its pages; `false` (and `f` not called) if it is not
+    /// stored so.
+    fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool;
 }
 
-impl Load {
+/// How matrices are read and held: the format, the dtype the checkpoint stores them in
+/// (decides what int8 quantizes from), and where bf16 can be used in place.
+#[derive(Debug, Clone, Copy)]
+pub struct Load<'a> {
+    pub format: WeightFormat,
+    pub stored: Option<DType>,
+    pub in_place: Option<&'a dyn InPlace>,
+}
+
+impl Load<'_> {
     /// Dense, as the model dtype.
-    pub const DENSE: Load = Load {
+    pub const DENSE: Load<'static> = Load {
         format: WeightFormat::Dense,
         stored: None,
+        in_place: None,
     };
 
     /// The dtype the matrices are read from the checkpoint in (`None`: the model dtype):
@@ -166,6 +181,14 @@ impl Matrix {
         }
     }
 
+    /// Bytes used in place from a mapped checkpoint (not copied at load), else 0.
+    pub fn mapped_bytes(&self) -> usize {
+        match self {
+            Matrix::Bf16(b) if b.is_mapped() => b.bytes(),
+            _ => 0,
+        }
+    }
+
     /// Rows `ids` (a lookup, e.g. token embeddings): `[ids.len(), cols]`.
     pub fn rows(&self, ids: &[u32], device: &Device) -> Result<Tensor> {
         match self {
@@ -190,6 +213,38 @@ fn host_rows(m: &dyn HostMatrix, ids: &[u32], device: &Device) -> Result<Tensor>
         m.dequantize_rows(id as usize, out);
     }
     Tensor::from_vec(data, (ids.len(), k), device)
+}
+
+/// `vb`'s `weight` of `shape` as a matrix in `how`'s format: bf16 in place where the
+/// checkpoint allows it, else read ([`get_weight`]) and converted.
+/// Int8 quantizes a mapped bf16 tensor straight from the map (no copy of it on the way).
+pub fn load_matrix(vb: &VarBuilder, shape: (usize, usize), how: Load) -> Result<Matrix> {
+    if let Some(p) = how.in_place {
+        let (n, k) = shape;
+        let name = format!("{}.weight", vb.prefix());
+        match how.format {
+            WeightFormat::Bf16 => {
+                if let Some(m) = p.bf16(&name, n, k) {
+                    return Ok(Matrix::Bf16(Arc::new(m)));
+                }
+            }
+            WeightFormat::Int8 => {
+                let mut q = None;
+                // The bf16 values widened exactly, as the tensor path widens them.
+                let mut quantize = |m: &Bf16Matrix| {
+                    q = Some(Q8Matrix::quantize_rows(n, k, |j, row| {
+                        m.dequantize_rows(j, row)
+                    }))
+                };
+                if p.with_bf16(&name, n, k, &mut quantize) {
+                    let q = q.expect("quantized");
+                    return Ok(Matrix::Q8(Arc::new(q)));
+                }
+            }
+            WeightFormat::Dense => {}
+        }
+    }
+    Matrix::Dense(get_weight(vb, shape, how)?).into_format(how.format)
 }
 
 /// `vb`'s `weight` of `shape`, read in the dtype `how` wants (bf16: as stored, no f32 copy on
@@ -359,9 +414,9 @@ impl Linear {
         let mut bs = Vec::with_capacity(parts.len());
         for (vb, out) in parts {
             // Host formats convert each part as it is read (its dense copy dropped at once)
-            // and stack the converted rows: no dense copy of the whole fused matrix.
-            let w = get_weight(vb, (*out, in_dim), how)?;
-            ws.push(Matrix::Dense(w).into_format(format)?);
+            // and stack the converted rows: no dense copy of the whole fused matrix (none at
+            // all for mapped bf16 parts that lie side by side).
+            ws.push(load_matrix(vb, (*out, in_dim), how)?);
             if bias {
                 bs.push(vb.get(*out, "bias")?);
             }

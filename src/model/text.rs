@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
 use super::nn::{
-    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, get_weight, head_logits,
+    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits, load_matrix,
 };
 use super::vision::apply_rope;
 use crate::kernels::ragged::{self, Heads, HostKv};
@@ -261,29 +261,20 @@ impl TextModel {
     /// `vb` points at the text model's root (`model` or `model.language_model`); `lm_head` is
     /// `None` for a tied head.
     pub fn load(vb: VarBuilder, lm_head: Option<VarBuilder>, cfg: &TextConfig) -> Result<Self> {
-        Self::load_with(vb, lm_head, cfg, WeightFormat::Dense)
+        Self::load_with(vb, lm_head, cfg, Load::DENSE)
     }
 
-    /// [`Self::load`] with the decoder's linears, the LM head and the token embedding in
-    /// `weights` (int8: each quantized as it is read, its dense copy dropped at once; bf16:
-    /// each read as stored and kept so).
+    /// [`Self::load`] with the decoder's linears, the LM head and the token embedding held as
+    /// `how` says (int8: each quantized as it is read, its dense copy dropped at once; bf16:
+    /// each used in place or read as stored and kept so).
     pub fn load_with(
         vb: VarBuilder,
         lm_head: Option<VarBuilder>,
         cfg: &TextConfig,
-        weights: WeightFormat,
+        how: Load,
     ) -> Result<Self> {
         let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
-        let how = Load {
-            format: weights,
-            stored: cfg.stored_dtype,
-        };
-        let embed_tokens = Matrix::Dense(get_weight(
-            &vb.pp("embed_tokens"),
-            (cfg.vocab_size, hs),
-            how,
-        )?)
-        .into_format(weights)?;
+        let embed_tokens = load_matrix(&vb.pp("embed_tokens"), (cfg.vocab_size, hs), how)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
             let l = vb.pp("layers").pp(i);
@@ -342,10 +333,7 @@ impl TextModel {
         }
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
-            Some(h) => (
-                Matrix::Dense(get_weight(&h, (cfg.vocab_size, hs), how)?).into_format(weights)?,
-                false,
-            ),
+            Some(h) => (load_matrix(&h, (cfg.vocab_size, hs), how)?, false),
             None => (embed_tokens.clone(), true),
         };
         // Default RoPE: inv_freq_j = theta^(-2j / head_dim), computed in f32 as transformers.
@@ -359,7 +347,7 @@ impl TextModel {
             norm,
             lm_head,
             tied,
-            weights,
+            weights: how.format,
             inv_freq,
             device: vb.device().clone(),
             dtype: vb.dtype(),
@@ -387,17 +375,31 @@ impl TextModel {
     /// Bytes of all weight matrices held: the decode step's plus the embedding when it is not
     /// the (tied) head.
     pub fn weight_bytes(&self) -> usize {
+        self.matrix_bytes(Matrix::bytes)
+    }
+
+    /// Of [`Self::weight_bytes`], those used in place from the mapped checkpoint (bf16).
+    pub fn mapped_weight_bytes(&self) -> usize {
+        self.matrix_bytes(Matrix::mapped_bytes)
+    }
+
+    /// `bytes` summed over every matrix held once (a tied embedding is the head).
+    fn matrix_bytes(&self, bytes: fn(&Matrix) -> usize) -> usize {
         let embed = if self.tied {
             0
         } else {
-            self.embed_tokens.bytes()
+            bytes(&self.embed_tokens)
         };
-        self.decode_weight_bytes() + embed
+        self.decode_matrix_bytes(bytes) + embed
     }
 
     /// Bytes of weights one decode step reads: every decoder linear and the LM head (norms,
     /// biases and the one embedding row are left out).
     pub fn decode_weight_bytes(&self) -> usize {
+        self.decode_matrix_bytes(Matrix::bytes)
+    }
+
+    fn decode_matrix_bytes(&self, bytes: fn(&Matrix) -> usize) -> usize {
         let layers: usize = self
             .layers
             .iter()
@@ -409,11 +411,11 @@ impl TextModel {
                     &l.mlp.down_proj,
                 ]
                 .iter()
-                .map(|lin| lin.weight().bytes())
+                .map(|lin| bytes(lin.weight()))
                 .sum::<usize>()
             })
             .sum();
-        layers + self.lm_head.bytes()
+        layers + bytes(&self.lm_head)
     }
 
     pub fn device(&self) -> &Device {

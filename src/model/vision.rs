@@ -9,7 +9,9 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::VisionConfig;
-use super::nn::{Gelu, Linear, Load, RmsNorm, WeightFormat, activation, sdpa_bidirectional};
+use super::nn::{
+    Gelu, Linear, Load, Matrix, RmsNorm, WeightFormat, activation, sdpa_bidirectional,
+};
 
 /// Applies rotate-half rotary embeddings in f32 to `x` of shape `[b, heads, len, head_dim]`.
 pub(crate) fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
@@ -211,7 +213,18 @@ impl VisionModel {
     /// Bytes of the tower's weight matrices (linears and the patch embedding; norms and biases
     /// left out).
     pub fn weight_bytes(&self) -> usize {
-        let lin = |l: &Linear| l.weight().bytes();
+        let patch = self.patch_embed.elem_count() * self.patch_embed.dtype().size_in_bytes();
+        self.linear_bytes(Matrix::bytes) + patch
+    }
+
+    /// Of [`Self::weight_bytes`], those used in place from the mapped checkpoint (bf16).
+    pub fn mapped_weight_bytes(&self) -> usize {
+        self.linear_bytes(Matrix::mapped_bytes)
+    }
+
+    /// `bytes` summed over every linear's weight.
+    fn linear_bytes(&self, bytes: fn(&Matrix) -> usize) -> usize {
+        let lin = |l: &Linear| bytes(l.weight());
         let blocks: usize = self
             .blocks
             .iter()
@@ -219,24 +232,24 @@ impl VisionModel {
                 lin(&b.attn.qkv) + lin(&b.attn.proj) + lin(&b.mlp.gate_up) + lin(&b.mlp.down_proj)
             })
             .sum();
-        let patch = self.patch_embed.elem_count() * self.patch_embed.dtype().size_in_bytes();
-        blocks + lin(&self.merger.fc1) + lin(&self.merger.fc2) + patch
+        blocks + lin(&self.merger.fc1) + lin(&self.merger.fc2)
     }
 
     pub fn load(vb: VarBuilder, cfg: &VisionConfig) -> Result<Self> {
-        Self::load_with(vb, cfg, WeightFormat::Dense)
+        Self::load_with(vb, cfg, Load::DENSE)
     }
 
-    /// [`Self::load`] with the blocks' and merger's linears in `weights` where that applies to
-    /// the vision tower: bf16 (held as stored, computed in f32). Int8 is a decode format and
-    /// leaves the tower dense, as are the patch embedding and the norms.
-    pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, weights: WeightFormat) -> Result<Self> {
+    /// [`Self::load`] with the blocks' and merger's linears in `how`'s format where that
+    /// applies to the vision tower: bf16 (used in place or held as stored, computed in f32).
+    /// Int8 is a decode format and leaves the tower dense, as are the patch embedding and the
+    /// norms.
+    pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, how: Load) -> Result<Self> {
         let f = Load {
-            format: match weights {
+            format: match how.format {
                 WeightFormat::Bf16 => WeightFormat::Bf16,
                 WeightFormat::Dense | WeightFormat::Int8 => WeightFormat::Dense,
             },
-            stored: None,
+            ..how
         };
         let hs = cfg.hidden_size;
         let pd = cfg.patch_dim();

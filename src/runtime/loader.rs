@@ -112,24 +112,25 @@ pub fn detect_prefixes(names: &HashSet<String>) -> Result<TensorPrefixes> {
     })
 }
 
-/// Memory-maps the checkpoint's safetensors and returns the var builder (tensors converted to
-/// `dtype` on `device` as they are read) and the set of tensor names.
-/// The checkpoint's tensors as a `VarBuilder` (in `dtype` on `device`), their names, and the
-/// dtype most of its matrices are stored in.
+/// The checkpoint's tensors as a `VarBuilder` (in `dtype` on `device`, converted as they are
+/// read), their names, and the maps themselves (the matrices' stored dtype, bf16 in place).
 pub fn mmap_var_builder(
     dir: &Path,
     dtype: DType,
     device: &Device,
-) -> Result<(VarBuilder<'static>, HashSet<String>, Option<DType>)> {
+) -> Result<(
+    VarBuilder<'static>,
+    HashSet<String>,
+    super::mmap::MmapWeights,
+)> {
     let files = safetensors_files(dir)?;
     // SAFETY: the files are memory-mapped read-only; they must not change while the model loads.
     #[allow(unsafe_code)]
     let st = unsafe { super::mmap::MmapWeights::open(&files) }
         .map_err(load_err(dir.display().to_string()))?;
     let names: HashSet<String> = st.names().cloned().collect();
-    let stored = st.matrix_dtype();
-    let vb = VarBuilder::from_backend(Box::new(st), dtype, device.clone());
-    Ok((vb, names, stored))
+    let vb = VarBuilder::from_backend(Box::new(st.clone()), dtype, device.clone());
+    Ok((vb, names, st))
 }
 
 /// The fallback chat template: the official Qwen2.5-VL-Instruct one.

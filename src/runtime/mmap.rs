@@ -9,11 +9,18 @@
 //! are then released from the process (`MADV_DONTNEED` on a read-only file mapping: they stay
 //! in the page cache, a second read faults them back in), so loading holds at most the
 //! weights built so far plus the tensor being read.
+//!
+//! `--weights bf16` on a bf16 checkpoint copies nothing: [`InPlace`] hands its matrices out
+//! as views of the map (the kernels read the file's pages), so loading is a header parse and
+//! those pages are the only copy of the weights.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Shape, Tensor};
+
+use crate::kernels::bf16::Bf16Matrix;
 use half::{bf16, f16};
 
 /// Where one tensor's bytes are.
@@ -25,10 +32,23 @@ struct Entry {
     len: usize,
 }
 
-/// Memory-mapped safetensors files (one or the shards of a checkpoint).
+/// Memory-mapped safetensors files (one or the shards of a checkpoint); clones share the
+/// maps.
+#[derive(Clone)]
 pub struct MmapWeights {
-    maps: Vec<memmap2::Mmap>,
-    index: HashMap<String, Entry>,
+    maps: Vec<Arc<memmap2::Mmap>>,
+    index: Arc<HashMap<String, Entry>>,
+}
+
+impl std::fmt::Debug for MmapWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "MmapWeights({} files, {} tensors)",
+            self.maps.len(),
+            self.index.len()
+        )
+    }
 }
 
 fn st_dtype(d: safetensors::Dtype) -> Option<DType> {
@@ -94,9 +114,12 @@ impl MmapWeights {
                     },
                 );
             }
-            maps.push(map);
+            maps.push(Arc::new(map));
         }
-        Ok(MmapWeights { maps, index })
+        Ok(MmapWeights {
+            maps,
+            index: Arc::new(index),
+        })
     }
 
     /// Every tensor name.
@@ -175,6 +198,46 @@ impl MmapWeights {
                 map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start)
             };
         }
+    }
+}
+
+impl MmapWeights {
+    /// The entry of a `[n, k]` bf16 tensor `name` and a view of it.
+    fn bf16_view(&self, name: &str, n: usize, k: usize) -> Option<(&Entry, Bf16Matrix)> {
+        let e = self.index.get(name)?;
+        if e.dtype != DType::BF16 || e.shape != [n, k] {
+            return None;
+        }
+        let bytes: crate::kernels::bf16::SharedBytes = self.maps[e.file].clone();
+        Some((e, Bf16Matrix::mapped(bytes, e.start, n, k)?))
+    }
+}
+
+impl crate::model::InPlace for MmapWeights {
+    fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool {
+        let Some((e, m)) = self.bf16_view(name, n, k) else {
+            return false;
+        };
+        f(&m);
+        drop(m);
+        self.release(e);
+        true
+    }
+
+    fn bf16(&self, name: &str, n: usize, k: usize) -> Option<Bf16Matrix> {
+        let (e, m) = self.bf16_view(name, n, k)?;
+        let map = &self.maps[e.file];
+        // Fault the pages in now (read from disk if they are not cached), so that ready
+        // means resident and the first plan pays no page faults; where the kernel has no
+        // MADV_POPULATE_READ (before 5.14), read-ahead advice instead. Either is advice: a
+        // failure only moves the faults to the first plan.
+        if map
+            .advise_range(memmap2::Advice::PopulateRead, e.start, e.len)
+            .is_err()
+        {
+            let _ = map.advise_range(memmap2::Advice::WillNeed, e.start, e.len);
+        }
+        Some(m)
     }
 }
 

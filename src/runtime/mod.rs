@@ -39,7 +39,7 @@ pub use generation::{Allowed, GenerateOptions, Generation, LogitsProcessor, Samp
 pub use processor::{ImageProcessor, PreprocessorConfig, ProcessedImage};
 
 pub use crate::model::WeightFormat;
-use crate::model::{Config, Gelu, Qwen25VLModel, RopeIndex};
+use crate::model::{Config, Gelu, Load, Qwen25VLModel, RopeIndex};
 use crate::{Error, Result};
 use loader::{ChatTemplate, TensorPrefixes, cerr, load_err};
 
@@ -172,7 +172,7 @@ impl Qwen25VL {
                 ),
             ));
         }
-        let mut config = Config::from_file(&dir.join("config.json"))?;
+        let config = Config::from_file(&dir.join("config.json"))?;
         let pp = dir.join("preprocessor_config.json");
         let pre = if pp.exists() {
             PreprocessorConfig::from_file(&pp)?
@@ -188,8 +188,15 @@ impl Qwen25VL {
                 "patch / merge / temporal sizes differ from config.json's vision_config",
             ));
         }
-        let (vb, names, stored) = loader::mmap_var_builder(dir, dtype, device)?;
-        config.text.stored_dtype = stored;
+        let (vb, names, maps) = loader::mmap_var_builder(dir, dtype, device)?;
+        // The dtype the files store the matrices in (from the tensors themselves, not
+        // config.json, whose `dtype` fields disagree between writers): int8 quantizes a bf16
+        // checkpoint from its bf16 values; bf16 uses them in place.
+        let how = Load {
+            format: weights,
+            stored: maps.matrix_dtype(),
+            in_place: Some(&maps),
+        };
         let prefixes = loader::detect_prefixes(&names)?;
         let head = if config.text.tie_word_embeddings {
             None
@@ -209,7 +216,7 @@ impl Qwen25VL {
             vb.pp(&prefixes.text),
             head,
             &config,
-            weights,
+            how,
         )
         .map_err(load_err(format!("model {}", dir.display())))?;
         let tokenizer = loader::load_tokenizer(dir)?;

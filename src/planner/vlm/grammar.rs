@@ -76,6 +76,19 @@ pub fn waypoint_regex(fmt: &OutputFormat) -> String {
     format!("\\[{pair}(?:,{pair}){{5}}\\]")
 }
 
+/// Every byte a text of [`waypoint_regex`] can contain.
+const WAYPOINT_BYTES: &[u8] = b"0123456789.-,()[]";
+
+/// Whether `raw` (a token as the vocabulary spells it) can be skipped without decoding it:
+/// with a byte-level decoder each character stands for one byte and the printable ASCII
+/// characters for themselves, so a token with any character outside [`WAYPOINT_BYTES`]
+/// decodes to some byte outside them and the grammar never allows it. Skipping those keeps
+/// the index the same (tested) and cuts its build from seconds to milliseconds on a
+/// 151,936-token vocabulary, which is almost all words.
+fn never_allowed(byte_level: bool, raw: &str) -> bool {
+    byte_level && raw.bytes().any(|b| !WAYPOINT_BYTES.contains(&b))
+}
+
 /// Token-level index of the waypoint grammar for one tokenizer.
 pub struct WaypointGrammar {
     index: Index,
@@ -95,6 +108,23 @@ impl WaypointGrammar {
         stop_token: u32,
         vocab_size: usize,
     ) -> Result<Self> {
+        Self::build(tokenizer, fmt, stop_token, vocab_size, true)
+    }
+
+    /// [`Self::new`], skipping the tokens the grammar cannot allow before decoding them
+    /// (`prefilter`, see [`never_allowed`]) or not (tests compare the two).
+    fn build(
+        tokenizer: &tokenizers::Tokenizer,
+        fmt: &OutputFormat,
+        stop_token: u32,
+        vocab_size: usize,
+        prefilter: bool,
+    ) -> Result<Self> {
+        let byte_level = prefilter
+            && matches!(
+                tokenizer.get_decoder(),
+                Some(tokenizers::DecoderWrapper::ByteLevel(_))
+            );
         let mut vocab = Vocabulary::new(stop_token);
         let special: std::collections::HashSet<u32> = tokenizer
             .get_added_tokens_decoder()
@@ -104,6 +134,12 @@ impl WaypointGrammar {
             .collect();
         for id in 0..tokenizer.get_vocab_size(true) as u32 {
             if id == stop_token || special.contains(&id) || id as usize >= vocab_size {
+                continue;
+            }
+            if tokenizer
+                .id_to_token(id)
+                .is_some_and(|raw| never_allowed(byte_level, &raw))
+            {
                 continue;
             }
             let Ok(text) = tokenizer.decode(&[id], false) else {
@@ -278,6 +314,38 @@ mod tests {
             !regex_matches(&re, &ok.replace("5.00", "5.0")),
             "wrong decimals"
         );
+    }
+
+    /// Skipping the tokens with a byte outside the grammar's before decoding them builds the
+    /// same index as decoding every token (Qwen2-style byte-level tokenizers: a transformers
+    /// fixture's and the embedded model's), and the waypoint text uses no other byte.
+    #[test]
+    fn the_prefilter_keeps_the_index() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let fmt = OutputFormat {
+            decimals: 2,
+            x_range: [-10.0, 80.0],
+            y_range: [-40.0, 40.0],
+        };
+        for dir in ["tests/fixtures/qwen/tied", "models/default"] {
+            let tok =
+                tokenizers::Tokenizer::from_file(root.join(dir).join("tokenizer.json")).unwrap();
+            assert!(matches!(
+                tok.get_decoder(),
+                Some(tokenizers::DecoderWrapper::ByteLevel(_))
+            ));
+            let stop = tok.token_to_id("<|im_end|>").unwrap();
+            let vocab = tok.get_vocab_size(true);
+            let fast = WaypointGrammar::build(&tok, &fmt, stop, vocab, true).unwrap();
+            let slow = WaypointGrammar::build(&tok, &fmt, stop, vocab, false).unwrap();
+            assert_eq!(fast.index.transitions(), slow.index.transitions(), "{dir}");
+            assert_eq!(fast.allowed, slow.allowed, "{dir}");
+            let allowed: usize = slow.allowed.values().map(Vec::len).sum();
+            assert!(allowed > 20, "{dir}: {allowed} allowed transitions");
+        }
+        let text = "[(1.00,0.00),(-2.50,-0.10),(3.75,0.10),(5.00,0.25),(6.25,-1.50),(80.99,40.00)]";
+        assert!(regex_matches(&waypoint_regex(&fmt), text));
+        assert!(text.bytes().all(|b| WAYPOINT_BYTES.contains(&b)));
     }
 
     /// `allowed_ids` (the device form) lets through exactly the tokens `mask` keeps finite, and

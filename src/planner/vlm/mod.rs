@@ -57,7 +57,9 @@ impl VlmPlanner {
         weights: crate::runtime::WeightFormat,
     ) -> Result<Self> {
         let cfg = VlmConfig::load(dir)?;
+        let t0 = std::time::Instant::now();
         let model = Qwen25VL::load_with(dir, dtype, device, weights)?;
+        let model_s = t0.elapsed().as_secs_f64();
         let tok = model.tokenizer();
         let stop = tok
             .token_to_id("<|im_end|>")
@@ -65,7 +67,14 @@ impl VlmPlanner {
             .ok_or_else(|| {
                 Error::config(dir.display().to_string(), "the tokenizer has no stop token")
             })?;
+        let t1 = std::time::Instant::now();
         let grammar = WaypointGrammar::new(tok, &cfg.output, stop, model.config().text.vocab_size)?;
+        tracing::info!(
+            model_s,
+            grammar_s = t1.elapsed().as_secs_f64(),
+            weights = weights.name(),
+            "planner loaded"
+        );
         Ok(VlmPlanner {
             model,
             cfg,
