@@ -177,7 +177,10 @@ fn bf16_untied_sharded_renamed_112x224() {
 /// A checkpoint that stores its matrices in bf16 (as Hugging Face ships Qwen2.5-VL):
 /// `--weights bf16` computes from the mapped file's bytes (no copy; q/k/v, which are not side
 /// by side in the file, are stacked into a copy) and `--weights int8` quantizes straight from
-/// them. Both give the same bits as the same values read from an f32 file.
+/// them. Both give the same bits as the same values read from an f32 file. Then `bevvlm
+/// quantize` (`save_int8`) saves the int8 blocks, a later int8 load maps every language-model
+/// matrix from that file, with the same bits again, and a changed checkpoint makes the file
+/// stale (quantized at load again).
 #[test]
 fn a_bf16_checkpoint_is_used_in_place() {
     let case = "tied_112x112";
@@ -202,24 +205,74 @@ fn a_bf16_checkpoint_is_used_in_place() {
     for w in [WeightFormat::Bf16, WeightFormat::Int8] {
         let (mapped, read) = (load(&as_bf16, w), load(&as_f32, w));
         let (m, r) = (mapped.network(), read.network());
-        assert_eq!(m.weight_bytes(), r.weight_bytes(), "{w:?}");
+        assert_eq!(
+            m.language_model.weight_bytes(),
+            r.language_model.weight_bytes(),
+            "{w:?}"
+        );
         assert_eq!(
             r.mapped_weight_bytes(),
             0,
             "{w:?}: an f32 file is converted"
         );
-        if w == WeightFormat::Bf16 {
-            let (inp, all) = (m.mapped_weight_bytes(), m.weight_bytes());
-            assert!(inp > all / 2 && inp < all, "{inp} of {all} bytes in place");
-        } else {
-            assert_eq!(m.mapped_weight_bytes(), 0, "int8 holds its own blocks");
-        }
         let (a, b) = (
             mapped.generate(&image, prompt, &opts).unwrap(),
             read.generate(&image, prompt, &opts).unwrap(),
         );
         assert_eq!(a.token_ids, b.token_ids, "{w:?}");
-        assert_eq!(a.step_logits, b.step_logits, "{w:?}: the same bits");
+        if w == WeightFormat::Bf16 {
+            let (inp, all) = (m.mapped_weight_bytes(), m.weight_bytes());
+            assert!(inp > all / 2 && inp < all, "{inp} of {all} bytes in place");
+            assert_eq!(a.step_logits, b.step_logits, "{w:?}: the same bits");
+        } else {
+            // The language model quantized from the map; the tower of a bf16 checkpoint held
+            // in bf16 (in place), that of an f32 file dense: the same values, two f32 paths.
+            assert_eq!(m.language_model.mapped_weight_bytes(), 0, "own int8 blocks");
+            assert_eq!(m.mapped_weight_bytes(), m.visual.mapped_weight_bytes());
+            assert!(m.visual.mapped_weight_bytes() > 0);
+            assert!(m.visual.weight_bytes() < r.visual.weight_bytes());
+            for (s, (x, y)) in a.step_logits.iter().zip(&b.step_logits).enumerate() {
+                let d = max_abs(x, y);
+                assert!(
+                    d <= SAME_MATH_REL * max_value(y),
+                    "int8 step {s}: off by {d}"
+                );
+            }
+        }
+        if w == WeightFormat::Int8 {
+            let (path, size, n) = Qwen25VL::save_int8(&as_bf16).unwrap();
+            assert!(path.exists() && size > 0 && n > 0, "{path:?} {size} {n}");
+            let saved = load(&as_bf16, w);
+            let lm = &saved.network().language_model;
+            assert_eq!(
+                lm.mapped_weight_bytes(),
+                lm.weight_bytes(),
+                "all from the file"
+            );
+            assert!(lm.weight_bytes() > 0);
+            assert_eq!(saved.network().weight_bytes(), m.weight_bytes());
+            let c = saved.generate(&image, prompt, &opts).unwrap();
+            assert_eq!(c.token_ids, a.token_ids);
+            assert_eq!(c.step_logits, a.step_logits, "saved blocks: the same bits");
+            // A checkpoint file that changed (here: rewritten with other values and a new
+            // tensor, so its header differs) makes the saved blocks stale.
+            let f = std::fs::read_dir(&as_bf16)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .find(|p| {
+                    p.extension().is_some_and(|x| x == "safetensors")
+                        && p.file_name().unwrap() != "bevvlm-int8.safetensors"
+                })
+                .unwrap();
+            let mut ts = candle_core::safetensors::load(&f, &Device::Cpu).unwrap();
+            ts.insert(
+                "extra".into(),
+                Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap(),
+            );
+            candle_core::safetensors::save(&ts, &f).unwrap();
+            let stale = load(&as_bf16, w);
+            assert_eq!(stale.network().language_model.mapped_weight_bytes(), 0);
+        }
     }
     std::fs::remove_dir_all(&tmp).ok();
 }

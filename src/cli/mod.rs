@@ -62,6 +62,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Run a Qwen2.5-VL checkpoint on one image and prompt (greedy), e.g. to check parity.
     Generate(crate::runtime::cli::GenerateArgs),
+    /// Quantize a checkpoint's language model to int8 once and save the blocks beside it
+    /// (`bevvlm-int8.safetensors`): later `--weights int8` loads map them instead of
+    /// quantizing (seconds instead of tens of seconds at 3B).
+    Quantize(crate::runtime::cli::QuantizeArgs),
 }
 
 /// Logs go to stderr; `RUST_LOG` overrides `default_level`.
@@ -105,6 +109,7 @@ pub fn main() -> ExitCode {
         Command::Loadtest(a) => loadtest::loadtest(a),
         Command::Eval(a) => eval::eval(a),
         Command::Generate(a) => crate::runtime::cli::run_generate(a),
+        Command::Quantize(a) => crate::runtime::cli::run_quantize(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -23,6 +23,7 @@ use std::sync::Arc;
 use half::bf16;
 use rayon::prelude::*;
 
+use super::SharedBytes;
 use super::cpu::MAX_ROWS;
 use super::q8::{HostMatrix, banded_matmul, untranspose};
 
@@ -32,9 +33,6 @@ pub struct Bf16Matrix {
     k: usize,
     store: Store,
 }
-
-/// Bytes that stay put while shared (a read-only file map); `Send + Sync` for the kernels.
-pub type SharedBytes = Arc<dyn AsRef<[u8]> + Send + Sync>;
 
 /// Where the values live.
 enum Store {
@@ -74,16 +72,7 @@ impl Bf16Matrix {
     /// where they cannot be read as `bf16` there: out of range, an odd address (safetensors
     /// does not promise alignment), or a big-endian host.
     pub fn mapped(bytes: SharedBytes, start: usize, n: usize, k: usize) -> Option<Self> {
-        let b: &[u8] = (*bytes).as_ref();
-        let len = n.checked_mul(k)?.checked_mul(2)?;
-        let end = start.checked_add(len)?;
-        let aligned = (b.as_ptr() as usize + start).is_multiple_of(std::mem::align_of::<bf16>());
-        if end > b.len() || !aligned {
-            return None;
-        }
-        if cfg!(target_endian = "big") {
-            return None;
-        }
+        super::shared_slice::<bf16>(&bytes, start, n.checked_mul(k)?, 2)?;
         Some(Bf16Matrix {
             n,
             k,
@@ -101,11 +90,7 @@ impl Bf16Matrix {
         match &self.store {
             Store::Owned(v) => v,
             Store::Mapped { bytes, start } => {
-                let b = &(**bytes).as_ref()[*start..*start + 2 * self.n * self.k];
-                // SAFETY: `mapped` checked range and 2-byte alignment and a little-endian
-                // host; `bf16` is a `u16` (repr(transparent)) whose every bit pattern is a
-                // value, and the bytes are immutable while `bytes` is alive.
-                unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<bf16>(), self.n * self.k) }
+                super::shared_slice(bytes, *start, self.n * self.k, 2).expect("checked by mapped")
             }
         }
     }

@@ -21,6 +21,41 @@ pub mod pca;
 pub mod q8;
 pub mod ragged;
 
+/// Bytes that stay put while shared (a read-only map of a checkpoint file), which weight
+/// matrices can compute from in place; `Send + Sync` for the kernels' threads.
+pub type SharedBytes = std::sync::Arc<dyn AsRef<[u8]> + Send + Sync>;
+
+/// Types whose every bit pattern is a value and that have no padding, so that file bytes
+/// can be read as them.
+///
+/// # Safety
+/// Implement only for such types.
+pub(crate) unsafe trait Plain: Copy {}
+// SAFETY: integers, bf16 (a transparent u16), and `Q64` (repr(C) [i8; 64]).
+unsafe impl Plain for u16 {}
+unsafe impl Plain for half::bf16 {}
+unsafe impl Plain for q8::Q64 {}
+
+/// `len` values of `T` at byte `start` of `bytes`, if they fit there and the address is
+/// aligned to `align` (at least `T`'s). Little-endian files, so big-endian hosts get `None`.
+pub(crate) fn shared_slice<T: Plain>(
+    bytes: &SharedBytes,
+    start: usize,
+    len: usize,
+    align: usize,
+) -> Option<&[T]> {
+    let b: &[u8] = (**bytes).as_ref();
+    let end = start.checked_add(len.checked_mul(std::mem::size_of::<T>())?)?;
+    let ptr = b.as_ptr() as usize + start;
+    let align = align.max(std::mem::align_of::<T>());
+    if end > b.len() || !ptr.is_multiple_of(align) || cfg!(target_endian = "big") {
+        return None;
+    }
+    // SAFETY: in range and aligned (checked above), `T: Plain` (any bits are a value), and
+    // the bytes are not written while `bytes` lives (a read-only file map).
+    Some(unsafe { std::slice::from_raw_parts(ptr as *const T, len) })
+}
+
 /// A `Vec` of `n` values written in parallel by `fill(start, chunk)` (each chunk of up to
 /// 64 Ki values once, `start` its first index), without zeroing it first; a large one is
 /// asked for transparent huge pages. Loading a multi-GB checkpoint spent ~15 % of its time

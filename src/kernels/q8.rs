@@ -80,11 +80,21 @@ pub struct Q8Matrix {
     k: usize,
     /// `k` rounded up to [`CHUNK`].
     kp: usize,
-    /// `[n][kp / 64]` chunks of int8 (cache-line aligned), in the chunk order of the module
-    /// docs.
-    qs: Vec<Q64>,
-    /// `[n][kp / 32]` scales (bits of f16).
-    scales: Vec<u16>,
+    store: Q8Store,
+}
+
+/// Where a [`Q8Matrix`]'s blocks live.
+enum Q8Store {
+    /// `qs`: `[n][kp / 64]` chunks of int8 (cache-line aligned), in the chunk order of the
+    /// module docs; `scales`: `[n][kp / 32]` scales (bits of f16).
+    Owned { qs: Vec<Q64>, scales: Vec<u16> },
+    /// The same two arrays at byte offsets of shared bytes (a saved int8 file, mapped):
+    /// `qs` 64-byte aligned, `scales` 2-byte aligned (checked at construction).
+    Mapped {
+        bytes: super::SharedBytes,
+        qs: usize,
+        scales: usize,
+    },
 }
 
 impl std::fmt::Debug for Q8Matrix {
@@ -137,13 +147,73 @@ impl Q8Matrix {
                     }
                 },
             );
+        Self::owned(n, k, qs, scales)
+    }
+
+    fn owned(n: usize, k: usize, qs: Vec<Q64>, scales: Vec<u16>) -> Self {
+        let kp = k.div_ceil(CHUNK) * CHUNK;
+        assert_eq!((qs.len(), scales.len()), (n * kp / CHUNK, n * kp / QK));
         Q8Matrix {
             n,
             k,
             kp,
-            qs,
-            scales,
+            store: Q8Store::Owned { qs, scales },
         }
+    }
+
+    /// A `[n, k]` matrix whose blocks ([`Self::raw_parts`]' layout) are at byte offsets `qs`
+    /// and `scales` of `bytes`, used in place. `None` if they do not fit or are not aligned
+    /// (64 bytes for the int8 chunks, 2 for the scales).
+    pub fn mapped(
+        bytes: super::SharedBytes,
+        qs: usize,
+        scales: usize,
+        n: usize,
+        k: usize,
+    ) -> Option<Self> {
+        let kp = k.div_ceil(CHUNK) * CHUNK;
+        super::shared_slice::<Q64>(&bytes, qs, n.checked_mul(kp)? / CHUNK, 64)?;
+        super::shared_slice::<u16>(&bytes, scales, n * kp / QK, 2)?;
+        Some(Q8Matrix {
+            n,
+            k,
+            kp,
+            store: Q8Store::Mapped { bytes, qs, scales },
+        })
+    }
+
+    /// Whether the blocks are read in place from shared bytes (a mapped int8 file).
+    pub fn is_mapped(&self) -> bool {
+        matches!(self.store, Q8Store::Mapped { .. })
+    }
+
+    /// The int8 chunks (`[n][kp / 64]`, the module docs' order).
+    fn chunks(&self) -> &[Q64] {
+        match &self.store {
+            Q8Store::Owned { qs, .. } => qs,
+            Q8Store::Mapped { bytes, qs, .. } => {
+                super::shared_slice(bytes, *qs, self.n * self.kp / CHUNK, 64)
+                    .expect("checked by mapped")
+            }
+        }
+    }
+
+    /// The scales (`[n][kp / 32]`, bits of f16).
+    fn scales(&self) -> &[u16] {
+        match &self.store {
+            Q8Store::Owned { scales, .. } => scales,
+            Q8Store::Mapped { bytes, scales, .. } => {
+                super::shared_slice(bytes, *scales, self.n * self.kp / QK, 2)
+                    .expect("checked by mapped")
+            }
+        }
+    }
+
+    /// The blocks as they are held (and saved): the int8 values `[n][kp]` (`kp` = `k`
+    /// rounded up to 64, in the module docs' chunk order) and the f16 scale bits
+    /// `[n][kp / 32]`.
+    pub fn raw_parts(&self) -> (&[i8], &[u16]) {
+        (self.int8(), self.scales())
     }
 
     /// The rows of `parts` (all `k` wide) stacked in order, as one matrix: the same blocks as
@@ -154,24 +224,20 @@ impl Q8Matrix {
         let n = parts.iter().map(|p| p.n).sum();
         let mut qs = Vec::with_capacity(n * kp / CHUNK);
         let mut scales = Vec::with_capacity(n * kp / QK);
-        for p in parts {
-            qs.extend_from_slice(&p.qs);
-            scales.extend_from_slice(&p.scales);
+        for p in &parts {
+            qs.extend_from_slice(p.chunks());
+            scales.extend_from_slice(p.scales());
         }
-        Q8Matrix {
-            n,
-            k,
-            kp,
-            qs,
-            scales,
-        }
+        debug_assert_eq!(kp, k.div_ceil(CHUNK) * CHUNK);
+        Self::owned(n, k, qs, scales)
     }
 
     /// The int8 values, `[n][kp]`.
     fn int8(&self) -> &[i8] {
         // SAFETY: `Q64` is `repr(C)` over `[i8; 64]` (size 64, no padding), so its slice is
         // `64 len` initialised `i8`s at the same address, borrowed for the same lifetime.
-        unsafe { std::slice::from_raw_parts(self.qs.as_ptr() as *const i8, self.qs.len() * CHUNK) }
+        let qs = self.chunks();
+        unsafe { std::slice::from_raw_parts(qs.as_ptr() as *const i8, qs.len() * CHUNK) }
     }
 
     /// `(n, k)`.
@@ -181,7 +247,7 @@ impl Q8Matrix {
 
     /// Bytes held (and read once per decode step): int8 values and f16 scales.
     pub fn bytes(&self) -> usize {
-        self.qs.len() * CHUNK + 2 * self.scales.len()
+        self.n * self.kp + 2 * (self.n * self.kp / QK)
     }
 
     /// Writes rows `j0..j0 + out.len() / k` dequantized into `out` (row-major, `k` wide).
@@ -190,7 +256,7 @@ impl Q8Matrix {
         for (jj, orow) in out.chunks_exact_mut(k).enumerate() {
             let j = j0 + jj;
             let qrow = &self.int8()[j * kp..(j + 1) * kp];
-            let srow = &self.scales[j * nb..(j + 1) * nb];
+            let srow = &self.scales()[j * nb..(j + 1) * nb];
             for (c, qc) in qrow.chunks_exact(CHUNK).enumerate() {
                 let d = [
                     f16::from_bits(srow[2 * c]).to_f32(),
@@ -259,7 +325,7 @@ impl Q8Matrix {
                 let j0 = ci * chunk;
                 let m = o.len() / rows;
                 let w = &self.int8()[j0 * kp..(j0 + m) * kp];
-                let s = &self.scales[j0 * nb..(j0 + m) * nb];
+                let s = &self.scales()[j0 * nb..(j0 + m) * nb];
                 let band = Band {
                     xb: &xb,
                     nc,
@@ -438,7 +504,7 @@ pub(super) fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
 /// One activation row's 64-value chunk of int8 values (chunk order), cache-line aligned.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-struct Q64([i8; CHUNK]);
+pub(crate) struct Q64([i8; CHUNK]);
 
 /// The two block scales of a [`Q64`] and the VNNI offset correction `-16 sum(q)` of each
 /// block (a block spans 8 of the 16 lanes: `-128 sum(q)` in all). Broadcast as 64-bit pairs
@@ -935,7 +1001,7 @@ mod tests {
         ]);
         let whole = Q8Matrix::quantize(&[a, b].concat(), 5, k);
         assert_eq!(c.dims(), whole.dims());
-        assert_eq!(c.scales, whole.scales);
+        assert_eq!(c.scales(), whole.scales());
         assert_eq!(c.int8(), whole.int8());
     }
 

@@ -44,6 +44,15 @@ pub trait InPlace: Sync + std::fmt::Debug {
     /// to quantize it), then releases its pages; `false` (and `f` not called) if it is not
     /// stored so.
     fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool;
+
+    /// The saved int8 blocks of matrix `key` (the names of the tensors stacked into it,
+    /// joined by `+`), `[n, k]`, used in place; `None` if none were saved.
+    fn q8(&self, _key: &str, _n: usize, _k: usize) -> Option<Q8Matrix> {
+        None
+    }
+
+    /// Told of every matrix quantized at load (what `bevvlm quantize` saves).
+    fn quantized(&self, _key: &str, _m: &Arc<Q8Matrix>) {}
 }
 
 /// How matrices are read and held: the format, the dtype the checkpoint stores them in
@@ -181,10 +190,12 @@ impl Matrix {
         }
     }
 
-    /// Bytes used in place from a mapped checkpoint (not copied at load), else 0.
+    /// Bytes used in place from a mapped file (the checkpoint's bf16, or saved int8 blocks;
+    /// not copied at load), else 0.
     pub fn mapped_bytes(&self) -> usize {
         match self {
             Matrix::Bf16(b) if b.is_mapped() => b.bytes(),
+            Matrix::Q8(q) if q.is_mapped() => q.bytes(),
             _ => 0,
         }
     }
@@ -215,10 +226,43 @@ fn host_rows(m: &dyn HostMatrix, ids: &[u32], device: &Device) -> Result<Tensor>
     Tensor::from_vec(data, (ids.len(), k), device)
 }
 
+/// The `weight`s of `parts` (`(vb, rows)`, all `in_dim` wide) stacked into one matrix in
+/// `how`'s format. Int8: the saved blocks if there are any, else quantized (and reported to
+/// [`InPlace::quantized`]). Host formats convert each part as it is read (its dense copy
+/// dropped at once) and stack the converted rows: no dense copy of the whole fused matrix
+/// (none at all for mapped bf16 parts that lie side by side).
+pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> Result<Matrix> {
+    let key = parts
+        .iter()
+        .map(|(vb, _)| format!("{}.weight", vb.prefix()))
+        .collect::<Vec<_>>()
+        .join("+");
+    let rows: usize = parts.iter().map(|(_, n)| n).sum();
+    let int8 = how.format == WeightFormat::Int8;
+    if let (true, Some(p)) = (int8, how.in_place)
+        && let Some(q) = p.q8(&key, rows, in_dim)
+    {
+        return Ok(Matrix::Q8(Arc::new(q)));
+    }
+    let mut ws = Vec::with_capacity(parts.len());
+    for (vb, out) in parts {
+        ws.push(load_matrix(vb, (*out, in_dim), how)?);
+    }
+    let m = if ws.len() == 1 {
+        ws.pop().expect("one part")
+    } else {
+        Matrix::concat(ws)?
+    };
+    if let (Matrix::Q8(q), Some(p)) = (&m, how.in_place) {
+        p.quantized(&key, q);
+    }
+    Ok(m)
+}
+
 /// `vb`'s `weight` of `shape` as a matrix in `how`'s format: bf16 in place where the
 /// checkpoint allows it, else read ([`get_weight`]) and converted.
 /// Int8 quantizes a mapped bf16 tensor straight from the map (no copy of it on the way).
-pub fn load_matrix(vb: &VarBuilder, shape: (usize, usize), how: Load) -> Result<Matrix> {
+fn load_matrix(vb: &VarBuilder, shape: (usize, usize), how: Load) -> Result<Matrix> {
     if let Some(p) = how.in_place {
         let (n, k) = shape;
         let name = format!("{}.weight", vb.prefix());
@@ -410,22 +454,13 @@ impl Linear {
         how: Load,
     ) -> Result<Self> {
         let format = how.format;
-        let mut ws = Vec::with_capacity(parts.len());
+        let weight = load_stacked(parts, in_dim, how)?;
         let mut bs = Vec::with_capacity(parts.len());
-        for (vb, out) in parts {
-            // Host formats convert each part as it is read (its dense copy dropped at once)
-            // and stack the converted rows: no dense copy of the whole fused matrix (none at
-            // all for mapped bf16 parts that lie side by side).
-            ws.push(load_matrix(vb, (*out, in_dim), how)?);
-            if bias {
+        if bias {
+            for (vb, out) in parts {
                 bs.push(vb.get(*out, "bias")?);
             }
         }
-        let weight = if ws.len() == 1 {
-            ws.pop().expect("one part")
-        } else {
-            Matrix::concat(ws)?
-        };
         let bias = match bs.len() {
             0 => None,
             1 => bs.pop(),

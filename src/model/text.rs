@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
 use super::nn::{
-    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits, load_matrix,
+    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits, load_stacked,
 };
 use super::vision::apply_rope;
 use crate::kernels::ragged::{self, Heads, HostKv};
@@ -274,7 +274,7 @@ impl TextModel {
         how: Load,
     ) -> Result<Self> {
         let (hs, hd) = (cfg.hidden_size, cfg.head_dim);
-        let embed_tokens = load_matrix(&vb.pp("embed_tokens"), (cfg.vocab_size, hs), how)?;
+        let embed_tokens = load_stacked(&[(vb.pp("embed_tokens"), cfg.vocab_size)], hs, how)?;
         let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
         for i in 0..cfg.num_hidden_layers {
             let l = vb.pp("layers").pp(i);
@@ -333,7 +333,7 @@ impl TextModel {
         }
         let norm = RmsNorm::load(&vb.pp("norm"), hs, cfg.rms_norm_eps)?;
         let (lm_head, tied) = match lm_head {
-            Some(h) => (load_matrix(&h, (cfg.vocab_size, hs), how)?, false),
+            Some(h) => (load_stacked(&[(h, cfg.vocab_size)], hs, how)?, false),
             None => (embed_tokens.clone(), true),
         };
         // Default RoPE: inv_freq_j = theta^(-2j / head_dim), computed in f32 as transformers.

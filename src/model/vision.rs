@@ -241,13 +241,15 @@ impl VisionModel {
 
     /// [`Self::load`] with the blocks' and merger's linears in `how`'s format where that
     /// applies to the vision tower: bf16 (used in place or held as stored, computed in f32).
-    /// Int8 is a decode format and leaves the tower dense, as are the patch embedding and the
-    /// norms.
+    /// Int8 is a decode format: the tower is not quantized but held as the checkpoint stores
+    /// it (a bf16 checkpoint's tower as bf16: the same values, computed in f32, at half the
+    /// memory; an f32 one dense). The patch embedding and the norms stay dense.
     pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, how: Load) -> Result<Self> {
         let f = Load {
-            format: match how.format {
-                WeightFormat::Bf16 => WeightFormat::Bf16,
-                WeightFormat::Dense | WeightFormat::Int8 => WeightFormat::Dense,
+            format: match (how.format, how.stored) {
+                (WeightFormat::Bf16, _) => WeightFormat::Bf16,
+                (WeightFormat::Int8, Some(DType::BF16)) => WeightFormat::Bf16,
+                (WeightFormat::Dense | WeightFormat::Int8, _) => WeightFormat::Dense,
             },
             ..how
         };

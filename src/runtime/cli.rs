@@ -67,6 +67,28 @@ pub fn generation_json(g: &Generation) -> serde_json::Value {
     })
 }
 
+/// Arguments of the `quantize` subcommand.
+#[derive(Debug, Clone, clap::Args)]
+pub struct QuantizeArgs {
+    /// Checkpoint directory; the int8 file is written into it.
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+}
+
+/// Runs the `quantize` subcommand.
+pub fn run_quantize(args: QuantizeArgs) -> anyhow::Result<()> {
+    let t = std::time::Instant::now();
+    let (path, bytes, n) = Qwen25VL::save_int8(&args.model)
+        .with_context(|| format!("quantizing {}", args.model.display()))?;
+    println!(
+        "{}: {n} int8 matrices, {:.2} GiB, in {:.1} s",
+        path.display(),
+        bytes as f64 / (1u64 << 30) as f64,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 /// Runs the `generate` subcommand.
 pub fn run_generate(args: GenerateArgs) -> anyhow::Result<()> {
     let dtype = parse_dtype(&args.dtype)?;

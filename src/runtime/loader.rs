@@ -63,6 +63,10 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
         .map_err(|e| Error::io(format!("listing {}", dir.display()), e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .filter(|p| {
+            p.file_name()
+                .is_none_or(|n| n != super::int8_file::FILE_NAME)
+        })
         .collect();
     files.sort();
     if files.is_empty() {

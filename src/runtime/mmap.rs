@@ -16,11 +16,12 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Device, Shape, Tensor};
 
 use crate::kernels::bf16::Bf16Matrix;
+use crate::kernels::q8::Q8Matrix;
 use half::{bf16, f16};
 
 /// Where one tensor's bytes are.
@@ -38,7 +39,14 @@ struct Entry {
 pub struct MmapWeights {
     maps: Vec<Arc<memmap2::Mmap>>,
     index: Arc<HashMap<String, Entry>>,
+    /// Saved int8 blocks (`bevvlm quantize`) that int8 matrices are taken from.
+    int8: Option<Arc<super::int8_file::Int8File>>,
+    /// Where the matrices quantized at load are kept, when they are to be saved.
+    recorded: Option<Arc<Mutex<Recorded>>>,
 }
+
+/// Int8 matrices quantized at load, by key, in load order.
+type Recorded = Vec<(String, Arc<Q8Matrix>)>;
 
 impl std::fmt::Debug for MmapWeights {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -119,7 +127,29 @@ impl MmapWeights {
         Ok(MmapWeights {
             maps,
             index: Arc::new(index),
+            int8: None,
+            recorded: None,
         })
+    }
+
+    /// Int8 matrices come from `file` (where it has them) instead of being quantized.
+    pub fn with_int8(mut self, file: super::int8_file::Int8File) -> Self {
+        self.int8 = Some(Arc::new(file));
+        self
+    }
+
+    /// Keeps every matrix quantized at load, for [`Self::take_recorded`].
+    pub fn recording(mut self) -> Self {
+        self.recorded = Some(Arc::default());
+        self
+    }
+
+    /// The matrices quantized at load so far (with [`Self::recording`]), in load order.
+    pub fn take_recorded(&self) -> Recorded {
+        self.recorded
+            .as_ref()
+            .map(|r| std::mem::take(&mut *r.lock().unwrap_or_else(|e| e.into_inner())))
+            .unwrap_or_default()
     }
 
     /// Every tensor name.
@@ -208,12 +238,24 @@ impl MmapWeights {
         if e.dtype != DType::BF16 || e.shape != [n, k] {
             return None;
         }
-        let bytes: crate::kernels::bf16::SharedBytes = self.maps[e.file].clone();
+        let bytes: crate::kernels::SharedBytes = self.maps[e.file].clone();
         Some((e, Bf16Matrix::mapped(bytes, e.start, n, k)?))
     }
 }
 
 impl crate::model::InPlace for MmapWeights {
+    fn q8(&self, key: &str, n: usize, k: usize) -> Option<Q8Matrix> {
+        self.int8.as_ref()?.matrix(key, n, k)
+    }
+
+    fn quantized(&self, key: &str, m: &Arc<Q8Matrix>) {
+        if let Some(r) = &self.recorded {
+            r.lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .push((key.to_string(), m.clone()));
+        }
+    }
+
     fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool {
         let Some((e, m)) = self.bf16_view(name, n, k) else {
             return false;

@@ -15,12 +15,14 @@
 //! Errors: an unusable checkpoint, config, tokenizer or chat template is [`Error::Config`];
 //! a failure while running the network is [`Error::Planner`]. Neither is the client's fault.
 
-#![deny(unsafe_code)] // but for the checkpoint's memory map (`mmap`)
+#![deny(unsafe_code)] // but for the checkpoint's memory maps (`mmap`, `int8_file`)
 
 pub mod cli;
 pub mod decode;
 mod generate;
 pub mod generation;
+#[allow(unsafe_code)]
+pub mod int8_file;
 pub mod loader;
 #[allow(unsafe_code)]
 pub mod mmap;
@@ -156,12 +158,49 @@ impl Qwen25VL {
     /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint, bf16 keeps
     /// the checkpoint's bf16 values (the vision tower's linears too); both need `device` cpu
     /// and `dtype` f32 (the activations' dtype).
+    ///
+    /// Int8 takes the blocks saved by [`Self::save_int8`] (`bevvlm quantize`) when the
+    /// directory has them for these checkpoint files, and quantizes otherwise.
     pub fn load_with(
         dir: &Path,
         dtype: DType,
         device: &Device,
         weights: WeightFormat,
     ) -> Result<Self> {
+        let saved = weights == WeightFormat::Int8;
+        Self::load_inner(dir, dtype, device, weights, |maps| {
+            if saved {
+                int8_file::attach(maps, dir)
+            } else {
+                Ok(maps)
+            }
+        })
+        .map(|(m, _)| m)
+    }
+
+    /// Quantizes `dir`'s language model as `--weights int8` does at load and saves the blocks
+    /// beside the checkpoint ([`int8_file::FILE_NAME`]), so that later int8 loads map them
+    /// instead. Returns the file, its size and the number of matrices.
+    pub fn save_int8(dir: &Path) -> Result<(std::path::PathBuf, u64, usize)> {
+        let (_, maps) =
+            Self::load_inner(dir, DType::F32, &Device::Cpu, WeightFormat::Int8, |maps| {
+                Ok(maps.recording())
+            })?;
+        let recorded = maps.take_recorded();
+        let source = int8_file::fingerprint(&loader::safetensors_files(dir)?)?;
+        let (path, size) = int8_file::write(dir, &recorded, &source)?;
+        Ok((path, size, recorded.len()))
+    }
+
+    /// [`Self::load_with`], the checkpoint's maps first given to `prepare` (to attach saved
+    /// int8 blocks or record the quantized ones); returns them too.
+    fn load_inner(
+        dir: &Path,
+        dtype: DType,
+        device: &Device,
+        weights: WeightFormat,
+        prepare: impl FnOnce(mmap::MmapWeights) -> Result<mmap::MmapWeights>,
+    ) -> Result<(Self, mmap::MmapWeights)> {
         if weights != WeightFormat::Dense && (!device.is_cpu() || dtype != DType::F32) {
             return Err(Error::config(
                 "weights",
@@ -189,6 +228,7 @@ impl Qwen25VL {
             ));
         }
         let (vb, names, maps) = loader::mmap_var_builder(dir, dtype, device)?;
+        let maps = prepare(maps)?;
         // The dtype the files store the matrices in (from the tensors themselves, not
         // config.json, whose `dtype` fields disagree between writers): int8 quantizes a bf16
         // checkpoint from its bf16 values; bf16 uses them in place.
@@ -226,7 +266,7 @@ impl Qwen25VL {
         let image_token = tokenizer
             .id_to_token(config.image_token_id)
             .ok_or_else(|| Error::config("tokenizer.json", "has no token for image_token_id"))?;
-        Ok(Qwen25VL {
+        let vlm = Qwen25VL {
             model,
             processor: ImageProcessor::new(pre),
             tokenizer,
@@ -237,7 +277,8 @@ impl Qwen25VL {
             device: device.clone(),
             dtype,
             pick_path: PickPath::for_location(device.location()),
-        })
+        };
+        Ok((vlm, maps))
     }
 
     /// The network.
