@@ -36,14 +36,14 @@ impl WeightFormat {
 /// Matrices a loader can hand over without copying them: a memory-mapped checkpoint's bf16
 /// tensors, used in place by `--weights bf16`.
 pub trait InPlace: Sync + std::fmt::Debug {
-    /// Tensor `name` as a `[n, k]` bf16 matrix over the stored bytes, if it is stored so,
-    /// kept as the weight (its pages made resident).
+    /// Tensor `name` as a `[n, k]` bf16 matrix over the stored bytes, if it is stored so.
+    /// Its pages are not read yet; [`Self::settle`] says what becomes of them.
     fn bf16(&self, name: &str, n: usize, k: usize) -> Option<Bf16Matrix>;
 
-    /// Calls `f` with a passing view of tensor `name` as [`Self::bf16`] would give it (e.g.
-    /// to quantize it), then releases its pages; `false` (and `f` not called) if it is not
-    /// stored so.
-    fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool;
+    /// After views of `names` were used: `kept`, they are the weight (their pages are
+    /// faulted in now, so that ready means resident); else they were copied or quantized
+    /// and their pages are released (not held twice).
+    fn settle(&self, names: &[&str], kept: bool);
 
     /// The saved int8 blocks of matrix `key` (the names of the tensors stacked into it,
     /// joined by `+`), `[n, k]`, used in place; `None` if none were saved.
@@ -228,21 +228,59 @@ fn host_rows(m: &dyn HostMatrix, ids: &[u32], device: &Device) -> Result<Tensor>
 
 /// The `weight`s of `parts` (`(vb, rows)`, all `in_dim` wide) stacked into one matrix in
 /// `how`'s format. Int8: the saved blocks if there are any, else quantized (and reported to
-/// [`InPlace::quantized`]). Host formats convert each part as it is read (its dense copy
-/// dropped at once) and stack the converted rows: no dense copy of the whole fused matrix
-/// (none at all for mapped bf16 parts that lie side by side).
+/// [`InPlace::quantized`]). From a mapped bf16 checkpoint: bf16 computes from the file's
+/// bytes where the parts lie side by side there (else one copy of the stacked rows), int8
+/// quantizes straight from them. Otherwise each part is read, converted (its dense copy
+/// dropped at once) and the converted rows stacked: never a dense copy of the whole matrix.
 pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> Result<Matrix> {
-    let key = parts
+    let names: Vec<String> = parts
         .iter()
         .map(|(vb, _)| format!("{}.weight", vb.prefix()))
-        .collect::<Vec<_>>()
-        .join("+");
+        .collect();
+    let key = names.join("+");
     let rows: usize = parts.iter().map(|(_, n)| n).sum();
     let int8 = how.format == WeightFormat::Int8;
     if let (true, Some(p)) = (int8, how.in_place)
         && let Some(q) = p.q8(&key, rows, in_dim)
     {
         return Ok(Matrix::Q8(Arc::new(q)));
+    }
+    if let Some(p) = how.in_place
+        && how.format != WeightFormat::Dense
+        && let Some(views) = parts
+            .iter()
+            .zip(&names)
+            .map(|((_, n), name)| p.bf16(name, *n, in_dim))
+            .collect::<Option<Vec<Bf16Matrix>>>()
+    {
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        if how.format == WeightFormat::Bf16 {
+            let m = Bf16Matrix::concat(views);
+            p.settle(&names, m.is_mapped());
+            return Ok(Matrix::Bf16(Arc::new(m)));
+        }
+        // Int8: the stacked rows quantized from the parts' bf16 values, widened exactly as
+        // the tensor path widens them.
+        let mut at = Vec::with_capacity(views.len()); // (first row, view)
+        let mut j0 = 0;
+        for v in &views {
+            at.push((j0, v));
+            j0 += v.dims().0;
+        }
+        let q = Q8Matrix::quantize_rows(rows, in_dim, |j, row| {
+            let &(start, v) = at
+                .iter()
+                .rev()
+                .find(|(s, _)| *s <= j)
+                .expect("row 0 is a part");
+            v.dequantize_rows(j - start, row)
+        });
+        drop(at);
+        drop(views);
+        p.settle(&names, false);
+        let q = Arc::new(q);
+        p.quantized(&key, &q);
+        return Ok(Matrix::Q8(q));
     }
     let mut ws = Vec::with_capacity(parts.len());
     for (vb, out) in parts {
@@ -259,35 +297,8 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
     Ok(m)
 }
 
-/// `vb`'s `weight` of `shape` as a matrix in `how`'s format: bf16 in place where the
-/// checkpoint allows it, else read ([`get_weight`]) and converted.
-/// Int8 quantizes a mapped bf16 tensor straight from the map (no copy of it on the way).
+/// `vb`'s `weight` of `shape` read ([`get_weight`]) and converted to `how`'s format.
 fn load_matrix(vb: &VarBuilder, shape: (usize, usize), how: Load) -> Result<Matrix> {
-    if let Some(p) = how.in_place {
-        let (n, k) = shape;
-        let name = format!("{}.weight", vb.prefix());
-        match how.format {
-            WeightFormat::Bf16 => {
-                if let Some(m) = p.bf16(&name, n, k) {
-                    return Ok(Matrix::Bf16(Arc::new(m)));
-                }
-            }
-            WeightFormat::Int8 => {
-                let mut q = None;
-                // The bf16 values widened exactly, as the tensor path widens them.
-                let mut quantize = |m: &Bf16Matrix| {
-                    q = Some(Q8Matrix::quantize_rows(n, k, |j, row| {
-                        m.dequantize_rows(j, row)
-                    }))
-                };
-                if p.with_bf16(&name, n, k, &mut quantize) {
-                    let q = q.expect("quantized");
-                    return Ok(Matrix::Q8(Arc::new(q)));
-                }
-            }
-            WeightFormat::Dense => {}
-        }
-    }
     Matrix::Dense(get_weight(vb, shape, how)?).into_format(how.format)
 }
 

@@ -231,18 +231,6 @@ impl MmapWeights {
     }
 }
 
-impl MmapWeights {
-    /// The entry of a `[n, k]` bf16 tensor `name` and a view of it.
-    fn bf16_view(&self, name: &str, n: usize, k: usize) -> Option<(&Entry, Bf16Matrix)> {
-        let e = self.index.get(name)?;
-        if e.dtype != DType::BF16 || e.shape != [n, k] {
-            return None;
-        }
-        let bytes: crate::kernels::SharedBytes = self.maps[e.file].clone();
-        Some((e, Bf16Matrix::mapped(bytes, e.start, n, k)?))
-    }
-}
-
 impl crate::model::InPlace for MmapWeights {
     fn q8(&self, key: &str, n: usize, k: usize) -> Option<Q8Matrix> {
         self.int8.as_ref()?.matrix(key, n, k)
@@ -256,30 +244,33 @@ impl crate::model::InPlace for MmapWeights {
         }
     }
 
-    fn with_bf16(&self, name: &str, n: usize, k: usize, f: &mut dyn FnMut(&Bf16Matrix)) -> bool {
-        let Some((e, m)) = self.bf16_view(name, n, k) else {
-            return false;
-        };
-        f(&m);
-        drop(m);
-        self.release(e);
-        true
+    fn bf16(&self, name: &str, n: usize, k: usize) -> Option<Bf16Matrix> {
+        let e = self.index.get(name)?;
+        if e.dtype != DType::BF16 || e.shape != [n, k] {
+            return None;
+        }
+        let bytes: crate::kernels::SharedBytes = self.maps[e.file].clone();
+        Bf16Matrix::mapped(bytes, e.start, n, k)
     }
 
-    fn bf16(&self, name: &str, n: usize, k: usize) -> Option<Bf16Matrix> {
-        let (e, m) = self.bf16_view(name, n, k)?;
-        let map = &self.maps[e.file];
-        // Fault the pages in now (read from disk if they are not cached), so that ready
-        // means resident and the first plan pays no page faults; where the kernel has no
-        // MADV_POPULATE_READ (before 5.14), read-ahead advice instead. Either is advice: a
-        // failure only moves the faults to the first plan.
-        if map
-            .advise_range(memmap2::Advice::PopulateRead, e.start, e.len)
-            .is_err()
-        {
-            let _ = map.advise_range(memmap2::Advice::WillNeed, e.start, e.len);
+    fn settle(&self, names: &[&str], kept: bool) {
+        for e in names.iter().filter_map(|n| self.index.get(*n)) {
+            if !kept {
+                self.release(e);
+                continue;
+            }
+            // Fault the pages in now (read from disk if they are not cached), so that ready
+            // means resident and the first plan pays no page faults; where the kernel has no
+            // MADV_POPULATE_READ (before 5.14), read-ahead advice instead. Either is advice:
+            // a failure only moves the faults to the first plan.
+            let map = &self.maps[e.file];
+            if map
+                .advise_range(memmap2::Advice::PopulateRead, e.start, e.len)
+                .is_err()
+            {
+                let _ = map.advise_range(memmap2::Advice::WillNeed, e.start, e.len);
+            }
         }
-        Some(m)
     }
 }
 

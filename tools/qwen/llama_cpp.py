@@ -99,10 +99,18 @@ def gguf(work: Path, dst: Path, out: Path, outtype: str) -> None:
     sys.path.insert(0, str(src))
     sys.argv = ["convert_hf_to_gguf.py", str(dst), "--outfile", str(out), "--outtype", outtype]
     import convert_hf_to_gguf as conv
+    from conversion import base
 
     # Our tokenizer splits like Qwen2's (tools/train/build_tokenizer.py) but is not Qwen2's
     # vocabulary, so the script's hash table cannot know it.
-    conv.TextModel.get_vocab_base_pre = lambda self, tokenizer: "qwen2"
+    base.TextModel.get_vocab_base_pre = lambda self, tokenizer: "qwen2"
+
+    # A BPE tokenizer.json, no SentencePiece model: the Qwen2 converter falls back to GPT-2
+    # style BPE on FileNotFoundError (sentencepiece is not installed here).
+    def no_sentencepiece(self, *args, **kwargs):
+        raise FileNotFoundError("no tokenizer.model (BPE tokenizer.json)")
+
+    base.TextModel._set_vocab_sentencepiece = no_sentencepiece
     conv.main()
 
 
