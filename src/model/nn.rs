@@ -62,6 +62,9 @@ pub struct Load<'a> {
     pub format: WeightFormat,
     pub stored: Option<DType>,
     pub in_place: Option<&'a dyn InPlace>,
+    /// Whether bf16 may round a matrix the checkpoint does not store in bf16 (else that
+    /// matrix stays dense: bf16 only where it changes no value).
+    pub round: bool,
 }
 
 impl Load<'_> {
@@ -70,6 +73,7 @@ impl Load<'_> {
         format: WeightFormat::Dense,
         stored: None,
         in_place: None,
+        round: true,
     };
 
     /// The dtype the matrices are read from the checkpoint in (`None`: the model dtype):
@@ -282,6 +286,13 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
         p.quantized(&key, &q);
         return Ok(Matrix::Q8(q));
     }
+    let how = match how.format {
+        WeightFormat::Bf16 if !how.round => Load {
+            format: WeightFormat::Dense,
+            ..how
+        },
+        _ => how,
+    };
     let mut ws = Vec::with_capacity(parts.len());
     for (vb, out) in parts {
         ws.push(load_matrix(vb, (*out, in_dim), how)?);
@@ -464,8 +475,13 @@ impl Linear {
         bias: bool,
         how: Load,
     ) -> Result<Self> {
-        let format = how.format;
         let weight = load_stacked(parts, in_dim, how)?;
+        // The format the weight came out in (bf16 without `round` can leave it dense): the
+        // bias follows it.
+        let format = match &weight {
+            Matrix::Dense(_) => WeightFormat::Dense,
+            _ => how.format,
+        };
         let mut bs = Vec::with_capacity(parts.len());
         if bias {
             for (vb, out) in parts {

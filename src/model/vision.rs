@@ -242,16 +242,17 @@ impl VisionModel {
     /// [`Self::load`] with the blocks' and merger's linears in `how`'s format where that
     /// applies to the vision tower: bf16 (used in place or held as stored, computed in f32).
     /// Int8 is a decode format: the tower is not quantized but held as the checkpoint stores
-    /// it (a bf16 checkpoint's tower as bf16: the same values, computed in f32, at half the
-    /// memory; an f32 one dense). The patch embedding and the norms stay dense.
+    /// it (each matrix stored in bf16 as bf16, in place: the same values, computed in f32, at
+    /// half the memory; one stored in f32 dense, never rounded). The patch embedding and the
+    /// norms stay dense.
     pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, how: Load) -> Result<Self> {
-        let f = Load {
-            format: match (how.format, how.stored) {
-                (WeightFormat::Bf16, _) => WeightFormat::Bf16,
-                (WeightFormat::Int8, Some(DType::BF16)) => WeightFormat::Bf16,
-                (WeightFormat::Dense | WeightFormat::Int8, _) => WeightFormat::Dense,
+        let f = match how.format {
+            WeightFormat::Int8 => Load {
+                format: WeightFormat::Bf16,
+                round: false,
+                ..how
             },
-            ..how
+            _ => how,
         };
         let hs = cfg.hidden_size;
         let pd = cfg.patch_dim();

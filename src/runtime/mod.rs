@@ -236,6 +236,7 @@ impl Qwen25VL {
             format: weights,
             stored: maps.matrix_dtype(),
             in_place: Some(&maps),
+            round: true,
         };
         let prefixes = loader::detect_prefixes(&names)?;
         let head = if config.text.tie_word_embeddings {
