@@ -61,6 +61,17 @@ fn copy_matrices(src: &Path, dst: &Path, stored: DType) {
     }
 }
 
+/// Greedy generation of the case's token count, no stop token, every step's logits kept.
+fn greedy_with_logits(meta: &serde_json::Value) -> GenerateOptions {
+    GenerateOptions {
+        max_new_tokens: meta["max_new_tokens"].as_u64().unwrap() as usize,
+        sampling: Sampling::Greedy,
+        stop_tokens: Some(vec![]),
+        return_step_logits: true,
+        ..Default::default()
+    }
+}
+
 fn check(case: &str) {
     let dir = fixtures().join("cases").join(case);
     let meta: serde_json::Value =
@@ -132,13 +143,7 @@ fn check(case: &str) {
     );
     assert!(d_ref > 1e-4, "the weights were not rounded (prefill = f32)");
 
-    let opts = GenerateOptions {
-        max_new_tokens: meta["max_new_tokens"].as_u64().unwrap() as usize,
-        sampling: Sampling::Greedy,
-        stop_tokens: Some(vec![]),
-        return_step_logits: true,
-        ..Default::default()
-    };
+    let opts = greedy_with_logits(&meta);
     let g_bf = bf.generate(&image, prompt, &opts).unwrap();
     let g_r = rounded.generate(&image, prompt, &opts).unwrap();
     assert_eq!(g_bf.token_ids, g_r.token_ids, "greedy tokens");
@@ -195,13 +200,7 @@ fn a_bf16_checkpoint_is_used_in_place() {
     copy_matrices(&ckpt, &as_bf16, DType::BF16);
     rounded_copy(&ckpt, &as_f32);
     let load = |d: &Path, w| Qwen25VL::load_with(d, DType::F32, &Device::Cpu, w).unwrap();
-    let opts = GenerateOptions {
-        max_new_tokens: meta["max_new_tokens"].as_u64().unwrap() as usize,
-        sampling: Sampling::Greedy,
-        stop_tokens: Some(vec![]),
-        return_step_logits: true,
-        ..Default::default()
-    };
+    let opts = greedy_with_logits(&meta);
     for w in [WeightFormat::Bf16, WeightFormat::Int8] {
         let (mapped, read) = (load(&as_bf16, w), load(&as_f32, w));
         let (m, r) = (mapped.network(), read.network());
