@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 use super::SharedBytes;
 use super::cpu::MAX_ROWS;
-use super::q8::{HostMatrix, banded_matmul, untranspose};
+use super::q8::{HostMatrix, untranspose};
 
 /// A row-major `[n, k]` weight in bf16.
 pub struct Bf16Matrix {
@@ -224,14 +224,6 @@ impl Bf16Matrix {
             });
         untranspose(out_t, rows, n)
     }
-
-    /// The many-row product: bands of weight rows widened into f32 and multiplied with gemm
-    /// (exactly the f32 gemm of the bf16 values).
-    pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
-            self.dequantize_rows(j, out)
-        })
-    }
 }
 
 impl HostMatrix for Bf16Matrix {
@@ -246,9 +238,6 @@ impl HostMatrix for Bf16Matrix {
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
-    }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        self.matmul(x, rows, bias)
     }
 }
 

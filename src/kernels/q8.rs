@@ -228,7 +228,6 @@ impl Q8Matrix {
             qs.extend_from_slice(p.chunks());
             scales.extend_from_slice(p.scales());
         }
-        debug_assert_eq!(kp, k.div_ceil(CHUNK) * CHUNK);
         Self::owned(n, k, qs, scales)
     }
 
@@ -347,14 +346,6 @@ impl Q8Matrix {
             });
         untranspose(out_t, rows, n)
     }
-
-    /// The many-row product: bands of weight rows dequantized into f32 and multiplied with
-    /// gemm ([`banded_matmul`]); the dense weight is never resident.
-    pub fn matmul(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        banded_matmul((self.n, self.k), x, rows, bias, |j, out| {
-            self.dequantize_rows(j, out)
-        })
-    }
 }
 
 impl HostMatrix for Q8Matrix {
@@ -370,14 +361,11 @@ impl HostMatrix for Q8Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        self.matmul(x, rows, bias)
-    }
 }
 
 /// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
 /// one: `forward` picks between them as the f32 mat-vec does.
-pub trait HostMatrix {
+pub trait HostMatrix: Sync {
     /// `(n, k)`: output rows, input width.
     fn dims(&self) -> (usize, usize);
     /// Bytes held (and read once per decode step).
@@ -386,8 +374,13 @@ pub trait HostMatrix {
     fn dequantize_rows(&self, j0: usize, out: &mut [f32]);
     /// At most [`super::cpu::MAX_ROWS`] rows.
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
-    /// Any number of rows (prefill).
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
+    /// Any number of rows (prefill): bands of weight rows written as f32 and multiplied with
+    /// gemm ([`banded_matmul`]); the whole f32 weight is never resident.
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        banded_matmul(self.dims(), x, rows, bias, |j, out| {
+            self.dequantize_rows(j, out)
+        })
+    }
 
     /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the few-row kernel for up to
     /// [`super::cpu::MAX_CHUNKED_ROWS`] rows (in passes of at most [`super::cpu::MAX_ROWS`]:
@@ -404,7 +397,7 @@ pub trait HostMatrix {
 /// rows written as f32 by `rows_f32(j0, out)` (in parallel, 16 rows per task) into one reused
 /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of the
 /// output.
-pub(super) fn banded_matmul(
+fn banded_matmul(
     (n, k): (usize, usize),
     x: &[f32],
     rows: usize,

@@ -53,7 +53,8 @@ impl Qwen25VLModel {
     }
 
     /// [`Self::load`] with the language model's weights held as `how` says (the vision
-    /// tower's linears too for bf16; int8 leaves the tower dense).
+    /// tower's linears too for bf16; int8 holds the tower as stored, see
+    /// [`VisionModel::load_with`]).
     pub fn load_with(
         visual: VarBuilder,
         text: VarBuilder,
@@ -74,7 +75,8 @@ impl Qwen25VLModel {
         self.visual.weight_bytes() + self.language_model.weight_bytes()
     }
 
-    /// Of [`Self::weight_bytes`], those used in place from the mapped checkpoint.
+    /// Of [`Self::weight_bytes`], those used in place from a mapped file (the checkpoint's
+    /// bf16 matrices, saved int8 blocks).
     pub fn mapped_weight_bytes(&self) -> usize {
         self.visual.mapped_weight_bytes() + self.language_model.mapped_weight_bytes()
     }

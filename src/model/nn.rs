@@ -258,29 +258,15 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
             .collect::<Option<Vec<Bf16Matrix>>>()
     {
         let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        let m = Bf16Matrix::concat(views);
         if how.format == WeightFormat::Bf16 {
-            let m = Bf16Matrix::concat(views);
             p.settle(&names, m.is_mapped());
             return Ok(Matrix::Bf16(Arc::new(m)));
         }
-        // Int8: the stacked rows quantized from the parts' bf16 values, widened exactly as
-        // the tensor path widens them.
-        let mut at = Vec::with_capacity(views.len()); // (first row, view)
-        let mut j0 = 0;
-        for v in &views {
-            at.push((j0, v));
-            j0 += v.dims().0;
-        }
-        let q = Q8Matrix::quantize_rows(rows, in_dim, |j, row| {
-            let &(start, v) = at
-                .iter()
-                .rev()
-                .find(|(s, _)| *s <= j)
-                .expect("row 0 is a part");
-            v.dequantize_rows(j - start, row)
-        });
-        drop(at);
-        drop(views);
+        // Int8: quantized from the bf16 values, widened exactly as the tensor path widens
+        // them (parts not side by side were stacked into a passing copy).
+        let q = Q8Matrix::quantize_rows(rows, in_dim, |j, row| m.dequantize_rows(j, row));
+        drop(m);
         p.settle(&names, false);
         let q = Arc::new(q);
         p.quantized(&key, &q);

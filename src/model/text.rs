@@ -378,7 +378,8 @@ impl TextModel {
         self.matrix_bytes(Matrix::bytes)
     }
 
-    /// Of [`Self::weight_bytes`], those used in place from the mapped checkpoint (bf16).
+    /// Of [`Self::weight_bytes`], those used in place from a mapped file (bf16 checkpoint,
+    /// saved int8 blocks).
     pub fn mapped_weight_bytes(&self) -> usize {
         self.matrix_bytes(Matrix::mapped_bytes)
     }

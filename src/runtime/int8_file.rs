@@ -21,6 +21,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use super::mmap::{MmapWeights, populate};
 use crate::kernels::SharedBytes;
 use crate::kernels::q8::Q8Matrix;
 use crate::{Error, Result};
@@ -39,28 +40,21 @@ fn fnv1a(bytes: &[u8]) -> u64 {
     })
 }
 
-/// Identifies the checkpoint files the int8 blocks were made from: each file's name, size
-/// and a hash of its safetensors header (tensor names, dtypes, shapes and offsets).
-pub fn fingerprint(files: &[PathBuf]) -> Result<String> {
-    use std::io::Read;
-    let mut parts = Vec::new();
-    for f in files {
-        let io = |e| Error::io(format!("reading {}", f.display()), e);
-        let mut file = std::fs::File::open(f).map_err(io)?;
-        let size = file.metadata().map_err(io)?.len();
-        let mut n = [0u8; 8];
-        file.read_exact(&mut n).map_err(io)?;
-        let len = u64::from_le_bytes(n).min(size.saturating_sub(8)) as usize;
-        let mut header = vec![0u8; len];
-        file.read_exact(&mut header).map_err(io)?;
-        let name = f.file_name().map(|n| n.to_string_lossy().into_owned());
-        parts.push(format!(
-            "{}:{size}:{:016x}",
-            name.unwrap_or_default(),
-            fnv1a(&header)
-        ));
-    }
-    Ok(parts.join(","))
+/// Identifies the checkpoint files the int8 blocks were made from (their names and mapped
+/// bytes, [`MmapWeights::files`]): each file's name, size and a hash of its safetensors
+/// header (tensor names, dtypes, shapes and offsets). Reads only the headers' pages.
+pub fn fingerprint<'a>(files: impl IntoIterator<Item = (&'a str, &'a [u8])>) -> String {
+    let parts: Vec<String> = files
+        .into_iter()
+        .map(|(name, bytes)| {
+            let n = bytes.get(..8).map_or(0, |b| {
+                u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize
+            });
+            let header = &bytes[8.min(bytes.len())..(8 + n).min(bytes.len())];
+            format!("{name}:{}:{:016x}", bytes.len(), fnv1a(header))
+        })
+        .collect();
+    parts.join(",")
 }
 
 /// Writes `matrices` (key, blocks) to `dir`'s [`FILE_NAME`] (through a temporary file and a
@@ -136,8 +130,8 @@ pub fn write(
 
 /// `maps` with `dir`'s saved int8 blocks attached, if they were made from these checkpoint
 /// files; a stale file is logged and left alone (the matrices are quantized at load).
-pub fn attach(maps: super::mmap::MmapWeights, dir: &Path) -> Result<super::mmap::MmapWeights> {
-    let source = fingerprint(&super::loader::safetensors_files(dir)?)?;
+pub fn attach(maps: MmapWeights, dir: &Path) -> Result<MmapWeights> {
+    let source = fingerprint(maps.files());
     // SAFETY: read-only map; the model directory must not change while the model lives (as
     // for the checkpoint's own maps).
     match unsafe { Int8File::open(dir, &source) }? {
@@ -275,15 +269,8 @@ impl Int8File {
         }
         let bytes: SharedBytes = self.map.clone();
         let m = Q8Matrix::mapped(bytes, e.qs, e.scales, n, k)?;
-        for (start, len) in [(e.qs, n * e.kp), (e.scales, n * e.kp / 16)] {
-            if self
-                .map
-                .advise_range(memmap2::Advice::PopulateRead, start, len)
-                .is_err()
-            {
-                let _ = self.map.advise_range(memmap2::Advice::WillNeed, start, len);
-            }
-        }
+        populate(&self.map, e.qs, n * e.kp);
+        populate(&self.map, e.scales, n * e.kp / 16);
         Some(m)
     }
 }

@@ -38,6 +38,8 @@ struct Entry {
 #[derive(Clone)]
 pub struct MmapWeights {
     maps: Vec<Arc<memmap2::Mmap>>,
+    /// The files' names, beside their maps.
+    names: Arc<Vec<String>>,
     index: Arc<HashMap<String, Entry>>,
     /// Saved int8 blocks (`bevvlm quantize`) that int8 matrices are taken from.
     int8: Option<Arc<super::int8_file::Int8File>>,
@@ -124,8 +126,16 @@ impl MmapWeights {
             }
             maps.push(Arc::new(map));
         }
+        let names = files
+            .iter()
+            .map(|p| {
+                p.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            })
+            .collect();
         Ok(MmapWeights {
             maps,
+            names: Arc::new(names),
             index: Arc::new(index),
             int8: None,
             recorded: None,
@@ -150,6 +160,14 @@ impl MmapWeights {
             .as_ref()
             .map(|r| std::mem::take(&mut *r.lock().unwrap_or_else(|e| e.into_inner())))
             .unwrap_or_default()
+    }
+
+    /// Each file's name and mapped bytes.
+    pub fn files(&self) -> impl Iterator<Item = (&str, &[u8])> {
+        self.names
+            .iter()
+            .map(String::as_str)
+            .zip(self.maps.iter().map(|m| &m[..]))
     }
 
     /// Every tensor name.
@@ -259,18 +277,21 @@ impl crate::model::InPlace for MmapWeights {
                 self.release(e);
                 continue;
             }
-            // Fault the pages in now (read from disk if they are not cached), so that ready
-            // means resident and the first plan pays no page faults; where the kernel has no
-            // MADV_POPULATE_READ (before 5.14), read-ahead advice instead. Either is advice:
-            // a failure only moves the faults to the first plan.
-            let map = &self.maps[e.file];
-            if map
-                .advise_range(memmap2::Advice::PopulateRead, e.start, e.len)
-                .is_err()
-            {
-                let _ = map.advise_range(memmap2::Advice::WillNeed, e.start, e.len);
-            }
+            // Faulted in now (read from disk if not cached): ready means resident and the
+            // first plan pays no page faults.
+            populate(&self.maps[e.file], e.start, e.len);
         }
+    }
+}
+
+/// Faults `len` bytes at `start` of `map` in now (`MADV_POPULATE_READ`; read-ahead advice
+/// where the kernel is older than 5.14). Advice only: a failure moves the faults to first use.
+pub(super) fn populate(map: &memmap2::Mmap, start: usize, len: usize) {
+    if map
+        .advise_range(memmap2::Advice::PopulateRead, start, len)
+        .is_err()
+    {
+        let _ = map.advise_range(memmap2::Advice::WillNeed, start, len);
     }
 }
 

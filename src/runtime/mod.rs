@@ -155,9 +155,9 @@ impl Qwen25VL {
     }
 
     /// [`Self::load`] with the language model's linears, LM head and token embedding held in
-    /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint, bf16 keeps
-    /// the checkpoint's bf16 values (the vision tower's linears too); both need `device` cpu
-    /// and `dtype` f32 (the activations' dtype).
+    /// `weights` (`--weights`): int8 is quantized at load time from the checkpoint, bf16 uses
+    /// the checkpoint's bf16 values in place (the vision tower's linears too); both need
+    /// `device` cpu and `dtype` f32 (the activations' dtype).
     ///
     /// Int8 takes the blocks saved by [`Self::save_int8`] (`bevvlm quantize`) when the
     /// directory has them for these checkpoint files, and quantizes otherwise.
@@ -187,7 +187,7 @@ impl Qwen25VL {
                 Ok(maps.recording())
             })?;
         let recorded = maps.take_recorded();
-        let source = int8_file::fingerprint(&loader::safetensors_files(dir)?)?;
+        let source = int8_file::fingerprint(maps.files());
         let (path, size) = int8_file::write(dir, &recorded, &source)?;
         Ok((path, size, recorded.len()))
     }
