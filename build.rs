@@ -1,4 +1,5 @@
-//! Compiles `proto/` with `protox` (pure Rust): no system `protoc` is needed.
+//! Compiles `proto/` with `protox` (pure Rust): no system `protoc` is needed. With the `cuda`
+//! feature, also tells the linker where the CUDA toolkit's own libraries are.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let files = [
@@ -19,5 +20,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_client(true)
         .build_server(true)
         .compile_fds(fds)?;
+
+    // The toolkit wheels' libraries need each other (libcublas -> libcublasLt): `-rpath-link`
+    // lets the linker resolve those NEEDED entries without putting a path into the binary.
+    // Given here, for this package's links only, rather than in RUSTFLAGS, so that a CUDA
+    // build shares every other crate's artifacts with the CPU build in one target directory
+    // (RUSTFLAGS is part of every crate's fingerprint). `CUDA_ROOT` is set by
+    // tools/cuda/build.sh.
+    println!("cargo:rerun-if-env-changed=CUDA_ROOT");
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_some()
+        && let Some(root) = std::env::var_os("CUDA_ROOT")
+    {
+        let lib = std::path::Path::new(&root).join("lib");
+        println!("cargo:rustc-link-arg=-Wl,-rpath-link,{}", lib.display());
+    }
     Ok(())
 }

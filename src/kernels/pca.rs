@@ -219,9 +219,9 @@ impl Src<'_> {
 ///
 /// A non-finite input value makes that pixel's `d . d` non-finite (the mean is finite and
 /// `d . d` sums non-negative terms), which is how callers detect them without a separate scan.
-/// Uses AVX-512 where the CPU has it (reading `f16` / `bf16` / `f32` bytes directly), else
-/// SSE2 (x86_64) or portable code on a converted copy of each pixel; all give the same bits
-/// (see [`LANES`]).
+/// Uses AVX-512, else AVX2 + F16C, where the CPU has them (reading `f16` / `bf16` / `f32`
+/// bytes directly), else SSE2 (x86_64) or portable code on a converted copy of each pixel; all
+/// give the same bits (see [`LANES`]).
 pub fn project_pixels(
     src: Src<'_>,
     m: &[f32],
@@ -233,18 +233,25 @@ pub fn project_pixels(
     assert!(c > 0 && dsum.len() == c && w.iter().all(|v| v.len() == c));
     assert_eq!(src.len(), out.len() * c);
     #[cfg(target_arch = "x86_64")]
-    if is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F is present (checked above); the lengths are asserted above and the
-        // kernel only touches values inside them.
-        unsafe { avx512::project(src, m, w, out, dsum) };
-        return;
+    {
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F is present (checked above); the lengths are asserted above and
+            // the kernel only touches values inside them.
+            unsafe { avx512::project(src, m, w, out, dsum) };
+            return;
+        }
+        if avx2::available() {
+            // SAFETY: as above, for AVX2 + F16C.
+            unsafe { avx2::project(src, m, w, out, dsum) };
+            return;
+        }
     }
     project_pixels_fallback(src, m, w, out, dsum);
 }
 
-/// [`project_pixels`] without AVX-512: each pixel converted to `f32`, then SSE2 (x86_64) or
-/// portable code in the same order. Public to the crate so tests can compare it with the
-/// AVX-512 kernel on machines that have one.
+/// [`project_pixels`] without AVX-512 or AVX2: each pixel converted to `f32`, then SSE2
+/// (x86_64) or portable code in the same order. Public to the crate so tests can compare it
+/// with the vector kernels on machines that have them.
 pub(crate) fn project_pixels_fallback(
     src: Src<'_>,
     m: &[f32],
@@ -502,6 +509,181 @@ mod avx512 {
     }
 }
 
+/// [`project_pixels`] in AVX2 (8 lanes, two registers per 16-lane accumulator: lanes `j` and
+/// `j + 8`), separate multiplies and adds as everywhere, so the same bits as the AVX-512 and
+/// SSE2 kernels. F16C converts `f16` exactly. About twice the SSE2 fallback's arithmetic per
+/// instruction, and no per-pixel conversion copy: the request path's projection (issue 16)
+/// on CPUs without AVX-512.
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    use super::{LANES, Src};
+    use std::arch::x86_64::*;
+
+    /// Whether this CPU runs [`project`].
+    pub(crate) fn available() -> bool {
+        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("f16c")
+    }
+
+    /// [`super::tree16`] on the two halves (lanes 0-7 in `lo`, 8-15 in `hi`).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn tree(lo: __m256, hi: __m256) -> f32 {
+        let r8 = _mm256_add_ps(lo, hi);
+        let r4 = _mm_add_ps(_mm256_castps256_ps128(r8), _mm256_extractf128_ps::<1>(r8));
+        let r2 = _mm_add_ps(r4, _mm_movehl_ps(r4, r4));
+        _mm_cvtss_f32(_mm_add_ss(r2, _mm_shuffle_ps::<1>(r2, r2)))
+    }
+
+    /// 8 values at `p` (an element pointer of the source type) as `f32`.
+    macro_rules! load8 {
+        (f32, $p:expr) => {
+            _mm256_loadu_ps($p as *const f32)
+        };
+        (f16, $p:expr) => {
+            _mm256_cvtph_ps(_mm_loadu_si128($p as *const __m128i))
+        };
+        (bf16, $p:expr) => {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
+                _mm_loadu_si128($p as *const __m128i),
+            )))
+        };
+    }
+
+    /// One value at `p` as `f32`, unaligned.
+    macro_rules! read_one {
+        (f32, $p:expr) => {
+            f32::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 4]))
+        };
+        (f16, $p:expr) => {
+            half::f16::from_bits(u16::from_le_bytes(std::ptr::read_unaligned(
+                $p as *const [u8; 2],
+            )))
+            .to_f32()
+        };
+        (bf16, $p:expr) => {
+            f32::from_bits(
+                (u16::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 2])) as u32) << 16,
+            )
+        };
+    }
+
+    /// How far ahead of the current load the source bytes are prefetched (as the AVX-512
+    /// kernel: the hardware prefetcher stops at page boundaries).
+    const PREFETCH_BYTES: usize = 2048;
+
+    macro_rules! kernel {
+        ($name:ident, $ty:tt, $size:expr) => {
+            /// # Safety
+            /// AVX2 and F16C must be available; `base` must point to `out.len() * m.len()`
+            /// values of the source type; `w[k]` and `dsum` hold `m.len()` values.
+            #[target_feature(enable = "avx2,f16c")]
+            unsafe fn $name(
+                base: *const u8,
+                m: &[f32],
+                w: [&[f32]; 3],
+                out: &mut [[f32; 4]],
+                dsum: &mut [f32],
+            ) {
+                let c = m.len();
+                let full = c / LANES * LANES;
+                let rest = c - full;
+                // The last `rest` channels, zero-padded to 16 lanes (as the AVX-512 kernel's
+                // masked loads: padded lanes add 0 * 0).
+                let pad = |v: &[f32]| {
+                    let mut t = [0f32; LANES];
+                    t[..rest].copy_from_slice(&v[full..]);
+                    t
+                };
+                let (mt, wt) = (pad(m), [pad(w[0]), pad(w[1]), pad(w[2])]);
+                let (mp, dp) = (m.as_ptr(), dsum.as_mut_ptr());
+                let wp = [w[0].as_ptr(), w[1].as_ptr(), w[2].as_ptr()];
+                let mut xt = [0f32; LANES];
+                for (i, o) in out.iter_mut().enumerate() {
+                    // SAFETY (whole block): offsets stay below c for the m / w / dsum slices
+                    // and below (i + 1) * c values from `base` (the caller's contract); the
+                    // tail goes through the zero-padded copies.
+                    unsafe {
+                        let xp = base.add(i * c * $size);
+                        let z = _mm256_setzero_ps();
+                        let (mut a0, mut a1, mut a2, mut aq) = ([z; 2], [z; 2], [z; 2], [z; 2]);
+                        let mut t = 0;
+                        while t < full {
+                            _mm_prefetch::<_MM_HINT_T0>(
+                                xp.wrapping_add(t * $size + PREFETCH_BYTES) as *const i8,
+                            );
+                            for h in 0..2 {
+                                let j = t + 8 * h;
+                                let x = load8!($ty, xp.add(j * $size));
+                                let d = _mm256_sub_ps(x, _mm256_loadu_ps(mp.add(j)));
+                                let wv = |k: usize| _mm256_loadu_ps(wp[k].add(j));
+                                a0[h] = _mm256_add_ps(a0[h], _mm256_mul_ps(d, wv(0)));
+                                a1[h] = _mm256_add_ps(a1[h], _mm256_mul_ps(d, wv(1)));
+                                a2[h] = _mm256_add_ps(a2[h], _mm256_mul_ps(d, wv(2)));
+                                aq[h] = _mm256_add_ps(aq[h], _mm256_mul_ps(d, d));
+                                let ds = dp.add(j);
+                                _mm256_storeu_ps(ds, _mm256_add_ps(_mm256_loadu_ps(ds), d));
+                            }
+                            t += LANES;
+                        }
+                        if rest > 0 {
+                            for (j, v) in xt.iter_mut().enumerate().take(rest) {
+                                *v = read_one!($ty, xp.add((full + j) * $size));
+                            }
+                            let mut dt = [0f32; LANES];
+                            dt[..rest].copy_from_slice(&dsum[full..]);
+                            for h in 0..2 {
+                                let j = 8 * h;
+                                let x = _mm256_loadu_ps(xt.as_ptr().add(j));
+                                let d = _mm256_sub_ps(x, _mm256_loadu_ps(mt.as_ptr().add(j)));
+                                let wv = |k: usize| _mm256_loadu_ps(wt[k].as_ptr().add(j));
+                                a0[h] = _mm256_add_ps(a0[h], _mm256_mul_ps(d, wv(0)));
+                                a1[h] = _mm256_add_ps(a1[h], _mm256_mul_ps(d, wv(1)));
+                                a2[h] = _mm256_add_ps(a2[h], _mm256_mul_ps(d, wv(2)));
+                                aq[h] = _mm256_add_ps(aq[h], _mm256_mul_ps(d, d));
+                                let ds = dt.as_mut_ptr().add(j);
+                                _mm256_storeu_ps(ds, _mm256_add_ps(_mm256_loadu_ps(ds), d));
+                            }
+                            dsum[full..].copy_from_slice(&dt[..rest]);
+                        }
+                        *o = [
+                            tree(a0[0], a0[1]),
+                            tree(a1[0], a1[1]),
+                            tree(a2[0], a2[1]),
+                            tree(aq[0], aq[1]),
+                        ];
+                    }
+                }
+            }
+        };
+    }
+
+    kernel!(project_f32, f32, 4);
+    kernel!(project_f16, f16, 2);
+    kernel!(project_bf16, bf16, 2);
+
+    /// # Safety
+    /// AVX2 and F16C must be available ([`available`]) and the lengths as
+    /// [`super::project_pixels`] asserts.
+    #[target_feature(enable = "avx2,f16c")]
+    pub(crate) unsafe fn project(
+        src: Src<'_>,
+        m: &[f32],
+        w: [&[f32]; 3],
+        out: &mut [[f32; 4]],
+        dsum: &mut [f32],
+    ) {
+        // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
+        unsafe {
+            match src {
+                Src::F32(v) => project_f32(v.as_ptr() as *const u8, m, w, out, dsum),
+                Src::LeF32(b) => project_f32(b.as_ptr(), m, w, out, dsum),
+                Src::LeF16(b) => project_f16(b.as_ptr(), m, w, out, dsum),
+                Src::LeBf16(b) => project_bf16(b.as_ptr(), m, w, out, dsum),
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -544,25 +726,38 @@ mod tests {
                 .iter()
                 .flat_map(|&v| half::bf16::from_f32(v).to_bits().to_le_bytes())
                 .collect();
-            let run = |src: Src, fallback: bool| {
+            // 0: dispatched (AVX-512 or AVX2 where present), 1: fallback, 2: AVX2 itself.
+            let run = |src: Src, kernel: u8| {
                 let mut out = vec![[0f32; 4]; px];
                 let mut ds = vec![0f32; c];
-                if fallback {
-                    project_pixels_fallback(src, &m, w, &mut out, &mut ds);
-                } else {
-                    project_pixels(src, &m, w, &mut out, &mut ds);
+                match kernel {
+                    0 => project_pixels(src, &m, w, &mut out, &mut ds),
+                    1 => project_pixels_fallback(src, &m, w, &mut out, &mut ds),
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: only when available; lengths as project_pixels asserts.
+                    _ => unsafe { avx2::project(src, &m, w, &mut out, &mut ds) },
+                    #[cfg(not(target_arch = "x86_64"))]
+                    _ => unreachable!(),
                 }
                 (out, ds)
             };
-            let want = run(Src::F32(&x), true);
+            #[cfg(target_arch = "x86_64")]
+            let kernels: &[u8] = if avx2::available() {
+                &[0, 1, 2]
+            } else {
+                &[0, 1]
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let kernels: &[u8] = &[0, 1];
+            let want = run(Src::F32(&x), 1);
             for src in [
                 Src::F32(&x),
                 Src::LeF32(&le32),
                 Src::LeF16(&le16),
                 Src::LeBf16(&lebf),
             ] {
-                for fallback in [false, true] {
-                    let got = run(src, fallback);
+                for &kernel in kernels {
+                    let got = run(src, kernel);
                     let bits = |v: &(Vec<[f32; 4]>, Vec<f32>)| -> Vec<u32> {
                         v.0.iter()
                             .flatten()
@@ -570,11 +765,7 @@ mod tests {
                             .map(|f| f.to_bits())
                             .collect()
                     };
-                    assert_eq!(
-                        bits(&got),
-                        bits(&want),
-                        "C = {c}, {src:?}, fallback {fallback}"
-                    );
+                    assert_eq!(bits(&got), bits(&want), "C = {c}, {src:?}, kernel {kernel}");
                 }
             }
             let norm = |v: &[f32]| v.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();

@@ -13,6 +13,7 @@ pub mod debug_view;
 pub mod geometry;
 pub mod pca;
 pub mod render;
+mod stroke;
 pub mod tensor;
 
 /// Element type of the raw tensor bytes (little-endian).

@@ -17,6 +17,7 @@ use tiny_skia::{FillRule, LineCap, LineJoin, Paint, Path, PathBuilder, Pixmap, S
 
 use super::geometry::{ImageFrame, clip_segment, ego_to_grid};
 use super::pca::{self, PcaBasis, PcaImage};
+use super::stroke::{self, Scratch, Surface};
 use super::tensor::validate_extent;
 use super::{
     Bev, EGO_CENTRE_AHEAD_M, EGO_LENGTH_M, EGO_WIDTH_M, Extent, GridFrame, MapClass, MapElement,
@@ -174,9 +175,10 @@ pub fn render_projected(
         .ok_or_else(|| Error::Internal("cannot allocate the image".into()))?;
     resample(pca, grid, &frame, pixmap.data_mut());
     let canvas = Canvas::new(&frame);
+    let mut scratch = Scratch::default();
     for class in DRAW_ORDER {
         for el in map.iter().filter(|e| e.class == class) {
-            canvas.draw_element(&mut pixmap, class, &el.points);
+            canvas.draw_element(&mut pixmap, class, &el.points, &mut scratch);
         }
     }
     canvas.draw_ego(&mut pixmap);
@@ -214,8 +216,8 @@ pub fn draw_trajectory(
         .chain(traj.iter().map(|w| [w.x, w.y]))
         .collect();
     let paint = solid(color, 255);
-    let width = canvas.px(0.45).max(1.5) as f32;
-    canvas.stroke_polyline(&mut pixmap, &pts, &paint, width);
+    let width = canvas.px(0.45).max(1.5);
+    canvas.stroke_polyline(&mut pixmap, &pts, width, color, &mut Scratch::default());
     let r = canvas.px(0.6).max(2.0) as f32;
     for p in &pts[1..] {
         if let Some([u, v]) = canvas.to_px(*p).filter(|&uv| canvas.visible(uv, r as f64))
@@ -422,31 +424,44 @@ impl Canvas {
         ]
     }
 
-    fn draw_element(&self, pixmap: &mut Pixmap, class: MapClass, points: &[[f64; 2]]) {
+    /// Map lines (and crossing outlines) go through [`stroke::stroke`]; the crossings' fill
+    /// through tiny-skia.
+    fn draw_element(
+        &self,
+        pixmap: &mut Pixmap,
+        class: MapClass,
+        points: &[[f64; 2]],
+        scratch: &mut Scratch,
+    ) {
         let s = style(class);
-        let paint = solid(s.color, 255);
-        let width = self.px(s.width_m).max(1.0) as f32;
+        let width = self.px(s.width_m).max(1.0);
         if class == MapClass::PedCrossing && points.len() >= 3 {
             let poly: Vec<[f64; 2]> = points.iter().filter_map(|&p| self.to_px(p)).collect();
-            let clipped = clip_polygon(&poly, self.clip());
+            let mut clipped = clip_polygon(&poly, self.clip());
             if let Some(path) = path_of(&clipped, true) {
                 let fill = solid(s.color, CROSSING_FILL_ALPHA);
                 pixmap.fill_path(&path, &fill, FillRule::Winding, Transform::identity(), None);
-                pixmap.stroke_path(&path, &paint, &stroke(width), Transform::identity(), None);
+                clipped.push(clipped[0]);
+                draw_stroke(pixmap, &clipped, width, s.color, scratch);
             }
         } else {
-            self.stroke_polyline(pixmap, points, &paint, width);
+            self.stroke_polyline(pixmap, points, width, s.color, scratch);
         }
     }
 
     /// Strokes the visible runs of an EGO-frame polyline.
-    fn stroke_polyline(&self, pixmap: &mut Pixmap, points: &[[f64; 2]], paint: &Paint, width: f32) {
+    fn stroke_polyline(
+        &self,
+        pixmap: &mut Pixmap,
+        points: &[[f64; 2]],
+        width: f64,
+        color: [u8; 3],
+        scratch: &mut Scratch,
+    ) {
         let rect = self.clip();
         let mut run: Vec<[f64; 2]> = Vec::new();
-        let flush = |run: &mut Vec<[f64; 2]>, pixmap: &mut Pixmap| {
-            if let Some(path) = path_of(run, false) {
-                pixmap.stroke_path(&path, paint, &stroke(width), Transform::identity(), None);
-            }
+        let mut flush = |run: &mut Vec<[f64; 2]>, pixmap: &mut Pixmap| {
+            draw_stroke(pixmap, run, width, color, scratch);
             run.clear();
         };
         let mut open_end = false;
@@ -499,7 +514,7 @@ impl Canvas {
                 Transform::identity(),
                 None,
             );
-            pixmap.stroke_path(&path, &dark, &stroke(1.0), Transform::identity(), None);
+            pixmap.stroke_path(&path, &dark, &pen(1.0), Transform::identity(), None);
         }
         if let Some(path) = path_of(&to_px(&nose), true) {
             pixmap.fill_path(&path, &dark, FillRule::Winding, Transform::identity(), None);
@@ -507,7 +522,24 @@ impl Canvas {
     }
 }
 
-fn stroke(width: f32) -> Stroke {
+/// [`stroke::stroke`] into a pixmap (opaque everywhere, so its premultiplied RGBA is RGBA).
+fn draw_stroke(
+    pixmap: &mut Pixmap,
+    pts: &[[f64; 2]],
+    width: f64,
+    color: [u8; 3],
+    scratch: &mut Scratch,
+) {
+    let (w, h) = (pixmap.width() as usize, pixmap.height() as usize);
+    let mut img = Surface {
+        rgba: pixmap.data_mut(),
+        width: w,
+        height: h,
+    };
+    stroke::stroke(&mut img, pts, width, color, scratch);
+}
+
+fn pen(width: f32) -> Stroke {
     Stroke {
         width,
         line_cap: LineCap::Round,
@@ -673,6 +705,83 @@ mod tests {
         assert!(path_of(&[[3.0, 4.0]; 7], false).is_none());
         assert!(path_of(&[[3.0, 4.0], [3.0, 4.5]], false).is_some());
     }
+    /// The map's strokes ([`stroke::stroke`]) look like tiny-skia's stroker, which drew them
+    /// before (and which the embedded model was trained on): random polylines of every map
+    /// width over a PCA-like background: a pixel only one of them draws gets at most half
+    /// coverage (the anti-aliased rim, where tiny-skia's 1 px strokes spread less), and the
+    /// mean difference where either draws is a few levels (measured 3.3 of 255, max 120).
+    #[test]
+    fn map_strokes_match_tiny_skias_stroker() {
+        let mut rng = crate::rng::Rng::new(7);
+        let (w, h) = (448usize, 448usize);
+        let (mut diff_sum, mut touched, mut max_diff) = (0u64, 0u64, 0u8);
+        let mut scratch = Scratch::default();
+        for case in 0..60 {
+            let mut ours = Pixmap::new(w as u32, h as u32).unwrap();
+            for (i, p) in ours.data_mut().chunks_exact_mut(4).enumerate() {
+                let v = (i % 97) as u8;
+                p.copy_from_slice(&[v, 80 + v / 2, 200 - v, 255]);
+            }
+            let before = ours.clone();
+            let mut theirs = ours.clone();
+            let n = 2 + (case % 20);
+            let mut p = [rng.range(20.0, 428.0), rng.range(20.0, 428.0)];
+            let mut pts = vec![p];
+            for _ in 1..n {
+                p = [
+                    (p[0] + rng.range(-40.0, 40.0)).clamp(0.0, 448.0),
+                    (p[1] + rng.range(-40.0, 40.0)).clamp(0.0, 448.0),
+                ];
+                pts.push(p);
+            }
+            // 0.2-1.0 m at 4.48 px/m, at least 1 px (as draw_element), and the thick stop line.
+            let width = [1.0, 1.344, 2.016, 2.688, 4.48][case % 5];
+            let color = [[255, 255, 255], [255, 220, 0], [235, 40, 40], [255, 0, 200]][case % 4];
+            draw_stroke(&mut ours, &pts, width, color, &mut scratch);
+            let path = path_of(&pts, false).unwrap();
+            let paint = solid(color, 255);
+            theirs.stroke_path(
+                &path,
+                &paint,
+                &pen(width as f32),
+                Transform::identity(),
+                None,
+            );
+            for ((o, t), b) in ours
+                .data()
+                .chunks_exact(4)
+                .zip(theirs.data().chunks_exact(4))
+                .zip(before.data().chunks_exact(4))
+            {
+                if o == b && t == b {
+                    continue;
+                }
+                touched += 1;
+                for k in 0..3 {
+                    let d = o[k].abs_diff(t[k]);
+                    diff_sum += d as u64;
+                    max_diff = max_diff.max(d);
+                }
+                // A pixel only one of them draws is at the rim (little coverage).
+                if o == b || t == b {
+                    let drawn = if o == b { t } else { o };
+                    let dev = (0..3).map(|k| drawn[k].abs_diff(b[k])).max().unwrap();
+                    let full = (0..3).map(|k| color[k].abs_diff(b[k])).max().unwrap();
+                    assert!(
+                        dev as u32 * 2 <= full as u32,
+                        "case {case}: {dev} of {full}"
+                    );
+                }
+            }
+        }
+        let mean = diff_sum as f64 / (3 * touched) as f64;
+        assert!(
+            mean < 5.0,
+            "mean difference {mean:.2} over {touched} pixels"
+        );
+        assert!(max_diff < 140, "max difference {max_diff}");
+    }
+
     use crate::scene::tensor::{self, RawTensor, TensorLimits};
     use crate::scene::{AxisDir, BevGrid, DType, Layout, MapElement};
 

@@ -20,7 +20,9 @@
 #                      value. 80 emits compute_80 PTX, which the driver JIT-compiles for sm_80
 #                      (A100), sm_86/89 (A10, L4) and sm_90 (H100); 90 would emit sm_90a code,
 #                      which runs on H100/H200 only.
-#   CARGO_TARGET_DIR   default target/cuda (kept apart from the CPU build's target/)
+#   CARGO_TARGET_DIR   default target/cuda (kept apart from the CPU build's target/). CI uses
+#                      target/ itself: only candle and bevvlm are compiled again (the CUDA
+#                      binary then replaces the CPU one in target/release).
 #   CUDAFORGE_THREADS  parallel nvcc jobs of candle's kernel build (default: all cores)
 set -euo pipefail
 
@@ -102,13 +104,15 @@ if [ ! -f "$stamp" ] || [ ! -f "$STUBS/libcuda.so" ]; then
   touch "$stamp"
 fi
 
+# CUDA_ROOT also gives the linker `-rpath-link` to the wheels' libraries (they need each
+# other: libcublas -> libcublasLt), from build.rs rather than RUSTFLAGS, so that a CUDA build
+# in the CPU build's target directory (CARGO_TARGET_DIR=target, as CI does) recompiles only
+# candle and bevvlm: RUSTFLAGS is part of every crate's fingerprint.
 export CUDA_ROOT
 export PATH="$CUDA_ROOT/bin:$PATH"
-# -rpath-link: lets the linker resolve the wheels' own NEEDED entries (libcublas -> libcublasLt).
-export RUSTFLAGS="${RUSTFLAGS:-} -C link-arg=-Wl,-rpath-link,$CUDA_ROOT/lib"
 if [ "$what" = env ]; then
-  printf 'export CUDA_ROOT=%q CUDA_COMPUTE_CAP=%q CARGO_TARGET_DIR=%q PATH=%q RUSTFLAGS=%q CUDAFORGE_THREADS=%q\n' \
-    "$CUDA_ROOT" "$CUDA_COMPUTE_CAP" "$CARGO_TARGET_DIR" "$PATH" "$RUSTFLAGS" "$CUDAFORGE_THREADS"
+  printf 'export CUDA_ROOT=%q CUDA_COMPUTE_CAP=%q CARGO_TARGET_DIR=%q PATH=%q CUDAFORGE_THREADS=%q\n' \
+    "$CUDA_ROOT" "$CUDA_COMPUTE_CAP" "$CARGO_TARGET_DIR" "$PATH" "$CUDAFORGE_THREADS"
   exit 0
 fi
 log "toolkit: $("$CUDA_ROOT/bin/nvcc" --version | sed -n 4p) at $CUDA_ROOT ($(($(now) - t0)) s)"

@@ -1,0 +1,301 @@
+//! Anti-aliased polyline strokes (round caps, round joins) into an opaque RGBA image: the map
+//! lines of the BEV-HD map.
+//!
+//! A pixel's coverage is `clamp(w / 2 + 0.5 - d, 0, 1)`, with `d` the distance from the pixel's
+//! centre to the polyline: the area of the pixel a straight edge covers, exact for axis-aligned
+//! edges and within a few percent at any slope. The polyline is one shape: each pixel keeps
+//! the largest coverage over the segments and is blended once, so joins are not painted twice.
+//! Each segment visits, row by row, only the pixels its capsule can reach.
+//!
+//! Why not a general rasteriser (tiny-skia, which still fills the crossings and the ego box):
+//! building each stroke's outline and rasterising it 4 x 4 supersampled took about 90 us per
+//! 20-point polyline, most of a request's render time (issue 16's request path); the distance
+//! form is a few hundred pixel visits per segment. Deterministic: the same input gives the
+//! same bytes on every machine (plain `f64` arithmetic, no parallelism).
+
+/// Reused buffers of [`stroke`] (one per image being drawn).
+#[derive(Default)]
+pub struct Scratch {
+    /// Coverage (0-255) over the polyline's bounding box, row-major.
+    cov: Vec<u8>,
+    /// Per bounding-box row, the columns touched: `[lo, hi)` (`lo > hi` when none).
+    span: Vec<(usize, usize)>,
+}
+
+/// An opaque RGBA image (`width * height * 4` bytes; alpha is left as it is).
+pub struct Surface<'a> {
+    pub rgba: &'a mut [u8],
+    pub width: usize,
+    pub height: usize,
+}
+
+/// Strokes the polyline `pts` (pixel coordinates, `x` right, `y` down, pixel `(u, v)` covering
+/// `[u, u + 1) x [v, v + 1)`) `width` pixels wide in the opaque `color`. A polyline with no
+/// length (one point, or one point repeated) draws nothing, as a zero-length path does; so
+/// does one with a non-finite coordinate (callers split polylines there).
+pub fn stroke(
+    img: &mut Surface<'_>,
+    pts: &[[f64; 2]],
+    width: f64,
+    color: [u8; 3],
+    s: &mut Scratch,
+) {
+    assert_eq!(img.rgba.len(), img.width * img.height * 4);
+    let Some(&first) = pts.first() else { return };
+    if pts.iter().all(|p| *p == first)
+        || pts.iter().flatten().any(|c| !c.is_finite())
+        || !(width > 0.0 && width.is_finite())
+    {
+        return;
+    }
+    // Pixels whose centre is within `reach` of the polyline get some coverage.
+    let reach = width / 2.0 + 0.5;
+    let (mut lo, mut hi) = (first, first);
+    for p in pts {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    // Pixel indices whose centres (i + 0.5) lie within [lo - reach, hi + reach], in the image.
+    let first_px = |c: f64| (c - reach - 0.5).ceil().max(0.0);
+    let last_px = |c: f64, n: usize| (c + reach - 0.5).floor().min(n as f64 - 1.0);
+    let (u0, u1) = (first_px(lo[0]), last_px(hi[0], img.width));
+    let (v0, v1) = (first_px(lo[1]), last_px(hi[1], img.height));
+    if u0 > u1 || v0 > v1 {
+        return; // off the image
+    }
+    let (u0, v0) = (u0 as usize, v0 as usize);
+    let (bw, bh) = (u1 as usize - u0 + 1, v1 as usize - v0 + 1);
+    s.cov.clear();
+    s.cov.resize(bw * bh, 0);
+    s.span.clear();
+    s.span.resize(bh, (usize::MAX, 0));
+
+    let (reach2, inner2) = (reach * reach, (reach - 1.0).max(0.0).powi(2));
+    for seg in pts.windows(2) {
+        let (a, b) = (seg[0], seg[1]);
+        let d = [b[0] - a[0], b[1] - a[1]];
+        let len2 = d[0] * d[0] + d[1] * d[1];
+        let inv_len2 = if len2 > 0.0 { 1.0 / len2 } else { 0.0 };
+        let (sx0, sx1) = (a[0].min(b[0]) - reach, a[0].max(b[0]) + reach);
+        let rv0 = first_px(a[1].min(b[1])).max(v0 as f64);
+        let rv1 = last_px(a[1].max(b[1]), img.height).min(v1);
+        if rv0 > rv1 {
+            continue;
+        }
+        // Half the width, along a row, of the band of points within `reach` of the segment's
+        // line (none for a horizontal segment: then every row in reach spans the segment).
+        let band = if d[1].abs() > 1e-9 {
+            reach * len2.sqrt() / d[1].abs()
+        } else {
+            f64::INFINITY
+        };
+        for v in rv0 as usize..=rv1 as usize {
+            let yc = v as f64 + 0.5;
+            // The capsule's pixels on this row lie in the band, within the segment's x-extent
+            // widened by `reach`.
+            let (mut xl, mut xr) = (sx0, sx1);
+            if band.is_finite() {
+                let xc = a[0] + d[0] * (yc - a[1]) / d[1];
+                (xl, xr) = (xl.max(xc - band), xr.min(xc + band));
+            }
+            let ru0 = (xl - 0.5).ceil().max(u0 as f64);
+            let ru1 = (xr - 0.5).floor().min(u1);
+            if ru0 > ru1 {
+                continue;
+            }
+            let (ru0, ru1) = (ru0 as usize, ru1 as usize);
+            let row = (v - v0) * bw;
+            let mut touched = (usize::MAX, 0);
+            let py = yc - a[1];
+            for u in ru0..=ru1 {
+                let px = u as f64 + 0.5 - a[0];
+                let t = ((px * d[0] + py * d[1]) * inv_len2).clamp(0.0, 1.0);
+                let (ex, ey) = (px - t * d[0], py - t * d[1]);
+                let e2 = ex * ex + ey * ey;
+                if e2 >= reach2 {
+                    continue;
+                }
+                // Fully inside (no square root) or on the anti-aliased rim.
+                let q = if e2 <= inner2 {
+                    255
+                } else {
+                    ((reach - e2.sqrt()).min(1.0) * 255.0 + 0.5) as u8
+                };
+                let cell = &mut s.cov[row + u - u0];
+                *cell = (*cell).max(q);
+                touched = (touched.0.min(u), u + 1);
+            }
+            let span = &mut s.span[v - v0];
+            if touched.0 < touched.1 {
+                *span = (span.0.min(touched.0), span.1.max(touched.1));
+            }
+        }
+    }
+
+    for (i, &(lo, hi)) in s.span.iter().enumerate() {
+        if lo >= hi {
+            continue;
+        }
+        let v = v0 + i;
+        let cov = &s.cov[i * bw + lo - u0..i * bw + hi - u0];
+        let px = &mut img.rgba[(v * img.width + lo) * 4..(v * img.width + hi) * 4];
+        for (p, &a) in px.chunks_exact_mut(4).zip(cov) {
+            if a == 0 {
+                continue;
+            }
+            let (a, na) = (a as u32, 255 - a as u32);
+            for k in 0..3 {
+                p[k] = ((color[k] as u32 * a + p[k] as u32 * na + 127) / 255) as u8;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn canvas(w: usize, h: usize) -> Vec<u8> {
+        [0u8, 0, 0, 255].repeat(w * h)
+    }
+
+    fn red(img: &[u8], w: usize, u: usize, v: usize) -> u8 {
+        img[(v * w + u) * 4]
+    }
+
+    #[test]
+    fn a_horizontal_line_covers_its_rows_by_area() {
+        let (w, h) = (20, 10);
+        let mut px = canvas(w, h);
+        let mut s = Scratch::default();
+        // 2 px wide, centred on y = 5: rows 4 and 5 fully covered, nothing else.
+        stroke(
+            &mut Surface {
+                rgba: &mut px,
+                width: w,
+                height: h,
+            },
+            &[[3.0, 5.0], [15.0, 5.0]],
+            2.0,
+            [255, 255, 255],
+            &mut s,
+        );
+        for v in 0..h {
+            let want = if v == 4 || v == 5 { 255 } else { 0 };
+            assert_eq!(red(&px, w, 9, v), want, "row {v}");
+        }
+        // Ink across the line = its width (to the rounding of one coverage byte per pixel).
+        let ink: u32 = (0..h).map(|v| red(&px, w, 9, v) as u32).sum();
+        assert_eq!(ink, 2 * 255);
+        // A 1 px line between two rows (y = 5.0): half of each.
+        let mut px = canvas(w, h);
+        stroke(
+            &mut Surface {
+                rgba: &mut px,
+                width: w,
+                height: h,
+            },
+            &[[3.0, 5.0], [15.0, 5.0]],
+            1.0,
+            [255, 255, 255],
+            &mut s,
+        );
+        assert_eq!((red(&px, w, 9, 4), red(&px, w, 9, 5)), (128, 128));
+        // Alpha is left alone.
+        assert!(px.chunks_exact(4).all(|p| p[3] == 255));
+    }
+
+    #[test]
+    fn joins_are_blended_once_and_caps_are_round() {
+        let (w, h) = (40, 40);
+        let mut s = Scratch::default();
+        let color = [200, 100, 50];
+        let one = |pts: &[[f64; 2]], s: &mut Scratch| {
+            let mut px = canvas(w, h);
+            stroke(
+                &mut Surface {
+                    rgba: &mut px,
+                    width: w,
+                    height: h,
+                },
+                pts,
+                3.0,
+                color,
+                s,
+            );
+            px
+        };
+        // A straight line split into many collinear segments = the same line in one segment.
+        let split: Vec<[f64; 2]> = (0..=10).map(|i| [5.0 + 2.5 * i as f64, 20.3]).collect();
+        assert_eq!(
+            one(&split, &mut s),
+            one(&[[5.0, 20.3], [30.0, 20.3]], &mut s)
+        );
+        // At the outer corner of an L both segments reach the pixel (21, 4) equally (its centre
+        // is 1.41 px from the join): blended once, it is what either segment alone gives it.
+        let l = one(&[[5.5, 5.5], [20.5, 5.5], [20.5, 30.5]], &mut s);
+        let first_leg = one(&[[5.5, 5.5], [20.5, 5.5]], &mut s);
+        assert!(red(&l, w, 21, 4) > 0 && red(&l, w, 21, 4) < 200);
+        assert_eq!(red(&l, w, 21, 4), red(&first_leg, w, 21, 4));
+        // Round caps: beyond the end point along the line, covered up to the radius only.
+        let cap = one(&[[10.5, 10.5], [20.5, 10.5]], &mut s);
+        assert_eq!(red(&cap, w, 21, 10), 200); // 1 px past the end, inside the 1.5 px radius
+        assert_eq!(red(&cap, w, 23, 10), 0); // 2.5 px past the end
+        // The corner is rounded: 1 px off the axis, full over the end, partial 1 px past it.
+        assert_eq!(red(&cap, w, 20, 11), 200);
+        assert!(red(&cap, w, 21, 11) > 0 && red(&cap, w, 21, 11) < 150);
+    }
+
+    #[test]
+    fn degenerate_and_off_image_polylines_draw_nothing() {
+        let (w, h) = (16, 16);
+        let mut s = Scratch::default();
+        for pts in [
+            vec![[5.0, 5.0]],
+            vec![[5.0, 5.0], [5.0, 5.0]],
+            vec![[-50.0, -50.0], [-40.0, -30.0]],
+            vec![[f64::NAN, 1.0], [3.0, 4.0]],
+            vec![],
+        ] {
+            let mut px = canvas(w, h);
+            stroke(
+                &mut Surface {
+                    rgba: &mut px,
+                    width: w,
+                    height: h,
+                },
+                &pts,
+                2.0,
+                [255, 255, 255],
+                &mut s,
+            );
+            assert_eq!(px, canvas(w, h), "{pts:?}");
+        }
+    }
+
+    #[test]
+    fn diagonal_lines_carry_their_width_in_ink() {
+        // Coverage along a cross-section of a 45-degree line sums to its width (the area rule),
+        // to within 5 %.
+        let (w, h) = (64, 64);
+        let mut px = canvas(w, h);
+        let mut s = Scratch::default();
+        stroke(
+            &mut Surface {
+                rgba: &mut px,
+                width: w,
+                height: h,
+            },
+            &[[4.0, 4.0], [60.0, 60.0]],
+            2.0,
+            [255, 255, 255],
+            &mut s,
+        );
+        // Ink per image row = width / cos(45 deg) = 2 * sqrt(2) pixels.
+        let ink: f64 = (0..w).map(|u| red(&px, w, u, 32) as f64 / 255.0).sum();
+        let want = 2.0 * 2f64.sqrt();
+        assert!((ink - want).abs() < 0.05 * want, "ink {ink} vs {want}");
+    }
+}
