@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, watch};
 
-use super::{Done, Shared, oldest, prune, take, wake_time};
+use super::{Done, Shared, oldest, prune, shed_doubtful, take, wake_time};
 use crate::error::{Error, Result};
 
 /// The running batch a [`Driver`] schedules. Jobs are named by the driver's ids; every call
@@ -87,6 +87,8 @@ impl<J, R> Driver<J, R> {
                     let due = t0 + cfg.max_queue_delay;
                     let nothing_coming = cfg.eager && sh.incoming.load(Ordering::Acquire) == 0;
                     if running > 0 || q.len >= free || due <= now || q.closed || nothing_coming {
+                        let high = sh.service_time_high() + cfg.deadline_margin;
+                        shed_doubtful(&mut q, &sh.metrics, now, high, free);
                         joining = take(&mut q, free);
                     } else {
                         wake_at = Some(wake_time(&q, due, need));

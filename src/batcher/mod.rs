@@ -112,6 +112,9 @@ struct Shared<J, R> {
     metrics: Arc<Metrics>,
     /// EWMA of batch compute time, seconds, as f64 bits (0 = not measured yet).
     service_time: AtomicU64,
+    /// EWMA of the service time's absolute deviation from `service_time` (RFC 6298's
+    /// RTTVAR), seconds, as f64 bits.
+    service_dev: AtomicU64,
     /// Requests on their way ([`Incoming`] guards alive).
     incoming: AtomicUsize,
 }
@@ -131,14 +134,24 @@ impl<J, R> Shared<J, R> {
         self.expected_latency(queued) + self.cfg.deadline_margin
     }
 
+    /// A service time few requests exceed: the mean plus [`DEVIATIONS`] mean deviations (the
+    /// form of TCP's retransmission timeout, RFC 6298).
+    fn service_time_high(&self) -> Duration {
+        let dev = f64::from_bits(self.service_dev.load(Ordering::Relaxed));
+        self.service_time() + Duration::from_secs_f64(DEVIATIONS * dev)
+    }
+
     fn record_service_time(&self, d: Duration) {
+        let d = d.as_secs_f64();
         let old = f64::from_bits(self.service_time.load(Ordering::Relaxed));
-        let new = if old == 0.0 {
-            d.as_secs_f64()
+        let (new, dev) = if old == 0.0 {
+            (d, 0.0)
         } else {
-            0.8 * old + 0.2 * d.as_secs_f64()
+            let dev = f64::from_bits(self.service_dev.load(Ordering::Relaxed));
+            (0.8 * old + 0.2 * d, 0.75 * dev + 0.25 * (d - old).abs())
         };
         self.service_time.store(new.to_bits(), Ordering::Relaxed);
+        self.service_dev.store(dev.to_bits(), Ordering::Relaxed);
     }
 }
 
@@ -252,6 +265,7 @@ impl<J: Send + 'static, R: Send + 'static> Batcher<J, R> {
             cfg,
             metrics,
             service_time: AtomicU64::new(0),
+            service_dev: AtomicU64::new(0),
             incoming: AtomicUsize::new(0),
         });
         let (idle_tx, idle_rx) = watch::channel(true);
@@ -414,6 +428,44 @@ fn prune<J, R>(q: &mut Queue<J, R>, metrics: &Metrics, now: Instant, need: Durat
     metrics.queue_depth.set(q.len as i64);
 }
 
+/// Mean deviations above the mean service time that [`Shared::service_time_high`] allows.
+const DEVIATIONS: f64 = 2.0;
+
+/// When more requests wait than `slots` can take, expires (answered DEADLINE_EXCEEDED, counted
+/// as expired) the queued requests that would likely miss their deadline if they started now
+/// (deadline within `need`, a high service-time estimate), lowest priority first, until no
+/// more wait than fit: the slots go to requests that can still make it. A plan that is
+/// computed and then withdrawn at its deadline is capacity lost for everyone (goodput under
+/// overload); a doubtful request is only shed for one that can take its slot, never to leave
+/// a slot empty.
+fn shed_doubtful<J, R>(
+    q: &mut Queue<J, R>,
+    metrics: &Metrics,
+    now: Instant,
+    need: Duration,
+    slots: usize,
+) {
+    let Queue { levels, len, .. } = q;
+    for level in levels.iter_mut() {
+        if *len <= slots {
+            break;
+        }
+        let mut kept = VecDeque::with_capacity(level.len());
+        for e in level.drain(..) {
+            if *len > slots && e.deadline.is_some_and(|d| d <= now + need) {
+                *len -= 1;
+                metrics.expired.inc();
+                let _ = e.reply.send(Err(Error::DeadlineExceeded(
+                    "at the current load the plan would not be ready before the deadline".into(),
+                )));
+            } else {
+                kept.push_back(e);
+            }
+        }
+        *level = kept;
+    }
+}
+
 fn oldest<J, R>(q: &Queue<J, R>) -> Option<Instant> {
     q.levels
         .iter()
@@ -477,6 +529,8 @@ where
                         let nothing_coming =
                             cfg.eager && shared.incoming.load(Ordering::Acquire) == 0;
                         if q.len >= cfg.max_batch_size || due <= now || q.closed || nothing_coming {
+                            let high = shared.service_time_high() + cfg.deadline_margin;
+                            shed_doubtful(&mut q, &shared.metrics, now, high, cfg.max_batch_size);
                             let b = take(&mut q, cfg.max_batch_size);
                             shared.metrics.queue_depth.set(q.len as i64);
                             break b;
@@ -564,6 +618,77 @@ mod tests {
             continuous: false,
             max_batch_tokens: 0,
         }
+    }
+
+    /// Under contention the requests whose deadline is too near for a high service-time
+    /// estimate are shed, lowest priority first, but only as many as keep the slots full;
+    /// without contention nothing is shed.
+    #[test]
+    fn doubtful_requests_are_shed_only_for_requests_that_take_their_slot() {
+        let metrics = Metrics::new();
+        let now = Instant::now();
+        let mut q: Queue<u32, u32> = Queue {
+            levels: Default::default(),
+            len: 0,
+            closed: false,
+        };
+        let push = |q: &mut Queue<u32, u32>, job: u32, p: Priority, ms: Option<u64>| {
+            let (tx, rx) = oneshot::channel();
+            q.levels[p as usize].push_back(Entry {
+                job,
+                enqueued: now,
+                deadline: ms.map(|ms| now + Duration::from_millis(ms)),
+                reply: tx,
+            });
+            q.len += 1;
+            (job, rx)
+        };
+        let replies = vec![
+            push(&mut q, 1, Priority::Normal, Some(10)), // doubtful
+            push(&mut q, 2, Priority::Normal, None),
+            push(&mut q, 3, Priority::High, Some(10)), // doubtful, high priority
+            push(&mut q, 4, Priority::Low, Some(10)),  // doubtful, low priority
+            push(&mut q, 5, Priority::Normal, Some(1000)),
+        ];
+        let need = Duration::from_millis(50);
+        // 5 waiting for 3 slots: the low-priority doubtful one goes first, then job 1; job 3
+        // stays (the slots are full without shedding it).
+        shed_doubtful(&mut q, &metrics, now, need, 3);
+        let left: Vec<u32> = take(&mut q, 10).iter().map(|e| e.job).collect();
+        assert_eq!(left, vec![3, 2, 5]);
+        assert_eq!(metrics.expired.get(), 2);
+        for (job, mut rx) in replies {
+            match rx.try_recv() {
+                Ok(Err(Error::DeadlineExceeded(_))) => assert!(job == 1 || job == 4, "{job}"),
+                Err(_) => assert!([2, 3, 5].contains(&job), "{job}"),
+                Ok(other) => panic!("job {job}: {other:?}"),
+            }
+        }
+        // No contention: a doubtful request keeps its chance.
+        let _kept = push(&mut q, 6, Priority::Normal, Some(10));
+        shed_doubtful(&mut q, &metrics, now, need, 1);
+        assert_eq!(q.len, 1);
+        assert_eq!(metrics.expired.get(), 2);
+    }
+
+    /// The high service-time estimate is the mean when every sample is the same, and rises
+    /// above it by the spread of the samples.
+    #[test]
+    fn the_high_service_time_follows_the_spread() {
+        let (_b, sh, _idle) = Batcher::<u32, u32>::new(cfg(4, 5, 8), Arc::new(Metrics::new()));
+        for _ in 0..20 {
+            sh.record_service_time(Duration::from_millis(100));
+        }
+        assert_eq!(sh.service_time_high(), sh.service_time());
+        for i in 0..40 {
+            sh.record_service_time(Duration::from_millis(if i % 2 == 0 { 50 } else { 150 }));
+        }
+        let (mean, high) = (sh.service_time(), sh.service_time_high());
+        assert!(high > mean + Duration::from_millis(50), "{mean:?} {high:?}");
+        assert!(
+            high < mean + Duration::from_millis(250),
+            "{mean:?} {high:?}"
+        );
     }
 
     /// Doubles each job after `ms` milliseconds; records batch sizes.
