@@ -360,6 +360,39 @@ fn tail16(
     }
 }
 
+/// One value at `p` (an element pointer of the source type) as `f32`, unaligned: the vector
+/// kernels' tails.
+#[cfg(target_arch = "x86_64")]
+macro_rules! read_one {
+    (f32, $p:expr) => {
+        f32::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 4]))
+    };
+    (f16, $p:expr) => {
+        half::f16::from_bits(u16::from_le_bytes(std::ptr::read_unaligned(
+            $p as *const [u8; 2],
+        )))
+        .to_f32()
+    };
+    (bf16, $p:expr) => {
+        f32::from_bits(
+            (u16::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 2])) as u32) << 16,
+        )
+    };
+}
+
+/// Calls the vector module's `project_f32` / `project_f16` / `project_bf16` for `src`'s type.
+#[cfg(target_arch = "x86_64")]
+macro_rules! by_source {
+    ($src:expr, $m:expr, $w:expr, $out:expr, $dsum:expr) => {
+        match $src {
+            Src::F32(v) => project_f32(v.as_ptr() as *const u8, $m, $w, $out, $dsum),
+            Src::LeF32(b) => project_f32(b.as_ptr(), $m, $w, $out, $dsum),
+            Src::LeF16(b) => project_f16(b.as_ptr(), $m, $w, $out, $dsum),
+            Src::LeBf16(b) => project_bf16(b.as_ptr(), $m, $w, $out, $dsum),
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{LANES, Src};
@@ -371,10 +404,7 @@ mod avx512 {
     fn tree(v: __m512) -> f32 {
         let lo = _mm512_castps512_ps256(v);
         let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)));
-        let r8 = _mm256_add_ps(lo, hi);
-        let r4 = _mm_add_ps(_mm256_castps256_ps128(r8), _mm256_extractf128_ps::<1>(r8));
-        let r2 = _mm_add_ps(r4, _mm_movehl_ps(r4, r4));
-        _mm_cvtss_f32(_mm_add_ss(r2, _mm_shuffle_ps::<1>(r2, r2)))
+        super::avx2::tree(lo, hi)
     }
 
     /// 16 values at `p` (an element pointer of the source type) as `f32`.
@@ -462,24 +492,6 @@ mod avx512 {
         };
     }
 
-    /// One value at `p` as `f32`, unaligned.
-    macro_rules! read_one {
-        (f32, $p:expr) => {
-            f32::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 4]))
-        };
-        (f16, $p:expr) => {
-            half::f16::from_bits(u16::from_le_bytes(std::ptr::read_unaligned(
-                $p as *const [u8; 2],
-            )))
-            .to_f32()
-        };
-        (bf16, $p:expr) => {
-            f32::from_bits(
-                (u16::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 2])) as u32) << 16,
-            )
-        };
-    }
-
     /// How far ahead of the current load [`project_pixels`] prefetches the source bytes.
     const PREFETCH_BYTES: usize = 2048;
 
@@ -498,14 +510,7 @@ mod avx512 {
         dsum: &mut [f32],
     ) {
         // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
-        unsafe {
-            match src {
-                Src::F32(v) => project_f32(v.as_ptr() as *const u8, m, w, out, dsum),
-                Src::LeF32(b) => project_f32(b.as_ptr(), m, w, out, dsum),
-                Src::LeF16(b) => project_f16(b.as_ptr(), m, w, out, dsum),
-                Src::LeBf16(b) => project_bf16(b.as_ptr(), m, w, out, dsum),
-            }
-        }
+        unsafe { by_source!(src, m, w, out, dsum) }
     }
 }
 
@@ -527,7 +532,7 @@ pub(crate) mod avx2 {
     /// [`super::tree16`] on the two halves (lanes 0-7 in `lo`, 8-15 in `hi`).
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn tree(lo: __m256, hi: __m256) -> f32 {
+    pub(super) fn tree(lo: __m256, hi: __m256) -> f32 {
         let r8 = _mm256_add_ps(lo, hi);
         let r4 = _mm_add_ps(_mm256_castps256_ps128(r8), _mm256_extractf128_ps::<1>(r8));
         let r2 = _mm_add_ps(r4, _mm_movehl_ps(r4, r4));
@@ -546,24 +551,6 @@ pub(crate) mod avx2 {
             _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
                 _mm_loadu_si128($p as *const __m128i),
             )))
-        };
-    }
-
-    /// One value at `p` as `f32`, unaligned.
-    macro_rules! read_one {
-        (f32, $p:expr) => {
-            f32::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 4]))
-        };
-        (f16, $p:expr) => {
-            half::f16::from_bits(u16::from_le_bytes(std::ptr::read_unaligned(
-                $p as *const [u8; 2],
-            )))
-            .to_f32()
-        };
-        (bf16, $p:expr) => {
-            f32::from_bits(
-                (u16::from_le_bytes(std::ptr::read_unaligned($p as *const [u8; 2])) as u32) << 16,
-            )
         };
     }
 
@@ -673,14 +660,7 @@ pub(crate) mod avx2 {
         dsum: &mut [f32],
     ) {
         // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
-        unsafe {
-            match src {
-                Src::F32(v) => project_f32(v.as_ptr() as *const u8, m, w, out, dsum),
-                Src::LeF32(b) => project_f32(b.as_ptr(), m, w, out, dsum),
-                Src::LeF16(b) => project_f16(b.as_ptr(), m, w, out, dsum),
-                Src::LeBf16(b) => project_bf16(b.as_ptr(), m, w, out, dsum),
-            }
-        }
+        unsafe { by_source!(src, m, w, out, dsum) }
     }
 }
 

@@ -8,8 +8,9 @@
 //! symmetric under the axis swaps and mirrors between grid conventions, which is what makes two
 //! orientations of one scene come out byte-identical rather than "equal up to float rounding".
 //!
-//! Everything is deterministic: same input, same bytes (tiny-skia is a pure software
-//! rasteriser).
+//! Map lines are stroked by [`super::stroke`] (distance coverage, the request path's largest
+//! drawing cost otherwise); crossing fills, the ego box and figure overlays by tiny-skia.
+//! Everything is deterministic: same input, same bytes (both are plain software rasterisers).
 
 use std::time::Instant;
 

@@ -161,6 +161,23 @@ mod tests {
         [0u8, 0, 0, 255].repeat(w * h)
     }
 
+    fn draw(
+        px: &mut [u8],
+        w: usize,
+        h: usize,
+        pts: &[[f64; 2]],
+        width: f64,
+        c: [u8; 3],
+        s: &mut Scratch,
+    ) {
+        let mut img = Surface {
+            rgba: px,
+            width: w,
+            height: h,
+        };
+        stroke(&mut img, pts, width, c, s);
+    }
+
     fn red(img: &[u8], w: usize, u: usize, v: usize) -> u8 {
         img[(v * w + u) * 4]
     }
@@ -171,12 +188,10 @@ mod tests {
         let mut px = canvas(w, h);
         let mut s = Scratch::default();
         // 2 px wide, centred on y = 5: rows 4 and 5 fully covered, nothing else.
-        stroke(
-            &mut Surface {
-                rgba: &mut px,
-                width: w,
-                height: h,
-            },
+        draw(
+            &mut px,
+            w,
+            h,
             &[[3.0, 5.0], [15.0, 5.0]],
             2.0,
             [255, 255, 255],
@@ -191,12 +206,10 @@ mod tests {
         assert_eq!(ink, 2 * 255);
         // A 1 px line between two rows (y = 5.0): half of each.
         let mut px = canvas(w, h);
-        stroke(
-            &mut Surface {
-                rgba: &mut px,
-                width: w,
-                height: h,
-            },
+        draw(
+            &mut px,
+            w,
+            h,
             &[[3.0, 5.0], [15.0, 5.0]],
             1.0,
             [255, 255, 255],
@@ -214,17 +227,7 @@ mod tests {
         let color = [200, 100, 50];
         let one = |pts: &[[f64; 2]], s: &mut Scratch| {
             let mut px = canvas(w, h);
-            stroke(
-                &mut Surface {
-                    rgba: &mut px,
-                    width: w,
-                    height: h,
-                },
-                pts,
-                3.0,
-                color,
-                s,
-            );
+            draw(&mut px, w, h, pts, 3.0, color, s);
             px
         };
         // A straight line split into many collinear segments = the same line in one segment.
@@ -260,17 +263,7 @@ mod tests {
             vec![],
         ] {
             let mut px = canvas(w, h);
-            stroke(
-                &mut Surface {
-                    rgba: &mut px,
-                    width: w,
-                    height: h,
-                },
-                &pts,
-                2.0,
-                [255, 255, 255],
-                &mut s,
-            );
+            draw(&mut px, w, h, &pts, 2.0, [255, 255, 255], &mut s);
             assert_eq!(px, canvas(w, h), "{pts:?}");
         }
     }
@@ -282,12 +275,10 @@ mod tests {
         let (w, h) = (64, 64);
         let mut px = canvas(w, h);
         let mut s = Scratch::default();
-        stroke(
-            &mut Surface {
-                rgba: &mut px,
-                width: w,
-                height: h,
-            },
+        draw(
+            &mut px,
+            w,
+            h,
             &[[4.0, 4.0], [60.0, 60.0]],
             2.0,
             [255, 255, 255],
