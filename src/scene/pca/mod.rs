@@ -804,9 +804,10 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
             let mut pix = vec![[0f32; 4]; cols];
             let mut scratch = Vec::new();
             let r0 = task * ROWS_PER_TASK;
-            let band = px.rows(r0, r0 + out_rows.len() / (cols * 3), &mut scratch);
             for (i, out_row) in out_rows.chunks_exact_mut(cols * 3).enumerate() {
-                let src = band.slice(i * cols * c, cols * c);
+                // One row at a time: a CHW row transposed into `scratch` is still in cache
+                // when it is projected (a whole task's rows would not fit in L2).
+                let src = px.rows(r0 + i, r0 + i + 1, &mut scratch);
                 row_chan.fill(0.0);
                 kernels::project_pixels(src, m, w, &mut pix, &mut row_chan);
                 let mut row_sq = 0f64;
