@@ -245,14 +245,26 @@ fn convert_checked(t: &Checked) -> (BevGrid, bool) {
 
 /// Pixels `p0..p0 + pn` (storage order, `row * cols + col`) of a CHW tensor as HWC `f32` in
 /// `dst` (`pn * channels` values): the tiled transpose of [`decode`], one pixel block at a time,
-/// so a CHW tensor can be projected without materialising the whole HWC grid. Returns whether
-/// every value is finite.
-pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) -> bool {
+/// so a CHW tensor can be projected without materialising the whole HWC grid. Values are
+/// moved, not checked: the projection finds non-finite ones (see `pca::project_raw`). `f32`
+/// moves through AVX2 8 x 8 register transposes where the CPU has AVX2.
+pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
+    assert!(t.raw.layout == Layout::Chw && p0 + pn <= t.pixels() && dst.len() == pn * t.channels);
+    #[cfg(target_arch = "x86_64")]
+    if t.raw.dtype == DType::F32 && is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; the bounds are asserted above (`check` made the data
+        // exactly `channels * pixels` f32 values).
+        unsafe { transpose_f32_avx2(t, p0, pn, dst) };
+        return;
+    }
+    chw_tiles_to_hwc(t, p0, pn, dst);
+}
+
+/// [`chw_block_to_hwc`] through a `TILE x TILE` tile of converted values (every element type).
+fn chw_tiles_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
     let (dtype, src, channels) = (t.raw.dtype, t.raw.data, t.channels);
     let size = dtype.size();
     let pixels = t.pixels();
-    assert!(t.raw.layout == Layout::Chw && p0 + pn <= pixels && dst.len() == pn * channels);
-    let mut finite = true;
     let mut tile = [0f32; TILE * TILE];
     for q0 in (0..pn).step_by(TILE) {
         let qn = TILE.min(pn - q0);
@@ -260,7 +272,7 @@ pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) -> b
             let cn = TILE.min(channels - c0);
             for dc in 0..cn {
                 let start = ((c0 + dc) * pixels + p0 + q0) * size;
-                finite &= convert_run(
+                convert_run(
                     dtype,
                     &src[start..start + qn * size],
                     &mut tile[dc * TILE..dc * TILE + qn],
@@ -274,7 +286,72 @@ pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) -> b
             }
         }
     }
-    finite
+}
+
+/// The `f32` case of [`chw_block_to_hwc`]: 8 pixels x 8 channels per register transpose,
+/// 8 pixels at a time over every channel (the 8-wide runs of all channel planes stay in L1
+/// between neighbouring pixel groups); the ragged edges through the tile path's scalar moves.
+///
+/// # Safety
+/// AVX2 must be available; `t` holds `channels * pixels` little-endian `f32`s (as [`check`]
+/// ensures), `p0 + pn <= pixels` and `dst.len() == pn * channels`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose_f32_avx2(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (channels, pixels) = (t.channels, t.pixels());
+    let src = t.raw.data.as_ptr() as *const f32;
+    let (full_q, full_c) = (pn / 8 * 8, channels / 8 * 8);
+    let value = |c: usize, q: usize| f32_le(&t.raw.data[(c * pixels + p0 + q) * 4..][..4]);
+    for q in (0..full_q).step_by(8) {
+        for c in (0..full_c).step_by(8) {
+            // SAFETY: rows c..c + 8 < channels, pixels p0 + q..p0 + q + 8 <= pixels: inside the
+            // data; stores go to pixels q..q + 8 < pn, channels c..c + 8 <= channels of `dst`.
+            unsafe {
+                let r: [__m256; 8] =
+                    std::array::from_fn(|i| _mm256_loadu_ps(src.add((c + i) * pixels + p0 + q)));
+                let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+                let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+                let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+                let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+                let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+                let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+                let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+                let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let cols = [
+                    _mm256_permute2f128_ps::<0x20>(u0, u4),
+                    _mm256_permute2f128_ps::<0x20>(u1, u5),
+                    _mm256_permute2f128_ps::<0x20>(u2, u6),
+                    _mm256_permute2f128_ps::<0x20>(u3, u7),
+                    _mm256_permute2f128_ps::<0x31>(u0, u4),
+                    _mm256_permute2f128_ps::<0x31>(u1, u5),
+                    _mm256_permute2f128_ps::<0x31>(u2, u6),
+                    _mm256_permute2f128_ps::<0x31>(u3, u7),
+                ];
+                for (j, v) in cols.into_iter().enumerate() {
+                    _mm256_storeu_ps(dst.as_mut_ptr().add((q + j) * channels + c), v);
+                }
+            }
+        }
+        for c in full_c..channels {
+            for j in 0..8 {
+                dst[(q + j) * channels + c] = value(c, q + j);
+            }
+        }
+    }
+    for q in full_q..pn {
+        for c in 0..channels {
+            dst[q * channels + c] = value(c, q);
+        }
+    }
 }
 
 /// A request's BEV tensor kept as its bytes (a reference-counted slice of the request, no
@@ -515,6 +592,62 @@ mod tests {
 
     fn frame() -> GridFrame {
         GridFrame::forward_up(Extent::default())
+    }
+
+    /// The AVX2 transpose moves exactly the tile path's values (bits, NaN payloads included),
+    /// for blocks with ragged pixel and channel edges.
+    #[test]
+    fn the_avx2_chw_transpose_moves_what_the_tiles_move() {
+        let mut rng = crate::rng::SplitMix64::new(11);
+        for (rows, cols, channels) in [
+            (3usize, 7usize, 5usize),
+            (4, 9, 17),
+            (2, 16, 64),
+            (5, 13, 259),
+        ] {
+            let pixels = rows * cols;
+            let data: Vec<u8> = (0..pixels * channels)
+                .flat_map(|_| (rng.next_u64() as u32).to_le_bytes())
+                .collect();
+            let shape = [channels as u32, rows as u32, cols as u32];
+            let raw = RawTensor {
+                data: &data,
+                shape: &shape,
+                dtype: DType::F32,
+                layout: Layout::Chw,
+                frame: frame(),
+            };
+            let t = Checked {
+                raw,
+                rows,
+                cols,
+                channels,
+            };
+            for (p0, pn) in [
+                (0, pixels),
+                (1, pixels - 1),
+                (cols, pixels - cols),
+                (2, 9.min(pixels - 2)),
+            ] {
+                let mut want = vec![0f32; pn * channels];
+                chw_tiles_to_hwc(&t, p0, pn, &mut want);
+                let mut got = vec![0f32; pn * channels];
+                chw_block_to_hwc(&t, p0, pn, &mut got);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "{rows}x{cols}x{channels} {p0}+{pn}"
+                );
+                // And the tile path is the transpose itself.
+                let q = pn - 1;
+                let c = channels - 1;
+                assert_eq!(
+                    want[q * channels + c].to_bits(),
+                    f32_le(&data[(c * pixels + p0 + q) * 4..][..4]).to_bits()
+                );
+            }
+        }
     }
 
     fn grid(rows: usize, cols: usize, channels: usize) -> BevGrid {
