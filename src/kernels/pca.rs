@@ -170,16 +170,6 @@ impl Src<'_> {
         self.len() == 0
     }
 
-    /// Values `start..start + len`.
-    pub fn slice(&self, start: usize, len: usize) -> Self {
-        match *self {
-            Src::F32(v) => Src::F32(&v[start..start + len]),
-            Src::LeF32(b) => Src::LeF32(&b[start * 4..(start + len) * 4]),
-            Src::LeF16(b) => Src::LeF16(&b[start * 2..(start + len) * 2]),
-            Src::LeBf16(b) => Src::LeBf16(&b[start * 2..(start + len) * 2]),
-        }
-    }
-
     /// Values `start..start + dst.len()` as `f32` (exact for every element type).
     fn convert(&self, start: usize, dst: &mut [f32]) {
         let n = dst.len();
@@ -213,6 +203,20 @@ impl Src<'_> {
     }
 }
 
+/// Calls vector module `$k`'s `project_f32` / `project_f16` / `project_bf16` for `src`'s type
+/// (unsafe: the module's CPU features and the lengths [`project_pixels`] asserts).
+#[cfg(target_arch = "x86_64")]
+macro_rules! by_source {
+    ($k:ident, $src:expr, $m:expr, $w:expr, $out:expr, $dsum:expr) => {
+        match $src {
+            Src::F32(v) => $k::project_f32(v.as_ptr() as *const u8, $m, $w, $out, $dsum),
+            Src::LeF32(b) => $k::project_f32(b.as_ptr(), $m, $w, $out, $dsum),
+            Src::LeF16(b) => $k::project_f16(b.as_ptr(), $m, $w, $out, $dsum),
+            Src::LeBf16(b) => $k::project_bf16(b.as_ptr(), $m, $w, $out, $dsum),
+        }
+    };
+}
+
 /// Projects consecutive pixels of `c = m.len()` channels: for pixel `i`,
 /// `out[i] = [w0 . d, w1 . d, w2 . d, d . d]` with `d = x_i - m`, and `d` is added to `dsum`
 /// (per-channel sums for the total variance). `src` holds exactly `out.len()` pixels.
@@ -237,12 +241,12 @@ pub fn project_pixels(
         if is_x86_feature_detected!("avx512f") {
             // SAFETY: AVX-512F is present (checked above); the lengths are asserted above and
             // the kernel only touches values inside them.
-            unsafe { avx512::project(src, m, w, out, dsum) };
+            unsafe { by_source!(avx512, src, m, w, out, dsum) };
             return;
         }
         if avx2::available() {
             // SAFETY: as above, for AVX2 + F16C.
-            unsafe { avx2::project(src, m, w, out, dsum) };
+            unsafe { by_source!(avx2, src, m, w, out, dsum) };
             return;
         }
     }
@@ -380,22 +384,9 @@ macro_rules! read_one {
     };
 }
 
-/// Calls the vector module's `project_f32` / `project_f16` / `project_bf16` for `src`'s type.
-#[cfg(target_arch = "x86_64")]
-macro_rules! by_source {
-    ($src:expr, $m:expr, $w:expr, $out:expr, $dsum:expr) => {
-        match $src {
-            Src::F32(v) => project_f32(v.as_ptr() as *const u8, $m, $w, $out, $dsum),
-            Src::LeF32(b) => project_f32(b.as_ptr(), $m, $w, $out, $dsum),
-            Src::LeF16(b) => project_f16(b.as_ptr(), $m, $w, $out, $dsum),
-            Src::LeBf16(b) => project_bf16(b.as_ptr(), $m, $w, $out, $dsum),
-        }
-    };
-}
-
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{LANES, Src};
+    use super::LANES;
     use std::arch::x86_64::*;
 
     /// [`super::tree16`] on a register.
@@ -428,7 +419,7 @@ mod avx512 {
             /// AVX-512F must be available; `base` must point to `out.len() * m.len()` values
             /// of the source type; `w[k]` and `dsum` hold `m.len()` values.
             #[target_feature(enable = "avx512f")]
-            unsafe fn $name(
+            pub(super) unsafe fn $name(
                 base: *const u8,
                 m: &[f32],
                 w: [&[f32]; 3],
@@ -498,20 +489,6 @@ mod avx512 {
     kernel!(project_f32, f32, 4);
     kernel!(project_f16, f16, 2);
     kernel!(project_bf16, bf16, 2);
-
-    /// # Safety
-    /// AVX-512F must be available and the lengths as [`super::project_pixels`] asserts.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn project(
-        src: Src<'_>,
-        m: &[f32],
-        w: [&[f32]; 3],
-        out: &mut [[f32; 4]],
-        dsum: &mut [f32],
-    ) {
-        // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
-        unsafe { by_source!(src, m, w, out, dsum) }
-    }
 }
 
 /// [`project_pixels`] in AVX2 (8 lanes, two registers per 16-lane accumulator: lanes `j` and
@@ -521,7 +498,7 @@ mod avx512 {
 /// on CPUs without AVX-512.
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod avx2 {
-    use super::{LANES, Src};
+    use super::LANES;
     use std::arch::x86_64::*;
 
     /// Whether this CPU runs [`project`].
@@ -564,7 +541,7 @@ pub(crate) mod avx2 {
             /// AVX2 and F16C must be available; `base` must point to `out.len() * m.len()`
             /// values of the source type; `w[k]` and `dsum` hold `m.len()` values.
             #[target_feature(enable = "avx2,f16c")]
-            unsafe fn $name(
+            pub(super) unsafe fn $name(
                 base: *const u8,
                 m: &[f32],
                 w: [&[f32]; 3],
@@ -647,21 +624,6 @@ pub(crate) mod avx2 {
     kernel!(project_f32, f32, 4);
     kernel!(project_f16, f16, 2);
     kernel!(project_bf16, bf16, 2);
-
-    /// # Safety
-    /// AVX2 and F16C must be available ([`available`]) and the lengths as
-    /// [`super::project_pixels`] asserts.
-    #[target_feature(enable = "avx2,f16c")]
-    pub(crate) unsafe fn project(
-        src: Src<'_>,
-        m: &[f32],
-        w: [&[f32]; 3],
-        out: &mut [[f32; 4]],
-        dsum: &mut [f32],
-    ) {
-        // SAFETY: forwarded contract; each pointer covers `out.len() * m.len()` values.
-        unsafe { by_source!(src, m, w, out, dsum) }
-    }
 }
 
 #[cfg(test)]
@@ -715,7 +677,7 @@ mod tests {
                     1 => project_pixels_fallback(src, &m, w, &mut out, &mut ds),
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: only when available; lengths as project_pixels asserts.
-                    _ => unsafe { avx2::project(src, &m, w, &mut out, &mut ds) },
+                    _ => unsafe { by_source!(avx2, src, &m, w, &mut out, &mut ds) },
                     #[cfg(not(target_arch = "x86_64"))]
                     _ => unreachable!(),
                 }

@@ -706,6 +706,7 @@ mod tests {
         assert!(path_of(&[[3.0, 4.0]; 7], false).is_none());
         assert!(path_of(&[[3.0, 4.0], [3.0, 4.5]], false).is_some());
     }
+
     /// The map's strokes ([`stroke::stroke`]) look like tiny-skia's stroker, which drew them
     /// before (and which the embedded model was trained on): random polylines of every map
     /// width over a PCA-like background: a pixel only one of them draws gets at most half

@@ -18,7 +18,7 @@
 pub struct Scratch {
     /// Coverage (0-255) over the polyline's bounding box, row-major.
     cov: Vec<u8>,
-    /// Per bounding-box row, the columns touched: `[lo, hi)` (`lo > hi` when none).
+    /// Per bounding-box row, the columns visited: `[lo, hi)` (`lo >= hi` when none).
     span: Vec<(usize, usize)>,
 }
 
@@ -107,7 +107,8 @@ pub fn stroke(
             }
             let (ru0, ru1) = (ru0 as usize, ru1 as usize);
             let row = (v - v0) * bw;
-            let mut touched = (usize::MAX, 0);
+            let span = &mut s.span[v - v0];
+            *span = (span.0.min(ru0), span.1.max(ru1 + 1));
             let py = yc - a[1];
             for u in ru0..=ru1 {
                 let px = u as f64 + 0.5 - a[0];
@@ -125,11 +126,6 @@ pub fn stroke(
                 };
                 let cell = &mut s.cov[row + u - u0];
                 *cell = (*cell).max(q);
-                touched = (touched.0.min(u), u + 1);
-            }
-            let span = &mut s.span[v - v0];
-            if touched.0 < touched.1 {
-                *span = (span.0.min(touched.0), span.1.max(touched.1));
             }
         }
     }

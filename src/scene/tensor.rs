@@ -272,7 +272,7 @@ fn chw_tiles_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
             let cn = TILE.min(channels - c0);
             for dc in 0..cn {
                 let start = ((c0 + dc) * pixels + p0 + q0) * size;
-                convert_run(
+                convert_into(
                     dtype,
                     &src[start..start + qn * size],
                     &mut tile[dc * TILE..dc * TILE + qn],
@@ -445,6 +445,12 @@ fn bf16_le(b: &[u8]) -> f32 {
 /// returns whether all are finite. The check is a branch-free fold over the freshly written,
 /// L1-hot run so it vectorises; there is no early exit on the (rare) error path.
 fn convert_run(dtype: DType, src: &[u8], dst: &mut [f32]) -> bool {
+    convert_into(dtype, src, dst);
+    dst.iter().fold(true, |a, v| a & v.is_finite())
+}
+
+/// [`convert_run`] without the finiteness check (for callers that leave it to a later pass).
+fn convert_into(dtype: DType, src: &[u8], dst: &mut [f32]) {
     match dtype {
         DType::F32 => {
             for (o, b) in dst.iter_mut().zip(src.chunks_exact(4)) {
@@ -470,7 +476,6 @@ fn convert_run(dtype: DType, src: &[u8], dst: &mut [f32]) -> bool {
             }
         }
     }
-    dst.iter().fold(true, |a, v| a & v.is_finite())
 }
 
 /// Values converted per run in the HWC path: small enough that the finiteness check reads the

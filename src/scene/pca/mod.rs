@@ -745,12 +745,12 @@ impl Pixels<'_> {
         }
     }
 
-    /// Rows `r0..r1` as HWC values: a slice of the grid or of the HWC bytes, or (CHW)
-    /// transposed into `scratch` (a band of rows at a time, so each channel is read in runs of
-    /// `(r1 - r0) * cols` values).
-    fn rows<'s>(&'s self, r0: usize, r1: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
+    /// Row `r` as HWC values: a slice of the grid or of the HWC bytes, or (CHW) transposed
+    /// into `scratch` (one row at a time: the transposed row is still in cache when it is
+    /// projected; a band of rows would not fit in L2).
+    fn row<'s>(&'s self, r: usize, scratch: &'s mut Vec<f32>) -> kernels::Src<'s> {
         let (_, cols, c) = self.dims();
-        let (a, b) = (r0 * cols * c, r1 * cols * c);
+        let (a, b) = (r * cols * c, (r + 1) * cols * c);
         match self {
             Pixels::Grid(g) => kernels::Src::F32(&g.data[a..b]),
             Pixels::Raw(t) => match t.raw.layout {
@@ -766,7 +766,7 @@ impl Pixels<'_> {
                 Layout::Chw => {
                     scratch.resize(b - a, 0.0);
                     // Finiteness is left to the projection (see `project_raw`).
-                    tensor::chw_block_to_hwc(t, r0 * cols, (r1 - r0) * cols, scratch);
+                    tensor::chw_block_to_hwc(t, r * cols, cols, scratch);
                     kernels::Src::F32(scratch)
                 }
             },
@@ -805,9 +805,7 @@ fn project_all(px: &Pixels, b: &PcaBasis, out: &mut [f32]) -> (ProjStats, bool) 
             let mut scratch = Vec::new();
             let r0 = task * ROWS_PER_TASK;
             for (i, out_row) in out_rows.chunks_exact_mut(cols * 3).enumerate() {
-                // One row at a time: a CHW row transposed into `scratch` is still in cache
-                // when it is projected (a whole task's rows would not fit in L2).
-                let src = px.rows(r0 + i, r0 + i + 1, &mut scratch);
+                let src = px.row(r0 + i, &mut scratch);
                 row_chan.fill(0.0);
                 kernels::project_pixels(src, m, w, &mut pix, &mut row_chan);
                 let mut row_sq = 0f64;
