@@ -73,7 +73,7 @@ CHAT_TEMPLATE = (
 
 def parse_args():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True, help="export-sft output directory (training)")
+    ap.add_argument("--data", required=True, help="export-sft output directory (training); several, comma-separated, are concatenated")
     ap.add_argument("--val", help="export-sft directory for the periodic greedy evaluation")
     ap.add_argument("--out", required=True, help="run directory (log, checkpoints, final model)")
     ap.add_argument("--tokenizer", default="tools/train/tokenizer.json",
@@ -107,6 +107,8 @@ def parse_args():
     ap.add_argument("--grad-clip", type=float, default=1.0)
     ap.add_argument("--aux-weight", type=float, default=0.0,
                     help="weight of the auxiliary waypoint regression (0 = off), see AuxHead")
+    ap.add_argument("--vision-aux-weight", type=float, default=0.0,
+                    help="weight of the picture-only waypoint regression (0 = off), see VisionAux")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CPU with AMX, or CUDA)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
@@ -231,7 +233,10 @@ class Examples:
 
     def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0):
         t0 = time.time()
-        self.items = common.load_export(dir_, limit)
+        # Several exports may be given, comma-separated (e.g. a split extended with a new seed).
+        self.items = [it for d in str(dir_).split(",") for it in common.load_export(d)]
+        if limit:
+            self.items = self.items[:limit]
         n_img = common.image_tokens(image_size)
         self.prompt = [common.prompt_ids(tokenizer, it["prompt"], n_img) for it in self.items]
         self.target = [tokenizer(it["target"], add_special_tokens=False)["input_ids"] + [eos_id]
@@ -296,6 +301,44 @@ class AuxHead(torch.nn.Module):
             g = m["ground_truth"]
             out.append([v / cls.SCALE[j] for p in g for j, v in enumerate(p)])
         return torch.tensor(out, dtype=torch.float32)
+
+
+class VisionAux(torch.nn.Module):
+    """Training-only auxiliary loss (not part of the saved model) that makes the picture carry
+    the plan: a small regression from the final hidden states at the *image* positions, plus the
+    ego status the prompt gives (speed, acceleration, yaw rate, command), to the twelve
+    ground-truth numbers. The image tokens come before the prompt's text, so under causal
+    attention those states see the picture and nothing of the prompt: the only way to lower this
+    loss is to encode the road's shape, the blocked lane and the obstacles ahead *at the image
+    positions*, where the positions that write the waypoints can read them. The token loss alone
+    found a plan from speed and command first (prompt only 1.02x the full input's L2)."""
+
+    COMMANDS = ("go straight", "turn left", "turn right")
+
+    def __init__(self, hidden: int, n_image_tokens: int, per_token: int = 16, width: int = 256):
+        super().__init__()
+        self.per_token = torch.nn.Linear(hidden, per_token)
+        self.mlp = torch.nn.Sequential(
+            torch.nn.Linear(n_image_tokens * per_token + 3 + len(self.COMMANDS), width),
+            torch.nn.GELU(),
+            torch.nn.Linear(width, 2 * common.NUM_WAYPOINTS),
+        )
+        torch.nn.init.zeros_(self.mlp[2].weight)
+        torch.nn.init.zeros_(self.mlp[2].bias)
+
+    @classmethod
+    def status(cls, metas):
+        rows = []
+        for m in metas:
+            cmd = [1.0 if m["command"] == c else 0.0 for c in cls.COMMANDS]
+            rows.append([m["velocity"][0] / 20.0, m["acceleration"][0] / 3.0, m["yaw_rate"] * 10.0] + cmd)
+        return torch.tensor(rows, dtype=torch.float32)
+
+    def loss(self, hidden, input_ids, image_token_id, status, gt):
+        b = hidden.shape[0]
+        h = hidden[input_ids == image_token_id].reshape(b, -1, hidden.shape[-1])  # [B, n_img, H]
+        f = self.per_token(h.float()).flatten(1)
+        return torch.nn.functional.mse_loss(self.mlp(torch.cat([f, status], dim=1)), gt)
 
 
 def check_against_processor(ex: Examples, tokenizer, image_processor):
@@ -531,9 +574,13 @@ def main():
     val = Examples(args.val, tokenizer, image_size, ids["eos_token_id"], args.eval_count) if args.val else None
 
     aux = AuxHead(model.config.get_text_config().hidden_size).to(device) if args.aux_weight > 0 else None
+    vaux = (VisionAux(model.config.get_text_config().hidden_size, common.image_tokens(image_size)).to(device)
+            if args.vision_aux_weight > 0 else None)
     groups = param_groups(model, args.weight_decay)
     if aux is not None:
         groups.append({"params": list(aux.parameters()), "weight_decay": 0.0})
+    if vaux is not None:
+        groups.append({"params": list(vaux.parameters()), "weight_decay": 0.0})
     opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
     start = 0
     ck = out / "checkpoint"
@@ -542,6 +589,8 @@ def main():
         model.load_state_dict(st["model"])
         if aux is not None and st.get("aux") is not None:
             aux.load_state_dict(st["aux"])
+        if vaux is not None and st.get("vaux") is not None:
+            vaux.load_state_dict(st["vaux"])
         try:
             opt.load_state_dict(st["opt"])
         except ValueError:
@@ -574,7 +623,7 @@ def main():
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     model.train()
     t_start = time.time()
-    acc_loss, acc_aux, acc_n, t_log = 0.0, 0.0, 0, time.time()
+    acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
     last_eval = None
     step = start
     autocast = args.bf16
@@ -584,36 +633,45 @@ def main():
         idx = order[pos: pos + args.batch_size]
         pos += args.batch_size
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}
-        aux_loss = None
+        aux_loss = vaux_loss = None
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            if aux is None:
-                loss = model(**b).loss
+            if aux is None and vaux is None:
+                loss = lm_loss = model(**b).loss
             else:
                 o = model(**b, output_hidden_states=True)
-                gt = AuxHead.targets([train.items[i]["meta"] for i in idx]).to(device)
-                aux_loss = aux.loss(o.hidden_states[-1], b["labels"], gt)
+                metas = [train.items[i]["meta"] for i in idx]
+                gt = AuxHead.targets(metas).to(device)
                 lm_loss = o.loss
-                loss = lm_loss + args.aux_weight * aux_loss
+                loss = lm_loss
+                if aux is not None:
+                    aux_loss = aux.loss(o.hidden_states[-1], b["labels"], gt)
+                    loss = loss + args.aux_weight * aux_loss
+                if vaux is not None:
+                    vaux_loss = vaux.loss(o.hidden_states[-1], b["input_ids"], model.config.image_token_id,
+                                          VisionAux.status(metas).to(device), gt)
+                    loss = loss + args.vision_aux_weight * vaux_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
         opt.step()
         step += 1
-        acc_loss += (loss if aux_loss is None else lm_loss).item()
+        acc_loss += lm_loss.item()
         acc_aux += 0.0 if aux_loss is None else aux_loss.item()
+        acc_vaux += 0.0 if vaux_loss is None else vaux_loss.item()
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
             rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
-                   "aux_loss": acc_aux / acc_n if aux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+                   "aux_loss": acc_aux / acc_n if aux is not None else None,
+                   "vision_aux_loss": acc_vaux / acc_n if vaux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
-            acc_loss, acc_aux, acc_n, t_log = 0.0, 0.0, 0, time.time()
+            acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
         timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
         if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
             te = time.time()
@@ -632,6 +690,7 @@ def main():
             tmp = ck / "state.pt.tmp"
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
                         "aux": aux.state_dict() if aux is not None else None,
+                        "vaux": vaux.state_dict() if vaux is not None else None,
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
         if args.snapshot_every and step % args.snapshot_every == 0 and step != args.steps:
