@@ -10,7 +10,7 @@
 //! - copy bandwidth (`copy_from_slice` over all cores; read + written bytes) on a 1 GiB buffer
 //!   and read bandwidth on buffers the size of the weights in question (the 480 MiB L3 of some
 //!   hosts holds a medium model: then the bound is the cache's, not DRAM's);
-//! - kernel: ms per call and weight GB/s of the int8 and bf16 mat-vecs for 1 / 2 / 4 / 8 rows
+//! - kernel: ms per call and weight GB/s of the int8, int4 and bf16 mat-vecs for 1 / 2 / 4 / 8 rows
 //!   and of the f32 one for 1 / 8 rows, on 65536 x 2048 and 16384 x 8192 matrices (int8 142 MB, f32
 //!   537 MB each), and the % of the
 //!   bound `weight bytes / copy bandwidth`;
@@ -28,7 +28,7 @@ mod medium_random;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use bevvlm::kernels::{bf16::Bf16Matrix, cpu, q8::Q8Matrix};
+use bevvlm::kernels::{bf16::Bf16Matrix, cpu, q4::Q4Matrix, q8::Q8Matrix};
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, WeightFormat};
 use candle_core::{DType, Device};
 use rayon::prelude::*;
@@ -129,6 +129,24 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
             "pct_of_read_bound": 100.0 * q.bytes() as f64 / read_bw_q8 / t,
         }));
     }
+    let q8_bytes = q.bytes();
+    drop(q);
+    let q4 = Q4Matrix::quantize(&w, n, k);
+    let read_bw_q4 = read_bandwidth(q4.bytes());
+    let mut q4_out = Vec::new();
+    for rows in [1usize, 2, 4, 8] {
+        let x = random(rows * k, 2 + rows as u64, 1.0);
+        let t = best(10, || {
+            std::hint::black_box(q4.forward(&x, rows, None));
+        });
+        q4_out.push(serde_json::json!({
+            "rows": rows, "ms": t * 1e3, "weight_gb_s": q4.bytes() as f64 / t / 1e9,
+            "pct_of_copy_bound": 100.0 * q4.bytes() as f64 / copy_bw / t,
+            "pct_of_read_bound": 100.0 * q4.bytes() as f64 / read_bw_q4 / t,
+        }));
+    }
+    let q4_bytes = q4.bytes();
+    drop(q4);
     let b = Bf16Matrix::from_f32(&w, n, k);
     let read_bw_bf16 = read_bandwidth(b.bytes());
     let mut bf16_out = Vec::new();
@@ -161,9 +179,12 @@ fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
         "kernel": format!("{n} x {k}"),
         "vnni": bevvlm::kernels::q8::vnni_available(),
         "avx2": bevvlm::kernels::q8::avx2_available(),
-        "int8_bytes": q.bytes(),
+        "int8_bytes": q8_bytes,
         "read_gb_s_int8_size": read_bw_q8 / 1e9,
         "int8": rows_out,
+        "int4_bytes": q4_bytes,
+        "read_gb_s_int4_size": read_bw_q4 / 1e9,
+        "int4": q4_out,
         "bf16_avx2": bevvlm::kernels::bf16::avx2_available(),
         "bf16_bytes": n * k * 2,
         "read_gb_s_bf16_size": read_bw_bf16 / 1e9,
@@ -255,17 +276,18 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
         medium_random::make_medium_random(dir).expect("write checkpoint");
     }
     let rss = serde_json::json!({"f32": rss_of(dir, "f32"), "bf16": rss_of(dir, "bf16"),
-        "int8": rss_of(dir, "int8")});
+        "int8": rss_of(dir, "int8"), "int4": rss_of(dir, "int4")});
     let models = [
         ("f32", load(dir, WeightFormat::Dense)),
         ("bf16", load(dir, WeightFormat::Bf16)),
         ("int8", load(dir, WeightFormat::Int8)),
+        ("int4", load(dir, WeightFormat::Int4)),
     ];
     let img = image();
-    let mut pre = [vec![], vec![], vec![]];
-    let mut dec = [vec![], vec![], vec![]];
-    let mut vis = [vec![], vec![], vec![]];
-    let mut tokens = [vec![], vec![], vec![]];
+    let mut pre = [vec![], vec![], vec![], vec![]];
+    let mut dec = [vec![], vec![], vec![], vec![]];
+    let mut vis = [vec![], vec![], vec![], vec![]];
+    let mut tokens = [vec![], vec![], vec![], vec![]];
     let mut prompt_tokens = 0;
     for (_, m) in &models {
         let _ = m.generate(&img, PROMPT, &opts()).expect("warm-up");
@@ -306,7 +328,7 @@ fn model_bench(dir: &Path, repeats: usize, copy_bw: f64) {
         );
     }
     let prefix = |a: &[u32], b: &[u32]| a.iter().zip(b).take_while(|(x, y)| x == y).count();
-    for (i, name) in [(1, "bf16"), (2, "int8")] {
+    for (i, name) in [(1, "bf16"), (2, "int8"), (3, "int4")] {
         out.insert(
             format!("decode_speedup_{name}"),
             (median(dec[0].clone()) / median(dec[i].clone())).into(),
@@ -337,6 +359,7 @@ fn main() {
                 let d = PathBuf::from(args.next().expect("dir"));
                 let w = match w.as_str() {
                     "int8" => WeightFormat::Int8,
+                    "int4" => WeightFormat::Int4,
                     "bf16" => WeightFormat::Bf16,
                     _ => WeightFormat::Dense,
                 };

@@ -43,9 +43,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn format_of(name: &str) -> WeightFormat {
     match name {
         "int8" => WeightFormat::Int8,
+        "int4" => WeightFormat::Int4,
         "bf16" => WeightFormat::Bf16,
         "dense" | "f32" => WeightFormat::Dense,
-        other => panic!("unknown weight format {other:?} (int8, bf16, dense)"),
+        other => panic!("unknown weight format {other:?} (int8, int4, bf16, dense)"),
     }
 }
 

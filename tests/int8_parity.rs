@@ -16,6 +16,10 @@
 //!   the other two cases (their first margin is already too small); the count is printed, and
 //!   the f32 path's tokens are checked against transformers in full;
 //! - the decode weight bytes of int8 are under 30 % of f32's.
+//!
+//! `--weights int4` (Q4_0-like) is checked the same way with its own bound [`INT4_REL`] (its
+//! rounding error is ~16x int8's: a speed / memory option whose cost to a plan `bevvlm eval`
+//! measures, not a parity one) and decode bytes under 17 % of f32's.
 
 use bevvlm::runtime::testing::{DebugFlags, TestingHooks};
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, Sampling, WeightFormat};
@@ -23,6 +27,31 @@ use candle_core::{DType, Device};
 
 /// Int8 logit error bound, relative to the largest |reference logit| of the compared rows.
 const INT8_REL: f32 = 0.04;
+/// Int4 logit error bound, relative to the largest |reference logit| of the compared rows:
+/// int8's scaled by the ratio of the rounding steps (a block's range in 16 levels instead of
+/// 255: ~16x). Measured on these tiny random models: int8 1.9-2.5 %, int4 26-40 % of the
+/// largest logit (their 64-wide layers average little of the error out).
+const INT4_REL: f32 = 16.0 * INT8_REL;
+
+/// A quantized format under test: the format, its logit bound and its largest decode bytes
+/// as a fraction of f32's.
+#[derive(Clone, Copy)]
+struct Format {
+    weights: WeightFormat,
+    rel: f32,
+    bytes: f32,
+}
+
+const INT8: Format = Format {
+    weights: WeightFormat::Int8,
+    rel: INT8_REL,
+    bytes: 0.3,
+};
+const INT4: Format = Format {
+    weights: WeightFormat::Int4,
+    rel: INT4_REL,
+    bytes: 0.17,
+};
 
 #[path = "common/numerics.rs"]
 mod numerics;
@@ -43,7 +72,8 @@ fn top2(l: &[f32]) -> (usize, f32) {
     (best.0, best.1 - second)
 }
 
-fn check(case: &str) {
+fn check(case: &str, f: Format) {
+    let name = f.weights.name();
     let dir = fixtures().join("cases").join(case);
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap()).unwrap();
@@ -52,15 +82,12 @@ fn check(case: &str) {
     let ckpt = fixtures().join(meta["checkpoint"].as_str().unwrap());
     let prompt = meta["prompt"].as_str().unwrap();
     let f32m = Qwen25VL::load(&ckpt, DType::F32, &Device::Cpu).unwrap();
-    let q8 = Qwen25VL::load_with(&ckpt, DType::F32, &Device::Cpu, WeightFormat::Int8).unwrap();
+    let q8 = Qwen25VL::load_with(&ckpt, DType::F32, &Device::Cpu, f.weights).unwrap();
     let lm = |m: &Qwen25VL| m.network().language_model.decode_weight_bytes();
-    assert_eq!(
-        q8.network().language_model.weight_format(),
-        WeightFormat::Int8
-    );
+    assert_eq!(q8.network().language_model.weight_format(), f.weights);
     assert!(
-        lm(&q8) * 10 < lm(&f32m) * 3,
-        "int8 reads {} bytes per step, f32 {}",
+        (lm(&q8) as f32) < lm(&f32m) as f32 * f.bytes,
+        "{name} reads {} bytes per step, f32 {}",
         lm(&q8),
         lm(&f32m)
     );
@@ -125,11 +152,11 @@ fn check(case: &str) {
     let mut stopped_at = None;
     for (t, (l8, l32)) in g8.step_logits.iter().zip(&g32.step_logits).enumerate() {
         let d = max_abs(l8, l32);
-        let bound = INT8_REL * max_value(l32);
+        let bound = f.rel * max_value(l32);
         d_steps = d_steps.max(d);
         assert!(
             d <= bound,
-            "step {t}: int8 logits off by {d} (bound {bound})"
+            "step {t}: {name} logits off by {d} (bound {bound})"
         );
         let (best, margin) = top2(l32);
         assert_eq!(best as u32, g32.token_ids[t]);
@@ -150,7 +177,7 @@ fn check(case: &str) {
         .take_while(|(a, b)| a == b)
         .count();
     eprintln!(
-        "{case} int8: prefill logits {d_pre:.2e} of scale {scale:.2} ({:.2} %), first-step \
+        "{case} {name}: prefill logits {d_pre:.2e} of scale {scale:.2} ({:.2} %), first-step \
          logits vs f32 {d_first:.2e}, step logits (shared prefix) {d_steps:.2e}; tokens checked \
          {matched}, stopped at {stopped_at:?}; common prefix with transformers {same}/{}; \
          weights {} -> {} bytes per step",
@@ -160,11 +187,11 @@ fn check(case: &str) {
         lm(&q8)
     );
     assert!(
-        d_pre <= INT8_REL * scale,
+        d_pre <= f.rel * scale,
         "prefill logits off by {d_pre} (scale {scale})"
     );
-    assert!(d_pre > 1e-4, "the int8 path did not run (prefill = f32)");
-    assert!(d_first > 0.0, "the int8 decode path did not run");
+    assert!(d_pre > 1e-4, "the {name} path did not run (prefill = f32)");
+    assert!(d_first > 0.0, "the {name} decode path did not run");
     assert!(
         matched >= 1 || stopped_at.is_some_and(|(t, _)| t == 0),
         "no token compared"
@@ -173,22 +200,39 @@ fn check(case: &str) {
 
 #[test]
 fn int8_tied_112x112() {
-    check("tied_112x112");
+    check("tied_112x112", INT8);
 }
 
 #[test]
 fn int8_tied_224x168_partial_windows() {
-    check("tied_224x168");
+    check("tied_224x168", INT8);
 }
 
 #[test]
 fn int8_untied_sharded_renamed_112x224() {
-    check("untied_112x224");
+    check("untied_112x224", INT8);
+}
+
+#[test]
+fn int4_tied_112x112() {
+    check("tied_112x112", INT4);
+}
+
+#[test]
+fn int4_tied_224x168_partial_windows() {
+    check("tied_224x168", INT4);
+}
+
+#[test]
+fn int4_untied_sharded_renamed_112x224() {
+    check("untied_112x224", INT4);
 }
 
 #[test]
 fn int8_needs_cpu_and_f32() {
     let ckpt = fixtures().join("tied");
-    let e = Qwen25VL::load_with(&ckpt, DType::BF16, &Device::Cpu, WeightFormat::Int8);
-    assert!(e.is_err(), "bf16 + int8 must be refused");
+    for w in [WeightFormat::Int8, WeightFormat::Int4] {
+        let e = Qwen25VL::load_with(&ckpt, DType::BF16, &Device::Cpu, w);
+        assert!(e.is_err(), "bf16 + {} must be refused", w.name());
+    }
 }

@@ -141,9 +141,10 @@ pub struct PlannerArgs {
     #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "auto")]
     pub cpu_matmul: CpuMatmul,
     /// Weights: dense (as --dtype); int8 (the language model in Q8_0-like blocks quantized at
-    /// load, ~4x fewer bytes per decode step and in memory); bf16 (the checkpoint's bf16
-    /// values held as they are, vision tower included, f32 arithmetic: half of f32's memory
-    /// and decode bytes). int8 and bf16: CPU and --dtype f32 only.
+    /// load, ~4x fewer bytes per decode step and in memory); int4 (Q4_0-like 4-bit blocks,
+    /// ~7x fewer, with ~16x int8's rounding error); bf16 (the checkpoint's bf16 values held as
+    /// they are, vision tower included, f32 arithmetic: half of f32's memory and decode
+    /// bytes). int8, int4 and bf16: CPU and --dtype f32 only.
     #[arg(long, env = "BEVVLM_WEIGHTS", value_enum, default_value = "dense")]
     pub weights: crate::runtime::WeightFormat,
 }

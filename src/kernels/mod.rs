@@ -8,6 +8,7 @@
 //! - [`amx`]: the Intel AMX bf16 tile matmul of the many-row linears (the server turns it on
 //!   where the CPU has it);
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
+//! - [`q4`]: the 4-bit (Q4_0-like) weights of `--weights int4` and their AVX2 mat-vec;
 //! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
 //! - [`ragged`]: the decode attention of a running batch whose sequences keep their own
 //!   caches (continuous batching).
@@ -18,6 +19,7 @@ pub mod amx;
 pub mod bf16;
 pub mod cpu;
 pub mod pca;
+pub mod q4;
 pub mod q8;
 pub mod ragged;
 

@@ -29,18 +29,18 @@ use rayon::prelude::*;
 /// Values per scale.
 pub const QK: usize = 32;
 /// Values per kernel step: two blocks, one 512-bit register of int8.
-const CHUNK: usize = 64;
+pub(super) const CHUNK: usize = 64;
 
 /// Position in the original row of the value stored at `p` of a 64-value chunk.
 #[inline]
-const fn orig(p: usize) -> usize {
+pub(super) const fn orig(p: usize) -> usize {
     let lane = p / 4;
     (lane % 2) * QK + (lane / 2) * 4 + p % 4
 }
 
 /// Block (0 or 1) of the value stored at `p` of a chunk.
 #[inline]
-const fn block_of(p: usize) -> usize {
+pub(super) const fn block_of(p: usize) -> usize {
     (p / 4) % 2
 }
 
@@ -397,7 +397,7 @@ pub trait HostMatrix: Sync {
 /// rows written as f32 by `rows_f32(j0, out)` (in parallel, 16 rows per task) into one reused
 /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of the
 /// output.
-fn banded_matmul(
+pub(super) fn banded_matmul(
     (n, k): (usize, usize),
     x: &[f32],
     rows: usize,
@@ -497,26 +497,26 @@ pub(super) fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
 /// One activation row's 64-value chunk of int8 values (chunk order), cache-line aligned.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-pub(crate) struct Q64([i8; CHUNK]);
+pub(crate) struct Q64(pub(super) [i8; CHUNK]);
 
 /// The two block scales of a [`Q64`] and the VNNI offset correction `-16 sum(q)` of each
 /// block (a block spans 8 of the 16 lanes: `-128 sum(q)` in all). Broadcast as 64-bit pairs
 /// they alternate over the lanes like the blocks do.
 #[repr(C, align(16))]
 #[derive(Clone, Copy)]
-struct XMeta {
-    s: [f32; 2],
+pub(super) struct XMeta {
+    pub(super) s: [f32; 2],
     c: [i32; 2],
 }
 
 /// Activations quantized per 32 values, laid out `[kp / 64][rows]`.
-struct XAct {
-    q: Vec<Q64>,
-    m: Vec<XMeta>,
+pub(super) struct XAct {
+    pub(super) q: Vec<Q64>,
+    pub(super) m: Vec<XMeta>,
 }
 
 /// Quantizes activations `[rows, k]` (see [`XAct`]).
-fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> XAct {
+pub(super) fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> XAct {
     let nc = kp / CHUNK;
     let mut out = XAct {
         q: vec![Q64([0; CHUNK]); nc * rows],

@@ -5,6 +5,7 @@ use candle_nn::VarBuilder;
 use std::sync::{Arc, OnceLock};
 
 use crate::kernels::bf16::Bf16Matrix;
+use crate::kernels::q4::Q4Matrix;
 use crate::kernels::q8::{HostMatrix, Q8Matrix};
 
 /// How the text decoder's linears, LM head and token embedding are held (`--weights`).
@@ -16,6 +17,9 @@ pub enum WeightFormat {
     /// Int8 blocks of 32 values with an f16 scale each (GGUF Q8_0-like), quantized at load
     /// time; the dense copy is dropped. CPU and f32 only.
     Int8,
+    /// 4-bit blocks of 32 values with an f16 scale each (GGUF Q4_0-like), quantized at load
+    /// time: half int8's decode bytes, at a larger rounding error. CPU and f32 only
+    Int4,
     /// bf16 values held once (a bf16 checkpoint's as they are, f32 ones rounded), computed in
     /// f32: half the memory and decode bytes of f32, without candle's slow bf16 CPU ops. Also
     /// the vision tower's linears. CPU and f32 activations only.
@@ -28,6 +32,7 @@ impl WeightFormat {
         match self {
             WeightFormat::Dense => "dense",
             WeightFormat::Int8 => "int8",
+            WeightFormat::Int4 => "int4",
             WeightFormat::Bf16 => "bf16",
         }
     }
@@ -82,7 +87,7 @@ impl Load<'_> {
     pub fn read_dtype(self) -> Option<DType> {
         match (self.format, self.stored) {
             (WeightFormat::Bf16, _) => Some(DType::BF16),
-            (WeightFormat::Int8, Some(DType::BF16)) => Some(DType::BF16),
+            (WeightFormat::Int8 | WeightFormat::Int4, Some(DType::BF16)) => Some(DType::BF16),
             _ => None,
         }
     }
@@ -94,6 +99,7 @@ impl Load<'_> {
 pub enum Matrix {
     Dense(Tensor),
     Q8(Arc<Q8Matrix>),
+    Q4(Arc<Q4Matrix>),
     Bf16(Arc<Bf16Matrix>),
 }
 
@@ -145,6 +151,29 @@ impl Matrix {
                 };
                 Ok(Matrix::Q8(Arc::new(q)))
             }
+            (Matrix::Dense(w), WeightFormat::Int4) => {
+                if !w.device().is_cpu() {
+                    candle_core::bail!("int4 weights need tensors on the CPU");
+                }
+                let (n, k) = w.dims2()?;
+                let w = w.contiguous()?;
+                use crate::kernels::cpu::cpu_slice;
+                let q = match w.dtype() {
+                    DType::F32 => cpu_slice(&w, |d: &[f32]| Q4Matrix::quantize(d, n, k)),
+                    DType::BF16 => cpu_slice(&w, |d: &[half::bf16]| {
+                        Q4Matrix::quantize_rows(n, k, |j, row| {
+                            for (o, v) in row.iter_mut().zip(&d[j * k..(j + 1) * k]) {
+                                *o = v.to_f32();
+                            }
+                        })
+                    }),
+                    other => candle_core::bail!("int4 weights from {other:?} tensors"),
+                };
+                let Some(q) = q else {
+                    candle_core::bail!("int4 weights need a host tensor");
+                };
+                Ok(Matrix::Q4(Arc::new(q)))
+            }
             (m, _) => Ok(m),
         }
     }
@@ -153,18 +182,27 @@ impl Matrix {
     pub fn concat(parts: Vec<Matrix>) -> Result<Self> {
         let mut dense = Vec::new();
         let mut q8 = Vec::new();
+        let mut q4 = Vec::new();
         let mut b16 = Vec::new();
         for p in parts {
             match p {
                 Matrix::Dense(t) => dense.push(t),
                 Matrix::Q8(q) => q8.push(Arc::try_unwrap(q).map_err(|_| shared())?),
+                Matrix::Q4(q) => q4.push(Arc::try_unwrap(q).map_err(|_| shared())?),
                 Matrix::Bf16(b) => b16.push(Arc::try_unwrap(b).map_err(|_| shared())?),
             }
         }
-        match (dense.is_empty(), q8.is_empty(), b16.is_empty()) {
-            (false, true, true) => Ok(Matrix::Dense(Tensor::cat(&dense, 0)?)),
-            (true, false, true) => Ok(Matrix::Q8(Arc::new(Q8Matrix::concat(q8)))),
-            (true, true, false) => Ok(Matrix::Bf16(Arc::new(Bf16Matrix::concat(b16)))),
+        let kinds = [
+            !dense.is_empty(),
+            !q8.is_empty(),
+            !q4.is_empty(),
+            !b16.is_empty(),
+        ];
+        match kinds {
+            [true, false, false, false] => Ok(Matrix::Dense(Tensor::cat(&dense, 0)?)),
+            [false, true, false, false] => Ok(Matrix::Q8(Arc::new(Q8Matrix::concat(q8)))),
+            [false, false, true, false] => Ok(Matrix::Q4(Arc::new(Q4Matrix::concat(q4)))),
+            [false, false, false, true] => Ok(Matrix::Bf16(Arc::new(Bf16Matrix::concat(b16)))),
             _ => candle_core::bail!("matrices of different formats cannot be stacked"),
         }
     }
@@ -174,6 +212,7 @@ impl Matrix {
         match self {
             Matrix::Dense(_) => None,
             Matrix::Q8(q) => Some(q.as_ref()),
+            Matrix::Q4(q) => Some(q.as_ref()),
             Matrix::Bf16(b) => Some(b.as_ref()),
         }
     }
@@ -263,8 +302,14 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
             p.settle(&names, m.is_mapped());
             return Ok(Matrix::Bf16(Arc::new(m)));
         }
-        // Int8: quantized from the bf16 values, widened exactly as the tensor path widens
-        // them (parts not side by side were stacked into a passing copy).
+        // Int8 / int4: quantized from the bf16 values, widened exactly as the tensor path
+        // widens them (parts not side by side were stacked into a passing copy).
+        if how.format == WeightFormat::Int4 {
+            let q = Q4Matrix::quantize_rows(rows, in_dim, |j, row| m.dequantize_rows(j, row));
+            drop(m);
+            p.settle(&names, false);
+            return Ok(Matrix::Q4(Arc::new(q)));
+        }
         let q = Q8Matrix::quantize_rows(rows, in_dim, |j, row| m.dequantize_rows(j, row));
         drop(m);
         p.settle(&names, false);

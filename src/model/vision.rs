@@ -241,13 +241,13 @@ impl VisionModel {
 
     /// [`Self::load`] with the blocks' and merger's linears in `how`'s format where that
     /// applies to the vision tower: bf16 (used in place or held as stored, computed in f32).
-    /// Int8 is a decode format: the tower is not quantized but held as the checkpoint stores
+    /// Int8 and int4 are decode formats: the tower is not quantized but held as the checkpoint stores
     /// it (each matrix stored in bf16 as bf16, in place: the same values, computed in f32, at
     /// half the memory; one stored in f32 dense, never rounded). The patch embedding and the
     /// norms stay dense.
     pub fn load_with(vb: VarBuilder, cfg: &VisionConfig, how: Load) -> Result<Self> {
         let f = match how.format {
-            WeightFormat::Int8 => Load {
+            WeightFormat::Int8 | WeightFormat::Int4 => Load {
                 format: WeightFormat::Bf16,
                 round: false,
                 ..how

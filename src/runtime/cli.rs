@@ -28,8 +28,8 @@ pub struct GenerateArgs {
     /// where candle's half-precision ops are slow; see --weights bf16).
     #[arg(long, default_value = "f32")]
     pub dtype: String,
-    /// Weights: dense (as --dtype), int8 (language model quantized at load) or bf16 (held as
-    /// stored, f32 arithmetic); int8 and bf16 need the CPU and --dtype f32.
+    /// Weights: dense (as --dtype), int8 / int4 (language model quantized at load) or bf16
+    /// (held as stored, f32 arithmetic); int8, int4 and bf16 need the CPU and --dtype f32.
     #[arg(long, value_enum, default_value = "dense")]
     pub weights: super::WeightFormat,
     /// Device: cpu, or cuda / cuda:N with the `cuda` feature.
