@@ -20,3 +20,7 @@ nohup "$PY" tools/train/train.py --base models/default --data "$D/sft_train,$D/s
     --eval-count 50 --eval-every 1000 --out "$D/run4" --bevvlm-json models/default/bevvlm.json \
     --steps 4500 --max-time-min 170 --batch-size 16 --lr 7e-4 --warmup 50 --aux-weight 0.3 \
     --vision-aux-weight 1.0 --save-every 100 --snapshot-every 400 --threads 2 --seed 2 > "$D/run4.log" 2>&1
+# 3. (as run) steps 1-400 ran with --steps 4500; my builds slowed the steps from 1.2 s to 2.5-6 s,
+#    so the run was stopped and resumed from its step-400 checkpoint with --steps 3000 (the
+#    cosine jumps from 8 % to 12 % of its course):
+# nohup "$PY" tools/train/train.py ...the same flags but --steps 3000... --resume > "$D/run4_part2.log" 2>&1 &
