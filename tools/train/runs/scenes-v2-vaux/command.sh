@@ -24,3 +24,7 @@ nohup "$PY" tools/train/train.py --base models/default --data "$D/sft_train,$D/s
 #    so the run was stopped and resumed from its step-400 checkpoint with --steps 3000 (the
 #    cosine jumps from 8 % to 12 % of its course):
 # nohup "$PY" tools/train/train.py ...the same flags but --steps 3000... --resume > "$D/run4_part2.log" 2>&1 &
+# 4. (as run) steps ran at 1.7-1.9 s even when quiet (the machine slowed down during the day), so
+#    the run was resumed once more from its step-700 checkpoint with --steps 2600 (cosine from
+#    23 % to 27 % of its course), to end inside the session:
+# nohup "$PY" tools/train/train.py ...the same flags but --steps 2600... --resume > "$D/run4_part3.log" 2>&1 &
