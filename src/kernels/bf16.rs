@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 use super::SharedBytes;
 use super::cpu::MAX_ROWS;
-use super::q8::{HostMatrix, untranspose};
+use super::q8::{HostMatrix, add_bias, untranspose};
 
 /// A row-major `[n, k]` weight in bf16.
 pub struct Bf16Matrix {
@@ -215,11 +215,7 @@ impl Bf16Matrix {
                     scalar_band(w, k, x, rows, o);
                 }
                 if let Some(b) = bias {
-                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[j0 + jj];
-                        }
-                    }
+                    add_bias(o, rows, j0, b);
                 }
             });
         untranspose(out_t, rows, n)

@@ -23,7 +23,7 @@ use half::f16;
 use rayon::prelude::*;
 
 use super::q8::{
-    CHUNK, HostMatrix, QK, XAct, banded_matmul, block_of, orig, quantize_activations, untranspose,
+    CHUNK, HostMatrix, QK, XAct, add_bias, block_of, orig, quantize_activations, untranspose,
 };
 
 /// Bytes per 64-value chunk.
@@ -243,11 +243,7 @@ impl Q4Matrix {
                     scalar_rows(&xb, nc, rows, w, s, o);
                 }
                 if let Some(b) = bias {
-                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[j0 + jj];
-                        }
-                    }
+                    add_bias(o, rows, j0, b);
                 }
             });
         untranspose(out_t, rows, n)
@@ -266,11 +262,6 @@ impl HostMatrix for Q4Matrix {
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec_with(x, rows, bias, true)
-    }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        banded_matmul(self.dims(), x, rows, bias, |j, out| {
-            self.dequantize_rows(j, out)
-        })
     }
 }
 
@@ -407,27 +398,7 @@ mod avx2 {
 mod tests {
     use super::*;
 
-    fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
-            })
-            .collect()
-    }
-
-    fn f32_ref(x: &[f32], w: &[f32], rows: usize, k: usize, n: usize) -> Vec<f32> {
-        let mut out = vec![0f32; rows * n];
-        for r in 0..rows {
-            for j in 0..n {
-                out[r * n + j] = (0..k).map(|i| x[r * k + i] * w[j * k + i]).sum();
-            }
-        }
-        out
-    }
+    use super::super::q8::tests::{f32_ref, rand_vec};
 
     #[test]
     fn dequantize_is_within_half_a_step_and_the_extreme_is_exact() {
@@ -525,7 +496,7 @@ mod tests {
         for (rows, k, n) in [(1, 1024, 64), (4, 300, 50), (8, 2048, 16), (40, 256, 70)] {
             let w = rand_vec(n * k, 5, 0.05);
             let x = rand_vec(rows * k, 9, 1.0);
-            let want = f32_ref(&x, &w, rows, k, n);
+            let want = f32_ref(&x, &w, None, rows, k, n);
             let q = Q4Matrix::quantize(&w, n, k);
             let got = q.forward(&x, rows, None);
             // Typical |x . w| = sqrt(k) |x|rms |w|rms ~ sqrt(k) * 0.05 / 3 for these uniform

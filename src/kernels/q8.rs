@@ -337,11 +337,7 @@ impl Q8Matrix {
                     scalar_rows(&band, o);
                 }
                 if let Some(b) = bias {
-                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[j0 + jj];
-                        }
-                    }
+                    add_bias(o, rows, j0, b);
                 }
             });
         untranspose(out_t, rows, n)
@@ -397,7 +393,7 @@ pub trait HostMatrix: Sync {
 /// rows written as f32 by `rows_f32(j0, out)` (in parallel, 16 rows per task) into one reused
 /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of the
 /// output.
-pub(super) fn banded_matmul(
+fn banded_matmul(
     (n, k): (usize, usize),
     x: &[f32],
     rows: usize,
@@ -477,6 +473,16 @@ pub(super) fn gemm_xwt(
             false,
             par,
         );
+    }
+}
+
+/// Adds `bias[j0 + j]` to the `rows` outputs of weight row `j` of a `[m, rows]` block (the
+/// few-row kernels' output layout).
+pub(super) fn add_bias(o: &mut [f32], rows: usize, j0: usize, bias: &[f32]) {
+    for (jj, oo) in o.chunks_mut(rows).enumerate() {
+        for v in oo.iter_mut() {
+            *v += bias[j0 + jj];
+        }
     }
 }
 
@@ -900,7 +906,7 @@ mod vnni {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// The form `quantize_block` replaced: `f32::round` per value.
@@ -949,7 +955,7 @@ mod tests {
         }
     }
 
-    fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    pub(in crate::kernels) fn rand_vec(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         let mut s = seed
             .wrapping_mul(6364136223846793005)
             .wrapping_add(1442695040888963407);
@@ -963,7 +969,7 @@ mod tests {
             .collect()
     }
 
-    fn f32_ref(
+    pub(in crate::kernels) fn f32_ref(
         x: &[f32],
         w: &[f32],
         bias: Option<&[f32]>,
