@@ -112,55 +112,50 @@ fn random(n: usize, seed: u64, scale: f32) -> Vec<f32> {
     v
 }
 
+/// Best-of-10 ms and weight bandwidth of `f(x, rows)` for 1 / 2 / 4 / 8 activation rows of
+/// width `k` (seeded `seed + rows`) on a matrix of `bytes`.
+fn time_rows(
+    k: usize,
+    seed: u64,
+    bytes: usize,
+    copy_bw: f64,
+    read_bw: f64,
+    f: impl Fn(&[f32], usize) -> Vec<f32>,
+) -> Vec<serde_json::Value> {
+    let mut out = Vec::new();
+    for rows in [1usize, 2, 4, 8] {
+        let x = random(rows * k, seed + rows as u64, 1.0);
+        let t = best(10, || {
+            std::hint::black_box(f(&x, rows));
+        });
+        out.push(serde_json::json!({
+            "rows": rows, "ms": t * 1e3, "weight_gb_s": bytes as f64 / t / 1e9,
+            "pct_of_copy_bound": 100.0 * bytes as f64 / copy_bw / t,
+            "pct_of_read_bound": 100.0 * bytes as f64 / read_bw / t,
+        }));
+    }
+    out
+}
+
 fn kernel_bench(copy_bw: f64, n: usize, k: usize) {
     let w = random(n * k, 1, 0.05);
     let q = Q8Matrix::quantize(&w, n, k);
-    let read_bw_q8 = read_bandwidth(q.bytes());
-    let mut rows_out = Vec::new();
-    for rows in [1usize, 2, 4, 8] {
-        let x = random(rows * k, 2 + rows as u64, 1.0);
-        let t = best(10, || {
-            std::hint::black_box(q.matvec(&x, rows, None));
-        });
-        let bound = q.bytes() as f64 / copy_bw;
-        rows_out.push(serde_json::json!({
-            "rows": rows, "ms": t * 1e3, "weight_gb_s": q.bytes() as f64 / t / 1e9,
-            "pct_of_copy_bound": 100.0 * bound / t,
-            "pct_of_read_bound": 100.0 * q.bytes() as f64 / read_bw_q8 / t,
-        }));
-    }
-    let q8_bytes = q.bytes();
+    let (q8_bytes, read_bw_q8) = (q.bytes(), read_bandwidth(q.bytes()));
+    let rows_out = time_rows(k, 2, q8_bytes, copy_bw, read_bw_q8, |x, r| {
+        q.matvec(x, r, None)
+    });
     drop(q);
     let q4 = Q4Matrix::quantize(&w, n, k);
-    let read_bw_q4 = read_bandwidth(q4.bytes());
-    let mut q4_out = Vec::new();
-    for rows in [1usize, 2, 4, 8] {
-        let x = random(rows * k, 2 + rows as u64, 1.0);
-        let t = best(10, || {
-            std::hint::black_box(q4.forward(&x, rows, None));
-        });
-        q4_out.push(serde_json::json!({
-            "rows": rows, "ms": t * 1e3, "weight_gb_s": q4.bytes() as f64 / t / 1e9,
-            "pct_of_copy_bound": 100.0 * q4.bytes() as f64 / copy_bw / t,
-            "pct_of_read_bound": 100.0 * q4.bytes() as f64 / read_bw_q4 / t,
-        }));
-    }
-    let q4_bytes = q4.bytes();
+    let (q4_bytes, read_bw_q4) = (q4.bytes(), read_bandwidth(q4.bytes()));
+    let q4_out = time_rows(k, 2, q4_bytes, copy_bw, read_bw_q4, |x, r| {
+        q4.forward(x, r, None)
+    });
     drop(q4);
     let b = Bf16Matrix::from_f32(&w, n, k);
     let read_bw_bf16 = read_bandwidth(b.bytes());
-    let mut bf16_out = Vec::new();
-    for rows in [1usize, 2, 4, 8] {
-        let x = random(rows * k, 4 + rows as u64, 1.0);
-        let t = best(10, || {
-            std::hint::black_box(b.matvec(&x, rows, None));
-        });
-        bf16_out.push(serde_json::json!({
-            "rows": rows, "ms": t * 1e3, "weight_gb_s": b.bytes() as f64 / t / 1e9,
-            "pct_of_copy_bound": 100.0 * b.bytes() as f64 / copy_bw / t,
-            "pct_of_read_bound": 100.0 * b.bytes() as f64 / read_bw_bf16 / t,
-        }));
-    }
+    let bf16_out = time_rows(k, 4, b.bytes(), copy_bw, read_bw_bf16, |x, r| {
+        b.matvec(x, r, None)
+    });
     drop(b);
     let f32_bytes = (n * k * 4) as f64;
     let read_bw_f32 = read_bandwidth(n * k * 4);

@@ -126,9 +126,10 @@ impl Matrix {
                 };
                 Ok(Matrix::Bf16(Arc::new(m)))
             }
-            (Matrix::Dense(w), WeightFormat::Int8) => {
+            (Matrix::Dense(w), f @ (WeightFormat::Int8 | WeightFormat::Int4)) => {
+                let name = f.name();
                 if !w.device().is_cpu() {
-                    candle_core::bail!("int8 weights need tensors on the CPU");
+                    candle_core::bail!("{name} weights need tensors on the CPU");
                 }
                 let (n, k) = w.dims2()?;
                 let w = w.contiguous()?;
@@ -136,43 +137,24 @@ impl Matrix {
                 // widened one row at a time): no f32 copy of the matrix.
                 use crate::kernels::cpu::cpu_slice;
                 let q = match w.dtype() {
-                    DType::F32 => cpu_slice(&w, |d: &[f32]| Q8Matrix::quantize(d, n, k)),
+                    DType::F32 => cpu_slice(&w, |d: &[f32]| {
+                        quantized(f, n, k, |j, row| {
+                            row.copy_from_slice(&d[j * k..(j + 1) * k])
+                        })
+                    }),
                     DType::BF16 => cpu_slice(&w, |d: &[half::bf16]| {
-                        Q8Matrix::quantize_rows(n, k, |j, row| {
+                        quantized(f, n, k, |j, row| {
                             for (o, v) in row.iter_mut().zip(&d[j * k..(j + 1) * k]) {
                                 *o = v.to_f32();
                             }
                         })
                     }),
-                    other => candle_core::bail!("int8 weights from {other:?} tensors"),
+                    other => candle_core::bail!("{name} weights from {other:?} tensors"),
                 };
                 let Some(q) = q else {
-                    candle_core::bail!("int8 weights need a host tensor");
+                    candle_core::bail!("{name} weights need a host tensor");
                 };
-                Ok(Matrix::Q8(Arc::new(q)))
-            }
-            (Matrix::Dense(w), WeightFormat::Int4) => {
-                if !w.device().is_cpu() {
-                    candle_core::bail!("int4 weights need tensors on the CPU");
-                }
-                let (n, k) = w.dims2()?;
-                let w = w.contiguous()?;
-                use crate::kernels::cpu::cpu_slice;
-                let q = match w.dtype() {
-                    DType::F32 => cpu_slice(&w, |d: &[f32]| Q4Matrix::quantize(d, n, k)),
-                    DType::BF16 => cpu_slice(&w, |d: &[half::bf16]| {
-                        Q4Matrix::quantize_rows(n, k, |j, row| {
-                            for (o, v) in row.iter_mut().zip(&d[j * k..(j + 1) * k]) {
-                                *o = v.to_f32();
-                            }
-                        })
-                    }),
-                    other => candle_core::bail!("int4 weights from {other:?} tensors"),
-                };
-                let Some(q) = q else {
-                    candle_core::bail!("int4 weights need a host tensor");
-                };
-                Ok(Matrix::Q4(Arc::new(q)))
+                Ok(q)
             }
             (m, _) => Ok(m),
         }
@@ -252,6 +234,20 @@ impl Matrix {
     }
 }
 
+/// An `[n, k]` matrix in `format`'s blocks (int4, else int8), quantized from the rows that
+/// `row(j, out)` writes as f32.
+fn quantized(
+    format: WeightFormat,
+    n: usize,
+    k: usize,
+    row: impl Fn(usize, &mut [f32]) + Sync,
+) -> Matrix {
+    match format {
+        WeightFormat::Int4 => Matrix::Q4(Arc::new(Q4Matrix::quantize_rows(n, k, row))),
+        _ => Matrix::Q8(Arc::new(Q8Matrix::quantize_rows(n, k, row))),
+    }
+}
+
 fn shared() -> candle_core::Error {
     candle_core::Error::Msg("a shared matrix cannot be stacked".into())
 }
@@ -304,18 +300,13 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
         }
         // Int8 / int4: quantized from the bf16 values, widened exactly as the tensor path
         // widens them (parts not side by side were stacked into a passing copy).
-        if how.format == WeightFormat::Int4 {
-            let q = Q4Matrix::quantize_rows(rows, in_dim, |j, row| m.dequantize_rows(j, row));
-            drop(m);
-            p.settle(&names, false);
-            return Ok(Matrix::Q4(Arc::new(q)));
-        }
-        let q = Q8Matrix::quantize_rows(rows, in_dim, |j, row| m.dequantize_rows(j, row));
+        let q = quantized(how.format, rows, in_dim, |j, row| m.dequantize_rows(j, row));
         drop(m);
         p.settle(&names, false);
-        let q = Arc::new(q);
-        p.quantized(&key, &q);
-        return Ok(Matrix::Q8(q));
+        if let Matrix::Q8(q8) = &q {
+            p.quantized(&key, q8);
+        }
+        return Ok(q);
     }
     let how = match how.format {
         WeightFormat::Bf16 if !how.round => Load {
