@@ -182,10 +182,10 @@ fn bf16_untied_sharded_renamed_112x224() {
 /// A checkpoint that stores its matrices in bf16 (as Hugging Face ships Qwen2.5-VL):
 /// `--weights bf16` computes from the mapped file's bytes (no copy; q/k/v, which are not side
 /// by side in the file, are stacked into a copy) and `--weights int8` quantizes straight from
-/// them. Both give the same bits as the same values read from an f32 file. Then `bevvlm
-/// quantize` (`save_int8`) saves the int8 blocks, a later int8 load maps every language-model
-/// matrix from that file, with the same bits again, and a changed checkpoint makes the file
-/// stale (quantized at load again).
+/// them (int4 too). Both give the same bits as the same values read from an f32 file. Then
+/// `bevvlm quantize` (`save_quantized`) saves the int8 (int4) blocks, a later int8 (int4) load
+/// maps every language-model matrix from that file, with the same bits again, and a changed
+/// checkpoint makes the file stale (quantized at load again).
 #[test]
 fn a_bf16_checkpoint_is_used_in_place() {
     let case = "tied_112x112";
@@ -201,7 +201,7 @@ fn a_bf16_checkpoint_is_used_in_place() {
     rounded_copy(&ckpt, &as_f32);
     let load = |d: &Path, w| Qwen25VL::load_with(d, DType::F32, &Device::Cpu, w).unwrap();
     let opts = greedy_with_logits(&meta);
-    for w in [WeightFormat::Bf16, WeightFormat::Int8] {
+    for w in [WeightFormat::Bf16, WeightFormat::Int8, WeightFormat::Int4] {
         let (mapped, read) = (load(&as_bf16, w), load(&as_f32, w));
         let (m, r) = (mapped.network(), read.network());
         assert_eq!(
@@ -234,13 +234,17 @@ fn a_bf16_checkpoint_is_used_in_place() {
                 let d = max_abs(x, y);
                 assert!(
                     d <= SAME_MATH_REL * max_value(y),
-                    "int8 step {s}: off by {d}"
+                    "{w:?} step {s}: off by {d}"
                 );
             }
         }
-        if w == WeightFormat::Int8 {
-            let (path, size, n) = Qwen25VL::save_int8(&as_bf16).unwrap();
+        if w != WeightFormat::Bf16 {
+            let (path, size, n) = Qwen25VL::save_quantized(&as_bf16, w).unwrap();
             assert!(path.exists() && size > 0 && n > 0, "{path:?} {size} {n}");
+            assert_eq!(
+                path.file_name().unwrap().to_str().unwrap(),
+                format!("bevvlm-{}.safetensors", w.name())
+            );
             let saved = load(&as_bf16, w);
             let lm = &saved.network().language_model;
             assert_eq!(
@@ -259,13 +263,13 @@ fn a_bf16_checkpoint_is_used_in_place() {
                 .unwrap()
                 .map(|e| e.unwrap().path())
                 .find(|p| {
-                    p.extension().is_some_and(|x| x == "safetensors")
-                        && p.file_name().unwrap() != "bevvlm-int8.safetensors"
+                    let name = p.file_name().unwrap().to_str().unwrap();
+                    name.ends_with(".safetensors") && !name.starts_with("bevvlm-")
                 })
                 .unwrap();
             let mut ts = candle_core::safetensors::load(&f, &Device::Cpu).unwrap();
             ts.insert(
-                "extra".into(),
+                format!("extra_{}", w.name()),
                 Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap(),
             );
             candle_core::safetensors::save(&ts, &f).unwrap();

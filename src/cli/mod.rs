@@ -62,9 +62,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Run a Qwen2.5-VL checkpoint on one image and prompt (greedy), e.g. to check parity.
     Generate(crate::runtime::cli::GenerateArgs),
-    /// Quantize a checkpoint's language model to int8 once and save the blocks beside it
-    /// (`bevvlm-int8.safetensors`): later `--weights int8` loads map them instead of
-    /// quantizing (seconds instead of tens of seconds at 3B).
+    /// Quantize a checkpoint's language model to int8 (or int4) once and save the blocks
+    /// beside it (`bevvlm-int8.safetensors`, `bevvlm-int4.safetensors`): later `--weights
+    /// int8` (`int4`) loads map them instead of quantizing (seconds instead of tens of
+    /// seconds at 3B).
     Quantize(crate::runtime::cli::QuantizeArgs),
 }
 

@@ -33,10 +33,12 @@ pub type SharedBytes = std::sync::Arc<dyn AsRef<[u8]> + Send + Sync>;
 /// # Safety
 /// Implement only for such types.
 pub(crate) unsafe trait Plain: Copy {}
-// SAFETY: integers, bf16 (a transparent u16), and `Q64` (repr(C) [i8; 64]).
+// SAFETY: integers, bf16 (a transparent u16), `Q64` (repr(C) [i8; 64]) and `Q4Chunk`
+// (repr(C) [u8; 32]).
 unsafe impl Plain for u16 {}
 unsafe impl Plain for half::bf16 {}
 unsafe impl Plain for q8::Q64 {}
+unsafe impl Plain for q4::Q4Chunk {}
 
 /// `len` values of `T` at byte `start` of `bytes`, if they fit there and the address is
 /// aligned to `align` (at least `T`'s). Little-endian files, so big-endian hosts get `None`.

@@ -33,7 +33,7 @@ const CHUNK_BYTES: usize = CHUNK / 2;
 /// one 256-bit load.
 #[repr(C, align(32))]
 #[derive(Clone, Copy)]
-struct Q4Chunk([u8; CHUNK_BYTES]);
+pub(crate) struct Q4Chunk([u8; CHUNK_BYTES]);
 
 /// Quantizes one block (see the module docs): returns the f16 scale and writes the values in
 /// `-8..=7`. NaN is skipped by the maximum and becomes 0.
@@ -62,10 +62,21 @@ pub struct Q4Matrix {
     k: usize,
     /// `k` rounded up to [`CHUNK`].
     kp: usize,
-    /// `[n][kp / 64]` chunks.
-    qs: Vec<Q4Chunk>,
-    /// `[n][kp / 32]` scales (bits of f16).
-    scales: Vec<u16>,
+    store: Q4Store,
+}
+
+/// Where a [`Q4Matrix`]'s blocks live.
+enum Q4Store {
+    /// `qs`: `[n][kp / 64]` chunks (32-byte aligned); `scales`: `[n][kp / 32]` scales (bits
+    /// of f16).
+    Owned { qs: Vec<Q4Chunk>, scales: Vec<u16> },
+    /// The same two arrays at byte offsets of shared bytes (a saved int4 file, mapped): `qs`
+    /// 32-byte aligned, `scales` 2-byte aligned (checked at construction).
+    Mapped {
+        bytes: super::SharedBytes,
+        qs: usize,
+        scales: usize,
+    },
 }
 
 impl std::fmt::Debug for Q4Matrix {
@@ -118,13 +129,77 @@ impl Q4Matrix {
                     }
                 },
             );
+        Self::owned(n, k, qs, scales)
+    }
+
+    fn owned(n: usize, k: usize, qs: Vec<Q4Chunk>, scales: Vec<u16>) -> Self {
+        let kp = k.div_ceil(CHUNK) * CHUNK;
+        assert_eq!((qs.len(), scales.len()), (n * kp / CHUNK, n * kp / QK));
         Q4Matrix {
             n,
             k,
             kp,
-            qs,
-            scales,
+            store: Q4Store::Owned { qs, scales },
         }
+    }
+
+    /// A `[n, k]` matrix whose blocks ([`Self::raw_parts`]' layout) are at byte offsets `qs`
+    /// and `scales` of `bytes`, used in place. `None` if they do not fit or are not aligned
+    /// (32 bytes for the packed chunks, 2 for the scales).
+    pub fn mapped(
+        bytes: super::SharedBytes,
+        qs: usize,
+        scales: usize,
+        n: usize,
+        k: usize,
+    ) -> Option<Self> {
+        let kp = k.div_ceil(CHUNK) * CHUNK;
+        super::shared_slice::<Q4Chunk>(&bytes, qs, n.checked_mul(kp)? / CHUNK, 32)?;
+        super::shared_slice::<u16>(&bytes, scales, n * kp / QK, 2)?;
+        Some(Q4Matrix {
+            n,
+            k,
+            kp,
+            store: Q4Store::Mapped { bytes, qs, scales },
+        })
+    }
+
+    /// Whether the blocks are read in place from shared bytes (a mapped int4 file).
+    pub fn is_mapped(&self) -> bool {
+        matches!(self.store, Q4Store::Mapped { .. })
+    }
+
+    /// The packed chunks (`[n][kp / 64]`).
+    fn chunks(&self) -> &[Q4Chunk] {
+        match &self.store {
+            Q4Store::Owned { qs, .. } => qs,
+            Q4Store::Mapped { bytes, qs, .. } => {
+                super::shared_slice(bytes, *qs, self.n * self.kp / CHUNK, 32)
+                    .expect("checked by mapped")
+            }
+        }
+    }
+
+    /// The scales (`[n][kp / 32]`, bits of f16).
+    fn scales(&self) -> &[u16] {
+        match &self.store {
+            Q4Store::Owned { scales, .. } => scales,
+            Q4Store::Mapped { bytes, scales, .. } => {
+                super::shared_slice(bytes, *scales, self.n * self.kp / QK, 2)
+                    .expect("checked by mapped")
+            }
+        }
+    }
+
+    /// The blocks as they are held (and saved): the packed values `[n][kp / 2]` (two per
+    /// byte, the module docs' chunk order) and the f16 scale bits `[n][kp / 32]`.
+    pub fn raw_parts(&self) -> (&[u8], &[u16]) {
+        let qs = self.chunks();
+        // SAFETY: `Q4Chunk` is `repr(C)` over `[u8; 32]` (size 32, no padding), so its slice
+        // is `32 len` initialised bytes at the same address, borrowed for the same lifetime.
+        let b =
+            unsafe { std::slice::from_raw_parts(qs.as_ptr() as *const u8, qs.len() * CHUNK_BYTES) };
+        (b, self.scales())
     }
 
     /// The rows of `parts` (all `k` wide) stacked in order, as one matrix: the same blocks as
@@ -135,17 +210,11 @@ impl Q4Matrix {
         let n = parts.iter().map(|p| p.n).sum();
         let mut qs = Vec::with_capacity(n * kp / CHUNK);
         let mut scales = Vec::with_capacity(n * kp / QK);
-        for p in parts {
-            qs.extend_from_slice(&p.qs);
-            scales.extend_from_slice(&p.scales);
+        for p in &parts {
+            qs.extend_from_slice(p.chunks());
+            scales.extend_from_slice(p.scales());
         }
-        Q4Matrix {
-            n,
-            k,
-            kp,
-            qs,
-            scales,
-        }
+        Self::owned(n, k, qs, scales)
     }
 
     /// `(n, k)`.
@@ -158,10 +227,10 @@ impl Q4Matrix {
         self.n * self.kp / 2 + 2 * (self.n * self.kp / QK)
     }
 
-    /// Chunk `c` of row `j` unpacked to int8 values in chunk order.
+    /// A chunk unpacked to int8 values in chunk order.
     #[inline]
-    fn unpack(&self, j: usize, c: usize) -> [i8; CHUNK] {
-        let b = &self.qs[j * (self.kp / CHUNK) + c].0;
+    fn unpack(chunk: &Q4Chunk) -> [i8; CHUNK] {
+        let b = &chunk.0;
         let mut q = [0i8; CHUNK];
         for i in 0..CHUNK_BYTES {
             q[i] = (b[i] & 0x0f) as i8 - 8;
@@ -172,12 +241,13 @@ impl Q4Matrix {
 
     /// Writes rows `j0..j0 + out.len() / k` dequantized into `out` (row-major, `k` wide).
     pub fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
-        let (k, nb) = (self.k, self.kp / QK);
+        let (k, nb, nc) = (self.k, self.kp / QK, self.kp / CHUNK);
+        let (chunks, scales) = (self.chunks(), self.scales());
         for (jj, orow) in out.chunks_exact_mut(k).enumerate() {
             let j = j0 + jj;
-            let srow = &self.scales[j * nb..(j + 1) * nb];
-            for c in 0..self.kp / CHUNK {
-                let qc = self.unpack(j, c);
+            let srow = &scales[j * nb..(j + 1) * nb];
+            for c in 0..nc {
+                let qc = Self::unpack(&chunks[j * nc + c]);
                 let d = [
                     f16::from_bits(srow[2 * c]).to_f32(),
                     f16::from_bits(srow[2 * c + 1]).to_f32(),
@@ -228,6 +298,7 @@ impl Q4Matrix {
         assert!((1..=super::cpu::MAX_ROWS).contains(&rows), "{rows} rows");
         let xb = quantize_activations(x, rows, self.k, self.kp);
         let (n, nc, nb) = (self.n, self.kp / CHUNK, self.kp / QK);
+        let (chunks, scales) = (self.chunks(), self.scales());
         let mut out_t = vec![0f32; n * rows]; // [n, rows]
         // ~64 KiB of weights per task.
         let chunk = (65536 / (self.kp / 2).max(1)).clamp(4, 4096);
@@ -237,8 +308,8 @@ impl Q4Matrix {
             .for_each(|(ci, o)| {
                 let j0 = ci * chunk;
                 let m = o.len() / rows;
-                let w = &self.qs[j0 * nc..(j0 + m) * nc];
-                let s = &self.scales[j0 * nb..(j0 + m) * nb];
+                let w = &chunks[j0 * nc..(j0 + m) * nc];
+                let s = &scales[j0 * nb..(j0 + m) * nb];
                 if !(simd && avx2_rows(&xb, nc, rows, w, s, o)) {
                     scalar_rows(&xb, nc, rows, w, s, o);
                 }

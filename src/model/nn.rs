@@ -50,14 +50,14 @@ pub trait InPlace: Sync + std::fmt::Debug {
     /// and their pages are released (not held twice).
     fn settle(&self, names: &[&str], kept: bool);
 
-    /// The saved int8 blocks of matrix `key` (the names of the tensors stacked into it,
-    /// joined by `+`), `[n, k]`, used in place; `None` if none were saved.
-    fn q8(&self, _key: &str, _n: usize, _k: usize) -> Option<Q8Matrix> {
+    /// The saved blocks (int8 or int4, as `format`) of matrix `key` (the names of the tensors
+    /// stacked into it, joined by `+`), `[n, k]`, used in place; `None` if none were saved.
+    fn saved(&self, _key: &str, _n: usize, _k: usize, _format: WeightFormat) -> Option<Matrix> {
         None
     }
 
     /// Told of every matrix quantized at load (what `bevvlm quantize` saves).
-    fn quantized(&self, _key: &str, _m: &Arc<Q8Matrix>) {}
+    fn quantized(&self, _key: &str, _m: &Matrix) {}
 }
 
 /// How matrices are read and held: the format, the dtype the checkpoint stores them in
@@ -221,6 +221,7 @@ impl Matrix {
         match self {
             Matrix::Bf16(b) if b.is_mapped() => b.bytes(),
             Matrix::Q8(q) if q.is_mapped() => q.bytes(),
+            Matrix::Q4(q) if q.is_mapped() => q.bytes(),
             _ => 0,
         }
     }
@@ -266,8 +267,8 @@ fn host_rows(m: &dyn HostMatrix, ids: &[u32], device: &Device) -> Result<Tensor>
 }
 
 /// The `weight`s of `parts` (`(vb, rows)`, all `in_dim` wide) stacked into one matrix in
-/// `how`'s format. Int8: the saved blocks if there are any, else quantized (and reported to
-/// [`InPlace::quantized`]). From a mapped bf16 checkpoint: bf16 computes from the file's
+/// `how`'s format. Int8 / int4: the saved blocks if there are any, else quantized (and
+/// reported to [`InPlace::quantized`]). From a mapped bf16 checkpoint: bf16 computes from the file's
 /// bytes where the parts lie side by side there (else one copy of the stacked rows), int8
 /// quantizes straight from them. Otherwise each part is read, converted (its dense copy
 /// dropped at once) and the converted rows stacked: never a dense copy of the whole matrix.
@@ -278,11 +279,11 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
         .collect();
     let key = names.join("+");
     let rows: usize = parts.iter().map(|(_, n)| n).sum();
-    let int8 = how.format == WeightFormat::Int8;
-    if let (true, Some(p)) = (int8, how.in_place)
-        && let Some(q) = p.q8(&key, rows, in_dim)
+    let quant = matches!(how.format, WeightFormat::Int8 | WeightFormat::Int4);
+    if let (true, Some(p)) = (quant, how.in_place)
+        && let Some(q) = p.saved(&key, rows, in_dim, how.format)
     {
-        return Ok(Matrix::Q8(Arc::new(q)));
+        return Ok(q);
     }
     if let Some(p) = how.in_place
         && how.format != WeightFormat::Dense
@@ -303,9 +304,7 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
         let q = quantized(how.format, rows, in_dim, |j, row| m.dequantize_rows(j, row));
         drop(m);
         p.settle(&names, false);
-        if let Matrix::Q8(q8) = &q {
-            p.quantized(&key, q8);
-        }
+        p.quantized(&key, &q);
         return Ok(q);
     }
     let how = match how.format {
@@ -324,8 +323,8 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
     } else {
         Matrix::concat(ws)?
     };
-    if let (Matrix::Q8(q), Some(p)) = (&m, how.in_place) {
-        p.quantized(&key, q);
+    if let (Matrix::Q8(_) | Matrix::Q4(_), Some(p)) = (&m, how.in_place) {
+        p.quantized(&key, &m);
     }
     Ok(m)
 }

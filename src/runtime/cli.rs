@@ -70,19 +70,25 @@ pub fn generation_json(g: &Generation) -> serde_json::Value {
 /// Arguments of the `quantize` subcommand.
 #[derive(Debug, Clone, clap::Args)]
 pub struct QuantizeArgs {
-    /// Checkpoint directory; the int8 file is written into it.
+    /// Checkpoint directory; the file (`bevvlm-int8.safetensors` or
+    /// `bevvlm-int4.safetensors`) is written into it.
     #[arg(long, value_name = "DIR")]
     pub model: PathBuf,
+    /// Which blocks to save: int8 or int4 (what `--weights` of that name then loads; the
+    /// other formats are refused).
+    #[arg(long, value_enum, default_value = "int8")]
+    pub weights: super::WeightFormat,
 }
 
 /// Runs the `quantize` subcommand.
 pub fn run_quantize(args: QuantizeArgs) -> anyhow::Result<()> {
     let t = std::time::Instant::now();
-    let (path, bytes, n) = Qwen25VL::save_int8(&args.model)
+    let (path, bytes, n) = Qwen25VL::save_quantized(&args.model, args.weights)
         .with_context(|| format!("quantizing {}", args.model.display()))?;
     println!(
-        "{}: {n} int8 matrices, {:.2} GiB, in {:.1} s",
+        "{}: {n} {} matrices, {:.2} GiB, in {:.1} s",
         path.display(),
+        args.weights.name(),
         bytes as f64 / (1u64 << 30) as f64,
         t.elapsed().as_secs_f64()
     );

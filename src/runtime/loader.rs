@@ -64,8 +64,11 @@ pub fn safetensors_files(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
         .filter(|p| {
-            p.file_name()
-                .is_none_or(|n| n != super::int8_file::FILE_NAME)
+            p.file_name().is_none_or(|n| {
+                super::quant_file::Kind::ALL
+                    .iter()
+                    .all(|k| n != k.file_name())
+            })
         })
         .collect();
     files.sort();

@@ -21,7 +21,8 @@ use std::sync::{Arc, Mutex};
 use candle_core::{DType, Device, Shape, Tensor};
 
 use crate::kernels::bf16::Bf16Matrix;
-use crate::kernels::q8::Q8Matrix;
+use crate::model::WeightFormat;
+use crate::model::nn::Matrix;
 use half::{bf16, f16};
 
 /// Where one tensor's bytes are.
@@ -41,14 +42,15 @@ pub struct MmapWeights {
     /// The files' names, beside their maps.
     names: Arc<Vec<String>>,
     index: Arc<HashMap<String, Entry>>,
-    /// Saved int8 blocks (`bevvlm quantize`) that int8 matrices are taken from.
-    int8: Option<Arc<super::int8_file::Int8File>>,
+    /// Saved int8 / int4 blocks (`bevvlm quantize`) that matrices of that format are taken
+    /// from.
+    saved: Option<Arc<super::quant_file::QuantFile>>,
     /// Where the matrices quantized at load are kept, when they are to be saved.
     recorded: Option<Arc<Mutex<Recorded>>>,
 }
 
-/// Int8 matrices quantized at load, by key, in load order.
-type Recorded = Vec<(String, Arc<Q8Matrix>)>;
+/// Matrices quantized at load, by key, in load order.
+type Recorded = Vec<(String, Matrix)>;
 
 impl std::fmt::Debug for MmapWeights {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -137,14 +139,15 @@ impl MmapWeights {
             maps,
             names: Arc::new(names),
             index: Arc::new(index),
-            int8: None,
+            saved: None,
             recorded: None,
         })
     }
 
-    /// Int8 matrices come from `file` (where it has them) instead of being quantized.
-    pub fn with_int8(mut self, file: super::int8_file::Int8File) -> Self {
-        self.int8 = Some(Arc::new(file));
+    /// Matrices of `file`'s format come from it (where it has them) instead of being
+    /// quantized.
+    pub fn with_saved(mut self, file: super::quant_file::QuantFile) -> Self {
+        self.saved = Some(Arc::new(file));
         self
     }
 
@@ -250,11 +253,15 @@ impl MmapWeights {
 }
 
 impl crate::model::InPlace for MmapWeights {
-    fn q8(&self, key: &str, n: usize, k: usize) -> Option<Q8Matrix> {
-        self.int8.as_ref()?.matrix(key, n, k)
+    fn saved(&self, key: &str, n: usize, k: usize, format: WeightFormat) -> Option<Matrix> {
+        let f = self.saved.as_ref()?;
+        if super::quant_file::Kind::of(format) != Some(f.kind()) {
+            return None;
+        }
+        f.matrix(key, n, k)
     }
 
-    fn quantized(&self, key: &str, m: &Arc<Q8Matrix>) {
+    fn quantized(&self, key: &str, m: &Matrix) {
         if let Some(r) = &self.recorded {
             r.lock()
                 .unwrap_or_else(|e| e.into_inner())

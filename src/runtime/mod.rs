@@ -15,18 +15,18 @@
 //! Errors: an unusable checkpoint, config, tokenizer or chat template is [`Error::Config`];
 //! a failure while running the network is [`Error::Planner`]. Neither is the client's fault.
 
-#![deny(unsafe_code)] // but for the checkpoint's memory maps (`mmap`, `int8_file`)
+#![deny(unsafe_code)] // but for the checkpoint's memory maps (`mmap`, `quant_file`)
 
 pub mod cli;
 pub mod decode;
 mod generate;
 pub mod generation;
-#[allow(unsafe_code)]
-pub mod int8_file;
 pub mod loader;
 #[allow(unsafe_code)]
 pub mod mmap;
 pub mod processor;
+#[allow(unsafe_code)]
+pub mod quant_file;
 #[doc(hidden)]
 pub mod testing;
 
@@ -159,36 +159,45 @@ impl Qwen25VL {
     /// the checkpoint's bf16 values in place (the vision tower's linears too); both need
     /// `device` cpu and `dtype` f32 (the activations' dtype).
     ///
-    /// Int8 takes the blocks saved by [`Self::save_int8`] (`bevvlm quantize`) when the
-    /// directory has them for these checkpoint files, and quantizes otherwise.
+    /// Int8 / int4 take the blocks saved by [`Self::save_quantized`] (`bevvlm quantize`) when
+    /// the directory has them for these checkpoint files, and quantize otherwise.
     pub fn load_with(
         dir: &Path,
         dtype: DType,
         device: &Device,
         weights: WeightFormat,
     ) -> Result<Self> {
-        let saved = weights == WeightFormat::Int8;
-        Self::load_inner(dir, dtype, device, weights, |maps| {
-            if saved {
-                int8_file::attach(maps, dir)
-            } else {
-                Ok(maps)
-            }
+        let kind = quant_file::Kind::of(weights);
+        Self::load_inner(dir, dtype, device, weights, |maps| match kind {
+            Some(kind) => quant_file::attach(maps, dir, kind),
+            None => Ok(maps),
         })
         .map(|(m, _)| m)
     }
 
-    /// Quantizes `dir`'s language model as `--weights int8` does at load and saves the blocks
-    /// beside the checkpoint ([`int8_file::FILE_NAME`]), so that later int8 loads map them
-    /// instead. Returns the file, its size and the number of matrices.
-    pub fn save_int8(dir: &Path) -> Result<(std::path::PathBuf, u64, usize)> {
-        let (_, maps) =
-            Self::load_inner(dir, DType::F32, &Device::Cpu, WeightFormat::Int8, |maps| {
-                Ok(maps.recording())
-            })?;
+    /// Quantizes `dir`'s language model as `--weights int8` / `int4` (`weights`) does at load
+    /// and saves the blocks beside the checkpoint ([`quant_file::Kind::file_name`]), so that
+    /// later loads in that format map them instead. Returns the file, its size and the number
+    /// of matrices.
+    pub fn save_quantized(
+        dir: &Path,
+        weights: WeightFormat,
+    ) -> Result<(std::path::PathBuf, u64, usize)> {
+        let Some(kind) = quant_file::Kind::of(weights) else {
+            return Err(Error::config(
+                "weights",
+                format!(
+                    "only int8 and int4 weights are saved, not {}",
+                    weights.name()
+                ),
+            ));
+        };
+        let (_, maps) = Self::load_inner(dir, DType::F32, &Device::Cpu, weights, |maps| {
+            Ok(maps.recording())
+        })?;
         let recorded = maps.take_recorded();
-        let source = int8_file::fingerprint(maps.files());
-        let (path, size) = int8_file::write(dir, &recorded, &source)?;
+        let source = quant_file::fingerprint(maps.files());
+        let (path, size) = quant_file::write(dir, kind, &recorded, &source)?;
         Ok((path, size, recorded.len()))
     }
 

@@ -109,6 +109,13 @@ def parse_args():
                     help="weight of the auxiliary waypoint regression (0 = off), see AuxHead")
     ap.add_argument("--vision-aux-weight", type=float, default=0.0,
                     help="weight of the picture-only waypoint regression (0 = off), see VisionAux")
+    ap.add_argument("--oversample", default="",
+                    help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
+                         "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
+                         "worse than the baselines")
+    ap.add_argument("--aux-state", default=None,
+                    help="a run's checkpoint/state.pt whose trained AuxHead / VisionAux weights "
+                         "initialise the auxiliary heads of a --base run (they are not in the model dir)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CPU with AMX, or CUDA)")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
@@ -361,6 +368,23 @@ def check_against_processor(ex: Examples, tokenizer, image_processor):
     assert joint == ex.prompt[0] + ex.target[0][:-1], "target tokens depend on the prompt boundary"
 
 
+def epoch_pool(ex: "Examples", spec: str) -> np.ndarray:
+    """The example indices one epoch draws from: every example once, the scenarios named in
+    `spec` ("curve=2,lane_change=3") K times."""
+    mult = {}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        name, k = part.split("=")
+        mult[name] = int(k)
+        if mult[name] < 1:
+            raise SystemExit(f"--oversample {part}: K must be >= 1")
+    known = {it.get("scenario") for it in ex.items}
+    for name in mult:
+        if name not in known:
+            raise SystemExit(f"--oversample: no training example has scenario {name!r} (have {sorted(known)})")
+    idx = [i for i, it in enumerate(ex.items) for _ in range(mult.get(it.get("scenario"), 1))]
+    return np.asarray(idx, dtype=np.int64)
+
+
 def lr_at(step, args, elapsed_min=0.0):
     """Linear warm-up, then cosine decay over the run; with --max-time-min the run's progress
     is the larger of the step and the time fractions, so a time-limited run still ends at the
@@ -582,6 +606,13 @@ def main():
     if vaux is not None:
         groups.append({"params": list(vaux.parameters()), "weight_decay": 0.0})
     opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
+    if args.aux_state:
+        st = torch.load(args.aux_state, map_location="cpu", weights_only=False)
+        for head, key in ((aux, "aux"), (vaux, "vaux")):
+            if head is not None and st.get(key) is not None:
+                head.load_state_dict(st[key])
+                print(f"{key} head initialised from {args.aux_state}", flush=True)
+        del st
     start = 0
     ck = out / "checkpoint"
     if args.resume and (ck / "state.pt").exists():
@@ -610,11 +641,18 @@ def main():
         print(f"resumed at step {start}", flush=True)
 
     rng = np.random.default_rng(args.seed)
-    order, pos, epoch = rng.permutation(len(train)), 0, 0
+    pool = epoch_pool(train, args.oversample)
+    if len(pool) != len(train):
+        print(f"oversampling {args.oversample}: {len(pool)} examples per epoch", flush=True)
+
+    def shuffled():
+        return pool[rng.permutation(len(pool))]
+
+    order, pos, epoch = shuffled(), 0, 0
     # Skip what a resumed run already consumed.
     for _ in range(start):
         if pos + args.batch_size > len(order):
-            order, pos, epoch = rng.permutation(len(train)), 0, epoch + 1
+            order, pos, epoch = shuffled(), 0, epoch + 1
         pos += args.batch_size
 
     log = open(out / "log.jsonl", "a")
@@ -629,7 +667,7 @@ def main():
     autocast = args.bf16
     while step < args.steps:
         if pos + args.batch_size > len(order):
-            order, pos, epoch = rng.permutation(len(train)), 0, epoch + 1
+            order, pos, epoch = shuffled(), 0, epoch + 1
         idx = order[pos: pos + args.batch_size]
         pos += args.batch_size
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}

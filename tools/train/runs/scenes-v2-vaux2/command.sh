@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The exact command of the 2026-12-21 (tenth session) continuation for issue 11, run from the
+# repo root on the 2-core AMD EPYC (AVX2, f32 training). Warm start from the picture-aux
+# candidate (../scenes-v2-vaux: its final model dir, and its trained VisionAux / AuxHead
+# weights from the run's checkpoint), the same 20,000 v2 training scenes (seeds 1000 and 2000)
+# and validation scenes (seed 777); the held-out evaluation seed 99000 is never used here.
+# New: the scenarios the candidate planned worse than a baseline (curve, lane_change) or with
+# more collisions than the shipped weights (stop_obstacle) are drawn twice per epoch.
+set -euo pipefail
+D=${D:-/work/data3}
+PY=${PY:-/work/venv-train/bin/python}
+nohup "$PY" tools/train/train.py --base "$D/run4/final" --aux-state "$D/run4/checkpoint/state.pt" \
+    --data "$D/sft_train,$D/sft_train2" --val "$D/sft_val" --eval-count 100 --eval-every 1500 \
+    --out "$D/run5" --bevvlm-json models/default/bevvlm.json \
+    --oversample curve=2,lane_change=2,stop_obstacle=2 \
+    --steps 4000 --max-time-min 115 --batch-size 16 --lr 5e-4 --warmup 50 --aux-weight 0.3 \
+    --vision-aux-weight 0.5 --save-every 100 --snapshot-every 500 --threads 2 --seed 3 > "$D/run5.log" 2>&1
