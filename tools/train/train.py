@@ -113,6 +113,14 @@ def parse_args():
                     help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
                          "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
                          "worse than the baselines")
+    ap.add_argument("--mirror", action="store_true",
+                    help="mirror augmentation: every batch holds half its scenes and the same scenes "
+                         "mirrored left-right (image rows flipped, y of the waypoints and the yaw "
+                         "rate negated, turn left <-> turn right), so the side of a lateral "
+                         "manoeuvre can only come from the picture")
+    ap.add_argument("--lateral-weight", type=float, default=1.0,
+                    help="token-loss weight of the y-value tokens of examples with a lateral "
+                         "manoeuvre (|y| of the last waypoint >= 0.5 m); 1 = plain token loss")
     ap.add_argument("--aux-state", default=None,
                     help="a run's checkpoint/state.pt whose trained AuxHead / VisionAux weights "
                          "initialise the auxiliary heads of a --base run (they are not in the model dir)")
@@ -235,6 +243,52 @@ def scratch_config(args, ids) -> Qwen2_5_VLConfig:
     )
 
 
+def _fmt(v: float) -> str:
+    """Two decimals, never "-0.00" (as the Rust formatter)."""
+    t = f"{v:.2f}"
+    return t[1:] if t in ("-0.00",) else t
+
+
+def mirror_item(it):
+    """The example mirrored left-right: y of the waypoints and the yaw rate negated, turn
+    left <-> turn right (the image rows are flipped in `Examples.get`)."""
+    import re
+    swap = {"turn left": "turn right", "turn right": "turn left"}
+    m = dict(it["meta"]) if it["meta"] is not None else None
+    prompt = re.sub(r"yaw rate (-?\d+\.\d+) rad/s",
+                    lambda g: f"yaw rate {_fmt(-float(g.group(1)))} rad/s", it["prompt"])
+    prompt = re.sub(r"command: (turn left|turn right)", lambda g: f"command: {swap[g.group(1)]}", prompt)
+    pts = common.parse_waypoints(it["target"])
+    target = "[" + ",".join(f"({_fmt(x)},{_fmt(-y)})" for x, y in pts) + "]"
+    if m is not None:
+        m["ground_truth"] = [[x, -y] for x, y in m["ground_truth"]]
+        m["velocity"] = [m["velocity"][0], -m["velocity"][1]]
+        m["acceleration"] = [m["acceleration"][0], -m["acceleration"][1]]
+        m["yaw_rate"] = -m["yaw_rate"]
+        m["command"] = swap.get(m["command"], m["command"])
+    return dict(it, prompt=prompt, target=target, meta=m, scene_id=it["scene_id"] + "-mirrored")
+
+
+def lateral_mask(tokenizer, target: str, ids):
+    """Per target token (ids, eos last): whether it spells part of a y value of a target with a
+    lateral manoeuvre (|y6| >= 0.5 m); all False otherwise."""
+    import re
+    pts = common.parse_waypoints(target)
+    out = [False] * len(ids)
+    if pts is None or abs(pts[-1][1]) < 0.5:
+        return out
+    spans = [m.span(2) for m in re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target)]
+    pos = 0
+    for k, t in enumerate(ids[:-1]):
+        piece = tokenizer.decode([t])
+        a, b = pos, pos + len(piece)
+        out[k] = any(a < e and b > s0 for s0, e in spans)
+        pos = b
+    if pos != len(target):
+        raise SystemExit(f"lateral_mask: token pieces do not spell {target!r}")
+    return out
+
+
 class Examples:
     """Tokenised examples and their images (uint8, in memory)."""
 
@@ -250,7 +304,14 @@ class Examples:
                        for it in self.items]
         self.images = common.load_images_u8([it["image"] for it in self.items], image_size)
         self.image_size = image_size
-        lens = [len(p) + len(t) for p, t in zip(self.prompt, self.target)]
+        # Mirrored twins (index i + len(self)): see --mirror.
+        self.items_m = [mirror_item(it) for it in self.items]
+        self.prompt_m = [common.prompt_ids(tokenizer, it["prompt"], n_img) for it in self.items_m]
+        self.target_m = [tokenizer(it["target"], add_special_tokens=False)["input_ids"] + [eos_id]
+                         for it in self.items_m]
+        self.lateral = [lateral_mask(tokenizer, it["target"], t)
+                        for it, t in zip(self.items + self.items_m, self.target + self.target_m)]
+        lens = [len(p) + len(t) for p, t in zip(self.prompt + self.prompt_m, self.target + self.target_m)]
         # Batches are padded to one length (static shapes for torch.compile).
         self.max_len = max(lens)
         print(f"{dir_}: {len(self.items)} examples, sequence length {min(lens)}..{max(lens)} "
@@ -260,8 +321,21 @@ class Examples:
     def __len__(self):
         return len(self.items)
 
-    def batch(self, idx, pad_id):
-        seqs = [self.prompt[i] + self.target[i] for i in idx]
+    def get(self, i):
+        """(prompt ids, target ids, item, image) of example `i`; `i >= len(self)` is the mirror
+        of `i - len(self)`."""
+        n = len(self.items)
+        if i < n:
+            return self.prompt[i], self.target[i], self.items[i], self.images[i]
+        j = i - n
+        return self.prompt_m[j], self.target_m[j], self.items_m[j], self.images[j][::-1]
+
+    def meta(self, i):
+        return self.get(i)[2]["meta"]
+
+    def batch(self, idx, pad_id, lateral_weight=1.0):
+        got = [self.get(i) for i in idx]
+        seqs = [p + t for p, t, _, _ in got]
         n = max(self.max_len, max(map(len, seqs)))
         input_ids = torch.full((len(idx), n), pad_id, dtype=torch.long)
         labels = torch.full((len(idx), n), -100, dtype=torch.long)
@@ -270,12 +344,33 @@ class Examples:
             s = seqs[r]
             input_ids[r, : len(s)] = torch.tensor(s)
             mask[r, : len(s)] = 1
-            p = len(self.prompt[i])
-            labels[r, p: len(s)] = torch.tensor(self.target[i])
-        pix = common.patchify(torch.from_numpy(self.images[idx]))
+            p = len(got[r][0])
+            labels[r, p: len(s)] = torch.tensor(got[r][1])
+        imgs = np.ascontiguousarray(np.stack([g[3] for g in got]))
+        pix = common.patchify(torch.from_numpy(imgs))
         grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
-        return dict(input_ids=input_ids, attention_mask=mask, labels=labels,
-                    pixel_values=pix, image_grid_thw=grid)
+        out = dict(input_ids=input_ids, attention_mask=mask, labels=labels,
+                   pixel_values=pix, image_grid_thw=grid)
+        if lateral_weight != 1.0:
+            w = torch.ones((len(idx), n), dtype=torch.float32)
+            for r, i in enumerate(idx):
+                p = len(got[r][0])
+                lat = torch.tensor(self.lateral[i], dtype=torch.bool)
+                w[r, p: p + len(lat)][lat] = lateral_weight
+            out["token_weights"] = w
+        return out
+
+
+def weighted_token_loss(logits, labels, weights):
+    """Cross-entropy of the target tokens, each weighted (`weights`, aligned with `labels`),
+    normalised by the total weight."""
+    lg = logits[:, :-1].float()
+    lb = labels[:, 1:]
+    w = weights[:, 1:].to(lg.device)
+    ce = torch.nn.functional.cross_entropy(lg.reshape(-1, lg.shape[-1]), lb.reshape(-1),
+                                           ignore_index=-100, reduction="none").view(lb.shape)
+    m = (lb != -100).float() * w
+    return (ce * m).sum() / m.sum()
 
 
 class AuxHead(torch.nn.Module):
@@ -650,10 +745,12 @@ def main():
 
     order, pos, epoch = shuffled(), 0, 0
     # Skip what a resumed run already consumed.
+    # Scenes drawn per step (with --mirror each comes with its mirror image).
+    draw = args.batch_size // 2 if args.mirror else args.batch_size
     for _ in range(start):
-        if pos + args.batch_size > len(order):
+        if pos + draw > len(order):
             order, pos, epoch = shuffled(), 0, epoch + 1
-        pos += args.batch_size
+        pos += draw
 
     log = open(out / "log.jsonl", "a")
     meta = {"args": vars(args), "params": n_params, "vision_params": n_vis, "train_examples": len(train),
@@ -666,24 +763,28 @@ def main():
     step = start
     autocast = args.bf16
     while step < args.steps:
-        if pos + args.batch_size > len(order):
+        if pos + draw > len(order):
             order, pos, epoch = shuffled(), 0, epoch + 1
-        idx = order[pos: pos + args.batch_size]
-        pos += args.batch_size
-        b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"]).items()}
+        idx = order[pos: pos + draw]
+        pos += draw
+        if args.mirror:
+            # Half the batch's scenes, each beside its mirror image.
+            idx = list(idx) + [i + len(train) for i in idx]
+        b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight).items()}
+        tw = b.pop("token_weights", None)
         aux_loss = vaux_loss = None
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            if aux is None and vaux is None:
+            if aux is None and vaux is None and tw is None:
                 loss = lm_loss = model(**b).loss
             else:
                 o = model(**b, output_hidden_states=True)
-                metas = [train.items[i]["meta"] for i in idx]
+                metas = [train.meta(i) for i in idx]
                 gt = AuxHead.targets(metas).to(device)
-                lm_loss = o.loss
+                lm_loss = o.loss if tw is None else weighted_token_loss(o.logits, b["labels"], tw)
                 loss = lm_loss
                 if aux is not None:
                     aux_loss = aux.loss(o.hidden_states[-1], b["labels"], gt)
