@@ -40,6 +40,10 @@ pub struct EvalArgs {
     /// Write the summaries as JSON.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
+    /// Write one JSON line per scene for the main planner (full input): scene id, scenario,
+    /// command, plan, ground truth, fallback / unparseable, lateral side taken.
+    #[arg(long, value_name = "FILE.jsonl")]
+    pub scenes_out: Option<PathBuf>,
     /// Also plan every scene with parts of its input removed or replaced (BEV only, HD map
     /// only, prompt only, another scene's BEV) and mirrored, for the model and the baselines,
     /// and print the ablation table (in-process planners only).
@@ -213,6 +217,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut abl_evals = vec![vec![Evaluation::default(); n_planners]; Ablation::ALL.len()];
     let mut mirror_stats = vec![MirrorStats::default(); n_planners];
     let mut prev_bev: Option<crate::scene::BevGrid> = None;
+    let mut scenes_out = match &args.scenes_out {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
+        None => None,
+    };
     for (i, rec) in recs.enumerate() {
         let rec = rec?;
         let req = rec.request.as_ref().context("record without request")?;
@@ -272,6 +282,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             examples.push((rec.scenario.clone(), img));
         }
         main_eval.add(&rec, &occ, &outcome)?;
+        if let Some(w) = &mut scenes_out {
+            writeln!(w, "{}", scene_line(&rec, req, &outcome))?;
+        }
         let mut full_outcomes = vec![outcome];
         for ((_, b), e) in baselines.iter().zip(base_evals.iter_mut()) {
             let (o, _) = plan_local(b, &scene);
@@ -308,6 +321,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         progress.tick(i + 1);
     }
     eprintln!();
+    if let (Some(w), Some(p)) = (scenes_out.take(), &args.scenes_out) {
+        w.into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("writing {}", p.display()))?;
+        eprintln!("wrote {}", p.display());
+    }
     let mut summaries = vec![main_eval.summary(&main_name)];
     for ((name, _), e) in baselines.iter().zip(&base_evals) {
         summaries.push(e.summary(name));
@@ -371,6 +390,33 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// Tiles the example images 4 per row, in the order given (row-major).
+/// One `--scenes-out` line.
+fn scene_line(rec: &SceneRecord, req: &proto::PlanRequest, o: &Outcome) -> serde_json::Value {
+    let xy = |t: &crate::scene::Trajectory| t.iter().map(|w| [w.x, w.y]).collect::<Vec<_>>();
+    let gt = api::trajectory_from_proto(&rec.ground_truth, "ground_truth").ok();
+    let lateral = match (&o.trajectory, &gt) {
+        (Some(p), Some(g)) => match eval::Lateral::of(p, g, req.command) {
+            eval::Lateral::NotLateral => None,
+            eval::Lateral::RightSide => Some("right_side"),
+            eval::Lateral::WrongSide => Some("wrong_side"),
+            eval::Lateral::Straight => Some("straight"),
+        },
+        _ => None,
+    };
+    serde_json::json!({
+        "scene_id": rec.scene_id,
+        "scenario": rec.scenario,
+        "command": proto::DrivingCommand::try_from(req.command)
+            .map_or("invalid", |c| c.as_str_name()),
+        "plan": o.trajectory.as_ref().map(xy),
+        "ground_truth": gt.as_ref().map(xy),
+        "fallback": o.fallback,
+        "unparseable": o.unparseable,
+        "lateral": lateral,
+        "latency_ms": o.latency_ms,
+    })
+}
+
 fn write_grid(
     path: &std::path::Path,
     examples: &[(String, image::RgbImage)],

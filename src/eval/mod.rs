@@ -66,6 +66,46 @@ pub struct Evaluation {
     /// Plans returned as the planner's own (no fallback) that step backwards while the ego
     /// drives forward (the kinematic check's rule); must be 0 for the VLM planner.
     pub accepted_backward: usize,
+    /// Lateral manoeuvres only the picture shows ([`Lateral::of`]): scenes, plans that move
+    /// to the ground truth's side, plans that move to the other side.
+    pub lateral: [usize; 3],
+}
+
+/// Whether a scene asks for a lateral manoeuvre the prompt does not give away (a curve, a lane
+/// change: the ground truth ends >= [`Lateral::MIN_GT_M`] to one side while the route command
+/// is not a turn), and which side a plan took.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lateral {
+    /// Not such a scene.
+    NotLateral,
+    /// The plan ends >= [`Lateral::MIN_PLAN_M`] to the ground truth's side.
+    RightSide,
+    /// ... to the other side.
+    WrongSide,
+    /// Within [`Lateral::MIN_PLAN_M`] of straight ahead.
+    Straight,
+}
+
+impl Lateral {
+    pub const MIN_GT_M: f64 = 1.0;
+    pub const MIN_PLAN_M: f64 = 0.5;
+
+    pub fn of(plan: &Trajectory, gt: &Trajectory, command: i32) -> Lateral {
+        use proto::DrivingCommand as C;
+        let turn = command == C::Left as i32 || command == C::Right as i32;
+        let g = gt[NUM_WAYPOINTS - 1].y;
+        if turn || g.abs() < Self::MIN_GT_M {
+            return Lateral::NotLateral;
+        }
+        let p = plan[NUM_WAYPOINTS - 1].y;
+        if p.abs() < Self::MIN_PLAN_M {
+            Lateral::Straight
+        } else if (p > 0.0) == (g > 0.0) {
+            Lateral::RightSide
+        } else {
+            Lateral::WrongSide
+        }
+    }
 }
 
 /// Summary of an [`Evaluation`], ready to print or serialise.
@@ -81,6 +121,12 @@ pub struct EvalSummary {
     pub unparseable_rate: f64,
     /// Accepted (non-fallback) plans with a backward step while the ego drives forward.
     pub accepted_backward_steps: usize,
+    /// Scenes with a lateral manoeuvre the prompt does not give away ([`Lateral`]), and the
+    /// shares of them whose plan moved to the ground truth's side / to the other side (the
+    /// rest went straight).
+    pub lateral_scenes: usize,
+    pub lateral_right_side_rate: f64,
+    pub lateral_wrong_side_rate: f64,
     pub latency_ms_p50: f64,
     pub latency_ms_p90: f64,
     pub latency_ms_p99: f64,
@@ -144,6 +190,15 @@ impl Evaluation {
         if !rec.ground_truth_valid {
             return Ok(());
         }
+        let command = rec.request.as_ref().map_or(0, |r| r.command);
+        match Lateral::of(&pred, &gt, command) {
+            Lateral::NotLateral => {}
+            l => {
+                self.lateral[0] += 1;
+                self.lateral[1] += usize::from(l == Lateral::RightSide);
+                self.lateral[2] += usize::from(l == Lateral::WrongSide);
+            }
+        }
         self.overall.add(&pred, &gt, occ);
         self.by_scenario
             .entry(rec.scenario.clone())
@@ -167,6 +222,9 @@ impl Evaluation {
             fallback_rate: self.fallbacks as f64 / n,
             unparseable_rate: self.unparseable as f64 / n,
             accepted_backward_steps: self.accepted_backward,
+            lateral_scenes: self.lateral[0],
+            lateral_right_side_rate: self.lateral[1] as f64 / self.lateral[0].max(1) as f64,
+            lateral_wrong_side_rate: self.lateral[2] as f64 / self.lateral[0].max(1) as f64,
             latency_ms_p50: percentile(&self.latencies_ms, 50.0),
             latency_ms_p90: percentile(&self.latencies_ms, 90.0),
             latency_ms_p99: percentile(&self.latencies_ms, 99.0),
@@ -187,5 +245,30 @@ mod tests {
         assert_eq!(percentile(&v, 100.0), 100.0);
         assert_eq!(percentile(&[3.0], 90.0), 3.0);
         assert_eq!(percentile(&[], 90.0), 0.0);
+    }
+
+    #[test]
+    fn lateral_manoeuvres_are_scored_by_side() {
+        use proto::DrivingCommand as C;
+        let t = |y6: f64| {
+            crate::scene::trajectory_from_xy(std::array::from_fn(|k| {
+                [
+                    5.0 * (k + 1) as f64,
+                    y6 * (k + 1) as f64 / NUM_WAYPOINTS as f64,
+                ]
+            }))
+        };
+        let s = C::Straight as i32;
+        assert_eq!(Lateral::of(&t(3.0), &t(3.4), s), Lateral::RightSide);
+        assert_eq!(Lateral::of(&t(-0.6), &t(3.4), s), Lateral::WrongSide);
+        assert_eq!(Lateral::of(&t(0.0), &t(-3.4), s), Lateral::Straight);
+        assert_eq!(Lateral::of(&t(0.4), &t(-3.4), s), Lateral::Straight);
+        // Not scored: a turn the command announces, or a ground truth that stays in lane.
+        assert_eq!(
+            Lateral::of(&t(3.0), &t(3.4), C::Left as i32),
+            Lateral::NotLateral
+        );
+        assert_eq!(Lateral::of(&t(3.0), &t(0.9), s), Lateral::NotLateral);
+        assert_eq!(Lateral::of(&t(3.0), &t(3.4), 0), Lateral::RightSide);
     }
 }
