@@ -15,6 +15,10 @@
 set -euo pipefail
 D=${D:-/work/data3}
 PY=${PY:-/work/venv-train/bin/python}
+# As run, the warm start was read from $D/run4 (the picture-aux run's own output). From the
+# repository alone: $D/run4/final = models/default as of commit 48ebc86 with
+# ../scenes-v2-vaux/candidate/model.safetensors; the aux heads are also in
+# ../scenes-v2-vaux/candidate/aux_heads.pt (the "aux" / "vaux" entries of that checkpoint).
 nohup "$PY" tools/train/train.py --base "$D/run4/final" --aux-state "$D/run4/checkpoint/state.pt" \
     --data "$D/sft_train,$D/sft_train2" --val "$D/sft_val" --eval-count 100 --eval-every 1500 \
     --out "$D/run6" --bevvlm-json models/default/bevvlm.json \
