@@ -25,3 +25,8 @@ nohup "$PY" tools/train/train.py --base "$D/run4/final" --aux-state "$D/run4/che
     --mirror --lateral-weight 3 --oversample curve=3,lane_change=3,stop_obstacle=2 \
     --steps 4000 --max-time-min 100 --batch-size 16 --lr 5e-4 --warmup 50 --aux-weight 0.3 \
     --vision-aux-weight 0.5 --save-every 100 --snapshot-every 500 --threads 2 --seed 3 > "$D/run6.log" 2>&1
+# As run: started 07:57 UTC; steps 100-170 ran at 9-11 s (a build and the test suite shared the
+# two cores; the run was SIGSTOPped for 1.5 min of them); otherwise 1.5-1.8 s per step. Stopped
+# by hand at 09:18 right after the step-2,500 snapshot ($D/run6/latest, lr 5.5e-5 of the 2.5e-5
+# floor; 83 min wall) to leave the session time to evaluate: the evaluated and shipped weights
+# are that snapshot.
