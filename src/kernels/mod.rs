@@ -60,6 +60,63 @@ pub(crate) fn shared_slice<T: Plain>(
     Some(unsafe { std::slice::from_raw_parts(ptr as *const T, len) })
 }
 
+/// Where a quantized matrix's blocks live: owned, or in place at byte offsets of shared bytes
+/// (a saved blocks file, mapped). `C` is one chunk of values (int8 or packed int4), `u16` the
+/// f16 scale bits; the matrix knows the lengths.
+pub(crate) enum BlockStore<C: Plain> {
+    Owned {
+        qs: Vec<C>,
+        scales: Vec<u16>,
+    },
+    Mapped {
+        bytes: SharedBytes,
+        qs: usize,
+        scales: usize,
+    },
+}
+
+impl<C: Plain> BlockStore<C> {
+    /// `n_chunks` chunks at `qs` and `n_scales` scales at `scales` of `bytes`, if they fit and
+    /// are aligned (`C`'s own alignment for the chunks, 2 for the scales).
+    pub(crate) fn mapped(
+        bytes: SharedBytes,
+        qs: usize,
+        scales: usize,
+        n_chunks: usize,
+        n_scales: usize,
+    ) -> Option<Self> {
+        let align = std::mem::align_of::<C>();
+        shared_slice::<C>(&bytes, qs, n_chunks, align)?;
+        shared_slice::<u16>(&bytes, scales, n_scales, 2)?;
+        Some(BlockStore::Mapped { bytes, qs, scales })
+    }
+
+    pub(crate) fn is_mapped(&self) -> bool {
+        matches!(self, BlockStore::Mapped { .. })
+    }
+
+    /// The `n_chunks` chunks (the length the store was made with).
+    pub(crate) fn chunks(&self, n_chunks: usize) -> &[C] {
+        match self {
+            BlockStore::Owned { qs, .. } => qs,
+            BlockStore::Mapped { bytes, qs, .. } => {
+                shared_slice(bytes, *qs, n_chunks, std::mem::align_of::<C>())
+                    .expect("checked by mapped")
+            }
+        }
+    }
+
+    /// The `n_scales` scales (bits of f16).
+    pub(crate) fn scales(&self, n_scales: usize) -> &[u16] {
+        match self {
+            BlockStore::Owned { scales, .. } => scales,
+            BlockStore::Mapped { bytes, scales, .. } => {
+                shared_slice(bytes, *scales, n_scales, 2).expect("checked by mapped")
+            }
+        }
+    }
+}
+
 /// A `Vec` of `n` values written in parallel by `fill(start, chunk)` (each chunk of up to
 /// 64 Ki values once, `start` its first index), without zeroing it first; a large one is
 /// asked for transparent huge pages. Loading a multi-GB checkpoint spent ~15 % of its time

@@ -62,21 +62,8 @@ pub struct Q4Matrix {
     k: usize,
     /// `k` rounded up to [`CHUNK`].
     kp: usize,
-    store: Q4Store,
-}
-
-/// Where a [`Q4Matrix`]'s blocks live.
-enum Q4Store {
-    /// `qs`: `[n][kp / 64]` chunks (32-byte aligned); `scales`: `[n][kp / 32]` scales (bits
-    /// of f16).
-    Owned { qs: Vec<Q4Chunk>, scales: Vec<u16> },
-    /// The same two arrays at byte offsets of shared bytes (a saved int4 file, mapped): `qs`
-    /// 32-byte aligned, `scales` 2-byte aligned (checked at construction).
-    Mapped {
-        bytes: super::SharedBytes,
-        qs: usize,
-        scales: usize,
-    },
+    /// `[n][kp / 64]` packed chunks (32-byte aligned) and `[n][kp / 32]` scales (bits of f16).
+    store: super::BlockStore<Q4Chunk>,
 }
 
 impl std::fmt::Debug for Q4Matrix {
@@ -139,7 +126,7 @@ impl Q4Matrix {
             n,
             k,
             kp,
-            store: Q4Store::Owned { qs, scales },
+            store: super::BlockStore::Owned { qs, scales },
         }
     }
 
@@ -154,41 +141,24 @@ impl Q4Matrix {
         k: usize,
     ) -> Option<Self> {
         let kp = k.div_ceil(CHUNK) * CHUNK;
-        super::shared_slice::<Q4Chunk>(&bytes, qs, n.checked_mul(kp)? / CHUNK, 32)?;
-        super::shared_slice::<u16>(&bytes, scales, n * kp / QK, 2)?;
-        Some(Q4Matrix {
-            n,
-            k,
-            kp,
-            store: Q4Store::Mapped { bytes, qs, scales },
-        })
+        let store =
+            super::BlockStore::mapped(bytes, qs, scales, n.checked_mul(kp)? / CHUNK, n * kp / QK)?;
+        Some(Q4Matrix { n, k, kp, store })
     }
 
     /// Whether the blocks are read in place from shared bytes (a mapped int4 file).
     pub fn is_mapped(&self) -> bool {
-        matches!(self.store, Q4Store::Mapped { .. })
+        self.store.is_mapped()
     }
 
     /// The packed chunks (`[n][kp / 64]`).
     fn chunks(&self) -> &[Q4Chunk] {
-        match &self.store {
-            Q4Store::Owned { qs, .. } => qs,
-            Q4Store::Mapped { bytes, qs, .. } => {
-                super::shared_slice(bytes, *qs, self.n * self.kp / CHUNK, 32)
-                    .expect("checked by mapped")
-            }
-        }
+        self.store.chunks(self.n * self.kp / CHUNK)
     }
 
     /// The scales (`[n][kp / 32]`, bits of f16).
     fn scales(&self) -> &[u16] {
-        match &self.store {
-            Q4Store::Owned { scales, .. } => scales,
-            Q4Store::Mapped { bytes, scales, .. } => {
-                super::shared_slice(bytes, *scales, self.n * self.kp / QK, 2)
-                    .expect("checked by mapped")
-            }
-        }
+        self.store.scales(self.n * self.kp / QK)
     }
 
     /// The blocks as they are held (and saved): the packed values `[n][kp / 2]` (two per

@@ -80,21 +80,9 @@ pub struct Q8Matrix {
     k: usize,
     /// `k` rounded up to [`CHUNK`].
     kp: usize,
-    store: Q8Store,
-}
-
-/// Where a [`Q8Matrix`]'s blocks live.
-enum Q8Store {
-    /// `qs`: `[n][kp / 64]` chunks of int8 (cache-line aligned), in the chunk order of the
-    /// module docs; `scales`: `[n][kp / 32]` scales (bits of f16).
-    Owned { qs: Vec<Q64>, scales: Vec<u16> },
-    /// The same two arrays at byte offsets of shared bytes (a saved int8 file, mapped):
-    /// `qs` 64-byte aligned, `scales` 2-byte aligned (checked at construction).
-    Mapped {
-        bytes: super::SharedBytes,
-        qs: usize,
-        scales: usize,
-    },
+    /// `[n][kp / 64]` chunks of int8 (cache-line aligned), in the chunk order of the module
+    /// docs, and `[n][kp / 32]` scales (bits of f16).
+    store: super::BlockStore<Q64>,
 }
 
 impl std::fmt::Debug for Q8Matrix {
@@ -157,7 +145,7 @@ impl Q8Matrix {
             n,
             k,
             kp,
-            store: Q8Store::Owned { qs, scales },
+            store: super::BlockStore::Owned { qs, scales },
         }
     }
 
@@ -172,41 +160,24 @@ impl Q8Matrix {
         k: usize,
     ) -> Option<Self> {
         let kp = k.div_ceil(CHUNK) * CHUNK;
-        super::shared_slice::<Q64>(&bytes, qs, n.checked_mul(kp)? / CHUNK, 64)?;
-        super::shared_slice::<u16>(&bytes, scales, n * kp / QK, 2)?;
-        Some(Q8Matrix {
-            n,
-            k,
-            kp,
-            store: Q8Store::Mapped { bytes, qs, scales },
-        })
+        let store =
+            super::BlockStore::mapped(bytes, qs, scales, n.checked_mul(kp)? / CHUNK, n * kp / QK)?;
+        Some(Q8Matrix { n, k, kp, store })
     }
 
     /// Whether the blocks are read in place from shared bytes (a mapped int8 file).
     pub fn is_mapped(&self) -> bool {
-        matches!(self.store, Q8Store::Mapped { .. })
+        self.store.is_mapped()
     }
 
     /// The int8 chunks (`[n][kp / 64]`, the module docs' order).
     fn chunks(&self) -> &[Q64] {
-        match &self.store {
-            Q8Store::Owned { qs, .. } => qs,
-            Q8Store::Mapped { bytes, qs, .. } => {
-                super::shared_slice(bytes, *qs, self.n * self.kp / CHUNK, 64)
-                    .expect("checked by mapped")
-            }
-        }
+        self.store.chunks(self.n * self.kp / CHUNK)
     }
 
     /// The scales (`[n][kp / 32]`, bits of f16).
     fn scales(&self) -> &[u16] {
-        match &self.store {
-            Q8Store::Owned { scales, .. } => scales,
-            Q8Store::Mapped { bytes, scales, .. } => {
-                super::shared_slice(bytes, *scales, self.n * self.kp / QK, 2)
-                    .expect("checked by mapped")
-            }
-        }
+        self.store.scales(self.n * self.kp / QK)
     }
 
     /// The blocks as they are held (and saved): the int8 values `[n][kp]` (`kp` = `k`
