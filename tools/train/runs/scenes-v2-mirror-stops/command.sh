@@ -12,3 +12,6 @@ nohup "$PY" tools/train/train.py --base "$D/run6/step2500" --aux-state "$D/run6/
     --mirror --lateral-weight 3 --oversample stop_obstacle=3,stop_pedestrian=3,follow=2 \
     --steps 700 --max-time-min 19 --batch-size 16 --lr 2e-4 --warmup 20 --aux-weight 0.3 \
     --vision-aux-weight 0.5 --save-every 100 --threads 2 --seed 4 > "$D/run7.log" 2>&1
+# As run: 662 steps in 19.0 min (started 09:32 UTC, the time budget ended it); nothing else ran
+# but the last minutes' file copies. Output $D/run7/final = ./candidate/model.safetensors (with
+# models/default's other files).
