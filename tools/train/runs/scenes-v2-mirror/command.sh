@@ -28,5 +28,5 @@ nohup "$PY" tools/train/train.py --base "$D/run4/final" --aux-state "$D/run4/che
 # As run: started 07:57 UTC; steps 100-170 ran at 9-11 s (a build and the test suite shared the
 # two cores; the run was SIGSTOPped for 1.5 min of them); otherwise 1.5-1.8 s per step. Stopped
 # by hand at 09:18 right after the step-2,500 snapshot ($D/run6/latest, lr 5.5e-5 of the 2.5e-5
-# floor; 83 min wall) to leave the session time to evaluate: the evaluated and shipped weights
-# are that snapshot.
+# floor; 83 min wall) to leave the session time to evaluate: the evaluated weights (./candidate/, not
+# shipped) are that snapshot.
