@@ -279,8 +279,8 @@ pub fn load_stacked(parts: &[(VarBuilder, usize)], in_dim: usize, how: Load) -> 
         .collect();
     let key = names.join("+");
     let rows: usize = parts.iter().map(|(_, n)| n).sum();
-    let quant = matches!(how.format, WeightFormat::Int8 | WeightFormat::Int4);
-    if let (true, Some(p)) = (quant, how.in_place)
+    // Saved blocks exist only for the quantized formats (`InPlace::saved` is `None` else).
+    if let Some(p) = how.in_place
         && let Some(q) = p.saved(&key, rows, in_dim, how.format)
     {
         return Ok(q);

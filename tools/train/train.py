@@ -269,30 +269,25 @@ def mirror_item(it):
     return dict(it, prompt=prompt, target=target, meta=m, scene_id=it["scene_id"] + "-mirrored")
 
 
-def lateral_mask(tokenizer, target: str, ids):
-    """Per target token (ids, eos last): whether it spells part of a y value of a target with a
-    lateral manoeuvre (|y6| >= 0.5 m); all False otherwise."""
+def lateral_mask(tokenizer, target: str):
+    """Per target token (as `Examples` tokenises it, eos last): whether it spells part of a y
+    value of a target with a lateral manoeuvre (|y6| >= 0.5 m); all False otherwise."""
     import re
+    enc = tokenizer(target, add_special_tokens=False, return_offsets_mapping=True)
+    out = [False] * (len(enc["input_ids"]) + 1)
     pts = common.parse_waypoints(target)
-    out = [False] * len(ids)
     if pts is None or abs(pts[-1][1]) < 0.5:
         return out
     spans = [m.span(2) for m in re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target)]
-    pos = 0
-    for k, t in enumerate(ids[:-1]):
-        piece = tokenizer.decode([t])
-        a, b = pos, pos + len(piece)
+    for k, (a, b) in enumerate(enc["offset_mapping"]):
         out[k] = any(a < e and b > s0 for s0, e in spans)
-        pos = b
-    if pos != len(target):
-        raise SystemExit(f"lateral_mask: token pieces do not spell {target!r}")
     return out
 
 
 class Examples:
     """Tokenised examples and their images (uint8, in memory)."""
 
-    def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0):
+    def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0, mirror=False, lateral=False):
         t0 = time.time()
         # Several exports may be given, comma-separated (e.g. a split extended with a new seed).
         self.items = [it for d in str(dir_).split(",") for it in common.load_export(d)]
@@ -304,13 +299,14 @@ class Examples:
                        for it in self.items]
         self.images = common.load_images_u8([it["image"] for it in self.items], image_size)
         self.image_size = image_size
-        # Mirrored twins (index i + len(self)): see --mirror.
-        self.items_m = [mirror_item(it) for it in self.items]
+        # Mirrored twins (index i + len(self)), only for --mirror; per-token lateral masks only
+        # for --lateral-weight.
+        self.items_m = [mirror_item(it) for it in self.items] if mirror else []
         self.prompt_m = [common.prompt_ids(tokenizer, it["prompt"], n_img) for it in self.items_m]
         self.target_m = [tokenizer(it["target"], add_special_tokens=False)["input_ids"] + [eos_id]
                          for it in self.items_m]
-        self.lateral = [lateral_mask(tokenizer, it["target"], t)
-                        for it, t in zip(self.items + self.items_m, self.target + self.target_m)]
+        self.lateral = ([lateral_mask(tokenizer, it["target"]) for it in self.items + self.items_m]
+                        if lateral else None)
         lens = [len(p) + len(t) for p, t in zip(self.prompt + self.prompt_m, self.target + self.target_m)]
         # Batches are padded to one length (static shapes for torch.compile).
         self.max_len = max(lens)
@@ -677,7 +673,8 @@ def main():
     print(f"model: {n_params / 1e6:.2f} M parameters ({n_vis / 1e6:.2f} M vision), "
           f"{sum(p.numel() for p in model.parameters() if p.requires_grad) / 1e6:.2f} M trainable", flush=True)
 
-    train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit)
+    train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit,
+                     mirror=args.mirror, lateral=args.lateral_weight != 1.0)
     check_against_processor(train, tokenizer, image_processor)
     # Speed-ups that compute the same function: batched window attention, compiled blocks.
     probe = {k: v.to(device) for k, v in train.batch(list(range(min(args.batch_size, len(train)))), ids["pad_token_id"]).items()}
