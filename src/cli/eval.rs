@@ -41,7 +41,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json_out: Option<PathBuf>,
     /// Write one JSON line per scene for the main planner (full input): scene id, scenario,
-    /// command, plan, ground truth, fallback / unparseable, lateral side taken.
+    /// command, plan, ground truth, fallback / unparseable, lateral side taken, free-road
+    /// braking (`kept` / `short`).
     #[arg(long, value_name = "FILE.jsonl")]
     pub scenes_out: Option<PathBuf>,
     /// Also plan every scene with parts of its input removed or replaced (BEV only, HD map
@@ -389,7 +390,6 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Tiles the example images 4 per row, in the order given (row-major).
 /// One `--scenes-out` line.
 fn scene_line(rec: &SceneRecord, req: &proto::PlanRequest, o: &Outcome) -> serde_json::Value {
     let xy = |t: &crate::scene::Trajectory| t.iter().map(|w| [w.x, w.y]).collect::<Vec<_>>();
@@ -403,6 +403,14 @@ fn scene_line(rec: &SceneRecord, req: &proto::PlanRequest, o: &Outcome) -> serde
         },
         _ => None,
     };
+    let free_road = match (&o.trajectory, &gt) {
+        (Some(p), Some(g)) => match eval::FreeRoad::of(p, g) {
+            eval::FreeRoad::NotFreeRoad => None,
+            eval::FreeRoad::Kept => Some("kept"),
+            eval::FreeRoad::Short => Some("short"),
+        },
+        _ => None,
+    };
     serde_json::json!({
         "scene_id": rec.scene_id,
         "scenario": rec.scenario,
@@ -413,10 +421,12 @@ fn scene_line(rec: &SceneRecord, req: &proto::PlanRequest, o: &Outcome) -> serde
         "fallback": o.fallback,
         "unparseable": o.unparseable,
         "lateral": lateral,
+        "free_road": free_road,
         "latency_ms": o.latency_ms,
     })
 }
 
+/// Tiles the example images 4 per row, in the order given (row-major).
 fn write_grid(
     path: &std::path::Path,
     examples: &[(String, image::RgbImage)],

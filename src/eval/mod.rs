@@ -69,6 +69,8 @@ pub struct Evaluation {
     /// Lateral manoeuvres only the picture shows ([`Lateral::of`]): scenes, plans that move
     /// to the ground truth's side, plans that move to the other side.
     pub lateral: [usize; 3],
+    /// Free-road scenes ([`FreeRoad::of`]) and the plans among them that brake without cause.
+    pub free_road: [usize; 2],
 }
 
 /// Whether a scene asks for a lateral manoeuvre the prompt does not give away (a curve, a lane
@@ -108,6 +110,51 @@ impl Lateral {
     }
 }
 
+/// Braking without cause, the other side of the collision rate: in a scene whose ground truth
+/// keeps its speed (a free road, whatever the scenario: the lead is far, the curve gentle),
+/// whether the plan covers less than [`FreeRoad::SHORT_RATIO`] of the ground truth's distance
+/// in the 3 s (phantom braking: a stop read into the picture that is not there).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FreeRoad {
+    /// The ground truth brakes (its last 0.5 s slower than [`FreeRoad::KEEP_SPEED`] x its
+    /// first), or starts below [`FreeRoad::MIN_SPEED_MPS`].
+    NotFreeRoad,
+    /// The plan covers at least [`FreeRoad::SHORT_RATIO`] of the ground truth's distance.
+    Kept,
+    /// It covers less: it brakes without cause.
+    Short,
+}
+
+impl FreeRoad {
+    pub const KEEP_SPEED: f64 = 0.9;
+    pub const MIN_SPEED_MPS: f64 = 2.0;
+    pub const SHORT_RATIO: f64 = 0.8;
+
+    pub fn of(plan: &Trajectory, gt: &Trajectory) -> FreeRoad {
+        let steps = |t: &Trajectory| -> [f64; NUM_WAYPOINTS] {
+            std::array::from_fn(|k| {
+                let (x0, y0) = if k == 0 {
+                    (0.0, 0.0)
+                } else {
+                    (t[k - 1].x, t[k - 1].y)
+                };
+                (t[k].x - x0).hypot(t[k].y - y0)
+            })
+        };
+        let g = steps(gt);
+        let dt = crate::scene::WAYPOINT_DT;
+        if g[0] / dt < Self::MIN_SPEED_MPS || g[NUM_WAYPOINTS - 1] < Self::KEEP_SPEED * g[0] {
+            return FreeRoad::NotFreeRoad;
+        }
+        let p: f64 = steps(plan).iter().sum();
+        if p < Self::SHORT_RATIO * g.iter().sum::<f64>() {
+            FreeRoad::Short
+        } else {
+            FreeRoad::Kept
+        }
+    }
+}
+
 /// Summary of an [`Evaluation`], ready to print or serialise.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct EvalSummary {
@@ -127,6 +174,10 @@ pub struct EvalSummary {
     pub lateral_scenes: usize,
     pub lateral_right_side_rate: f64,
     pub lateral_wrong_side_rate: f64,
+    /// Scenes whose ground truth keeps its speed ([`FreeRoad`]), and the share of them whose
+    /// plan brakes without cause (covers < 80 % of the ground truth's distance).
+    pub free_road_scenes: usize,
+    pub free_road_short_rate: f64,
     pub latency_ms_p50: f64,
     pub latency_ms_p90: f64,
     pub latency_ms_p99: f64,
@@ -199,6 +250,13 @@ impl Evaluation {
                 self.lateral[2] += usize::from(l == Lateral::WrongSide);
             }
         }
+        match FreeRoad::of(&pred, &gt) {
+            FreeRoad::NotFreeRoad => {}
+            f => {
+                self.free_road[0] += 1;
+                self.free_road[1] += usize::from(f == FreeRoad::Short);
+            }
+        }
         self.overall.add(&pred, &gt, occ);
         self.by_scenario
             .entry(rec.scenario.clone())
@@ -225,6 +283,8 @@ impl Evaluation {
             lateral_scenes: self.lateral[0],
             lateral_right_side_rate: self.lateral[1] as f64 / self.lateral[0].max(1) as f64,
             lateral_wrong_side_rate: self.lateral[2] as f64 / self.lateral[0].max(1) as f64,
+            free_road_scenes: self.free_road[0],
+            free_road_short_rate: self.free_road[1] as f64 / self.free_road[0].max(1) as f64,
             latency_ms_p50: percentile(&self.latencies_ms, 50.0),
             latency_ms_p90: percentile(&self.latencies_ms, 90.0),
             latency_ms_p99: percentile(&self.latencies_ms, 99.0),
@@ -270,5 +330,46 @@ mod tests {
         );
         assert_eq!(Lateral::of(&t(3.0), &t(0.9), s), Lateral::NotLateral);
         assert_eq!(Lateral::of(&t(3.0), &t(3.4), 0), Lateral::RightSide);
+    }
+
+    #[test]
+    fn braking_without_cause_is_scored_on_free_roads_only() {
+        // Straight ahead at `v` m/s, changing speed by `a` m/s^2 (stopping at 0).
+        let drive = |v: f64, a: f64| {
+            let mut x = 0.0;
+            crate::scene::trajectory_from_xy(std::array::from_fn(|k| {
+                let t0 = 0.5 * k as f64;
+                let v0 = (v + a * t0).max(0.0);
+                let v1 = (v + a * (t0 + 0.5)).max(0.0);
+                x += 0.25 * (v0 + v1);
+                [x, 0.0]
+            }))
+        };
+        let cruise = drive(15.0, 0.0);
+        assert_eq!(FreeRoad::of(&cruise, &cruise), FreeRoad::Kept);
+        // 12.1 m/s instead of 15 keeps more than 80 % of the distance; 11.9 does not.
+        assert_eq!(FreeRoad::of(&drive(12.1, 0.0), &cruise), FreeRoad::Kept);
+        assert_eq!(FreeRoad::of(&drive(11.9, 0.0), &cruise), FreeRoad::Short);
+        assert_eq!(FreeRoad::of(&drive(15.0, -4.0), &cruise), FreeRoad::Short);
+        // Curving at the same speed is not braking.
+        let bend = crate::scene::trajectory_from_xy(std::array::from_fn(|k| {
+            let th = 0.1 * (k + 1) as f64;
+            [75.0 * th.sin(), 75.0 * (1.0 - th.cos())]
+        }));
+        assert_eq!(FreeRoad::of(&bend, &bend), FreeRoad::Kept);
+        // The ground truth brakes (or hardly moves): not a free road, whatever the plan.
+        assert_eq!(
+            FreeRoad::of(&cruise, &drive(15.0, -2.0)),
+            FreeRoad::NotFreeRoad
+        );
+        assert_eq!(
+            FreeRoad::of(&cruise, &drive(1.5, 0.0)),
+            FreeRoad::NotFreeRoad
+        );
+        // Speeding up keeps the speed.
+        assert_eq!(
+            FreeRoad::of(&drive(5.0, 2.0), &drive(5.0, 2.0)),
+            FreeRoad::Kept
+        );
     }
 }

@@ -59,12 +59,12 @@ pub fn markdown(summaries: &[EvalSummary]) -> String {
     }
     let _ = writeln!(
         s,
-        "\n| planner | scenes | unparseable | fallback | failed | accepted backward steps | lateral manoeuvres: right / wrong side (of n) | p50 ms | p90 ms | p99 ms | max ms |\n|---|---|---|---|---|---|---|---|---|---|---|"
+        "\n| planner | scenes | unparseable | fallback | failed | accepted backward steps | lateral manoeuvres: right / wrong side (of n) | free road: braking without cause (of n) | p50 ms | p90 ms | p99 ms | max ms |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for e in summaries {
         let _ = writeln!(
             s,
-            "| {} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} % / {:.0} % ({}) | {:.1} | {:.1} | {:.1} | {:.1} |",
+            "| {} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} % / {:.0} % ({}) | {:.1} % ({}) | {:.1} | {:.1} | {:.1} | {:.1} |",
             e.planner,
             e.scenes,
             100.0 * e.unparseable_rate,
@@ -74,6 +74,8 @@ pub fn markdown(summaries: &[EvalSummary]) -> String {
             100.0 * e.lateral_right_side_rate,
             100.0 * e.lateral_wrong_side_rate,
             e.lateral_scenes,
+            100.0 * e.free_road_short_rate,
+            e.free_road_scenes,
             e.latency_ms_p50,
             e.latency_ms_p90,
             e.latency_ms_p99,
