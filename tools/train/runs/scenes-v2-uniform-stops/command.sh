@@ -11,3 +11,9 @@ nohup "$PY" tools/train/train.py --base "$D/run8_step1400" --aux-state "$D/run8_
     --mirror --lateral-weight 2 --oversample stop_obstacle=3,stop_pedestrian=3,follow=2 \
     --steps 800 --max-time-min 26 --batch-size 16 --lr 2e-4 --warmup 20 --aux-weight 0.3 \
     --vision-aux-weight 0.5 --save-every 100 --threads 2 --seed 6 > "$D/run9.log" 2>&1 &
+# As run: 800 steps in 23.6 min (11:44-12:10 UTC, nothing else running). Selection split
+# (`bevvlm eval --model DIR --synth-count 400 --seed 88000 --no-baselines`, ./selection/final.json):
+# L2 0.659 m, collision 0.563 %, lateral manoeuvres 52 % right / 4 % wrong side, braking without
+# cause 15.0 % -- every figure no better than ../scenes-v2-mirror-stops's weights on the same
+# split (0.646 / 0.389 % / 52 % / 0 % / 15.4 %): the trade-off curve did not move outward, so these
+# weights were not kept (not committed; they were $D/run9/final).
