@@ -1,6 +1,7 @@
 //! Evaluation of planners on a dataset, as in the paper: L2 and collision rate in both
 //! conventions, unparseable outputs and fallbacks, latency percentiles, a per-scenario breakdown,
-//! and the named baselines on the same scenes.
+//! lateral manoeuvres by side, braking without cause on free roads, and the named baselines on
+//! the same scenes.
 
 pub mod ablation;
 pub mod metrics;
