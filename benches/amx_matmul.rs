@@ -1,10 +1,11 @@
-//! AMX bf16 tile matmul (`bevvlm::kernels::amx`) against candle's f32 gemm on the medium model's
-//! vision and prefill shapes, in the same run.
+//! The bf16 many-row matmul (`bevvlm::kernels::amx`: AMX tiles and / or AVX512-BF16, each
+//! backend this CPU has) against candle's f32 gemm on the medium and embedded models' vision
+//! and prefill shapes, in the same run, alternating.
 //!
 //!     cargo bench --bench amx_matmul [-- --reps N]
 //!
 //! Prints per shape `m x k x n` the median time of each (over `--reps`, default 15), their
-//! GFLOP/s and the speed-up (candle f32 / AMX). Exits with a message on CPUs without AMX.
+//! GFLOP/s and the speed-up (candle f32 / bf16). Exits with a message on CPUs with neither.
 
 use std::time::Instant;
 
@@ -24,12 +25,20 @@ fn main() {
             reps = it.next().expect("--reps N").parse().expect("--reps N");
         }
     }
-    if !amx::available() {
-        println!("amx_matmul: this CPU (or kernel) has no AMX bf16: nothing to measure");
+    let backends: Vec<amx::Backend> = [amx::Backend::Amx, amx::Backend::Avx512Bf16]
+        .into_iter()
+        .filter(|b| b.available())
+        .collect();
+    if backends.is_empty() {
+        println!(
+            "amx_matmul: this CPU (or kernel) has neither AMX nor AVX512-BF16: nothing to measure"
+        );
         return;
     }
     println!("amx_matmul: median of {reps}; m x k x n = rows x in x out");
-    // Medium model: prefill of 1 and 8 prompts (qkv, gate/up, down), vision of 8 images.
+    // Medium model: prefill of 1 and 8 prompts (qkv, gate/up, down), vision of 8 images;
+    // embedded model: vision of one 224 px image (256 patches, qkv and MLP up), prefill of one
+    // prompt (~100 tokens: gate/up).
     for (m, k, n) in [
         (150usize, 1024usize, 1536usize),
         (1200, 1024, 1536),
@@ -37,6 +46,9 @@ fn main() {
         (1200, 2816, 1024),
         (2048, 512, 1536),
         (2048, 1376, 512),
+        (256, 128, 384),
+        (256, 128, 512),
+        (110, 256, 1408),
     ] {
         let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
         let w: Vec<f32> = (0..n * k)
@@ -45,25 +57,46 @@ fn main() {
         let packed = amx::PackedBf16::pack(&w, n, k);
         let xt = Tensor::from_vec(x.clone(), (m, k), &Device::Cpu).unwrap();
         let wt = Tensor::from_vec(w, (n, k), &Device::Cpu).unwrap();
-        let (mut ta, mut tc) = (Vec::new(), Vec::new());
+        let mut tb = vec![Vec::new(); backends.len()];
+        let mut tc = Vec::new();
         for _ in 0..reps {
-            let t = Instant::now();
-            std::hint::black_box(amx::matmul(&x, m, &packed, None));
-            ta.push(t.elapsed().as_secs_f64());
+            for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
+                let t = Instant::now();
+                std::hint::black_box(amx::matmul_on(*be, &x, m, &packed, None));
+                t_be.push(t.elapsed().as_secs_f64());
+            }
             let t = Instant::now();
             std::hint::black_box(xt.matmul(&wt.t().unwrap()).unwrap());
             tc.push(t.elapsed().as_secs_f64());
         }
-        let (a, c) = (median(ta), median(tc));
+        let c = median(tc);
+        // Agreement with the f32 product, relative to its largest value (bf16 rounding of
+        // both operands: ~1e-3).
+        let want = xt.matmul(&wt.t().unwrap()).unwrap().flatten_all().unwrap();
+        let want = want.to_vec1::<f32>().unwrap();
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
         let flop = 2.0 * (m * n * k) as f64;
-        println!(
-            "{m:>5} x {k:>4} x {n:>4}: AMX bf16 {:>7.2} ms ({:>4.0} GFLOP/s)  candle f32 {:>7.2} ms \
-             ({:>4.0} GFLOP/s)  speed-up {:.1}x",
-            a * 1e3,
-            flop / a / 1e9,
+        let mut line = format!(
+            "{m:>5} x {k:>4} x {n:>4}: candle f32 {:>7.2} ms ({:>4.0} GFLOP/s)",
             c * 1e3,
-            flop / c / 1e9,
-            c / a
+            flop / c / 1e9
         );
+        for (be, t_be) in backends.iter().zip(tb) {
+            let a = median(t_be);
+            let got = amx::matmul_on(*be, &x, m, &packed, None).unwrap();
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            line += &format!(
+                "  {} {:>7.2} ms ({:>4.0} GFLOP/s, {:.2}x, err {:.1e})",
+                be.name(),
+                a * 1e3,
+                flop / a / 1e9,
+                c / a,
+                err / scale
+            );
+        }
+        println!("{line}");
     }
 }

@@ -22,8 +22,8 @@
 //! `--level-s` [5] and `--warmup-s` [1] (per closed-loop level), `--overload-s` [4],
 //! `--timeout-ms` [2000] (grpc-timeout of the overload requests), `--queue-capacity` [64],
 //! `--max-queue-delay-ms` [5], `--grid` [100], `--channels` [64], `--scenes` [16],
-//! `--json-out FILE`, `--only continuous,static,...` (a subset of the settings), `--amx` (vision and prefill matmuls on AMX bf16 tiles, as `serve
-//! --cpu-matmul amx-bf16`), `--prefill-chunk-tokens N` [the serve default] (continuous
+//! `--json-out FILE`, `--only continuous,static,...` (a subset of the settings), `--amx` (vision and prefill matmuls in bf16, on AMX tiles or AVX512-BF16, as `serve
+//! --cpu-matmul bf16`), `--prefill-chunk-tokens N` [the serve default] (continuous
 //! batching's chunked prefill, as `serve --prefill-chunk-tokens`; 0 = a joiner's prompt at
 //! once).
 //!

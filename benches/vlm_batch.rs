@@ -7,7 +7,7 @@
 //! Prints, per batch size, the median wall time of a call (over `--reps`, default 3), its
 //! vision / prefill / decode split (from the planner's own timings), ms per item, and
 //! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
-//! `--amx` runs the many-row linears on AMX bf16 tiles (`bevvlm::kernels::amx`).
+//! `--amx` runs the many-row linears in bf16 on AMX tiles or AVX512-BF16 (`bevvlm::kernels::amx`).
 //!
 //! Then jump-forward decoding against plain decoding, batch 1, on each of the 8 frames:
 //! `--reps` alternating rounds (jump, plain); the median time per plan of each, decoder

@@ -1,7 +1,8 @@
-//! The opt-in AMX bf16 path (`--cpu-matmul amx-bf16`) against the Hugging Face reference.
+//! The opt-in bf16 path (`--cpu-matmul bf16`: AMX tiles, else AVX512-BF16) against the Hugging
+//! Face reference.
 //!
 //! Its own test binary because the switch is process-wide: the f32 parity tests
-//! (`qwen_parity.rs`) must never see it on. Skipped (with a message) on CPUs without AMX.
+//! (`qwen_parity.rs`) must never see it on. Skipped (with a message) on CPUs with neither.
 //! The bf16 path is not expected to meet the f32 tolerance of 1e-4: bf16 keeps 8 significant
 //! bits, so the vision output and logits may move by about 1 % of their scale. The test pins
 //! that bound, and checks that the path really ran (the numbers differ from f32).
@@ -39,7 +40,7 @@ fn diff_and_scale(a: &[Vec<f32>], b: &[Vec<f32>]) -> (f32, f32) {
 #[test]
 fn amx_bf16_stays_within_bf16_rounding_of_transformers() {
     if !amx::available() {
-        eprintln!("no AMX on this machine: skipped");
+        eprintln!("neither AMX nor AVX512-BF16 on this machine: skipped");
         return;
     }
     let case = fixtures().join("cases/tied_224x168");
@@ -73,8 +74,9 @@ fn amx_bf16_stays_within_bf16_rounding_of_transformers() {
     let (dv32, _) = diff_and_scale(&vis32, &rows(&refs["vision_output"]));
     let (dl32, _) = diff_and_scale(&logits32, &rows(&refs["prefill_logits"]));
     eprintln!(
-        "AMX bf16 vs transformers f32: vision {dv:.2e} (scale {sv:.2}), prefill logits {dl:.2e} \
-         (scale {sl:.2}); f32 path vision {dv32:.2e}, logits {dl32:.2e}"
+        "bf16 ({}) vs transformers f32: vision {dv:.2e} (scale {sv:.2}), prefill logits {dl:.2e} \
+         (scale {sl:.2}); f32 path vision {dv32:.2e}, logits {dl32:.2e}",
+        amx::backend().map_or("none", |b| b.name())
     );
     assert!(
         dv32 <= 1e-4 && dl32 <= 1e-4,
@@ -82,7 +84,7 @@ fn amx_bf16_stays_within_bf16_rounding_of_transformers() {
     );
     assert!(
         dv > 1e-4,
-        "the AMX path did not run (vision identical to f32)"
+        "the bf16 path did not run (vision identical to f32)"
     );
     assert!(dv <= 0.02 * sv, "vision off by {dv} (scale {sv})");
     assert!(dl <= 0.02 * sl, "prefill logits off by {dl} (scale {sl})");

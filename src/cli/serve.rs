@@ -33,13 +33,15 @@ pub enum PlannerKind {
 /// How the VLM's many-row CPU matmuls (vision tower, prefill) run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum CpuMatmul {
-    /// AMX bf16 where the CPU has it (Sapphire Rapids or later), f32 elsewhere.
+    /// bf16 where the CPU has AMX (Sapphire Rapids or later) or AVX512-BF16 (Zen 4 / 5,
+    /// Cooper Lake), f32 elsewhere.
     Auto,
     /// f32 throughout (matches the `transformers` reference to 1e-4).
     F32,
-    /// Intel AMX bf16 tiles with f32 accumulation (Sapphire Rapids or later); decode steps
-    /// stay f32. An error on CPUs without AMX.
-    AmxBf16,
+    /// bf16 inputs with f32 accumulation, on AMX tiles or else AVX512-BF16 dot products;
+    /// decode steps stay f32. An error on CPUs with neither. (`amx-bf16` is the older name.)
+    #[value(alias = "amx-bf16")]
+    Bf16,
 }
 
 /// The model directory shipped in the repository (the embedded default model).
@@ -136,8 +138,8 @@ pub struct PlannerArgs {
     /// refused with RESOURCE_EXHAUSTED (so stalled uploads cannot hold the server).
     #[arg(long, env = "BEVVLM_MAX_UPLOADS_PER_CONNECTION", default_value_t = 32)]
     pub max_uploads_per_connection: usize,
-    /// Vision-tower and prefill matmuls on CPU: auto (AMX bf16 where the CPU has it, else
-    /// f32), f32, or amx-bf16 (an error without AMX).
+    /// Vision-tower and prefill matmuls on CPU: auto (bf16 on AMX or AVX512-BF16 where the
+    /// CPU has either, else f32), f32, or bf16 (an error with neither).
     #[arg(long, env = "BEVVLM_CPU_MATMUL", value_enum, default_value = "auto")]
     pub cpu_matmul: CpuMatmul,
     /// Weights: dense (as --dtype); int8 (the language model in Q8_0-like blocks quantized at
@@ -186,16 +188,17 @@ impl PlannerArgs {
                 let dtype = crate::runtime::parse_dtype(&self.dtype)?;
                 let device = crate::runtime::parse_device(&self.device)?;
                 crate::runtime::check_cli_dtype(dtype, &device)?;
-                let amx = match self.cpu_matmul {
+                let bf16 = match self.cpu_matmul {
                     CpuMatmul::Auto => crate::kernels::amx::available(),
                     CpuMatmul::F32 => false,
-                    CpuMatmul::AmxBf16 => true,
+                    CpuMatmul::Bf16 => true,
                 };
-                crate::kernels::amx::set_enabled(amx)
+                crate::kernels::amx::set_enabled(bf16)
                     .map_err(anyhow::Error::msg)
-                    .context("--cpu-matmul amx-bf16")?;
+                    .context("--cpu-matmul bf16")?;
+                let backend = crate::kernels::amx::backend().filter(|_| bf16);
                 tracing::info!(
-                    cpu_matmul = if amx { "amx-bf16" } else { "f32" },
+                    cpu_matmul = backend.map_or("f32", |b| b.name()),
                     "vision and prefill matmuls"
                 );
                 let t = std::time::Instant::now();

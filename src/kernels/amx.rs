@@ -1,17 +1,21 @@
-//! Intel AMX bf16 tile matmul for the many-row linears (vision tower, prefill), opt-in.
+//! The bf16 matmul of the many-row linears (vision tower, prefill): Intel AMX tiles, or
+//! AVX512-BF16 dot products where the CPU has those but no AMX; opt-in.
 //!
 //! On CPU the vision tower and the prefill are compute-bound f32 gemms (~100 GFLOP/s on two
 //! cores), and they cost the same per image whatever the batch size, so they bound what
 //! batching can win. Sapphire Rapids and later Xeons have AMX: `tdpbf16ps` multiplies a
 //! 16 x 32 bf16 tile by a 32 x 16 one into 16 x 16 f32 accumulators, ~16x the f32 FMA rate.
-//! With it enabled (`set_enabled`: the server's default `--cpu-matmul auto` where the CPU has
-//! AMX, or `amx-bf16`), a linear with more than [`super::cpu::MAX_CHUNKED_ROWS`] rows rounds
-//! its input and weight to bf16 (what a bf16 checkpoint holds anyway) and accumulates in f32;
-//! decode steps keep the f32 mat-vec. Off in the library unless switched on: the parity tests
+//! AMD Zen 4 / Zen 5 (and Cooper Lake) have AVX512-BF16 instead: `vdpbf16ps` does 32
+//! bf16 multiply-adds per instruction, 2x an f32 FMA ([`super::dpbf16`]). With the path
+//! enabled (`set_enabled`: the server's default `--cpu-matmul auto` where the CPU has either,
+//! or `bf16`), a linear with more than [`super::cpu::MAX_CHUNKED_ROWS`] rows rounds its input
+//! and weight to bf16 (what a bf16 checkpoint holds anyway) and accumulates in f32; decode
+//! steps keep the f32 mat-vec. Off in the library unless switched on: the parity tests
 //! compare f32 against `transformers` at 1e-4.
 //!
 //! The weight is packed once, on first use, into the tile layout `tdpbf16ps` reads (pairs of
-//! consecutive `k` interleaved per output column, one 1 KiB tile per 16 columns x 32 `k`).
+//! consecutive `k` interleaved per output column, one 1 KiB tile per 16 columns x 32 `k`),
+//! which is also the layout `vdpbf16ps` wants (one 64-byte row = 16 columns' pairs).
 
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -20,9 +24,48 @@ use rayon::prelude::*;
 
 static ENABLED: AtomicBool = AtomicBool::new(false);
 
+/// The instructions a bf16 many-row matmul runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// AMX tiles (`tdpbf16ps`).
+    Amx,
+    /// AVX-512 BF16 dot products (`vdpbf16ps`).
+    Avx512Bf16,
+}
+
+impl Backend {
+    /// The name logged and printed by the benches.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Amx => "amx-bf16",
+            Backend::Avx512Bf16 => "avx512-bf16",
+        }
+    }
+
+    /// Whether this CPU (and kernel) can run it.
+    pub fn available(self) -> bool {
+        match self {
+            Backend::Amx => amx_available(),
+            Backend::Avx512Bf16 => super::dpbf16::available(),
+        }
+    }
+}
+
+/// The best backend this CPU has: AMX, else AVX512-BF16, else none.
+pub fn backend() -> Option<Backend> {
+    [Backend::Amx, Backend::Avx512Bf16]
+        .into_iter()
+        .find(|b| b.available())
+}
+
+/// Whether this CPU can run the bf16 path at all ([`backend`] is some).
+pub fn available() -> bool {
+    backend().is_some()
+}
+
 /// Whether this CPU and kernel let the process use AMX bf16 (asked once; the first call
 /// requests the tile-data permission from Linux).
-pub fn available() -> bool {
+fn amx_available() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();
     *OK.get_or_init(detect)
 }
@@ -55,13 +98,13 @@ fn detect() -> bool {
 /// Turns the AMX path on or off for the whole process; `Err` when asked on a CPU without it.
 pub fn set_enabled(on: bool) -> Result<(), String> {
     if on && !available() {
-        return Err("this CPU (or kernel) has no AMX bf16 support".into());
+        return Err("this CPU (or kernel) has neither AMX nor AVX512-BF16".into());
     }
     ENABLED.store(on, Ordering::Relaxed);
     Ok(())
 }
 
-/// Whether many-row linears use AMX now.
+/// Whether many-row linears use the bf16 path now.
 pub fn enabled() -> bool {
     ENABLED.load(Ordering::Relaxed)
 }
@@ -207,13 +250,29 @@ struct SendPtr(*mut f32);
 unsafe impl Sync for SendPtr {}
 unsafe impl Send for SendPtr {}
 
-/// `x [m, k] @ w^T (+ bias)` -> `[m, n]` with AMX; `None` when AMX is unavailable.
+/// `x [m, k] @ w^T (+ bias)` -> `[m, n]` on the best [`backend`]; `None` when there is none.
 pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Option<Vec<f32>> {
+    matmul_on(backend()?, x, m, w, bias)
+}
+
+/// [`matmul`] on a given backend; `None` when this CPU cannot run it.
+pub fn matmul_on(
+    be: Backend,
+    x: &[f32],
+    m: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+) -> Option<Vec<f32>> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !available() {
+        if !be.available() {
             return None;
         }
+        let block: unsafe fn(*const u16, usize, *const u16, *const u16, usize, *mut f32, usize) =
+            match be {
+                Backend::Amx => block32,
+                Backend::Avx512Bf16 => super::dpbf16::block32,
+            };
         let (n, k, np, kp) = (w.n, w.k, w.np, w.kp);
         assert_eq!(x.len(), m * k);
         let mp = m.div_ceil(32) * 32;
@@ -245,13 +304,15 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
                 let (mg, nc) = (t / ncs, t % ncs);
                 let op = &optr;
                 let mut scratch = [0f32; 32 * 32];
-                // SAFETY: AMX is available (checked above) and the config is loaded on this
-                // thread before any tile instruction. `a` has `mp` rows of `kp`, the packed
+                // SAFETY: the backend is available (checked above); for AMX the config is
+                // loaded on this thread before any tile instruction. `a` has `mp` rows of `kp`, the packed
                 // weight `np / 16` column tiles of `kcs` tiles each; a whole 32 x 32 block
                 // is stored straight into `out` (`m` rows of `n`) only when it lies inside
                 // it, otherwise into `scratch` and copied. Tasks write disjoint blocks.
                 unsafe {
-                    std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                    if be == Backend::Amx {
+                        std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                    }
                     for mb in (mg * MC / 32)..((mg + 1) * MC / 32).min(mp / 32) {
                         let arow = a.as_ptr().add(mb * 32 * kp);
                         let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
@@ -261,7 +322,7 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
                             let (c0, cv) = (nb2 * 32, 32.min(n.saturating_sub(nb2 * 32)));
                             if rv == 32 && cv == 32 {
                                 let dst = op.0.add(r0 * n + c0);
-                                block32(arow, kp * 2, b0, b1, kp, dst, n * 4);
+                                block(arow, kp * 2, b0, b1, kp, dst, n * 4);
                                 if let Some(b) = bias {
                                     for r in 0..32 {
                                         let row =
@@ -272,7 +333,7 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
                                     }
                                 }
                             } else {
-                                block32(arow, kp * 2, b0, b1, kp, scratch.as_mut_ptr(), 128);
+                                block(arow, kp * 2, b0, b1, kp, scratch.as_mut_ptr(), 128);
                                 for r in 0..rv {
                                     let row = std::slice::from_raw_parts_mut(
                                         op.0.add((r0 + r) * n + c0),
@@ -285,7 +346,9 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
                             }
                         }
                     }
-                    std::arch::asm!("tilerelease", options(nostack));
+                    if be == Backend::Amx {
+                        std::arch::asm!("tilerelease", options(nostack));
+                    }
                 }
             });
         };
@@ -299,7 +362,7 @@ pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Opti
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (x, m, w, bias);
+        let _ = (be, x, m, w, bias);
         None
     }
 }
@@ -325,11 +388,17 @@ mod tests {
     }
 
     #[test]
-    fn matches_a_bf16_reference() {
-        if !available() {
-            eprintln!("no AMX on this machine: skipped");
-            return;
+    fn every_backend_matches_a_bf16_reference() {
+        for be in [Backend::Amx, Backend::Avx512Bf16] {
+            if be.available() {
+                matches_a_bf16_reference(be);
+            } else {
+                eprintln!("no {} on this machine: skipped", be.name());
+            }
         }
+    }
+
+    fn matches_a_bf16_reference(be: Backend) {
         let mut seed = 1u32;
         let mut rnd = || {
             seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
@@ -346,7 +415,7 @@ mod tests {
             let w: Vec<f32> = (0..n * k).map(|_| rnd()).collect();
             let b: Vec<f32> = (0..n).map(|_| rnd()).collect();
             let p = PackedBf16::pack(&w, n, k);
-            let got = matmul(&x, m, &p, Some(&b)).unwrap();
+            let got = matmul_on(be, &x, m, &p, Some(&b)).unwrap();
             let want = reference(&x, &w, m, n, k);
             let max = got
                 .iter()
@@ -357,7 +426,8 @@ mod tests {
             // f32 accumulation of exact bf16 products: only summation-order rounding.
             assert!(
                 max < 1e-4 * (k as f32).sqrt().max(1.0),
-                "{m}x{n}x{k}: {max}"
+                "{}: {m}x{n}x{k}: {max}",
+                be.name()
             );
         }
     }
@@ -365,7 +435,7 @@ mod tests {
     #[test]
     fn a_nested_call_on_the_same_thread_uses_its_own_buffer() {
         if !available() {
-            eprintln!("no AMX on this machine: skipped");
+            eprintln!("no bf16 matmul on this machine: skipped");
             return;
         }
         let (m, n, k) = (40, 48, 64);

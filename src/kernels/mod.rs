@@ -5,8 +5,8 @@
 //! - [`bf16`]: the bf16 weights of `--weights bf16` (f32 arithmetic) and their AVX2 mat-vec;
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
-//! - [`amx`]: the Intel AMX bf16 tile matmul of the many-row linears (the server turns it on
-//!   where the CPU has it);
+//! - [`amx`]: the bf16 matmul of the many-row linears, on Intel AMX tiles or (Zen 4 / 5)
+//!   [`dpbf16`]'s AVX512-BF16 blocks (the server turns it on where the CPU has either);
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
 //! - [`q4`]: the 4-bit (Q4_0-like) weights of `--weights int4` and their AVX2 mat-vec;
 //! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
@@ -18,6 +18,7 @@
 pub mod amx;
 pub mod bf16;
 pub mod cpu;
+pub mod dpbf16;
 pub mod pca;
 pub mod q4;
 pub mod q8;
