@@ -57,9 +57,28 @@ fn main() {
         let packed = amx::PackedBf16::pack(&w, n, k);
         let xt = Tensor::from_vec(x.clone(), (m, k), &Device::Cpu).unwrap();
         let wt = Tensor::from_vec(w, (n, k), &Device::Cpu).unwrap();
+        // `--weights bf16`: the stored bf16 matrix, widened bands + f32 gemm (the path off)
+        // against AVX512-BF16 on the stored values (on).
+        let wb = bevvlm::kernels::bf16::Bf16Matrix::from_f32(
+            &wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            n,
+            k,
+        );
         let mut tb = vec![Vec::new(); backends.len()];
         let mut tc = Vec::new();
+        let (mut t_band, mut t_row) = (Vec::new(), Vec::new());
         for _ in 0..reps {
+            amx::set_enabled(false).unwrap();
+            let t = Instant::now();
+            std::hint::black_box(wb.forward(&x, m, None));
+            t_band.push(t.elapsed().as_secs_f64());
+            if amx::available() {
+                amx::set_enabled(true).unwrap();
+                let t = Instant::now();
+                std::hint::black_box(wb.forward(&x, m, None));
+                t_row.push(t.elapsed().as_secs_f64());
+                amx::set_enabled(false).unwrap();
+            }
             for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
                 let t = Instant::now();
                 std::hint::black_box(amx::matmul_on(*be, &x, m, &packed, None));
@@ -94,6 +113,30 @@ fn main() {
                 a * 1e3,
                 flop / a / 1e9,
                 c / a,
+                err / scale
+            );
+        }
+        let band = median(t_band);
+        line += &format!(
+            "\n{:>20}bf16 weights: widened bands + gemm {:>7.2} ms ({:>4.0} GFLOP/s)",
+            "",
+            band * 1e3,
+            flop / band / 1e9
+        );
+        if !t_row.is_empty() {
+            amx::set_enabled(true).unwrap();
+            let got = wb.forward(&x, m, None);
+            amx::set_enabled(false).unwrap();
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            let row = median(t_row);
+            line += &format!(
+                "  bf16 strips packed per task {:>7.2} ms ({:>4.0} GFLOP/s, {:.2}x, err {:.1e})",
+                row * 1e3,
+                flop / row / 1e9,
+                band / row,
                 err / scale
             );
         }

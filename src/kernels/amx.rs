@@ -122,8 +122,6 @@ fn bf16(v: f32) -> u16 {
 pub struct PackedBf16 {
     n: usize,
     k: usize,
-    np: usize,
-    kp: usize,
     /// Tile `(nb, kc)` (16 columns, 32 `k`) at `(nb * kp / 32 + kc) * 512`: row `p` holds,
     /// per column `c`, `w[16 nb + c][32 kc + 2 p]` and `w[..][32 kc + 2 p + 1]`.
     data: Vec<u16>,
@@ -150,7 +148,7 @@ impl PackedBf16 {
                     }
                 }
             });
-        PackedBf16 { n, k, np, kp, data }
+        PackedBf16 { n, k, data }
     }
 
     pub fn dims(&self) -> (usize, usize) {
@@ -263,6 +261,79 @@ pub fn matmul_on(
     w: &PackedBf16,
     bias: Option<&[f32]>,
 ) -> Option<Vec<f32>> {
+    run(be, x, m, Weights::Packed(w), bias)
+}
+
+/// `x [m, k] @ w^T (+ bias)` for a row-major bf16 `w [n, k]` as stored (a bf16 checkpoint's
+/// matrix, memory-mapped: `--weights bf16`), on the best [`backend`], with no packed copy of
+/// the weight kept: each task packs the 32 columns it is computing into a 64 x `k` byte buffer
+/// and multiplies all its rows with them. `None` when there is no backend.
+pub fn matmul_rows(
+    x: &[f32],
+    m: usize,
+    w: &[half::bf16],
+    n: usize,
+    k: usize,
+    bias: Option<&[f32]>,
+) -> Option<Vec<f32>> {
+    matmul_rows_on(backend()?, x, m, w, n, k, bias)
+}
+
+/// [`matmul_rows`] on a given backend; `None` when this CPU cannot run it.
+pub fn matmul_rows_on(
+    be: Backend,
+    x: &[f32],
+    m: usize,
+    w: &[half::bf16],
+    n: usize,
+    k: usize,
+    bias: Option<&[f32]>,
+) -> Option<Vec<f32>> {
+    assert_eq!(w.len(), n * k, "weight of {n} x {k}");
+    // SAFETY: `bf16` is a transparent `u16`: same size and alignment, every bit pattern valid.
+    let bits = unsafe { std::slice::from_raw_parts(w.as_ptr().cast::<u16>(), w.len()) };
+    run(be, x, m, Weights::Rows { bits, n, k }, bias)
+}
+
+/// Where a matmul's weight comes from.
+#[derive(Clone, Copy)]
+enum Weights<'a> {
+    /// Packed once ([`PackedBf16`]).
+    Packed(&'a PackedBf16),
+    /// Row-major bf16 bits, packed per 32-column strip as it is used.
+    Rows { bits: &'a [u16], n: usize, k: usize },
+}
+
+impl Weights<'_> {
+    fn dims(&self) -> (usize, usize) {
+        match *self {
+            Weights::Packed(p) => (p.n, p.k),
+            Weights::Rows { n, k, .. } => (n, k),
+        }
+    }
+}
+
+/// Packs columns `c0..c0 + 32` of a row-major `[n, k]` bf16 weight into `strip` (two
+/// 16-column panels of `kp / 2` rows of 32 values: [`PackedBf16`]'s layout), zeros past `n`
+/// and `k`.
+fn pack_strip(bits: &[u16], n: usize, k: usize, kp: usize, c0: usize, strip: &mut [u16]) {
+    strip.fill(0);
+    for c in 0..32.min(n.saturating_sub(c0)) {
+        let row = &bits[(c0 + c) * k..(c0 + c + 1) * k];
+        let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
+        let col = (c % 16) * 2;
+        for (q, pair) in row.chunks(2).enumerate() {
+            panel[q * 32 + col] = pair[0];
+            if let Some(&v) = pair.get(1) {
+                panel[q * 32 + col + 1] = v;
+            }
+        }
+    }
+}
+
+/// The shared driver: activations to bf16 (rows padded to 32, `k` to 32), then tasks of
+/// rows x columns computed as 32 x 32 blocks on `be`.
+fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -> Option<Vec<f32>> {
     #[cfg(target_arch = "x86_64")]
     {
         if !be.available() {
@@ -273,7 +344,8 @@ pub fn matmul_on(
                 Backend::Amx => block32,
                 Backend::Avx512Bf16 => super::dpbf16::block32,
             };
-        let (n, k, np, kp) = (w.n, w.k, w.np, w.kp);
+        let (n, k) = w.dims();
+        let (np, kp) = (n.div_ceil(32) * 32, k.div_ceil(32) * 32);
         assert_eq!(x.len(), m * k);
         let mp = m.div_ceil(32) * 32;
         let kcs = kp / 32;
@@ -293,33 +365,50 @@ pub fn matmul_on(
                     row.fill(0);
                 }
             });
-            // Tasks of up to MC rows x NC columns, so a task's A rows and B columns stay in
+            // Tasks of up to 256 rows x 256 columns, so a task's A rows and B columns stay in
             // L2 while its 32 x 32 blocks are computed.
-            const MC: usize = 256;
-            const NC: usize = 256;
-            let (mgs, ncs) = (mp.div_ceil(MC), np.div_ceil(NC));
+            // A row-major weight is packed per task, so its tasks take every row (one packing
+            // per strip) and fewer columns (enough tasks for the threads).
+            let (mc, nc_cols) = match w {
+                Weights::Packed(_) => (256, 256),
+                Weights::Rows { .. } => (mp, 64),
+            };
+            let (mgs, ncs) = (mp.div_ceil(mc), np.div_ceil(nc_cols));
             let optr = SendPtr(out.as_mut_ptr());
             let a = &*a;
             (0..mgs * ncs).into_par_iter().for_each(|t| {
                 let (mg, nc) = (t / ncs, t % ncs);
                 let op = &optr;
                 let mut scratch = [0f32; 32 * 32];
+                let mut strip = match w {
+                    Weights::Packed(_) => Vec::new(),
+                    Weights::Rows { .. } => vec![0u16; 32 * kp],
+                };
                 // SAFETY: the backend is available (checked above); for AMX the config is
-                // loaded on this thread before any tile instruction. `a` has `mp` rows of `kp`, the packed
-                // weight `np / 16` column tiles of `kcs` tiles each; a whole 32 x 32 block
-                // is stored straight into `out` (`m` rows of `n`) only when it lies inside
-                // it, otherwise into `scratch` and copied. Tasks write disjoint blocks.
+                // loaded on this thread before any tile instruction. `a` has `mp` rows of
+                // `kp`, the packed weight `np / 16` column tiles of `kcs` tiles each (a strip
+                // two of them); a whole 32 x 32 block is stored straight into `out` (`m` rows
+                // of `n`) only when it lies inside it, otherwise into `scratch` and copied.
+                // Tasks write disjoint blocks.
                 unsafe {
                     if be == Backend::Amx {
                         std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
                     }
-                    for mb in (mg * MC / 32)..((mg + 1) * MC / 32).min(mp / 32) {
-                        let arow = a.as_ptr().add(mb * 32 * kp);
-                        let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
-                        for nb2 in (nc * NC / 32)..((nc + 1) * NC / 32).min(np / 32) {
-                            let b0 = w.data.as_ptr().add((2 * nb2) * kcs * 512);
-                            let b1 = w.data.as_ptr().add((2 * nb2 + 1) * kcs * 512);
-                            let (c0, cv) = (nb2 * 32, 32.min(n.saturating_sub(nb2 * 32)));
+                    for nb2 in (nc * nc_cols / 32)..((nc + 1) * nc_cols / 32).min(np / 32) {
+                        let (c0, cv) = (nb2 * 32, 32.min(n.saturating_sub(nb2 * 32)));
+                        let (b0, b1) = match w {
+                            Weights::Packed(p) => (
+                                p.data.as_ptr().add((2 * nb2) * kcs * 512),
+                                p.data.as_ptr().add((2 * nb2 + 1) * kcs * 512),
+                            ),
+                            Weights::Rows { bits, n, k } => {
+                                pack_strip(bits, n, k, kp, c0, &mut strip);
+                                (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
+                            }
+                        };
+                        for mb in (mg * mc / 32)..((mg + 1) * mc / 32).min(mp / 32) {
+                            let arow = a.as_ptr().add(mb * 32 * kp);
+                            let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
                             if rv == 32 && cv == 32 {
                                 let dst = op.0.add(r0 * n + c0);
                                 block(arow, kp * 2, b0, b1, kp, dst, n * 4);
@@ -416,6 +505,10 @@ mod tests {
             let b: Vec<f32> = (0..n).map(|_| rnd()).collect();
             let p = PackedBf16::pack(&w, n, k);
             let got = matmul_on(be, &x, m, &p, Some(&b)).unwrap();
+            // The same weight row-major in bf16, packed per strip as it is used.
+            let wb: Vec<half::bf16> = w.iter().map(|&v| half::bf16::from_f32(v)).collect();
+            let rows = matmul_rows_on(be, &x, m, &wb, n, k, Some(&b)).unwrap();
+            assert_eq!(got, rows, "{}: {m}x{n}x{k}: packed vs row-major", be.name());
             let want = reference(&x, &w, m, n, k);
             let max = got
                 .iter()

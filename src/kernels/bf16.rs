@@ -12,7 +12,9 @@
 //!   order whatever the batch, so a sequence's logits do not depend on its neighbours;
 //! - many-row products (prefill, the vision tower) widen a band of weight rows into one reused
 //!   ~4 MiB f32 buffer and multiply it with `gemm`: exactly the f32 gemm of the bf16-rounded
-//!   weights, with the full f32 weight never resident.
+//!   weights, with the full f32 weight never resident; or, with the bf16 many-row path on
+//!   ([`super::amx::enabled`], AMX or AVX512-BF16), bf16 products of the stored values, 32
+//!   columns packed at a time, the activations rounded to bf16 ([`super::amx::matmul_rows`]).
 //!
 //! A bf16 checkpoint's matrices need not be copied at all: [`Bf16Matrix::mapped`] computes
 //! from the memory-mapped safetensors bytes themselves (row-major `[out, in]` bf16 is exactly
@@ -234,6 +236,19 @@ impl HostMatrix for Bf16Matrix {
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
+    }
+    /// With the bf16 many-row path on (`--cpu-matmul auto` / `bf16`: AMX or AVX512-BF16),
+    /// bf16 products of the stored (mapped) values, each task packing the 32 columns it
+    /// computes, the activations rounded to bf16; otherwise widened bands and f32 gemm.
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        if super::amx::enabled()
+            && let Some(y) = super::amx::matmul_rows(x, rows, self.data(), self.n, self.k, bias)
+        {
+            return y;
+        }
+        super::q8::banded_matmul(self.dims(), x, rows, bias, |j, out| {
+            self.dequantize_rows(j, out)
+        })
     }
 }
 

@@ -364,7 +364,7 @@ pub trait HostMatrix: Sync {
 /// rows written as f32 by `rows_f32(j0, out)` (in parallel, 16 rows per task) into one reused
 /// buffer of ~4 MiB, each band multiplied by `gemm` (multi-threaded) into its columns of the
 /// output.
-fn banded_matmul(
+pub(super) fn banded_matmul(
     (n, k): (usize, usize),
     x: &[f32],
     rows: usize,
