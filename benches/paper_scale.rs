@@ -5,6 +5,11 @@
 //! generated tokens) in alternating rounds.
 //!
 //!     cargo bench --bench paper_scale -- DIR [--weights int8,bf16] [--plans 2] [--plan-out F]
+//!         [--cpu-matmul auto|f32|bf16]
+//!
+//! `--cpu-matmul` is the server's: `auto` (the default, as `serve`) runs vision and prefill
+//! linears in bf16 where the CPU has AMX or AVX512-BF16 (the name gets `+amx-bf16` /
+//! `+avx512-bf16`), `f32` never.
 //!
 //! Each format runs in a child process of its own, so that load time (process start to ready)
 //! and peak RSS are that format's alone. A child plans `--plans` times the same frame (the
@@ -51,7 +56,25 @@ fn format_of(name: &str) -> WeightFormat {
 }
 
 /// Loads `dir` in `weights`, plans one fixed frame `plans` times, prints the JSON line.
-fn child(dir: &Path, weights: &str, plans: usize, plan_out: Option<&Path>) -> anyhow::Result<()> {
+fn child(
+    dir: &Path,
+    weights: &str,
+    plans: usize,
+    plan_out: Option<&Path>,
+    cpu_matmul: &str,
+) -> anyhow::Result<()> {
+    let amx = bevvlm::kernels::amx::backend();
+    let bf16 = match cpu_matmul {
+        "auto" => amx.is_some(),
+        "f32" => false,
+        "bf16" => true,
+        other => anyhow::bail!("--cpu-matmul {other}: auto, f32 or bf16"),
+    };
+    bevvlm::kernels::amx::set_enabled(bf16).map_err(anyhow::Error::msg)?;
+    let suffix = match amx.filter(|_| bf16) {
+        Some(b) => format!("+{}", b.name()),
+        None => String::new(),
+    };
     let t0 = Instant::now();
     let vlm = VlmPlanner::load_with(
         dir,
@@ -104,7 +127,7 @@ fn child(dir: &Path, weights: &str, plans: usize, plan_out: Option<&Path>) -> an
     println!(
         "{}",
         serde_json::json!({
-            "impl": format!("candle-{weights}"),
+            "impl": format!("candle-{weights}{suffix}"),
             "threads": rayon::current_num_threads(),
             "load_s": load_s,
             "vision_s": med(&|r| t(r).vision_ms / 1e3),
@@ -135,6 +158,7 @@ fn main() -> anyhow::Result<()> {
     let mut plans = 2usize;
     let mut plan_out: Option<PathBuf> = None;
     let mut child_format: Option<String> = None;
+    let mut cpu_matmul = "auto".to_string();
     while let Some(a) = args.next() {
         match a.as_str() {
             "--weights" => {
@@ -148,6 +172,7 @@ fn main() -> anyhow::Result<()> {
             "--plans" => plans = args.next().expect("--plans N").parse()?,
             "--plan-out" => plan_out = Some(args.next().expect("--plan-out FILE").into()),
             "--child" => child_format = Some(args.next().expect("--child FORMAT")),
+            "--cpu-matmul" => cpu_matmul = args.next().expect("--cpu-matmul auto|f32|bf16"),
             _ if dir.is_none() && !a.starts_with('-') => dir = Some(PathBuf::from(a)),
             _ => {}
         }
@@ -158,7 +183,7 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     };
     if let Some(w) = child_format {
-        return child(&dir, &w, plans, plan_out.as_deref());
+        return child(&dir, &w, plans, plan_out.as_deref(), &cpu_matmul);
     }
     println!(
         "{}",
@@ -168,7 +193,8 @@ fn main() -> anyhow::Result<()> {
     for (i, w) in formats.iter().enumerate() {
         let mut cmd = std::process::Command::new(std::env::current_exe()?);
         cmd.arg(&dir)
-            .args(["--child", w, "--plans", &plans.to_string()]);
+            .args(["--child", w, "--plans", &plans.to_string()])
+            .args(["--cpu-matmul", &cpu_matmul]);
         if let (0, Some(p)) = (i, &plan_out) {
             cmd.arg("--plan-out").arg(p);
         }

@@ -2,13 +2,17 @@
 //! `tools/qwen/bench_torch.py make DIR` (run both sides with `tools/qwen/bench.sh`).
 //!
 //!     cargo bench --bench qwen_speed -- DIR [--dtype f32|bf16] [--repeats N]
+//!         [--weights dense|bf16|int8|int4] [--cpu-matmul f32|bf16]
 //!
 //! Prints one JSON line: median vision (preprocessing + tower), prefill, decode (per token),
-//! end-to-end seconds, and the peak RSS.
+//! end-to-end seconds, and the peak RSS. `--cpu-matmul bf16` runs the many-row linears (vision,
+//! prefill) on the bf16 path (AMX or AVX512-BF16, as `serve --cpu-matmul auto` where the CPU
+//! has one); the default here is f32, the path proven against `transformers`.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
+use bevvlm::model::WeightFormat;
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, parse_dtype};
 use candle_core::Device;
 
@@ -42,8 +46,21 @@ fn main() {
     let mut dir: Option<PathBuf> = None;
     let mut dtype = "f32".to_string();
     let mut repeats = 3usize;
+    let mut weights = WeightFormat::Dense;
+    let mut bf16_matmul = false;
     while let Some(a) = args.next() {
         match a.as_str() {
+            "--weights" => {
+                let v = args.next().expect("--weights VALUE");
+                weights = clap::ValueEnum::from_str(&v, true).expect("dense, bf16, int8 or int4");
+            }
+            "--cpu-matmul" => {
+                bf16_matmul = match args.next().expect("--cpu-matmul VALUE").as_str() {
+                    "bf16" => true,
+                    "f32" => false,
+                    v => panic!("--cpu-matmul {v}: f32 or bf16"),
+                }
+            }
             "--dtype" => dtype = args.next().expect("--dtype VALUE"),
             "--repeats" => repeats = args.next().expect("--repeats N").parse().expect("a number"),
             _ if dir.is_none() && !a.starts_with('-') => dir = Some(PathBuf::from(a)),
@@ -55,8 +72,10 @@ fn main() {
         eprintln!("(make DIR with: .venv/bin/python tools/qwen/bench_torch.py make DIR); skipping");
         return;
     };
+    bevvlm::kernels::amx::set_enabled(bf16_matmul).expect("--cpu-matmul bf16 on this CPU");
     let t = Instant::now();
-    let model = Qwen25VL::load(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu).expect("load");
+    let model = Qwen25VL::load_with(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu, weights)
+        .expect("load");
     let load_s = t.elapsed().as_secs_f64();
     let image = image::open(dir.join("bench.png"))
         .expect("bench.png")
@@ -87,7 +106,16 @@ fn main() {
     });
     let decode = median(dec);
     let v = serde_json::json!({
-        "impl": format!("candle-{dtype}"),
+        "impl": format!(
+            "candle-{dtype}{}{}",
+            match weights {
+                WeightFormat::Dense => "",
+                WeightFormat::Bf16 => "-w-bf16",
+                WeightFormat::Int8 => "-w-int8",
+                WeightFormat::Int4 => "-w-int4",
+            },
+            if bf16_matmul { "+bf16mm" } else { "" }
+        ),
         "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "prompt_tokens": g.prompt_token_ids.len(),
         "new_tokens": g.token_ids.len(),

@@ -7,7 +7,9 @@
 # DIR (default target/qwen_bench) is created on the first run. The implementations run in
 # alternating rounds (ROUNDS, default 2) so that load from other processes hits both alike;
 # the table shows the best (minimum) time per stage over all runs, and the ratio candle/PyTorch
-# f32 (< 1: candle faster).
+# f32 (< 1: candle faster). On CPUs with AMX or AVX512-BF16 candle also runs with its bf16
+# many-row path (+bf16mm), on f32 weights and on the checkpoint's bf16 values (-w-bf16);
+# BENCH_BF16MM=0 skips those.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DIR=${1:-target/qwen_bench}
@@ -23,6 +25,12 @@ cargo bench --bench qwen_speed --no-run >&2
 for r in $(seq "$ROUNDS"); do
   echo "round $r/$ROUNDS" >&2
   cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+  # The bf16 many-row path (AMX or AVX512-BF16; `serve --cpu-matmul auto` where the CPU has
+  # one): dense f32 weights, and the checkpoint's bf16 values in place (--weights bf16).
+  if [ "${BENCH_BF16MM:-1}" = 1 ] && grep -qE 'amx_bf16|avx512_bf16' /proc/cpuinfo; then
+    cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+    cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights bf16 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+  fi
   "$PY" tools/qwen/bench_torch.py run "$DIR" --dtype f32 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
   "$PY" tools/qwen/bench_torch.py run "$DIR" --dtype bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
   if [ "${BENCH_CANDLE_BF16:-0}" = 1 ]; then
@@ -42,7 +50,8 @@ for r in runs:
         v = r.get("min", {}).get(k, r[k]) if k != "peak_rss_mb" else r[k]
         b[k] = min(b.get(k, v), v, r[k])
 base = best.get("pytorch-f32")
-order = [i for i in ["candle-f32", "candle-bf16", "pytorch-f32", "pytorch-bf16"] if i in best]
+order = [i for i in ["candle-f32", "candle-f32+bf16mm", "candle-f32-w-bf16+bf16mm", "candle-bf16",
+                    "pytorch-f32", "pytorch-bf16"] if i in best]
 cols = [("vision_s", "vision (s)"), ("prefill_s", "prefill (s)"),
         ("decode_per_token_s", "decode/token (ms)"), ("e2e_s", "end-to-end (s)"), ("peak_rss_mb", "peak RSS (MB)")]
 print(f"prompt tokens: {runs[0]['prompt_tokens']}, new tokens: {runs[0]['new_tokens']}, "

@@ -10,7 +10,8 @@
 # DIR (default target/paper_3b) is written on the first run (ARCH=3b|7b, ~5 min and 7.5 /
 # 16 GB for 3b / 7b). WEIGHTS (default int8,bf16) picks the candle formats, TORCH (default
 # bf16; e.g. "bf16 f32") the PyTorch dtypes, PLANS (default 2) the plans per candle process
-# (the first is reported as cold, the rest give the median). The table shows, per
+# (the first is reported as cold, the rest give the median), CPU_MATMUL (default auto, as
+# `serve`; f32 or bf16) vision and prefill's matmuls. The table shows, per
 # implementation, the median over rounds and its ratio to PyTorch bf16.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -31,7 +32,8 @@ BIN=$(cargo bench --bench paper_scale --no-run --message-format=json 2>/dev/null
   "$PY" -c 'import json,sys; print([j["executable"] for j in map(json.loads, sys.stdin) if j.get("executable") and "paper_scale" in j["executable"]][0])')
 for r in $(seq "$ROUNDS"); do
   echo "round $r/$ROUNDS: candle $WEIGHTS" >&2
-  "$BIN" "$DIR" --weights "$WEIGHTS" --plans "$PLANS" --plan-out "$OUT/plan.json" | grep '^{"impl' >>"$OUT/runs.jsonl"
+  "$BIN" "$DIR" --weights "$WEIGHTS" --plans "$PLANS" --plan-out "$OUT/plan.json" \
+    --cpu-matmul "${CPU_MATMUL:-auto}" | grep '^{"impl' >>"$OUT/runs.jsonl"
   for d in $TORCH; do
     echo "round $r/$ROUNDS: pytorch $d" >&2
     "$PY" tools/qwen/paper_scale.py run "$DIR" --plan "$OUT/plan.json" --dtype "$d" 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
