@@ -295,6 +295,19 @@ pub fn matmul_rows_on(
     run(be, x, m, Weights::Rows { bits, n, k }, bias)
 }
 
+/// `x [m, k] @ w^T (+ bias)` for a weight in another host format (`--weights int8` /
+/// `int4`), on the best [`backend`]: each task dequantizes the 32 rows of the strip it computes
+/// to f32 and packs them rounded to bf16 (so the weights meet bf16 rounding on top of their
+/// own). `None` when there is no backend.
+pub fn matmul_host(
+    x: &[f32],
+    m: usize,
+    w: &dyn super::q8::HostMatrix,
+    bias: Option<&[f32]>,
+) -> Option<Vec<f32>> {
+    run(backend()?, x, m, Weights::Host(w), bias)
+}
+
 /// Where a matmul's weight comes from.
 #[derive(Clone, Copy)]
 enum Weights<'a> {
@@ -302,6 +315,8 @@ enum Weights<'a> {
     Packed(&'a PackedBf16),
     /// Row-major bf16 bits, packed per 32-column strip as it is used.
     Rows { bits: &'a [u16], n: usize, k: usize },
+    /// A host format, dequantized per 32-column strip as it is used.
+    Host(&'a dyn super::q8::HostMatrix),
 }
 
 impl Weights<'_> {
@@ -309,6 +324,30 @@ impl Weights<'_> {
         match *self {
             Weights::Packed(p) => (p.n, p.k),
             Weights::Rows { n, k, .. } => (n, k),
+            Weights::Host(h) => h.dims(),
+        }
+    }
+}
+
+/// [`pack_strip`] for a host-format weight: its rows `c0..c0 + 32` dequantized into `wf`
+/// (32 x `k` f32) and rounded to bf16.
+fn pack_host_strip(
+    h: &dyn super::q8::HostMatrix,
+    kp: usize,
+    c0: usize,
+    wf: &mut [f32],
+    strip: &mut [u16],
+) {
+    let (n, k) = h.dims();
+    let cv = 32.min(n.saturating_sub(c0));
+    strip.fill(0);
+    h.dequantize_rows(c0, &mut wf[..cv * k]);
+    for c in 0..cv {
+        let row = &wf[c * k..(c + 1) * k];
+        let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
+        let col = (c % 16) * 2;
+        for (t, &v) in row.iter().enumerate() {
+            panel[(t / 2) * 32 + col + t % 2] = bf16(v);
         }
     }
 }
@@ -371,7 +410,7 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
             // per strip) and fewer columns (enough tasks for the threads).
             let (mc, nc_cols) = match w {
                 Weights::Packed(_) => (256, 256),
-                Weights::Rows { .. } => (mp, 64),
+                Weights::Rows { .. } | Weights::Host(_) => (mp, 64),
             };
             let (mgs, ncs) = (mp.div_ceil(mc), np.div_ceil(nc_cols));
             let optr = SendPtr(out.as_mut_ptr());
@@ -382,7 +421,11 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                 let mut scratch = [0f32; 32 * 32];
                 let mut strip = match w {
                     Weights::Packed(_) => Vec::new(),
-                    Weights::Rows { .. } => vec![0u16; 32 * kp],
+                    Weights::Rows { .. } | Weights::Host(_) => vec![0u16; 32 * kp],
+                };
+                let mut wf = match w {
+                    Weights::Host(_) => vec![0f32; 32 * k],
+                    _ => Vec::new(),
                 };
                 // SAFETY: the backend is available (checked above); for AMX the config is
                 // loaded on this thread before any tile instruction. `a` has `mp` rows of
@@ -403,6 +446,10 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                             ),
                             Weights::Rows { bits, n, k } => {
                                 pack_strip(bits, n, k, kp, c0, &mut strip);
+                                (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
+                            }
+                            Weights::Host(h) => {
+                                pack_host_strip(h, kp, c0, &mut wf, &mut strip);
                                 (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
                             }
                         };
@@ -509,6 +556,13 @@ mod tests {
             let wb: Vec<half::bf16> = w.iter().map(|&v| half::bf16::from_f32(v)).collect();
             let rows = matmul_rows_on(be, &x, m, &wb, n, k, Some(&b)).unwrap();
             assert_eq!(got, rows, "{}: {m}x{n}x{k}: packed vs row-major", be.name());
+            // An int8 weight: the same as packing its dequantized values.
+            let q = crate::kernels::q8::Q8Matrix::quantize(&w, n, k);
+            let mut deq = vec![0f32; n * k];
+            q.dequantize_rows(0, &mut deq);
+            let want_q = matmul_on(be, &x, m, &PackedBf16::pack(&deq, n, k), Some(&b)).unwrap();
+            let got_q = run(be, &x, m, Weights::Host(&q), Some(&b)).unwrap();
+            assert_eq!(got_q, want_q, "{}: {m}x{n}x{k}: int8 strips", be.name());
             let want = reference(&x, &w, m, n, k);
             let max = got
                 .iter()

@@ -328,6 +328,26 @@ impl HostMatrix for Q8Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        many_rows_host(self, x, rows, bias)
+    }
+}
+
+/// The many-row product of a quantized host matrix: on the bf16 path (`--cpu-matmul auto` /
+/// `bf16` where the CPU has AMX or AVX512-BF16) its strips are dequantized, rounded to bf16
+/// and multiplied there ([`super::amx::matmul_host`]); otherwise [`banded_matmul`] in f32.
+pub(super) fn many_rows_host(
+    w: &dyn HostMatrix,
+    x: &[f32],
+    rows: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    if super::amx::enabled()
+        && let Some(y) = super::amx::matmul_host(x, rows, w, bias)
+    {
+        return y;
+    }
+    banded_matmul(w.dims(), x, rows, bias, |j, out| w.dequantize_rows(j, out))
 }
 
 /// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
