@@ -63,15 +63,13 @@ fn child(
     plan_out: Option<&Path>,
     cpu_matmul: &str,
 ) -> anyhow::Result<()> {
-    let amx = bevvlm::kernels::amx::backend();
-    let bf16 = match cpu_matmul {
-        "auto" => amx.is_some(),
-        "f32" => false,
-        "bf16" => true,
+    let want = match cpu_matmul {
+        "auto" => None,
+        "f32" => Some(false),
+        "bf16" => Some(true),
         other => anyhow::bail!("--cpu-matmul {other}: auto, f32 or bf16"),
     };
-    bevvlm::kernels::amx::set_enabled(bf16).map_err(anyhow::Error::msg)?;
-    let suffix = match amx.filter(|_| bf16) {
+    let suffix = match bevvlm::kernels::amx::configure(want).map_err(anyhow::Error::msg)? {
         Some(b) => format!("+{}", b.name()),
         None => String::new(),
     };

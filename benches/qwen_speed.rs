@@ -72,7 +72,7 @@ fn main() {
         eprintln!("(make DIR with: .venv/bin/python tools/qwen/bench_torch.py make DIR); skipping");
         return;
     };
-    bevvlm::kernels::amx::set_enabled(bf16_matmul).expect("--cpu-matmul bf16 on this CPU");
+    bevvlm::kernels::amx::configure(Some(bf16_matmul)).expect("--cpu-matmul bf16 on this CPU");
     let t = Instant::now();
     let model = Qwen25VL::load_with(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu, weights)
         .expect("load");

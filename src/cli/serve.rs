@@ -188,15 +188,13 @@ impl PlannerArgs {
                 let dtype = crate::runtime::parse_dtype(&self.dtype)?;
                 let device = crate::runtime::parse_device(&self.device)?;
                 crate::runtime::check_cli_dtype(dtype, &device)?;
-                let bf16 = match self.cpu_matmul {
-                    CpuMatmul::Auto => crate::kernels::amx::available(),
-                    CpuMatmul::F32 => false,
-                    CpuMatmul::Bf16 => true,
-                };
-                crate::kernels::amx::set_enabled(bf16)
-                    .map_err(anyhow::Error::msg)
-                    .context("--cpu-matmul bf16")?;
-                let backend = crate::kernels::amx::backend().filter(|_| bf16);
+                let backend = crate::kernels::amx::configure(match self.cpu_matmul {
+                    CpuMatmul::Auto => None,
+                    CpuMatmul::F32 => Some(false),
+                    CpuMatmul::Bf16 => Some(true),
+                })
+                .map_err(anyhow::Error::msg)
+                .context("--cpu-matmul bf16")?;
                 tracing::info!(
                     cpu_matmul = backend.map_or("f32", |b| b.name()),
                     "vision and prefill matmuls"

@@ -104,6 +104,15 @@ pub fn set_enabled(on: bool) -> Result<(), String> {
     Ok(())
 }
 
+/// Sets the path as `--cpu-matmul` asks: `None` (auto) turns it on where this CPU has a
+/// backend, `Some(on)` forces it (`Err` for `Some(true)` on a CPU with none). Returns the
+/// backend the many-row linears now use (`None`: f32).
+pub fn configure(want: Option<bool>) -> Result<Option<Backend>, String> {
+    let on = want.unwrap_or_else(available);
+    set_enabled(on)?;
+    Ok(backend().filter(|_| on))
+}
+
 /// Whether many-row linears use the bf16 path now.
 pub fn enabled() -> bool {
     ENABLED.load(Ordering::Relaxed)
@@ -264,22 +273,26 @@ pub fn matmul_on(
     run(be, x, m, Weights::Packed(w), bias)
 }
 
-/// `x [m, k] @ w^T (+ bias)` for a row-major bf16 `w [n, k]` as stored (a bf16 checkpoint's
-/// matrix, memory-mapped: `--weights bf16`), on the best [`backend`], with no packed copy of
-/// the weight kept: each task packs the 32 columns it is computing into a 64 x `k` byte buffer
-/// and multiplies all its rows with them. `None` when there is no backend.
-pub fn matmul_rows(
+/// `x [m, k] @ w^T (+ bias)` for an `[n, k]` weight held in another format that writes its
+/// rows as f32 (`rows_f32(j0, out)`: rows `j0..j0 + out.len() / k`, as
+/// [`super::q8::HostMatrix::dequantize_rows`]: `--weights int8` / `int4`), on the best
+/// [`backend`], with no packed copy of the weight kept: each task writes the 32 rows of the
+/// strip it computes, packs them rounded to bf16 (so the weights meet bf16 rounding on top of
+/// their own) and multiplies all its rows with them. `None` when there is no backend.
+pub fn matmul_rows_f32(
     x: &[f32],
     m: usize,
-    w: &[half::bf16],
-    n: usize,
-    k: usize,
+    (n, k): (usize, usize),
+    rows_f32: &(dyn Fn(usize, &mut [f32]) + Sync),
     bias: Option<&[f32]>,
 ) -> Option<Vec<f32>> {
-    matmul_rows_on(backend()?, x, m, w, n, k, bias)
+    run(backend()?, x, m, Weights::Rows { n, k, rows_f32 }, bias)
 }
 
-/// [`matmul_rows`] on a given backend; `None` when this CPU cannot run it.
+/// `x [m, k] @ w^T (+ bias)` for a row-major bf16 `w [n, k]` as stored (a bf16 checkpoint's
+/// matrix, memory-mapped: `--weights bf16`) on `be`, with no packed copy of the weight kept:
+/// as [`matmul_rows_f32`], but its strips are packed from the stored bits themselves. `None`
+/// when this CPU cannot run `be`.
 pub fn matmul_rows_on(
     be: Backend,
     x: &[f32],
@@ -292,20 +305,7 @@ pub fn matmul_rows_on(
     assert_eq!(w.len(), n * k, "weight of {n} x {k}");
     // SAFETY: `bf16` is a transparent `u16`: same size and alignment, every bit pattern valid.
     let bits = unsafe { std::slice::from_raw_parts(w.as_ptr().cast::<u16>(), w.len()) };
-    run(be, x, m, Weights::Rows { bits, n, k }, bias)
-}
-
-/// `x [m, k] @ w^T (+ bias)` for a weight in another host format (`--weights int8` /
-/// `int4`), on the best [`backend`]: each task dequantizes the 32 rows of the strip it computes
-/// to f32 and packs them rounded to bf16 (so the weights meet bf16 rounding on top of their
-/// own). `None` when there is no backend.
-pub fn matmul_host(
-    x: &[f32],
-    m: usize,
-    w: &dyn super::q8::HostMatrix,
-    bias: Option<&[f32]>,
-) -> Option<Vec<f32>> {
-    run(backend()?, x, m, Weights::Host(w), bias)
+    run(be, x, m, Weights::Bits { bits, n, k }, bias)
 }
 
 /// Where a matmul's weight comes from.
@@ -313,59 +313,56 @@ pub fn matmul_host(
 enum Weights<'a> {
     /// Packed once ([`PackedBf16`]).
     Packed(&'a PackedBf16),
-    /// Row-major bf16 bits, packed per 32-column strip as it is used.
-    Rows { bits: &'a [u16], n: usize, k: usize },
-    /// A host format, dequantized per 32-column strip as it is used.
-    Host(&'a dyn super::q8::HostMatrix),
+    /// Row-major `[n, k]` bf16 bits, packed per 32-column strip as it is used.
+    Bits { bits: &'a [u16], n: usize, k: usize },
+    /// `[n, k]` rows written as f32 on demand, rounded to bf16 and packed per 32-column strip
+    /// as it is used.
+    Rows {
+        n: usize,
+        k: usize,
+        rows_f32: &'a (dyn Fn(usize, &mut [f32]) + Sync),
+    },
 }
 
 impl Weights<'_> {
     fn dims(&self) -> (usize, usize) {
         match *self {
             Weights::Packed(p) => (p.n, p.k),
-            Weights::Rows { n, k, .. } => (n, k),
-            Weights::Host(h) => h.dims(),
+            Weights::Bits { n, k, .. } | Weights::Rows { n, k, .. } => (n, k),
         }
     }
 }
 
-/// [`pack_strip`] for a host-format weight: its rows `c0..c0 + 32` dequantized into `wf`
-/// (32 x `k` f32) and rounded to bf16.
-fn pack_host_strip(
-    h: &dyn super::q8::HostMatrix,
-    kp: usize,
-    c0: usize,
-    wf: &mut [f32],
-    strip: &mut [u16],
-) {
-    let (n, k) = h.dims();
+/// Packs rows `c0..c0 + 32` of a [`Weights::Bits`] / [`Weights::Rows`] weight into `strip`
+/// (two 16-column panels of `kp / 2` rows of 32 values: [`PackedBf16`]'s layout), zeros past
+/// `n` and `k`; `wf` (32 x `k` f32) holds the rows of a `Rows` weight on the way.
+fn pack_strip(w: Weights<'_>, kp: usize, c0: usize, wf: &mut [f32], strip: &mut [u16]) {
+    let (n, k) = w.dims();
     let cv = 32.min(n.saturating_sub(c0));
     strip.fill(0);
-    h.dequantize_rows(c0, &mut wf[..cv * k]);
-    for c in 0..cv {
-        let row = &wf[c * k..(c + 1) * k];
-        let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
-        let col = (c % 16) * 2;
-        for (t, &v) in row.iter().enumerate() {
-            panel[(t / 2) * 32 + col + t % 2] = bf16(v);
-        }
+    if let Weights::Rows { rows_f32, .. } = w {
+        rows_f32(c0, &mut wf[..cv * k]);
     }
-}
-
-/// Packs columns `c0..c0 + 32` of a row-major `[n, k]` bf16 weight into `strip` (two
-/// 16-column panels of `kp / 2` rows of 32 values: [`PackedBf16`]'s layout), zeros past `n`
-/// and `k`.
-fn pack_strip(bits: &[u16], n: usize, k: usize, kp: usize, c0: usize, strip: &mut [u16]) {
-    strip.fill(0);
-    for c in 0..32.min(n.saturating_sub(c0)) {
-        let row = &bits[(c0 + c) * k..(c0 + c + 1) * k];
+    for c in 0..cv {
         let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
         let col = (c % 16) * 2;
-        for (q, pair) in row.chunks(2).enumerate() {
+        // Pair `q` of the row (`k` values 2q, 2q + 1; a lone last one with a zero).
+        let mut put = |q: usize, pair: [u16; 2]| {
             panel[q * 32 + col] = pair[0];
-            if let Some(&v) = pair.get(1) {
-                panel[q * 32 + col + 1] = v;
+            panel[q * 32 + col + 1] = pair[1];
+        };
+        match w {
+            Weights::Bits { bits, .. } => {
+                for (q, p) in bits[(c0 + c) * k..(c0 + c + 1) * k].chunks(2).enumerate() {
+                    put(q, [p[0], p.get(1).copied().unwrap_or(0)]);
+                }
             }
+            Weights::Rows { .. } => {
+                for (q, p) in wf[c * k..(c + 1) * k].chunks(2).enumerate() {
+                    put(q, [bf16(p[0]), p.get(1).map_or(0, |&v| bf16(v))]);
+                }
+            }
+            Weights::Packed(_) => unreachable!("a packed weight has no strips to pack"),
         }
     }
 }
@@ -406,27 +403,26 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
             });
             // Tasks of up to 256 rows x 256 columns, so a task's A rows and B columns stay in
             // L2 while its 32 x 32 blocks are computed.
-            // A row-major weight is packed per task, so its tasks take every row (one packing
+            // A weight in strips is packed per task, so its tasks take every row (one packing
             // per strip) and fewer columns (enough tasks for the threads).
             let (mc, nc_cols) = match w {
                 Weights::Packed(_) => (256, 256),
-                Weights::Rows { .. } | Weights::Host(_) => (mp, 64),
+                Weights::Bits { .. } | Weights::Rows { .. } => (mp, 64),
             };
             let (mgs, ncs) = (mp.div_ceil(mc), np.div_ceil(nc_cols));
             let optr = SendPtr(out.as_mut_ptr());
             let a = &*a;
-            (0..mgs * ncs).into_par_iter().for_each(|t| {
+            // A strip's buffers (32 x kp bf16, 32 x k f32) are made once per rayon job, not
+            // per task.
+            let buffers = || match w {
+                Weights::Packed(_) => (Vec::new(), Vec::new()),
+                Weights::Bits { .. } => (vec![0u16; 32 * kp], Vec::new()),
+                Weights::Rows { .. } => (vec![0u16; 32 * kp], vec![0f32; 32 * k]),
+            };
+            (0..mgs * ncs).into_par_iter().for_each_init(buffers, |(strip, wf), t| {
                 let (mg, nc) = (t / ncs, t % ncs);
                 let op = &optr;
                 let mut scratch = [0f32; 32 * 32];
-                let mut strip = match w {
-                    Weights::Packed(_) => Vec::new(),
-                    Weights::Rows { .. } | Weights::Host(_) => vec![0u16; 32 * kp],
-                };
-                let mut wf = match w {
-                    Weights::Host(_) => vec![0f32; 32 * k],
-                    _ => Vec::new(),
-                };
                 // SAFETY: the backend is available (checked above); for AMX the config is
                 // loaded on this thread before any tile instruction. `a` has `mp` rows of
                 // `kp`, the packed weight `np / 16` column tiles of `kcs` tiles each (a strip
@@ -444,12 +440,8 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                                 p.data.as_ptr().add((2 * nb2) * kcs * 512),
                                 p.data.as_ptr().add((2 * nb2 + 1) * kcs * 512),
                             ),
-                            Weights::Rows { bits, n, k } => {
-                                pack_strip(bits, n, k, kp, c0, &mut strip);
-                                (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
-                            }
-                            Weights::Host(h) => {
-                                pack_host_strip(h, kp, c0, &mut wf, &mut strip);
+                            Weights::Bits { .. } | Weights::Rows { .. } => {
+                                pack_strip(w, kp, c0, wf, strip);
                                 (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
                             }
                         };
@@ -561,7 +553,19 @@ mod tests {
             let mut deq = vec![0f32; n * k];
             q.dequantize_rows(0, &mut deq);
             let want_q = matmul_on(be, &x, m, &PackedBf16::pack(&deq, n, k), Some(&b)).unwrap();
-            let got_q = run(be, &x, m, Weights::Host(&q), Some(&b)).unwrap();
+            let rows_f32 = |j: usize, o: &mut [f32]| q.dequantize_rows(j, o);
+            let got_q = run(
+                be,
+                &x,
+                m,
+                Weights::Rows {
+                    n,
+                    k,
+                    rows_f32: &rows_f32,
+                },
+                Some(&b),
+            )
+            .unwrap();
             assert_eq!(got_q, want_q, "{}: {m}x{n}x{k}: int8 strips", be.name());
             let want = reference(&x, &w, m, n, k);
             let max = got

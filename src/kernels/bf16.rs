@@ -14,7 +14,7 @@
 //!   ~4 MiB f32 buffer and multiply it with `gemm`: exactly the f32 gemm of the bf16-rounded
 //!   weights, with the full f32 weight never resident; or, with the bf16 many-row path on
 //!   ([`super::amx::enabled`], AMX or AVX512-BF16), bf16 products of the stored values, 32
-//!   columns packed at a time, the activations rounded to bf16 ([`super::amx::matmul_rows`]).
+//!   columns packed at a time, the activations rounded to bf16 ([`super::amx::matmul_rows_on`]).
 //!
 //! A bf16 checkpoint's matrices need not be copied at all: [`Bf16Matrix::mapped`] computes
 //! from the memory-mapped safetensors bytes themselves (row-major `[out, in]` bf16 is exactly
@@ -237,13 +237,14 @@ impl HostMatrix for Bf16Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
-    /// With the bf16 many-row path on (`--cpu-matmul auto` / `bf16`: AMX or AVX512-BF16),
-    /// bf16 products of the stored (mapped) values, each task packing the 32 columns it
-    /// computes, the activations rounded to bf16; otherwise widened bands and f32 gemm.
+    /// With the bf16 many-row path on, its strips are packed from the stored (mapped) bits
+    /// (no widening and rounding back, which the trait's default would do); otherwise the
+    /// default (widened bands and f32 gemm).
     fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        if super::amx::enabled()
-            && let Some(y) = super::amx::matmul_rows(x, rows, self.data(), self.n, self.k, bias)
-        {
+        let on = super::amx::backend().filter(|_| super::amx::enabled());
+        if let Some(y) = on.and_then(|be| {
+            super::amx::matmul_rows_on(be, x, rows, self.data(), self.n, self.k, bias)
+        }) {
             return y;
         }
         super::q8::banded_matmul(self.dims(), x, rows, bias, |j, out| {

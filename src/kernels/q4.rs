@@ -304,9 +304,6 @@ impl HostMatrix for Q4Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec_with(x, rows, bias, true)
     }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        super::q8::many_rows_host(self, x, rows, bias)
-    }
 }
 
 /// Portable kernel: `o[j * rows + r] = sum_blocks d_w d_x (w_q . x_q)` for every weight row

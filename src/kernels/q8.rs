@@ -328,26 +328,6 @@ impl HostMatrix for Q8Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        many_rows_host(self, x, rows, bias)
-    }
-}
-
-/// The many-row product of a quantized host matrix: on the bf16 path (`--cpu-matmul auto` /
-/// `bf16` where the CPU has AMX or AVX512-BF16) its strips are dequantized, rounded to bf16
-/// and multiplied there ([`super::amx::matmul_host`]); otherwise [`banded_matmul`] in f32.
-pub(super) fn many_rows_host(
-    w: &dyn HostMatrix,
-    x: &[f32],
-    rows: usize,
-    bias: Option<&[f32]>,
-) -> Vec<f32> {
-    if super::amx::enabled()
-        && let Some(y) = super::amx::matmul_host(x, rows, w, bias)
-    {
-        return y;
-    }
-    banded_matmul(w.dims(), x, rows, bias, |j, out| w.dequantize_rows(j, out))
 }
 
 /// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
@@ -361,12 +341,19 @@ pub trait HostMatrix: Sync {
     fn dequantize_rows(&self, j0: usize, out: &mut [f32]);
     /// At most [`super::cpu::MAX_ROWS`] rows.
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
-    /// Any number of rows (prefill): bands of weight rows written as f32 and multiplied with
-    /// gemm ([`banded_matmul`]); the whole f32 weight is never resident.
+    /// Any number of rows (prefill): with the bf16 path on (`--cpu-matmul auto` / `bf16`
+    /// where the CPU has AMX or AVX512-BF16) 32-row strips written as f32, rounded to bf16 and
+    /// multiplied there ([`super::amx::matmul_rows_f32`]); otherwise bands of weight rows
+    /// written as f32 and multiplied with gemm ([`banded_matmul`]). The whole f32 weight is
+    /// never resident.
     fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        banded_matmul(self.dims(), x, rows, bias, |j, out| {
-            self.dequantize_rows(j, out)
-        })
+        let rows_f32 = |j: usize, out: &mut [f32]| self.dequantize_rows(j, out);
+        if super::amx::enabled()
+            && let Some(y) = super::amx::matmul_rows_f32(x, rows, self.dims(), &rows_f32, bias)
+        {
+            return y;
+        }
+        banded_matmul(self.dims(), x, rows, bias, rows_f32)
     }
 
     /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the few-row kernel for up to
