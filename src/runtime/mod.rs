@@ -9,6 +9,7 @@
 //! - [`decode`]: choosing each step's tokens, on the host or next to the logits on a GPU;
 //! - `generate` (private): the one generation loop, [`Qwen25VL::generate_prepared_batch`]; a
 //!   batch of one is the single case;
+//! - [`heap`]: glibc settings that keep freed activations for reuse (CPU);
 //! - [`cli`]: the `generate` subcommand;
 //! - [`testing`]: hooks for tests only (deliberate mistakes, the device pick path on the CPU).
 //!
@@ -21,6 +22,8 @@ pub mod cli;
 pub mod decode;
 mod generate;
 pub mod generation;
+#[allow(unsafe_code)]
+pub mod heap;
 pub mod loader;
 #[allow(unsafe_code)]
 pub mod mmap;
@@ -219,6 +222,9 @@ impl Qwen25VL {
                     weights.name()
                 ),
             ));
+        }
+        if device.is_cpu() {
+            heap::keep_freed_memory();
         }
         let config = Config::from_file(&dir.join("config.json"))?;
         let pp = dir.join("preprocessor_config.json");
