@@ -2,6 +2,8 @@
 //! that detect the CPU's features at run time (or need none: SSE2 is the x86_64 baseline) and
 //! fall back to portable code.
 //!
+//! - [`attn`]: the vision tower's fused segment attention and the MLPs' `silu(gate) * up`
+//!   (host f32, many rows);
 //! - [`bf16`]: the bf16 weights of `--weights bf16` (f32 arithmetic) and their AVX2 mat-vec;
 //! - [`cpu`]: the multi-threaded AVX2 / AVX-512 f32 mat-vec of the decode steps and the decode
 //!   attention (candle tensors in, `None` when a layout does not fit);
@@ -16,6 +18,7 @@
 //! Callers outside this module contain no `unsafe` for these kernels.
 
 pub mod amx;
+pub mod attn;
 pub mod bf16;
 pub mod cpu;
 pub mod dpbf16;

@@ -643,6 +643,25 @@ pub fn activation(name: &str, x: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `act(gate) * up` from the fused gate/up linear's output `gu` `[..., 2 i]` -> `[..., i]`:
+/// silu on a contiguous host f32 tensor in one pass ([`crate::kernels::attn::silu_mul`]),
+/// candle's ops otherwise.
+pub fn gated(act: &str, gu: &Tensor, i: usize) -> Result<Tensor> {
+    let last = gu.rank() - 1;
+    if matches!(act, "silu" | "swish") && gu.dim(last)? == 2 * i && i > 0 {
+        let rows = gu.elem_count() / (2 * i);
+        if let Some(v) =
+            crate::kernels::cpu::cpu_f32_slice(gu, |s| crate::kernels::attn::silu_mul(s, rows, i))
+        {
+            let mut dims = gu.dims().to_vec();
+            dims[last] = i;
+            return Tensor::from_vec(v, dims, gu.device());
+        }
+    }
+    let g = activation(act, &gu.narrow(last, 0, i)?)?;
+    g * gu.narrow(last, i, i)?
+}
+
 /// Bidirectional softmax attention over `q`, `k`, `v` of shape `[batch, len, head_dim]`.
 /// Query rows are processed in chunks so that the score matrix stays bounded.
 pub fn sdpa_bidirectional(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> Result<Tensor> {

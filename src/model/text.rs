@@ -5,7 +5,7 @@ use candle_nn::VarBuilder;
 
 use super::config::{Config, TextConfig};
 use super::nn::{
-    Linear, Load, Matrix, RmsNorm, WeightFormat, activation, attend, head_logits, load_stacked,
+    Linear, Load, Matrix, RmsNorm, WeightFormat, attend, gated, head_logits, load_stacked,
 };
 use super::vision::apply_rope;
 use crate::kernels::ragged::{self, Heads, HostKv};
@@ -557,10 +557,8 @@ impl TextModel {
 impl Mlp {
     fn forward(&self, h: &Tensor) -> Result<Tensor> {
         let gu = self.gate_up.forward(h)?;
-        let i = self.intermediate;
-        let last = gu.rank() - 1;
-        let g = activation(&self.act, &gu.narrow(last, 0, i)?)?;
-        self.down_proj.forward(&(g * gu.narrow(last, i, i)?)?)
+        self.down_proj
+            .forward(&gated(&self.act, &gu, self.intermediate)?)
     }
 }
 

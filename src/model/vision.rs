@@ -9,9 +9,9 @@ use candle_core::{DType, Device, IndexOp, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::VisionConfig;
-use super::nn::{
-    Gelu, Linear, Load, Matrix, RmsNorm, WeightFormat, activation, sdpa_bidirectional,
-};
+use super::nn::{Gelu, Linear, Load, Matrix, RmsNorm, WeightFormat, gated, sdpa_bidirectional};
+use crate::kernels::attn;
+use crate::kernels::cpu::cpu_f32_slice;
 
 /// Applies rotate-half rotary embeddings in f32 to `x` of shape `[b, heads, len, head_dim]`.
 pub(crate) fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
@@ -176,16 +176,30 @@ impl VisionAttention {
     fn forward(&self, x: &Tensor, cos: &Tensor, sin: &Tensor, cu: &[usize]) -> Result<Tensor> {
         let n = x.dim(0)?;
         let (h, d) = (self.num_heads, self.head_dim);
-        let qkv = self
-            .qkv
-            .forward(x)?
+        let qkv = self.qkv.forward(x)?;
+        let scale = 1.0 / (d as f64).sqrt();
+        // On the host in f32: one fused pass (kernels::attn), no score tensors.
+        let host = cpu_f32_slice(&qkv, |qs| {
+            cpu_f32_slice(cos, |c| {
+                cpu_f32_slice(sin, |s| {
+                    attn::segment_attention(qs, n, h, d, c, s, cu, scale as f32)
+                })
+            })
+        })
+        .flatten()
+        .flatten();
+        if let Some(o) = host {
+            return self
+                .proj
+                .forward(&Tensor::from_vec(o, (n, h * d), x.device())?);
+        }
+        let qkv = qkv
             .reshape((n, 3, h, d))?
             .permute((1, 2, 0, 3))?
             .contiguous()?;
         let q = apply_rope(&qkv.i(0)?.unsqueeze(0)?, cos, sin)?.squeeze(0)?; // [h, N, d]
         let k = apply_rope(&qkv.i(1)?.unsqueeze(0)?, cos, sin)?.squeeze(0)?;
         let v = qkv.i(2)?;
-        let scale = 1.0 / (d as f64).sqrt();
         let mut outs = Vec::new();
         for (start, len, count) in runs(cu) {
             let take = |t: &Tensor| -> Result<Tensor> {
@@ -395,9 +409,8 @@ impl VisionModel {
             x = (x + blk.attn.forward(&h, &cos, &sin, cu)?)?;
             let h = blk.norm2.forward(&x)?;
             let gu = blk.mlp.gate_up.forward(&h)?;
-            let i = blk.mlp.intermediate;
-            let g = activation(&blk.mlp.act, &gu.narrow(1, 0, i)?)?;
-            x = (x + blk.mlp.down_proj.forward(&(g * gu.narrow(1, i, i)?)?)?)?;
+            let g = gated(&blk.mlp.act, &gu, blk.mlp.intermediate)?;
+            x = (x + blk.mlp.down_proj.forward(&g)?)?;
         }
         let h = self
             .merger

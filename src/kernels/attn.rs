@@ -1,0 +1,417 @@
+//! Fused attention and gated activations for the many-row passes (vision tower, prefill), in
+//! f32, on the host.
+//!
+//! Candle computed the vision tower's attention as separate ops: permute the fused qkv rows,
+//! rotary on q and k, `q k^T`, scale, softmax, `p v`, transpose back; each a full pass over
+//! tensors of up to `heads x len x len` f32 (32 MB for one 1024-patch frame of the medium
+//! model), each a fresh allocation. That was 150-190 ms of the medium model's 440 ms vision
+//! tower on 2 Zen 4 cores, against about 35 ms of arithmetic. Here one task per (segment, head)
+//! gathers its q (rotated, pre-scaled), k (rotated) and v rows from the linear's output, and
+//! runs blocks of 64 query rows through `gemm` (single-threaded inside the task), the softmax and
+//! `p v`, so the scores never leave a 64-row buffer. Same arithmetic as before up to summation
+//! order and the exponential ([`exp`]: within 2 ulp of libm's over the softmax's range).
+//!
+//! [`silu_mul`] is the MLP's `silu(gate) * up` over the fused gate/up output in one pass (it was
+//! a strided unary op, a binary op and two allocations: 45-57 ms of the same tower).
+
+use rayon::prelude::*;
+
+/// `e^x` for f32, branch-free so that loops over it vectorize: `2^n p(r)` with `n` the nearest
+/// integer to `x log2 e`, `r = x - n ln 2` (two-part ln 2) and `p` the degree-6 Taylor
+/// polynomial (truncation below 1.3e-7 relative on |r| <= ln 2 / 2). `x` is clamped to
+/// [-87, 88], so the result is a normal float (never 0 or inf; callers subtract the row max).
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5 * 2^23: adding it rounds to the nearest integer (ties to even), found in the low
+    // mantissa bits.
+    const SHIFTER: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * LOG2E + SHIFTER;
+    let n = t - SHIFTER;
+    let i = t.to_bits().wrapping_sub(SHIFTER.to_bits()) as i32;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((i + 127) as u32) << 23)
+}
+
+/// Replaces every `v` of `row` by `e^(v - max)` and returns their sum (16 partial sums, added
+/// in a fixed order, so every ISA gives the same bits).
+fn exp_sub_sum(row: &mut [f32], max: f32) -> f32 {
+    #[inline(always)]
+    fn body(row: &mut [f32], max: f32) -> f32 {
+        let mut acc = [0f32; 16];
+        let mut chunks = row.chunks_exact_mut(16);
+        for c in &mut chunks {
+            for (v, a) in c.iter_mut().zip(acc.iter_mut()) {
+                *v = exp(*v - max);
+                *a += *v;
+            }
+        }
+        for (v, a) in chunks.into_remainder().iter_mut().zip(acc.iter_mut()) {
+            *v = exp(*v - max);
+            *a += *v;
+        }
+        acc.iter().sum()
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn v4(row: &mut [f32], max: f32) -> f32 {
+            body(row, max)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn v3(row: &mut [f32], max: f32) -> f32 {
+            body(row, max)
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was just detected.
+            return unsafe { v4(row, max) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            return unsafe { v3(row, max) };
+        }
+    }
+    body(row, max)
+}
+
+/// `silu(g) * u` for `rows` rows of `gu` = `[gate (i values) | up (i values)]`, the fused
+/// gate/up linear's output; returns `[rows, i]`.
+pub fn silu_mul(gu: &[f32], rows: usize, i: usize) -> Vec<f32> {
+    assert_eq!(gu.len(), rows * 2 * i);
+    #[inline(always)]
+    fn body(src: &[f32], dst: &mut [f32]) {
+        let (g, u) = src.split_at(dst.len());
+        for ((d, &g), &u) in dst.iter_mut().zip(g).zip(u) {
+            *d = g / (1.0 + exp(-g)) * u;
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn v4(src: &[f32], dst: &mut [f32]) {
+        body(src, dst)
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn v3(src: &[f32], dst: &mut [f32]) {
+        body(src, dst)
+    }
+    #[cfg(target_arch = "x86_64")]
+    let (a512, a2) = (
+        std::is_x86_feature_detected!("avx512f"),
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+    );
+    let mut out = vec![0f32; rows * i];
+    // Rows in groups of at least 16 KiB of output, so small tensors do not pay for threads.
+    let per = (4096 / i.max(1)).max(1);
+    out.par_chunks_mut(per * i)
+        .zip(gu.par_chunks(per * 2 * i))
+        .for_each(|(o, s)| {
+            for (d, src) in o.chunks_mut(i).zip(s.chunks(2 * i)) {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if a512 {
+                        // SAFETY: detected above.
+                        unsafe { v4(src, d) };
+                        continue;
+                    }
+                    if a2 {
+                        // SAFETY: detected above.
+                        unsafe { v3(src, d) };
+                        continue;
+                    }
+                }
+                body(src, d);
+            }
+        });
+    out
+}
+
+/// Query rows per block: a block's scores (`64 x len` f32) stay in the core's L2.
+const QB: usize = 64;
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
+/// Bidirectional attention within segments, straight from the fused qkv linear's output.
+///
+/// `qkv`: `[n, 3 * heads * d]` row-major (q, then k, then v, each `heads` blocks of `d`);
+/// `cos` / `sin`: `[n, d / 2]`, the rotate-half rotary tables applied to q and k; `cu`:
+/// segment boundaries (`0 = cu[0] <= ... <= cu[last] = n`; each segment attends only within
+/// itself). Returns `softmax(q k^T * scale) v` as `[n, heads * d]` (heads side by side), the
+/// layout the output projection reads.
+#[allow(clippy::too_many_arguments)]
+pub fn segment_attention(
+    qkv: &[f32],
+    n: usize,
+    heads: usize,
+    d: usize,
+    cos: &[f32],
+    sin: &[f32],
+    cu: &[usize],
+    scale: f32,
+) -> Vec<f32> {
+    let hd = heads * d;
+    assert_eq!(qkv.len(), n * 3 * hd);
+    assert!(d.is_multiple_of(2));
+    assert_eq!(cos.len(), n * d / 2);
+    assert_eq!(sin.len(), n * d / 2);
+    assert_eq!(cu.first().copied(), Some(0));
+    assert_eq!(cu.last().copied(), Some(n));
+    let segs: Vec<(usize, usize)> = cu
+        .windows(2)
+        .filter(|w| w[1] > w[0])
+        .map(|w| (w[0], w[1] - w[0]))
+        .collect();
+    let mut out = vec![0f32; n * hd];
+    let optr = SendPtr(out.as_mut_ptr());
+    let half = d / 2;
+    // Longest segments first, so a frame's full-attention heads do not end up last on one
+    // thread behind many small windows.
+    let mut tasks: Vec<(usize, usize)> = (0..segs.len())
+        .flat_map(|s| (0..heads).map(move |h| (s, h)))
+        .collect();
+    tasks.sort_by_key(|&(s, _)| std::cmp::Reverse(segs[s].1));
+    tasks.into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(q, k, v, s), (si, h)| {
+            let op = &optr;
+            let (start, len) = segs[si];
+            q.resize(len * d, 0.0);
+            k.resize(len * d, 0.0);
+            v.resize(len * d, 0.0);
+            s.resize(QB.min(len) * len, 0.0);
+            for t in 0..len {
+                let row = &qkv[(start + t) * 3 * hd..(start + t + 1) * 3 * hd];
+                let (c, sn) = (
+                    &cos[(start + t) * half..(start + t + 1) * half],
+                    &sin[(start + t) * half..(start + t + 1) * half],
+                );
+                let rot = |src: &[f32], dst: &mut [f32], mul: f32| {
+                    let (x1, x2) = src.split_at(half);
+                    let (d1, d2) = dst.split_at_mut(half);
+                    for j in 0..half {
+                        d1[j] = (x1[j] * c[j] - x2[j] * sn[j]) * mul;
+                        d2[j] = (x2[j] * c[j] + x1[j] * sn[j]) * mul;
+                    }
+                };
+                rot(&row[h * d..(h + 1) * d], &mut q[t * d..(t + 1) * d], scale);
+                rot(
+                    &row[hd + h * d..hd + (h + 1) * d],
+                    &mut k[t * d..(t + 1) * d],
+                    1.0,
+                );
+                v[t * d..(t + 1) * d].copy_from_slice(&row[2 * hd + h * d..2 * hd + (h + 1) * d]);
+            }
+            let mut o = vec![0f32; QB.min(len) * d];
+            for q0 in (0..len).step_by(QB) {
+                let qb = QB.min(len - q0);
+                let sb = &mut s[..qb * len];
+                // SAFETY: `q` holds `len x d`, `k` `len x d`, `sb` `qb x len` and `o` `qb x d`
+                // f32, row-major, with the strides passed; no aliasing.
+                unsafe {
+                    gemm::gemm(
+                        qb,
+                        len,
+                        d,
+                        sb.as_mut_ptr(),
+                        1,
+                        len as isize,
+                        false,
+                        q.as_ptr().add(q0 * d),
+                        1,
+                        d as isize,
+                        k.as_ptr(),
+                        d as isize,
+                        1,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                let mut inv = [0f32; QB];
+                for (r, row) in sb.chunks_mut(len).enumerate() {
+                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    inv[r] = 1.0 / exp_sub_sum(row, max);
+                }
+                // SAFETY: as above.
+                unsafe {
+                    gemm::gemm(
+                        qb,
+                        d,
+                        len,
+                        o.as_mut_ptr(),
+                        1,
+                        d as isize,
+                        false,
+                        sb.as_ptr(),
+                        1,
+                        len as isize,
+                        v.as_ptr(),
+                        1,
+                        d as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                for r in 0..qb {
+                    // SAFETY: row `start + q0 + r` of `out`, columns of head `h`: written by
+                    // this task only (tasks are distinct (segment, head) pairs).
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(op.0.add((start + q0 + r) * hd + h * d), d)
+                    };
+                    for (x, &y) in dst.iter_mut().zip(&o[r * d..(r + 1) * d]) {
+                        *x = y * inv[r];
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_within_a_few_ulp_of_libm() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (a, b) = (exp(x) as f64, (x as f64).exp());
+            worst = worst.max(((a - b) / b).abs());
+            x += 0.001_3;
+        }
+        assert!(worst < 3.0e-7, "worst relative error {worst}");
+        assert_eq!(exp(0.0), 1.0);
+        // Clamped: never 0, inf or NaN.
+        assert!(exp(-1000.0) > 0.0 && exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn exp_sub_sum_matches_scalar_in_every_length() {
+        for len in [1usize, 15, 16, 17, 64, 100] {
+            let row: Vec<f32> = (0..len)
+                .map(|i| ((i * 37) % 11) as f32 * 0.7 - 3.0)
+                .collect();
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut got = row.clone();
+            let sum = exp_sub_sum(&mut got, max);
+            let want: Vec<f64> = row.iter().map(|&v| ((v - max) as f64).exp()).collect();
+            for (g, w) in got.iter().zip(&want) {
+                assert!((*g as f64 - w).abs() <= 3e-7 * w, "{g} vs {w}");
+            }
+            let ws: f64 = want.iter().sum();
+            assert!((sum as f64 - ws).abs() <= 1e-6 * ws);
+        }
+    }
+
+    #[test]
+    fn silu_mul_matches_the_definition() {
+        let (rows, i) = (5, 37);
+        let gu: Vec<f32> = (0..rows * 2 * i)
+            .map(|j| ((j * 13) % 29) as f32 * 0.5 - 7.0)
+            .collect();
+        let got = silu_mul(&gu, rows, i);
+        for r in 0..rows {
+            for j in 0..i {
+                let (g, u) = (gu[r * 2 * i + j] as f64, gu[r * 2 * i + i + j] as f64);
+                let want = g / (1.0 + (-g).exp()) * u;
+                let d = (got[r * i + j] as f64 - want).abs();
+                assert!(
+                    d <= 1e-6 * (1.0 + want.abs()),
+                    "({r}, {j}): {} vs {want}",
+                    got[r * i + j]
+                );
+            }
+        }
+    }
+
+    /// Straightforward f64 attention of the same inputs.
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        qkv: &[f32],
+        n: usize,
+        heads: usize,
+        d: usize,
+        cos: &[f32],
+        sin: &[f32],
+        cu: &[usize],
+        scale: f32,
+    ) -> Vec<f64> {
+        let (hd, half) = (heads * d, d / 2);
+        let rot = |t: usize, x: &[f32]| -> Vec<f64> {
+            let mut o = vec![0f64; d];
+            for j in 0..half {
+                let (c, s) = (cos[t * half + j] as f64, sin[t * half + j] as f64);
+                o[j] = x[j] as f64 * c - x[j + half] as f64 * s;
+                o[j + half] = x[j + half] as f64 * c + x[j] as f64 * s;
+            }
+            o
+        };
+        let mut out = vec![0f64; n * hd];
+        for w in cu.windows(2) {
+            for h in 0..heads {
+                for i in w[0]..w[1] {
+                    let qi = rot(i, &qkv[i * 3 * hd + h * d..][..d]);
+                    let sc: Vec<f64> = (w[0]..w[1])
+                        .map(|j| {
+                            let kj = rot(j, &qkv[j * 3 * hd + hd + h * d..][..d]);
+                            qi.iter().zip(&kj).map(|(a, b)| a * b).sum::<f64>() * scale as f64
+                        })
+                        .collect();
+                    let m = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = sc.iter().map(|s| (s - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for (jj, j) in (w[0]..w[1]).enumerate() {
+                        for c in 0..d {
+                            out[i * hd + h * d + c] +=
+                                e[jj] / z * qkv[j * 3 * hd + 2 * hd + h * d + c] as f64;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn segment_attention_matches_an_f64_reference() {
+        // Segments of unequal length (one longer than a query block), an empty one, 3 heads.
+        let (heads, d) = (3usize, 8usize);
+        let cu = [0usize, 5, 5, 75, 90];
+        let n = 90;
+        let qkv: Vec<f32> = (0..n * 3 * heads * d)
+            .map(|i| (((i * 7919) % 1000) as f32 / 500.0 - 1.0) * 1.5)
+            .collect();
+        let ang: Vec<f32> = (0..n * d / 2).map(|i| (i % 17) as f32 * 0.37).collect();
+        let cos: Vec<f32> = ang.iter().map(|a| a.cos()).collect();
+        let sin: Vec<f32> = ang.iter().map(|a| a.sin()).collect();
+        let scale = 1.0 / (d as f32).sqrt();
+        let got = segment_attention(&qkv, n, heads, d, &cos, &sin, &cu, scale);
+        let want = reference(&qkv, n, heads, d, &cos, &sin, &cu, scale);
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(g, w)| (*g as f64 - w).abs())
+            .fold(0f64, f64::max);
+        assert!(worst < 2e-6, "max abs diff {worst}");
+    }
+}
