@@ -18,8 +18,9 @@ use rayon::prelude::*;
 
 /// `e^x` for f32, branch-free so that loops over it vectorize: `2^n p(r)` with `n` the nearest
 /// integer to `x log2 e`, `r = x - n ln 2` (two-part ln 2) and `p` the degree-6 Taylor
-/// polynomial (truncation below 1.3e-7 relative on |r| <= ln 2 / 2). `x` is clamped to
-/// [-87, 88], so the result is a normal float (never 0 or inf; callers subtract the row max).
+/// polynomial (truncation below 1.3e-7 relative on |r| <= ln 2 / 2). 0 below -87 (where libm's
+/// result is subnormal or 0: a masked score, `-inf`, gets weight 0); `x` above 88 is taken as
+/// 88 (callers subtract the row max, so never).
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
@@ -28,6 +29,7 @@ pub fn exp(x: f32) -> f32 {
     // 1.5 * 2^23: adding it rounds to the nearest integer (ties to even), found in the low
     // mantissa bits.
     const SHIFTER: f32 = 12_582_912.0;
+    let under = x < -87.0;
     let x = x.clamp(-87.0, 88.0);
     let t = x * LOG2E + SHIFTER;
     let n = t - SHIFTER;
@@ -37,7 +39,8 @@ pub fn exp(x: f32) -> f32 {
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((i + 127) as u32) << 23)
+    let e = p * f32::from_bits(((i + 127) as u32) << 23);
+    if under { 0.0 } else { e }
 }
 
 /// Replaces every `v` of `row` by `e^(v - max)` and returns their sum (16 partial sums, added
@@ -286,6 +289,127 @@ pub fn segment_attention(
     out
 }
 
+/// Rows of keys or values inside a larger buffer (a KV cache): `[b, heads, len, d]` with
+/// unit stride along `d`; element `(bi, hi, j, c)` is `data[off + bi * sb + hi * sh + j * sr + c]`.
+#[derive(Clone, Copy)]
+pub struct Rows<'a> {
+    pub data: &'a [f32],
+    pub off: usize,
+    pub sb: usize,
+    pub sh: usize,
+    pub sr: usize,
+}
+
+/// `softmax(q k^T * scale + mask) v` for many query rows (prefill): `q` `[b, heads, r, d]`
+/// contiguous, `k` / `v` `t` rows each per (batch, head), `mask` additive `[b, 1, r, t]` or
+/// none. Returns `[b, heads, r, d]`. One task per (batch, head, block of 64 query rows), the
+/// scores of a block never leaving its buffer; `-inf` scores get weight 0.
+#[allow(clippy::too_many_arguments)]
+pub fn attend_rows(
+    q: &[f32],
+    (b, heads, r, d): (usize, usize, usize, usize),
+    k: Rows<'_>,
+    v: Rows<'_>,
+    t: usize,
+    mask: Option<&[f32]>,
+    scale: f32,
+) -> Vec<f32> {
+    assert_eq!(q.len(), b * heads * r * d);
+    if let Some(m) = mask {
+        assert_eq!(m.len(), b * r * t);
+    }
+    let last = |x: Rows<'_>| x.off + (b - 1) * x.sb + (heads - 1) * x.sh + (t - 1) * x.sr + d;
+    if b * heads * r * t == 0 {
+        return vec![0f32; b * heads * r * d];
+    }
+    assert!(last(k) <= k.data.len() && last(v) <= v.data.len());
+    let mut out = vec![0f32; b * heads * r * d];
+    let optr = SendPtr(out.as_mut_ptr());
+    let blocks = r.div_ceil(QB);
+    (0..b * heads * blocks).into_par_iter().for_each_init(
+        || vec![0f32; QB.min(r) * t],
+        |s, task| {
+            let op = &optr;
+            let (bh, q0) = (task / blocks, (task % blocks) * QB);
+            let (bi, hi) = (bh / heads, bh % heads);
+            let qb = QB.min(r - q0);
+            let sb = &mut s[..qb * t];
+            let qp = &q[(bh * r + q0) * d..(bh * r + q0 + qb) * d];
+            let kb = k.off + bi * k.sb + hi * k.sh;
+            let vb = v.off + bi * v.sb + hi * v.sh;
+            // SAFETY: `qp` holds `qb x d`, `sb` `qb x t`; keys `kb + j * sr + c` and values
+            // likewise lie in their buffers for j < t, c < d (checked above); the output rows
+            // of this (batch, head, block) are written by this task only.
+            unsafe {
+                gemm::gemm(
+                    qb,
+                    t,
+                    d,
+                    sb.as_mut_ptr(),
+                    1,
+                    t as isize,
+                    false,
+                    qp.as_ptr(),
+                    1,
+                    d as isize,
+                    k.data.as_ptr().add(kb),
+                    k.sr as isize,
+                    1,
+                    0.0,
+                    scale,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            let mut inv = [0f32; QB];
+            for (i, row) in sb.chunks_mut(t).enumerate() {
+                if let Some(m) = mask {
+                    let mr = &m[(bi * r + q0 + i) * t..(bi * r + q0 + i + 1) * t];
+                    for (x, &y) in row.iter_mut().zip(mr) {
+                        *x += y;
+                    }
+                }
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                inv[i] = 1.0 / exp_sub_sum(row, max);
+            }
+            let dst = unsafe { op.0.add((bh * r + q0) * d) };
+            // SAFETY: as above; `dst` is `qb x d` of `out`.
+            unsafe {
+                gemm::gemm(
+                    qb,
+                    d,
+                    t,
+                    dst,
+                    1,
+                    d as isize,
+                    false,
+                    sb.as_ptr(),
+                    1,
+                    t as isize,
+                    v.data.as_ptr().add(vb),
+                    1,
+                    v.sr as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+                for (i, &f) in inv[..qb].iter().enumerate() {
+                    let row = std::slice::from_raw_parts_mut(dst.add(i * d), d);
+                    for x in row.iter_mut() {
+                        *x *= f;
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -301,8 +425,9 @@ mod tests {
         }
         assert!(worst < 3.0e-7, "worst relative error {worst}");
         assert_eq!(exp(0.0), 1.0);
-        // Clamped: never 0, inf or NaN.
-        assert!(exp(-1000.0) > 0.0 && exp(1000.0).is_finite());
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-100.0), 0.0);
+        assert!(exp(1000.0).is_finite());
     }
 
     #[test]
@@ -412,6 +537,65 @@ mod tests {
             .zip(&want)
             .map(|(g, w)| (*g as f64 - w).abs())
             .fold(0f64, f64::max);
+        assert!(worst < 2e-6, "max abs diff {worst}");
+    }
+
+    #[test]
+    fn attend_rows_matches_an_f64_reference_with_a_causal_mask() {
+        // Keys / values inside a cache of capacity 90 (rows 0..t used), 2 batches, 2 heads,
+        // 70 query rows (more than a block), causal over t = 75 (5 cached first).
+        let (b, heads, r, d, t, cap) = (2usize, 2usize, 70usize, 8usize, 75usize, 90usize);
+        let val = |i: usize| (((i * 7919) % 1000) as f32 / 500.0 - 1.0) * 1.5;
+        let q: Vec<f32> = (0..b * heads * r * d).map(val).collect();
+        let kc: Vec<f32> = (0..b * heads * cap * d).map(|i| val(i + 17)).collect();
+        let vc: Vec<f32> = (0..b * heads * cap * d).map(|i| val(i + 91)).collect();
+        let mask: Vec<f32> = (0..b * r * t)
+            .map(|i| {
+                let (row, j) = ((i / t) % r, i % t);
+                if j <= row + 5 { 0.0 } else { f32::NEG_INFINITY }
+            })
+            .collect();
+        let rows = |data: &'static [f32]| Rows {
+            data,
+            off: 0,
+            sb: heads * cap * d,
+            sh: cap * d,
+            sr: d,
+        };
+        let (kc, vc): (&'static [f32], &'static [f32]) = (kc.leak(), vc.leak());
+        let scale = 0.35;
+        let got = attend_rows(
+            &q,
+            (b, heads, r, d),
+            rows(kc),
+            rows(vc),
+            t,
+            Some(&mask),
+            scale,
+        );
+        let mut worst = 0f64;
+        for bh in 0..b * heads {
+            let bi = bh / heads;
+            for i in 0..r {
+                let qi = &q[(bh * r + i) * d..][..d];
+                let sc: Vec<f64> = (0..t)
+                    .map(|j| {
+                        let kj = &kc[bh * cap * d + j * d..][..d];
+                        let dot: f64 = qi.iter().zip(kj).map(|(a, b)| *a as f64 * *b as f64).sum();
+                        dot * scale as f64 + mask[(bi * r + i) * t + j] as f64
+                    })
+                    .collect();
+                let m = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = sc.iter().map(|s| (s - m).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for c in 0..d {
+                    let want: f64 = (0..t)
+                        .map(|j| e[j] / z * vc[bh * cap * d + j * d + c] as f64)
+                        .sum();
+                    worst = worst.max((got[(bh * r + i) * d + c] as f64 - want).abs());
+                }
+            }
+        }
         assert!(worst < 2e-6, "max abs diff {worst}");
     }
 }

@@ -739,6 +739,70 @@ pub fn attend_decode(
     }
 }
 
+/// [`attend_decode`]'s contract for any number of query rows (prefill): `q` `[b, kvh, r, d]`
+/// contiguous, `kt` `[b, kvh, d, t]` and `v` `[b, kvh, t, d]` strided with unit stride along
+/// `d`, `mask` `[b, 1, r, t]`; fused in [`super::attn::attend_rows`] (no score tensors).
+/// `None` when the layout does not fit.
+pub fn attend_many(
+    q: &Tensor,
+    kt: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    mask: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    if !all_cpu_f32(&[q, kt, v]) || !q.is_contiguous() {
+        return Ok(None);
+    }
+    let (Ok((b, kvh, r, d)), Ok((b2, kvh2, d2, t))) = (q.dims4(), kt.dims4()) else {
+        return Ok(None);
+    };
+    if (b2, kvh2, d2) != (b, kvh, d) || v.dims4().ok() != Some((b, kvh, t, d)) || t == 0 {
+        return Ok(None);
+    }
+    if let Some(m) = mask
+        && (m.dims4().ok() != Some((b, 1, r, t)) || !m.is_contiguous() || m.dtype() != DType::F32)
+    {
+        return Ok(None);
+    }
+    let out = cpu_f32_slice(q, |qs| {
+        with_strided_f32(kt, |ks, k0, kst| {
+            with_strided_f32(v, |vs, v0, vst| {
+                if kst[2] != 1 || vst[3] != 1 {
+                    return None;
+                }
+                let k = super::attn::Rows {
+                    data: ks,
+                    off: k0,
+                    sb: kst[0],
+                    sh: kst[1],
+                    sr: kst[3],
+                };
+                let v = super::attn::Rows {
+                    data: vs,
+                    off: v0,
+                    sb: vst[0],
+                    sh: vst[1],
+                    sr: vst[2],
+                };
+                let run = |m: Option<&[f32]>| {
+                    super::attn::attend_rows(qs, (b, kvh, r, d), k, v, t, m, scale)
+                };
+                match mask {
+                    Some(m) => cpu_f32_slice(m, |ms| run(Some(ms))),
+                    None => Some(run(None)),
+                }
+            })
+            .flatten()
+        })
+        .flatten()
+    })
+    .flatten();
+    match out {
+        Some(o) => Ok(Some(Tensor::from_vec(o, (b, kvh, r, d), q.device())?)),
+        None => Ok(None),
+    }
+}
+
 /// Largest absolute element difference of two same-shape tensors (tests of the kernels).
 #[cfg(test)]
 pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {

@@ -694,6 +694,9 @@ pub fn attend(
     if let Some(o) = crate::kernels::cpu::attend_decode(q, kt, v, scale as f32, mask)? {
         return Ok(o);
     }
+    if let Some(o) = crate::kernels::cpu::attend_many(q, kt, v, scale as f32, mask)? {
+        return Ok(o);
+    }
     let dtype = q.dtype();
     let mut s = (q.matmul(kt)? * scale)?;
     if dtype != DType::F32 {
