@@ -125,6 +125,36 @@ fn bf16(v: f32) -> u16 {
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
+/// [`bf16`] over a row, vectorized (16 lanes with AVX-512; the same bits on every path).
+fn bf16_row(src: &[f32], dst: &mut [u16]) {
+    #[inline(always)]
+    fn body(src: &[f32], dst: &mut [u16]) {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = bf16(v);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw")]
+        fn v4(src: &[f32], dst: &mut [u16]) {
+            body(src, dst)
+        }
+        #[target_feature(enable = "avx2")]
+        fn v3(src: &[f32], dst: &mut [u16]) {
+            body(src, dst)
+        }
+        if std::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: detected just above.
+            return unsafe { v4(src, dst) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: detected just above.
+            return unsafe { v3(src, dst) };
+        }
+    }
+    body(src, dst)
+}
+
 /// A `[n, k]` weight in `tdpbf16ps` B-tile layout, zero-padded to whole tiles
 /// (`n` to 32 columns, `k` to 32).
 #[derive(Debug)]
@@ -343,26 +373,26 @@ fn pack_strip(w: Weights<'_>, kp: usize, c0: usize, wf: &mut [f32], strip: &mut 
     if let Weights::Rows { rows_f32, .. } = w {
         rows_f32(c0, &mut wf[..cv * k]);
     }
-    for c in 0..cv {
-        let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
-        let col = (c % 16) * 2;
-        // Pair `q` of the row (`k` values 2q, 2q + 1; a lone last one with a zero).
-        let mut put = |q: usize, pair: [u16; 2]| {
-            panel[q * 32 + col] = pair[0];
-            panel[q * 32 + col + 1] = pair[1];
-        };
-        match w {
-            Weights::Bits { bits, .. } => {
-                for (q, p) in bits[(c0 + c) * k..(c0 + c + 1) * k].chunks(2).enumerate() {
-                    put(q, [p[0], p.get(1).copied().unwrap_or(0)]);
-                }
-            }
-            Weights::Rows { .. } => {
-                for (q, p) in wf[c * k..(c + 1) * k].chunks(2).enumerate() {
-                    put(q, [bf16(p[0]), p.get(1).map_or(0, |&v| bf16(v))]);
-                }
-            }
+    // Pair `q` of a row: `k` values 2q, 2q + 1 (a lone last one with a zero).
+    let pair = |c: usize, q: usize| -> [u16; 2] {
+        let get = |i: usize| match w {
+            Weights::Bits { bits, .. } => bits[(c0 + c) * k + i],
+            Weights::Rows { .. } => bf16(wf[c * k + i]),
             Weights::Packed(_) => unreachable!("a packed weight has no strips to pack"),
+        };
+        [get(2 * q), if 2 * q + 1 < k { get(2 * q + 1) } else { 0 }]
+    };
+    // Pair by pair, each panel row (16 columns, 64 bytes) written in one go: written column
+    // by column, every 4-byte store touched another cache line.
+    for (p, panel) in strip.chunks_exact_mut(kp * 16).enumerate() {
+        let cols = cv.saturating_sub(p * 16).min(16);
+        if cols == 0 {
+            break;
+        }
+        for (q, prow) in panel.chunks_exact_mut(32).take(k.div_ceil(2)).enumerate() {
+            for (c, dst) in prow.chunks_exact_mut(2).take(cols).enumerate() {
+                dst.copy_from_slice(&pair(p * 16 + c, q));
+            }
         }
     }
 }
@@ -393,9 +423,7 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
             a.resize(mp * kp, 0);
             a.par_chunks_mut(kp).enumerate().for_each(|(r, row)| {
                 if r < m {
-                    for (d, &v) in row[..k].iter_mut().zip(&x[r * k..(r + 1) * k]) {
-                        *d = bf16(v);
-                    }
+                    bf16_row(&x[r * k..(r + 1) * k], &mut row[..k]);
                     row[k..].fill(0);
                 } else {
                     row.fill(0);

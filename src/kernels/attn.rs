@@ -43,11 +43,23 @@ pub fn exp(x: f32) -> f32 {
     if under { 0.0 } else { e }
 }
 
-/// Replaces every `v` of `row` by `e^(v - max)` and returns their sum (16 partial sums, added
-/// in a fixed order, so every ISA gives the same bits).
-fn exp_sub_sum(row: &mut [f32], max: f32) -> f32 {
+/// Replaces every `v` of `row` by `e^(v - max)`, `max` the row's largest value, and returns
+/// their sum (16 partial sums, added in a fixed order, so every ISA gives the same bits).
+fn softmax_terms(row: &mut [f32]) -> f32 {
     #[inline(always)]
-    fn body(row: &mut [f32], max: f32) -> f32 {
+    fn body(row: &mut [f32]) -> f32 {
+        // 16 running maxima (vectorizes; `f32::max` ignores a NaN as the fold did).
+        let mut mx = [f32::NEG_INFINITY; 16];
+        let mut chunks = row.chunks_exact(16);
+        for c in &mut chunks {
+            for (m, &v) in mx.iter_mut().zip(c) {
+                *m = m.max(v);
+            }
+        }
+        for (m, &v) in mx.iter_mut().zip(chunks.remainder()) {
+            *m = m.max(v);
+        }
+        let max = mx.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut acc = [0f32; 16];
         let mut chunks = row.chunks_exact_mut(16);
         for c in &mut chunks {
@@ -65,23 +77,23 @@ fn exp_sub_sum(row: &mut [f32], max: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn v4(row: &mut [f32], max: f32) -> f32 {
-            body(row, max)
+        fn v4(row: &mut [f32]) -> f32 {
+            body(row)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn v3(row: &mut [f32], max: f32) -> f32 {
-            body(row, max)
+        fn v3(row: &mut [f32]) -> f32 {
+            body(row)
         }
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the feature was just detected.
-            return unsafe { v4(row, max) };
+            return unsafe { v4(row) };
         }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: as above.
-            return unsafe { v3(row, max) };
+            return unsafe { v3(row) };
         }
     }
-    body(row, max)
+    body(row)
 }
 
 /// `silu(g) * u` for `rows` rows of `gu` = `[gate (i values) | up (i values)]`, the fused
@@ -246,8 +258,7 @@ pub fn segment_attention(
                 }
                 let mut inv = [0f32; QB];
                 for (r, row) in sb.chunks_mut(len).enumerate() {
-                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    inv[r] = 1.0 / exp_sub_sum(row, max);
+                    inv[r] = 1.0 / softmax_terms(row);
                 }
                 // SAFETY: as above.
                 unsafe {
@@ -371,8 +382,7 @@ pub fn attend_rows(
                         *x += y;
                     }
                 }
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                inv[i] = 1.0 / exp_sub_sum(row, max);
+                inv[i] = 1.0 / softmax_terms(row);
             }
             let dst = unsafe { op.0.add((bh * r + q0) * d) };
             // SAFETY: as above; `dst` is `qb x d` of `out`.
@@ -431,14 +441,14 @@ mod tests {
     }
 
     #[test]
-    fn exp_sub_sum_matches_scalar_in_every_length() {
+    fn softmax_terms_match_scalar_in_every_length() {
         for len in [1usize, 15, 16, 17, 64, 100] {
             let row: Vec<f32> = (0..len)
                 .map(|i| ((i * 37) % 11) as f32 * 0.7 - 3.0)
                 .collect();
             let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut got = row.clone();
-            let sum = exp_sub_sum(&mut got, max);
+            let sum = softmax_terms(&mut got);
             let want: Vec<f64> = row.iter().map(|&v| ((v - max) as f64).exp()).collect();
             for (g, w) in got.iter().zip(&want) {
                 assert!((*g as f64 - w).abs() <= 3e-7 * w, "{g} vs {w}");

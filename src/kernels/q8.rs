@@ -234,11 +234,14 @@ impl Q8Matrix {
                 ];
                 if (c + 1) * CHUNK <= k {
                     // A whole chunk: lane `l` (4 values) goes to block `l % 2`.
+                    // Fixed trip counts, no index arithmetic left for run time.
                     let dst = &mut orow[c * CHUNK..(c + 1) * CHUNK];
-                    for (l, q4) in qc.chunks_exact(4).enumerate() {
-                        let (h, at) = (l % 2, (l % 2) * QK + (l / 2) * 4);
-                        for (o, &q) in dst[at..at + 4].iter_mut().zip(q4) {
-                            *o = q as f32 * d[h];
+                    for (h, half) in dst.chunks_exact_mut(QK).enumerate() {
+                        for (g, o4) in half.chunks_exact_mut(4).enumerate() {
+                            let q4 = &qc[(2 * g + h) * 4..(2 * g + h) * 4 + 4];
+                            for (o, &q) in o4.iter_mut().zip(q4) {
+                                *o = q as f32 * d[h];
+                            }
                         }
                     }
                     continue;

@@ -6,10 +6,12 @@
 #
 # DIR (default target/qwen_bench) is created on the first run. The implementations run in
 # alternating rounds (ROUNDS, default 2) so that load from other processes hits both alike;
-# the table shows the best (minimum) time per stage over all runs, and the ratio candle/PyTorch
-# f32 (< 1: candle faster). On CPUs with AMX or AVX512-BF16 candle also runs with its bf16
-# many-row path (+bf16mm), on f32 weights and on the checkpoint's bf16 values (-w-bf16);
-# BENCH_BF16MM=0 skips those.
+# the table shows per stage the median over rounds (each run's own figure is the median of
+# its 3 repeats) and the minimum, and the end-to-end ratio to PyTorch bf16 and f32 (< 1:
+# candle faster). Candle also runs `--weights int8` (int8 decode). On CPUs with AMX or
+# AVX512-BF16 candle also runs with its bf16 many-row path (+bf16mm), on f32 weights and on
+# the checkpoint's bf16 values (-w-bf16), and int8 uses it; BENCH_BF16MM=0 skips those.
+# RUNS_OUT=FILE keeps the raw JSON lines.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DIR=${1:-target/qwen_bench}
@@ -30,6 +32,9 @@ for r in $(seq "$ROUNDS"); do
   if [ "${BENCH_BF16MM:-1}" = 1 ] && grep -qE 'amx_bf16|avx512_bf16' /proc/cpuinfo; then
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights bf16 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+    cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights int8 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+  else
+    cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights int8 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
   fi
   "$PY" tools/qwen/bench_torch.py run "$DIR" --dtype f32 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
   "$PY" tools/qwen/bench_torch.py run "$DIR" --dtype bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
@@ -38,39 +43,34 @@ for r in $(seq "$ROUNDS"); do
   fi
 done
 
+cp "$OUT/runs.jsonl" "${RUNS_OUT:-/dev/null}" 2>/dev/null || true
+
 "$PY" - "$OUT/runs.jsonl" <<'EOF'
-import json, sys
+import json, statistics, sys
 runs = [json.loads(l) for l in open(sys.argv[1])]
-best = {}
+keys = ["vision_s", "prefill_s", "decode_per_token_s", "e2e_s", "peak_rss_mb"]
+by = {}
 for r in runs:
-    b = best.setdefault(r["impl"], dict(r))
-    for k in ["vision_s", "prefill_s", "decode_per_token_s", "e2e_s", "peak_rss_mb", "generate_s"]:
-        if k not in r:
-            continue
-        v = r.get("min", {}).get(k, r[k]) if k != "peak_rss_mb" else r[k]
-        b[k] = min(b.get(k, v), v, r[k])
-base = best.get("pytorch-f32")
-order = [i for i in ["candle-f32", "candle-f32+bf16mm", "candle-f32-w-bf16+bf16mm", "candle-bf16",
-                    "pytorch-f32", "pytorch-bf16"] if i in best]
+    by.setdefault(r["impl"], []).append(r)
+med = {i: {k: statistics.median(r[k] for r in rs) for k in keys} for i, rs in by.items()}
+mins = {i: {k: min(r.get("min", {}).get(k, r[k]) for r in rs) for k in keys} for i, rs in by.items()}
+order = [i for i in ["candle-f32", "candle-f32+bf16mm", "candle-f32-w-bf16+bf16mm", "candle-f32-w-int8",
+                    "candle-f32-w-int8+bf16mm", "candle-bf16", "pytorch-f32", "pytorch-bf16"] if i in med]
 cols = [("vision_s", "vision (s)"), ("prefill_s", "prefill (s)"),
         ("decode_per_token_s", "decode/token (ms)"), ("e2e_s", "end-to-end (s)"), ("peak_rss_mb", "peak RSS (MB)")]
 print(f"prompt tokens: {runs[0]['prompt_tokens']}, new tokens: {runs[0]['new_tokens']}, "
-      f"threads: {runs[0]['threads']}, runs: {len(runs)} (best of each)")
-print("| impl | " + " | ".join(c[1] for c in cols) + " | transformers generate() (s) | e2e vs PyTorch f32 |")
+      f"threads: {runs[0]['threads']}, rounds: {max(len(v) for v in by.values())}; median over rounds (min)")
+print("| impl | " + " | ".join(c[1] for c in cols) + " | e2e vs PyTorch bf16 | e2e vs PyTorch f32 |")
 print("|---" * (len(cols) + 3) + "|")
+def fmt(i, k):
+    f = 1000 if k == "decode_per_token_s" else 1
+    spec = "{:.1f}" if k in ("decode_per_token_s", "peak_rss_mb") else "{:.3f}"
+    if k == "peak_rss_mb":
+        return spec.format(med[i][k])
+    return spec.format(med[i][k] * f) + " (" + spec.format(mins[i][k] * f) + ")"
 for i in order:
-    b = best[i]
-    cells = []
-    for k, _ in cols:
-        v = b[k] * (1000 if k == "decode_per_token_s" else 1)
-        cells.append(f"{v:.1f}" if k in ("decode_per_token_s", "peak_rss_mb") else f"{v:.3f}")
-    ratio = f"{b['e2e_s'] / base['e2e_s']:.2f}x" if base else "-"
-    gen = f"{b['generate_s']:.3f}" if "generate_s" in b else "-"
-    print(f"| {i} | " + " | ".join(cells) + f" | {gen} | {ratio} |")
-if base:
-    print()
-    print("per-stage ratio candle-f32 / pytorch-f32:", ", ".join(
-        f"{k.replace('_s', '')} {best['candle-f32'][k] / base[k]:.2f}" for k, _ in cols[:4]) if "candle-f32" in best else "")
-same = {tuple(r["tokens"]) for r in runs if r["impl"].endswith("f32")}
-print("greedy tokens identical across f32 implementations:", len(same) == 1)
+    ratios = [f"{med[i]['e2e_s'] / med[b]['e2e_s']:.2f}x" if b in med else "-" for b in ["pytorch-bf16", "pytorch-f32"]]
+    print(f"| {i} | " + " | ".join(fmt(i, k) for k, _ in cols) + " | " + " | ".join(ratios) + " |")
+same = {tuple(r["tokens"]) for r in runs if r["impl"] in ("candle-f32", "pytorch-f32")}
+print("greedy tokens identical, candle f32 vs PyTorch f32:", len(same) == 1)
 EOF
