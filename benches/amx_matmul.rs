@@ -49,6 +49,10 @@ fn main() {
         (256, 128, 384),
         (256, 128, 512),
         (110, 256, 1408),
+        // 3B prefill (one plan: 308 tokens): qkv, gate/up, down.
+        (308, 2048, 2560),
+        (308, 2048, 22016),
+        (308, 11008, 2048),
     ] {
         let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
         let w: Vec<f32> = (0..n * k)
@@ -64,6 +68,13 @@ fn main() {
             n,
             k,
         );
+        // `--weights int8`: 32-row strips dequantized, rounded and packed per task.
+        let wq = bevvlm::kernels::q8::Q8Matrix::quantize(
+            &wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            n,
+            k,
+        );
+        let mut t_q8 = Vec::new();
         let mut tb = vec![Vec::new(); backends.len()];
         let mut tc = Vec::new();
         let (mut t_band, mut t_row) = (Vec::new(), Vec::new());
@@ -77,6 +88,9 @@ fn main() {
                 let t = Instant::now();
                 std::hint::black_box(wb.forward(&x, m, None));
                 t_row.push(t.elapsed().as_secs_f64());
+                let t = Instant::now();
+                std::hint::black_box(wq.forward(&x, m, None));
+                t_q8.push(t.elapsed().as_secs_f64());
                 amx::set_enabled(false).unwrap();
             }
             for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
@@ -138,6 +152,15 @@ fn main() {
                 flop / row / 1e9,
                 band / row,
                 err / scale
+            );
+        }
+        if !t_q8.is_empty() {
+            let q8 = median(t_q8);
+            line += &format!(
+                "\n{:>20}int8 weights: strips dequantized per task {:>7.2} ms ({:>4.0} GFLOP/s)",
+                "",
+                q8 * 1e3,
+                flop / q8 / 1e9
             );
         }
         println!("{line}");

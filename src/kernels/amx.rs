@@ -309,15 +309,36 @@ pub fn matmul_on(
 /// [`backend`], with no packed copy of the weight kept: each task writes the 32 rows of the
 /// strip it computes, packs them rounded to bf16 (so the weights meet bf16 rounding on top of
 /// their own) and multiplies all its rows with them. `None` when there is no backend.
+///
+/// `pack(c0, kp, strip)`, where given, writes the strip of rows `c0..c0 + 32` itself (zeros
+/// past `n` and `k` included) with the same bits as writing, rounding and packing the f32
+/// rows, and says whether it did (e.g. int8 with AVX-512: dequantized and rounded 16 values at
+/// a time); otherwise the f32 rows are used.
 pub fn matmul_rows_f32(
     x: &[f32],
     m: usize,
     (n, k): (usize, usize),
     rows_f32: &(dyn Fn(usize, &mut [f32]) + Sync),
+    pack: Option<&StripPacker<'_>>,
     bias: Option<&[f32]>,
 ) -> Option<Vec<f32>> {
-    run(backend()?, x, m, Weights::Rows { n, k, rows_f32 }, bias)
+    run(
+        backend()?,
+        x,
+        m,
+        Weights::Rows {
+            n,
+            k,
+            rows_f32,
+            pack,
+        },
+        bias,
+    )
 }
+
+/// Writes a bf16 strip straight from a weight's own format: `(c0, kp, strip) -> done`
+/// ([`matmul_rows_f32`]).
+pub type StripPacker<'a> = dyn Fn(usize, usize, &mut [u16]) -> bool + Sync + 'a;
 
 /// `x [m, k] @ w^T (+ bias)` for a row-major bf16 `w [n, k]` as stored (a bf16 checkpoint's
 /// matrix, memory-mapped: `--weights bf16`) on `be`, with no packed copy of the weight kept:
@@ -351,6 +372,7 @@ enum Weights<'a> {
         n: usize,
         k: usize,
         rows_f32: &'a (dyn Fn(usize, &mut [f32]) + Sync),
+        pack: Option<&'a StripPacker<'a>>,
     },
 }
 
@@ -367,6 +389,11 @@ impl Weights<'_> {
 /// (two 16-column panels of `kp / 2` rows of 32 values: [`PackedBf16`]'s layout), zeros past
 /// `n` and `k`; `wf` (32 x `k` f32) holds the rows of a `Rows` weight on the way.
 fn pack_strip(w: Weights<'_>, kp: usize, c0: usize, wf: &mut [f32], strip: &mut [u16]) {
+    if let Weights::Rows { pack: Some(p), .. } = w
+        && p(c0, kp, strip)
+    {
+        return;
+    }
     let (n, k) = w.dims();
     let cv = 32.min(n.saturating_sub(c0));
     strip.fill(0);
@@ -582,19 +609,29 @@ mod tests {
             q.dequantize_rows(0, &mut deq);
             let want_q = matmul_on(be, &x, m, &PackedBf16::pack(&deq, n, k), Some(&b)).unwrap();
             let rows_f32 = |j: usize, o: &mut [f32]| q.dequantize_rows(j, o);
-            let got_q = run(
-                be,
-                &x,
-                m,
-                Weights::Rows {
-                    n,
-                    k,
-                    rows_f32: &rows_f32,
-                },
-                Some(&b),
-            )
-            .unwrap();
-            assert_eq!(got_q, want_q, "{}: {m}x{n}x{k}: int8 strips", be.name());
+            for packer in [false, true] {
+                let pack =
+                    |c0: usize, kp: usize, strip: &mut [u16]| q.pack_bf16_strip(c0, kp, strip);
+                let got_q = run(
+                    be,
+                    &x,
+                    m,
+                    Weights::Rows {
+                        n,
+                        k,
+                        rows_f32: &rows_f32,
+                        pack: packer.then_some(&pack as &StripPacker<'_>),
+                    },
+                    Some(&b),
+                )
+                .unwrap();
+                assert_eq!(
+                    got_q,
+                    want_q,
+                    "{}: {m}x{n}x{k}: int8 strips ({packer})",
+                    be.name()
+                );
+            }
             let want = reference(&x, &w, m, n, k);
             let max = got
                 .iter()

@@ -256,6 +256,46 @@ impl Q8Matrix {
         }
     }
 
+    /// [`HostMatrix::pack_bf16_strip`] with AVX-512 (F + BW): per weight row, each 64-value
+    /// chunk widened, scaled and rounded 16 values at a time (RNE on the bits, as
+    /// [`super::amx`]'s scalar `bf16`: the same bits) and its 32 pairs scattered to their
+    /// panel rows. `false` without AVX-512.
+    pub fn pack_bf16_strip(&self, c0: usize, kp: usize, strip: &mut [u16]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if !(is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw")) {
+                return false;
+            }
+            let cv = 32.min(self.n.saturating_sub(c0));
+            assert!(kp.is_multiple_of(32) && kp >= self.k && kp <= self.kp);
+            assert_eq!(strip.len(), 32 * kp);
+            if cv < 32 {
+                strip.fill(0);
+            }
+            let nb = self.kp / QK;
+            for c in 0..cv {
+                let j = c0 + c;
+                let q = &self.int8()[j * self.kp..(j + 1) * self.kp];
+                let d: Vec<f32> = self.scales()[j * nb..(j + 1) * nb]
+                    .iter()
+                    .map(|&b| f16::from_bits(b).to_f32())
+                    .collect();
+                // Panel `c / 16`: `kp / 2` pair rows of 16 columns (u32 each).
+                let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
+                // SAFETY: AVX-512 F / BW detected above; `q` holds `self.kp / 64` whole
+                // chunks (64-byte aligned), `d` two scales per chunk, and every scattered pair
+                // index is below `kp / 2 * 16` (masked), inside `panel`.
+                unsafe { avx512_pack::row(q, &d, kp, c % 16, panel) };
+            }
+            true
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (c0, kp, strip);
+            false
+        }
+    }
+
     /// Row `j` dequantized (e.g. a token embedding).
     pub fn row(&self, j: usize) -> Vec<f32> {
         let mut v = vec![0f32; self.k];
@@ -328,6 +368,9 @@ impl HostMatrix for Q8Matrix {
     fn dequantize_rows(&self, j0: usize, out: &mut [f32]) {
         Q8Matrix::dequantize_rows(self, j0, out)
     }
+    fn pack_bf16_strip(&self, c0: usize, kp: usize, strip: &mut [u16]) -> bool {
+        Q8Matrix::pack_bf16_strip(self, c0, kp, strip)
+    }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
@@ -342,6 +385,13 @@ pub trait HostMatrix: Sync {
     fn bytes(&self) -> usize;
     /// Writes rows `j0..j0 + out.len() / k` as f32 into `out` (row-major).
     fn dequantize_rows(&self, j0: usize, out: &mut [f32]);
+    /// Writes rows `c0..c0 + 32` into a bf16 strip of [`super::amx`]'s packed layout (`kp`:
+    /// `k` padded to 32; zeros past `n` and `k`), the same bits as [`Self::dequantize_rows`]
+    /// rounded to bf16; `false` when this format or CPU has no such routine (then the f32
+    /// rows are written and packed).
+    fn pack_bf16_strip(&self, _c0: usize, _kp: usize, _strip: &mut [u16]) -> bool {
+        false
+    }
     /// At most [`super::cpu::MAX_ROWS`] rows.
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
     /// Any number of rows (prefill): with the bf16 path on (`--cpu-matmul auto` / `bf16`
@@ -351,8 +401,10 @@ pub trait HostMatrix: Sync {
     /// never resident.
     fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         let rows_f32 = |j: usize, out: &mut [f32]| self.dequantize_rows(j, out);
+        let pack = |c0: usize, kp: usize, strip: &mut [u16]| self.pack_bf16_strip(c0, kp, strip);
         if super::amx::enabled()
-            && let Some(y) = super::amx::matmul_rows_f32(x, rows, self.dims(), &rows_f32, bias)
+            && let Some(y) =
+                super::amx::matmul_rows_f32(x, rows, self.dims(), &rows_f32, Some(&pack), bias)
         {
             return y;
         }
@@ -791,6 +843,87 @@ mod avx2 {
 /// The AVX-512 VNNI kernels, written out per `(R, W)` by a macro so that every accumulator
 /// index is a literal (all `W x R` accumulators stay in registers).
 #[cfg(target_arch = "x86_64")]
+#[cfg(target_arch = "x86_64")]
+mod avx512_pack {
+    use super::{CHUNK, QK};
+    use std::arch::x86_64::*;
+
+    /// Pair `j` of a chunk (its values `2 j`, `2 j + 1`, consecutive in the original row:
+    /// [`super::orig`]) is pair `Q_LOCAL[j]` of the chunk's 32 in the original order.
+    const Q_LOCAL: [i32; 32] = {
+        let mut t = [0i32; 32];
+        let mut j = 0;
+        while j < 32 {
+            let lane = j / 2;
+            t[j] = ((lane % 2) * (QK / 2) + (lane / 2) * 2 + j % 2) as i32;
+            j += 1;
+        }
+        t
+    };
+
+    /// One weight row's chunks into its column `col` of `panel` (`kp / 2` rows of 16 u32).
+    ///
+    /// # Safety
+    /// AVX-512 F and BW; `q.len()` a multiple of 64 with 64-byte alignment, `d` two scales
+    /// per chunk, `panel` `kp * 16` u16, `kp <= q.len()`.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn row(q: &[i8], d: &[f32], kp: usize, col: usize, panel: &mut [u16]) {
+        debug_assert!(q.len().is_multiple_of(CHUNK) && d.len() * QK >= q.len());
+        debug_assert!(panel.len() == kp * 16 && kp <= q.len());
+        let pairs = (kp / 2) as i32;
+        let base = panel.as_mut_ptr().cast::<i32>();
+        let rnd = _mm512_set1_epi32(0x7FFF);
+        let one = _mm512_set1_epi32(1);
+        // SAFETY (whole loop): the reads are the chunk `ch` of `q` and scales `2 ch`,
+        // `2 ch + 1` of `d`; the masked scatter writes only pairs below `kp / 2` of `panel`.
+        unsafe {
+            let pat = [
+                _mm512_loadu_si512(Q_LOCAL.as_ptr().cast()),
+                _mm512_loadu_si512(Q_LOCAL.as_ptr().add(16).cast()),
+            ];
+            for ch in 0..q.len() / CHUNK {
+                let q0 = (ch * QK) as i32; // first pair of the chunk in the row
+                if q0 >= pairs {
+                    break;
+                }
+                let v = _mm512_load_si512(q.as_ptr().add(ch * CHUNK).cast());
+                // Lanes of 4 values alternate between the chunk's two blocks.
+                let (d0, d1) = (d[2 * ch], d[2 * ch + 1]);
+                let sv = _mm512_setr_ps(
+                    d0, d0, d0, d0, d1, d1, d1, d1, d0, d0, d0, d0, d1, d1, d1, d1,
+                );
+                let round = |x: __m128i| {
+                    let f = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(x)), sv);
+                    let b = _mm512_castps_si512(f);
+                    let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), one);
+                    let r =
+                        _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(b, rnd), lsb));
+                    _mm512_cvtepi32_epi16(r)
+                };
+                for (part, pat) in pat.iter().enumerate() {
+                    let (lo, hi) = if part == 0 {
+                        (
+                            round(_mm512_extracti32x4_epi32::<0>(v)),
+                            round(_mm512_extracti32x4_epi32::<1>(v)),
+                        )
+                    } else {
+                        (
+                            round(_mm512_extracti32x4_epi32::<2>(v)),
+                            round(_mm512_extracti32x4_epi32::<3>(v)),
+                        )
+                    };
+                    let p = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi);
+                    let qv = _mm512_add_epi32(_mm512_set1_epi32(q0), *pat);
+                    let keep = _mm512_cmplt_epi32_mask(qv, _mm512_set1_epi32(pairs));
+                    let idx =
+                        _mm512_add_epi32(_mm512_slli_epi32::<4>(qv), _mm512_set1_epi32(col as i32));
+                    _mm512_mask_i32scatter_epi32::<4>(base, keep, idx, p);
+                }
+            }
+        }
+    }
+}
+
 mod vnni {
     use super::{Q64, XMeta};
     use std::arch::x86_64::*;
