@@ -396,6 +396,11 @@ fn pack_strip(w: Weights<'_>, kp: usize, c0: usize, wf: &mut [f32], strip: &mut 
     }
     let (n, k) = w.dims();
     let cv = 32.min(n.saturating_sub(c0));
+    if let Weights::Bits { bits, .. } = w
+        && pack_bits_avx512(&bits[c0 * k..(c0 + cv) * k], k, kp, strip)
+    {
+        return;
+    }
     strip.fill(0);
     if let Weights::Rows { rows_f32, .. } = w {
         rows_f32(c0, &mut wf[..cv * k]);
@@ -420,6 +425,68 @@ fn pack_strip(w: Weights<'_>, kp: usize, c0: usize, wf: &mut [f32], strip: &mut 
             for (c, dst) in prow.chunks_exact_mut(2).take(cols).enumerate() {
                 dst.copy_from_slice(&pair(p * 16 + c, q));
             }
+        }
+    }
+}
+
+/// [`pack_strip`] of `rows` (row-major bf16 bits, `k` each, at most 32 rows) with AVX-512:
+/// a row's pairs are already adjacent (one u32 each), so 16 of them are loaded at once and
+/// scattered to their panel rows. `false` without AVX-512 F.
+fn pack_bits_avx512(rows: &[u16], k: usize, kp: usize, strip: &mut [u16]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !std::is_x86_feature_detected!("avx512f") {
+            return false;
+        }
+        let cv = rows.len() / k.max(1);
+        assert!(cv <= 32 && rows.len() == cv * k && strip.len() == 32 * kp && kp >= k);
+        if cv < 32 || !k.is_multiple_of(32) {
+            strip.fill(0);
+        }
+        for (c, row) in rows.chunks_exact(k).enumerate() {
+            let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
+            // SAFETY: AVX-512 F detected; reads stay in `row` (16 whole pairs per step, the
+            // rest scalar) and every pair index written is below `k / 2 + 1 <= kp / 2`, in
+            // `panel` (`kp / 2` rows of 16 u32).
+            unsafe { bits_row_avx512(row, c % 16, panel) };
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (rows, k, kp, strip);
+        false
+    }
+}
+
+/// One row of [`pack_bits_avx512`] into column `col` of `panel`.
+///
+/// # Safety
+/// AVX-512 F; `panel` holds at least `(row.len() + 1) / 2` rows of 16 u32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn bits_row_avx512(row: &[u16], col: usize, panel: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let k = row.len();
+    let pairs = k / 2;
+    let base = panel.as_mut_ptr().cast::<i32>();
+    // SAFETY (whole function): see the caller; `q + 16 <= pairs` for every vector load.
+    unsafe {
+        let step = _mm512_setr_epi32(
+            0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240,
+        );
+        let mut q = 0;
+        while q + 16 <= pairs {
+            let v = _mm512_loadu_si512(row.as_ptr().add(2 * q).cast());
+            let idx = _mm512_add_epi32(step, _mm512_set1_epi32((q * 16 + col) as i32));
+            _mm512_i32scatter_epi32::<4>(base, idx, v);
+            q += 16;
+        }
+        while q < k.div_ceil(2) {
+            let lo = row[2 * q] as u32;
+            let hi = row.get(2 * q + 1).map_or(0, |&h| h as u32);
+            *base.add(q * 16 + col) = (lo | (hi << 16)) as i32;
+            q += 1;
         }
     }
 }
