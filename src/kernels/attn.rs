@@ -148,8 +148,12 @@ pub fn silu_mul(gu: &[f32], rows: usize, i: usize) -> Vec<f32> {
     out
 }
 
-/// Query rows per block: a block's scores (`64 x len` f32) stay in the core's L2.
-const QB: usize = 64;
+/// Query rows per block against `t` keys: a block's scores (`rows x t` f32, 256 KiB) stay in
+/// the core's L2, and short key ranges get taller blocks, so that gemm's fixed costs (packing
+/// the keys) are spread over more rows: 64 rows for 1024 keys, 212 for a 308-token prompt.
+fn block_rows(t: usize) -> usize {
+    (65536 / t.max(1)).clamp(64, 512) / 4 * 4
+}
 
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
@@ -204,7 +208,8 @@ pub fn segment_attention(
             q.resize(len * d, 0.0);
             k.resize(len * d, 0.0);
             v.resize(len * d, 0.0);
-            s.resize(QB.min(len) * len, 0.0);
+            let qbm = block_rows(len);
+            s.resize(qbm.min(len) * len, 0.0);
             for t in 0..len {
                 let row = &qkv[(start + t) * 3 * hd..(start + t + 1) * 3 * hd];
                 let (c, sn) = (
@@ -227,9 +232,10 @@ pub fn segment_attention(
                 );
                 v[t * d..(t + 1) * d].copy_from_slice(&row[2 * hd + h * d..2 * hd + (h + 1) * d]);
             }
-            let mut o = vec![0f32; QB.min(len) * d];
-            for q0 in (0..len).step_by(QB) {
-                let qb = QB.min(len - q0);
+            let mut o = vec![0f32; qbm.min(len) * d];
+            let mut inv = vec![0f32; qbm.min(len)];
+            for q0 in (0..len).step_by(qbm) {
+                let qb = qbm.min(len - q0);
                 let sb = &mut s[..qb * len];
                 // SAFETY: `q` holds `len x d`, `k` `len x d`, `sb` `qb x len` and `o` `qb x d`
                 // f32, row-major, with the strides passed; no aliasing.
@@ -256,7 +262,6 @@ pub fn segment_attention(
                         gemm::Parallelism::None,
                     );
                 }
-                let mut inv = [0f32; QB];
                 for (r, row) in sb.chunks_mut(len).enumerate() {
                     inv[r] = 1.0 / softmax_terms(row);
                 }
@@ -336,14 +341,16 @@ pub fn attend_rows(
     assert!(last(k) <= k.data.len() && last(v) <= v.data.len());
     let mut out = vec![0f32; b * heads * r * d];
     let optr = SendPtr(out.as_mut_ptr());
-    let blocks = r.div_ceil(QB);
+    let qbm = block_rows(t);
+    let blocks = r.div_ceil(qbm);
     (0..b * heads * blocks).into_par_iter().for_each_init(
-        || vec![0f32; QB.min(r) * t],
-        |s, task| {
+        || (vec![0f32; qbm.min(r) * t], vec![0f32; qbm.min(r)]),
+        |scratch, task| {
             let op = &optr;
-            let (bh, q0) = (task / blocks, (task % blocks) * QB);
+            let (s, inv) = (&mut scratch.0, &mut scratch.1);
+            let (bh, q0) = (task / blocks, (task % blocks) * qbm);
             let (bi, hi) = (bh / heads, bh % heads);
-            let qb = QB.min(r - q0);
+            let qb = qbm.min(r - q0);
             let sb = &mut s[..qb * t];
             let qp = &q[(bh * r + q0) * d..(bh * r + q0 + qb) * d];
             let kb = k.off + bi * k.sb + hi * k.sh;
@@ -374,7 +381,6 @@ pub fn attend_rows(
                     gemm::Parallelism::None,
                 );
             }
-            let mut inv = [0f32; QB];
             for (i, row) in sb.chunks_mut(t).enumerate() {
                 if let Some(m) = mask {
                     let mr = &m[(bi * r + q0 + i) * t..(bi * r + q0 + i + 1) * t];
@@ -529,10 +535,11 @@ mod tests {
 
     #[test]
     fn segment_attention_matches_an_f64_reference() {
-        // Segments of unequal length (one longer than a query block), an empty one, 3 heads.
+        // Segments of unequal length (one of several 64-row query blocks: 1100 keys), an
+        // empty one, 3 heads.
         let (heads, d) = (3usize, 8usize);
-        let cu = [0usize, 5, 5, 75, 90];
-        let n = 90;
+        let cu = [0usize, 5, 5, 75, 90, 1190];
+        let n = 1190;
         let qkv: Vec<f32> = (0..n * 3 * heads * d)
             .map(|i| (((i * 7919) % 1000) as f32 / 500.0 - 1.0) * 1.5)
             .collect();
@@ -552,9 +559,16 @@ mod tests {
 
     #[test]
     fn attend_rows_matches_an_f64_reference_with_a_causal_mask() {
-        // Keys / values inside a cache of capacity 90 (rows 0..t used), 2 batches, 2 heads,
-        // 70 query rows (more than a block), causal over t = 75 (5 cached first).
-        let (b, heads, r, d, t, cap) = (2usize, 2usize, 70usize, 8usize, 75usize, 90usize);
+        // Keys / values inside a cache (rows 0..t used), 2 batches, 2 heads, 70 query rows,
+        // causal over t keys (t - 70 cached first): one query block for 75 keys, two (64 rows
+        // each) for 1030.
+        attend_rows_case(75, 90);
+        attend_rows_case(1030, 1040);
+    }
+
+    fn attend_rows_case(t: usize, cap: usize) {
+        let (b, heads, r, d) = (2usize, 2usize, 70usize, 8usize);
+        let past = t - r;
         let val = |i: usize| (((i * 7919) % 1000) as f32 / 500.0 - 1.0) * 1.5;
         let q: Vec<f32> = (0..b * heads * r * d).map(val).collect();
         let kc: Vec<f32> = (0..b * heads * cap * d).map(|i| val(i + 17)).collect();
@@ -562,7 +576,11 @@ mod tests {
         let mask: Vec<f32> = (0..b * r * t)
             .map(|i| {
                 let (row, j) = ((i / t) % r, i % t);
-                if j <= row + 5 { 0.0 } else { f32::NEG_INFINITY }
+                if j <= row + past {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
             })
             .collect();
         let rows = |data: &'static [f32]| Rows {
