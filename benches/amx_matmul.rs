@@ -130,13 +130,17 @@ fn main() {
                 err / scale
             );
         }
+        // A second-line entry: label, median time and rate.
+        let entry = |label: &str, t: f64| {
+            format!(
+                "\n{:>20}{label} {:>7.2} ms ({:>4.0} GFLOP/s)",
+                "",
+                t * 1e3,
+                flop / t / 1e9
+            )
+        };
         let band = median(t_band);
-        line += &format!(
-            "\n{:>20}bf16 weights: widened bands + gemm {:>7.2} ms ({:>4.0} GFLOP/s)",
-            "",
-            band * 1e3,
-            flop / band / 1e9
-        );
+        line += &entry("bf16 weights: widened bands + gemm", band);
         if !t_row.is_empty() {
             amx::set_enabled(true).unwrap();
             let got = wb.forward(&x, m, None);
@@ -155,13 +159,7 @@ fn main() {
             );
         }
         if !t_q8.is_empty() {
-            let q8 = median(t_q8);
-            line += &format!(
-                "\n{:>20}int8 weights: strips dequantized per task {:>7.2} ms ({:>4.0} GFLOP/s)",
-                "",
-                q8 * 1e3,
-                flop / q8 / 1e9
-            );
+            line += &entry("int8 weights: strips dequantized per task", median(t_q8));
         }
         println!("{line}");
     }

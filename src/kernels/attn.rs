@@ -485,18 +485,15 @@ mod tests {
         }
     }
 
-    /// Straightforward f64 attention of the same inputs.
-    #[allow(clippy::too_many_arguments)]
+    /// Straightforward f64 attention of [`segment_attention`]'s inputs `(qkv, heads, d, cos,
+    /// sin, cu, scale)`.
     fn reference(
-        qkv: &[f32],
-        n: usize,
-        heads: usize,
-        d: usize,
-        cos: &[f32],
-        sin: &[f32],
+        (qkv, heads, d): (&[f32], usize, usize),
+        (cos, sin): (&[f32], &[f32]),
         cu: &[usize],
         scale: f32,
     ) -> Vec<f64> {
+        let n = *cu.last().unwrap();
         let (hd, half) = (heads * d, d / 2);
         let rot = |t: usize, x: &[f32]| -> Vec<f64> {
             let mut o = vec![0f64; d];
@@ -548,7 +545,7 @@ mod tests {
         let sin: Vec<f32> = ang.iter().map(|a| a.sin()).collect();
         let scale = 1.0 / (d as f32).sqrt();
         let got = segment_attention(&qkv, n, heads, d, &cos, &sin, &cu, scale);
-        let want = reference(&qkv, n, heads, d, &cos, &sin, &cu, scale);
+        let want = reference((&qkv, heads, d), (&cos, &sin), &cu, scale);
         let worst = got
             .iter()
             .zip(&want)

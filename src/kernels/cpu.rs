@@ -647,6 +647,31 @@ fn with_strided_f32<R>(t: &Tensor, f: impl FnOnce(&[f32], usize, &[usize]) -> R)
     Some(f(data, layout.start_offset(), layout.stride()))
 }
 
+/// `(b, kvh, r, d, t)` when an attention call fits the host kernels ([`attend_decode`],
+/// [`attend_many`]): host f32 tensors, `q` `[b, kvh, r, d]` contiguous, `kt` `[b, kvh, d, t]`,
+/// `v` `[b, kvh, t, d]`, `mask` `[b, 1, r, t]` contiguous f32 or none (strides are checked
+/// where the data is read).
+fn host_attention_dims(
+    q: &Tensor,
+    kt: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+) -> Option<(usize, usize, usize, usize, usize)> {
+    if !all_cpu_f32(&[q, kt, v]) || !q.is_contiguous() {
+        return None;
+    }
+    let ((b, kvh, r, d), (b2, kvh2, d2, t)) = (q.dims4().ok()?, kt.dims4().ok()?);
+    if (b2, kvh2, d2) != (b, kvh, d) || v.dims4().ok() != Some((b, kvh, t, d)) {
+        return None;
+    }
+    if let Some(m) = mask
+        && (m.dims4().ok() != Some((b, 1, r, t)) || !m.is_contiguous() || m.dtype() != DType::F32)
+    {
+        return None;
+    }
+    Some((b, kvh, r, d, t))
+}
+
 /// Attention for decode steps, `softmax(q k^T * scale + mask) v`, without gemm: `q`
 /// `[b, kvh, r, d]` (contiguous, `r` <= [`MAX_QUERY_ROWS`]), `kt` = `k^T` `[b, kvh, d, t]` and
 /// `v` `[b, kvh, t, d]` as strided views (the KV cache, unit stride along `d`), `mask` additive
@@ -661,19 +686,10 @@ pub fn attend_decode(
     scale: f32,
     mask: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    if !all_cpu_f32(&[q, kt, v]) || !q.is_contiguous() {
-        return Ok(None);
-    }
-    let (Ok((b, kvh, r, d)), Ok((b2, kvh2, d2, t))) = (q.dims4(), kt.dims4()) else {
+    let Some((b, kvh, r, d, t)) = host_attention_dims(q, kt, v, mask) else {
         return Ok(None);
     };
-    if r > MAX_QUERY_ROWS || (b2, kvh2, d2) != (b, kvh, d) || v.dims4().ok() != Some((b, kvh, t, d))
-    {
-        return Ok(None);
-    }
-    if let Some(m) = mask
-        && (m.dims4().ok() != Some((b, 1, r, t)) || !m.is_contiguous() || m.dtype() != DType::F32)
-    {
+    if r > MAX_QUERY_ROWS {
         return Ok(None);
     }
     let avx2 = has_avx2();
@@ -750,18 +766,10 @@ pub fn attend_many(
     scale: f32,
     mask: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    if !all_cpu_f32(&[q, kt, v]) || !q.is_contiguous() {
-        return Ok(None);
-    }
-    let (Ok((b, kvh, r, d)), Ok((b2, kvh2, d2, t))) = (q.dims4(), kt.dims4()) else {
+    let Some((b, kvh, r, d, t)) = host_attention_dims(q, kt, v, mask) else {
         return Ok(None);
     };
-    if (b2, kvh2, d2) != (b, kvh, d) || v.dims4().ok() != Some((b, kvh, t, d)) || t == 0 {
-        return Ok(None);
-    }
-    if let Some(m) = mask
-        && (m.dims4().ok() != Some((b, 1, r, t)) || !m.is_contiguous() || m.dtype() != DType::F32)
-    {
+    if t == 0 {
         return Ok(None);
     }
     let out = cpu_f32_slice(q, |qs| {
