@@ -155,6 +155,45 @@ fn block_rows(t: usize) -> usize {
     (65536 / t.max(1)).clamp(64, 512) / 4 * 4
 }
 
+/// `c = beta * a b` for `a` `m x k`, `b` `k x n`, `c` `m x n` row-major with row stride
+/// `c_rs`, in f32 on this thread (`gemm`, no parallelism: the callers are the parallel tasks).
+/// `a` and `b` are given as (pointer, row stride, column stride) in elements.
+///
+/// # Safety
+/// Every element addressed lies in a live buffer; `c` aliases neither input.
+unsafe fn product(
+    (m, n, k): (usize, usize, usize),
+    (c, c_rs): (*mut f32, isize),
+    (a, a_rs, a_cs): (*const f32, isize, isize),
+    (b, b_rs, b_cs): (*const f32, isize, isize),
+    beta: f32,
+) {
+    // SAFETY: by the contract above.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c,
+            1,
+            c_rs,
+            false,
+            a,
+            a_cs,
+            a_rs,
+            b,
+            b_cs,
+            b_rs,
+            0.0,
+            beta,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
 // SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
@@ -240,26 +279,12 @@ pub fn segment_attention(
                 // SAFETY: `q` holds `len x d`, `k` `len x d`, `sb` `qb x len` and `o` `qb x d`
                 // f32, row-major, with the strides passed; no aliasing.
                 unsafe {
-                    gemm::gemm(
-                        qb,
-                        len,
-                        d,
-                        sb.as_mut_ptr(),
-                        1,
-                        len as isize,
-                        false,
-                        q.as_ptr().add(q0 * d),
-                        1,
-                        d as isize,
-                        k.as_ptr(),
-                        d as isize,
-                        1,
-                        0.0,
+                    product(
+                        (qb, len, d),
+                        (sb.as_mut_ptr(), len as isize),
+                        (q.as_ptr().add(q0 * d), d as isize, 1),
+                        (k.as_ptr(), 1, d as isize),
                         1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
                     );
                 }
                 for (r, row) in sb.chunks_mut(len).enumerate() {
@@ -267,26 +292,12 @@ pub fn segment_attention(
                 }
                 // SAFETY: as above.
                 unsafe {
-                    gemm::gemm(
-                        qb,
-                        d,
-                        len,
-                        o.as_mut_ptr(),
-                        1,
-                        d as isize,
-                        false,
-                        sb.as_ptr(),
-                        1,
-                        len as isize,
-                        v.as_ptr(),
-                        1,
-                        d as isize,
-                        0.0,
+                    product(
+                        (qb, d, len),
+                        (o.as_mut_ptr(), d as isize),
+                        (sb.as_ptr(), len as isize, 1),
+                        (v.as_ptr(), d as isize, 1),
                         1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
                     );
                 }
                 for r in 0..qb {
@@ -359,26 +370,12 @@ pub fn attend_rows(
             // likewise lie in their buffers for j < t, c < d (checked above); the output rows
             // of this (batch, head, block) are written by this task only.
             unsafe {
-                gemm::gemm(
-                    qb,
-                    t,
-                    d,
-                    sb.as_mut_ptr(),
-                    1,
-                    t as isize,
-                    false,
-                    qp.as_ptr(),
-                    1,
-                    d as isize,
-                    k.data.as_ptr().add(kb),
-                    k.sr as isize,
-                    1,
-                    0.0,
+                product(
+                    (qb, t, d),
+                    (sb.as_mut_ptr(), t as isize),
+                    (qp.as_ptr(), d as isize, 1),
+                    (k.data.as_ptr().add(kb), 1, k.sr as isize),
                     scale,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
                 );
             }
             for (i, row) in sb.chunks_mut(t).enumerate() {
@@ -393,26 +390,12 @@ pub fn attend_rows(
             let dst = unsafe { op.0.add((bh * r + q0) * d) };
             // SAFETY: as above; `dst` is `qb x d` of `out`.
             unsafe {
-                gemm::gemm(
-                    qb,
-                    d,
-                    t,
-                    dst,
-                    1,
-                    d as isize,
-                    false,
-                    sb.as_ptr(),
-                    1,
-                    t as isize,
-                    v.data.as_ptr().add(vb),
-                    1,
-                    v.sr as isize,
-                    0.0,
+                product(
+                    (qb, d, t),
+                    (dst, d as isize),
+                    (sb.as_ptr(), t as isize, 1),
+                    (v.data.as_ptr().add(vb), v.sr as isize, 1),
                     1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
                 );
                 for (i, &f) in inv[..qb].iter().enumerate() {
                     let row = std::slice::from_raw_parts_mut(dst.add(i * d), d);

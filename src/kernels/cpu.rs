@@ -647,8 +647,8 @@ fn with_strided_f32<R>(t: &Tensor, f: impl FnOnce(&[f32], usize, &[usize]) -> R)
     Some(f(data, layout.start_offset(), layout.stride()))
 }
 
-/// `(b, kvh, r, d, t)` when an attention call fits the host kernels ([`attend_decode`],
-/// [`attend_many`]): host f32 tensors, `q` `[b, kvh, r, d]` contiguous, `kt` `[b, kvh, d, t]`,
+/// `(b, kvh, r, d, t)` when an attention call fits the host kernels ([`attend_host`]): host
+/// f32 tensors, `q` `[b, kvh, r, d]` contiguous, `kt` `[b, kvh, d, t]`,
 /// `v` `[b, kvh, t, d]`, `mask` `[b, 1, r, t]` contiguous f32 or none (strides are checked
 /// where the data is read).
 fn host_attention_dims(
@@ -672,26 +672,40 @@ fn host_attention_dims(
     Some((b, kvh, r, d, t))
 }
 
-/// Attention for decode steps, `softmax(q k^T * scale + mask) v`, without gemm: `q`
-/// `[b, kvh, r, d]` (contiguous, `r` <= [`MAX_QUERY_ROWS`]), `kt` = `k^T` `[b, kvh, d, t]` and
-/// `v` `[b, kvh, t, d]` as strided views (the KV cache, unit stride along `d`), `mask` additive
-/// `[b, 1, r, t]` (contiguous) or none. Returns `[b, kvh, r, d]`, or `None` when the layout does
-/// not fit. A handful of query rows against a few hundred keys is far too small for gemm,
-/// whose per-call overhead dominated batched decoding; this computes every row the same way
-/// whatever the batch.
-pub fn attend_decode(
+/// `softmax(q k^T * scale + mask) v` on the host: `q` `[b, kvh, r, d]` contiguous, `kt` =
+/// `k^T` `[b, kvh, d, t]` and `v` `[b, kvh, t, d]` as strided views (the KV cache, unit stride
+/// along `d`), `mask` additive `[b, 1, r, t]` (contiguous) or none. Returns `[b, kvh, r, d]`,
+/// or `None` when the layout does not fit (then candle's ops run). Up to [`MAX_QUERY_ROWS`]
+/// query rows (decode steps) without gemm: a handful of rows against a few hundred keys is far
+/// too small for it, its per-call overhead dominated batched decoding, and every row is
+/// computed the same way whatever the batch. More rows (prefill) go through
+/// [`super::attn::attend_rows`] (blocks of rows through gemm, no score tensors).
+pub fn attend_host(
     q: &Tensor,
     kt: &Tensor,
     v: &Tensor,
     scale: f32,
     mask: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    let Some((b, kvh, r, d, t)) = host_attention_dims(q, kt, v, mask) else {
+    let Some(dims) = host_attention_dims(q, kt, v, mask) else {
         return Ok(None);
     };
-    if r > MAX_QUERY_ROWS {
-        return Ok(None);
+    if dims.2 <= MAX_QUERY_ROWS {
+        attend_few(q, kt, v, scale, mask, dims)
+    } else {
+        attend_many(q, kt, v, scale, mask, dims)
     }
+}
+
+/// [`attend_host`] for at most [`MAX_QUERY_ROWS`] rows.
+fn attend_few(
+    q: &Tensor,
+    kt: &Tensor,
+    v: &Tensor,
+    scale: f32,
+    mask: Option<&Tensor>,
+    (b, kvh, r, d, t): (usize, usize, usize, usize, usize),
+) -> Result<Option<Tensor>> {
     let avx2 = has_avx2();
     let out = cpu_f32_slice(q, |qs| {
         with_strided_f32(kt, |ks, k0, kst| {
@@ -755,20 +769,15 @@ pub fn attend_decode(
     }
 }
 
-/// [`attend_decode`]'s contract for any number of query rows (prefill): `q` `[b, kvh, r, d]`
-/// contiguous, `kt` `[b, kvh, d, t]` and `v` `[b, kvh, t, d]` strided with unit stride along
-/// `d`, `mask` `[b, 1, r, t]`; fused in [`super::attn::attend_rows`] (no score tensors).
-/// `None` when the layout does not fit.
-pub fn attend_many(
+/// [`attend_host`] for any number of rows (prefill).
+fn attend_many(
     q: &Tensor,
     kt: &Tensor,
     v: &Tensor,
     scale: f32,
     mask: Option<&Tensor>,
+    (b, kvh, r, d, t): (usize, usize, usize, usize, usize),
 ) -> Result<Option<Tensor>> {
-    let Some((b, kvh, r, d, t)) = host_attention_dims(q, kt, v, mask) else {
-        return Ok(None);
-    };
     if t == 0 {
         return Ok(None);
     }
@@ -934,19 +943,25 @@ mod tests {
         let mask = Tensor::from_vec(m, (b, 1, r, t), &dev).unwrap();
         let kt = k.transpose(2, 3).unwrap();
         let scale = 0.25f32;
-        let got = attend_decode(&q, &kt, &v, scale, Some(&mask))
+        let candle = |q: &Tensor, mask: Option<&Tensor>| {
+            let mut s = (q.matmul(&kt).unwrap() * scale as f64).unwrap();
+            if let Some(m) = mask {
+                s = s.broadcast_add(m).unwrap();
+            }
+            let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
+            p.matmul(&v.contiguous().unwrap()).unwrap()
+        };
+        let got = attend_host(&q, &kt, &v, scale, Some(&mask))
             .unwrap()
             .expect("layout fits");
-        let s = (q.matmul(&kt).unwrap() * scale as f64)
-            .unwrap()
-            .broadcast_add(&mask)
-            .unwrap();
-        let p = candle_nn::ops::softmax_last_dim(&s).unwrap();
-        let want = p.matmul(&v.contiguous().unwrap()).unwrap();
-        let diff = max_abs_diff(&want, &got);
+        let diff = max_abs_diff(&candle(&q, Some(&mask)), &got);
         assert!(diff < 1e-5, "{diff}");
-        // Too many query rows: not taken.
+        // More query rows than the decode kernel takes: the prefill kernel.
         let q2 = Tensor::randn(0f32, 1.0, (b, kvh, MAX_QUERY_ROWS + 1, d), &dev).unwrap();
-        assert!(attend_decode(&q2, &kt, &v, scale, None).unwrap().is_none());
+        let got = attend_host(&q2, &kt, &v, scale, None)
+            .unwrap()
+            .expect("layout fits");
+        let diff = max_abs_diff(&candle(&q2, None), &got);
+        assert!(diff < 1e-5, "{diff}");
     }
 }

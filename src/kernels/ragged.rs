@@ -9,7 +9,7 @@
 //! arithmetic on small models; and a padded common cache must be copied whenever a sequence
 //! joins or leaves. Here joining and leaving copy nothing, and the work of a step is one pass.
 //! Scores and sums are formed in the same order as the decode attention kernel
-//! ([`super::cpu::attend_decode`]), so a sequence's numbers do not depend on its batch.
+//! ([`super::cpu::attend_host`]'s few-row path), so a sequence's numbers do not depend on its batch.
 
 use rayon::prelude::*;
 

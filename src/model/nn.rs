@@ -691,10 +691,7 @@ pub fn attend(
     scale: f64,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
-    if let Some(o) = crate::kernels::cpu::attend_decode(q, kt, v, scale as f32, mask)? {
-        return Ok(o);
-    }
-    if let Some(o) = crate::kernels::cpu::attend_many(q, kt, v, scale as f32, mask)? {
+    if let Some(o) = crate::kernels::cpu::attend_host(q, kt, v, scale as f32, mask)? {
         return Ok(o);
     }
     let dtype = q.dtype();
