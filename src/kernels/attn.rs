@@ -7,9 +7,11 @@
 //! model), each a fresh allocation. That was 150-190 ms of the medium model's 440 ms vision
 //! tower on 2 Zen 4 cores, against about 35 ms of arithmetic. Here one task per (segment, head)
 //! gathers its q (rotated, pre-scaled), k (rotated) and v rows from the linear's output, and
-//! runs blocks of 64 query rows through `gemm` (single-threaded inside the task), the softmax and
-//! `p v`, so the scores never leave a 64-row buffer. Same arithmetic as before up to summation
-//! order and the exponential ([`exp`]: within 2 ulp of libm's over the softmax's range).
+//! runs blocks of query rows ([`block_rows`]: 64 at 1024 keys) through `gemm` (single-threaded
+//! inside the task), the softmax and `p v`, so the scores never leave a block's buffer. The
+//! prefill's attention over the KV cache ([`attend_rows`]) works the same way. Same arithmetic
+//! as before up to summation order and the exponential ([`exp`]: within 3e-7 of libm's over
+//! the softmax's range).
 //!
 //! [`silu_mul`] is the MLP's `silu(gate) * up` over the fused gate/up output in one pass (it was
 //! a strided unary op, a binary op and two allocations: 45-57 ms of the same tower).
