@@ -125,7 +125,7 @@ fn bf16(v: f32) -> u16 {
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
-/// [`bf16`] over a row, vectorized (16 lanes with AVX-512; the same bits on every path).
+/// [`bf16`] over a row, vectorized (the same bits on every path).
 fn bf16_row(src: &[f32], dst: &mut [u16]) {
     #[inline(always)]
     fn body(src: &[f32], dst: &mut [u16]) {
@@ -133,26 +133,7 @@ fn bf16_row(src: &[f32], dst: &mut [u16]) {
             *d = bf16(v);
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f,avx512bw")]
-        fn v4(src: &[f32], dst: &mut [u16]) {
-            body(src, dst)
-        }
-        #[target_feature(enable = "avx2")]
-        fn v3(src: &[f32], dst: &mut [u16]) {
-            body(src, dst)
-        }
-        if std::is_x86_feature_detected!("avx512bw") {
-            // SAFETY: detected just above.
-            return unsafe { v4(src, dst) };
-        }
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: detected just above.
-            return unsafe { v3(src, dst) };
-        }
-    }
-    body(src, dst)
+    multiversion!(body(src: &[f32], dst: &mut [u16]) -> ())
 }
 
 /// A `[n, k]` weight in `tdpbf16ps` B-tile layout, zero-padded to whole tiles

@@ -76,77 +76,29 @@ fn softmax_terms(row: &mut [f32]) -> f32 {
         }
         acc.iter().sum()
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f")]
-        fn v4(row: &mut [f32]) -> f32 {
-            body(row)
-        }
-        #[target_feature(enable = "avx2,fma")]
-        fn v3(row: &mut [f32]) -> f32 {
-            body(row)
-        }
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was just detected.
-            return unsafe { v4(row) };
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: as above.
-            return unsafe { v3(row) };
-        }
-    }
-    body(row)
+    multiversion!(body(row: &mut [f32]) -> f32)
 }
 
 /// `silu(g) * u` for `rows` rows of `gu` = `[gate (i values) | up (i values)]`, the fused
 /// gate/up linear's output; returns `[rows, i]`.
 pub fn silu_mul(gu: &[f32], rows: usize, i: usize) -> Vec<f32> {
     assert_eq!(gu.len(), rows * 2 * i);
+    /// Whole rows: `src` `[r, 2 i]`, `dst` `[r, i]`.
     #[inline(always)]
-    fn body(src: &[f32], dst: &mut [f32]) {
-        let (g, u) = src.split_at(dst.len());
-        for ((d, &g), &u) in dst.iter_mut().zip(g).zip(u) {
-            *d = g / (1.0 + exp(-g)) * u;
+    fn body(src: &[f32], dst: &mut [f32], i: usize) {
+        for (d, s) in dst.chunks_mut(i).zip(src.chunks(2 * i)) {
+            let (g, u) = s.split_at(i);
+            for ((d, &g), &u) in d.iter_mut().zip(g).zip(u) {
+                *d = g / (1.0 + exp(-g)) * u;
+            }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn v4(src: &[f32], dst: &mut [f32]) {
-        body(src, dst)
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn v3(src: &[f32], dst: &mut [f32]) {
-        body(src, dst)
-    }
-    #[cfg(target_arch = "x86_64")]
-    let (a512, a2) = (
-        std::is_x86_feature_detected!("avx512f"),
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-    );
     let mut out = vec![0f32; rows * i];
     // Rows in groups of at least 16 KiB of output, so small tensors do not pay for threads.
     let per = (4096 / i.max(1)).max(1);
     out.par_chunks_mut(per * i)
         .zip(gu.par_chunks(per * 2 * i))
-        .for_each(|(o, s)| {
-            for (d, src) in o.chunks_mut(i).zip(s.chunks(2 * i)) {
-                #[cfg(target_arch = "x86_64")]
-                {
-                    if a512 {
-                        // SAFETY: detected above.
-                        unsafe { v4(src, d) };
-                        continue;
-                    }
-                    if a2 {
-                        // SAFETY: detected above.
-                        unsafe { v3(src, d) };
-                        continue;
-                    }
-                }
-                body(src, d);
-            }
-        });
+        .for_each(|(dst, src)| multiversion!(body(src: &[f32], dst: &mut [f32], i: usize) -> ()));
     out
 }
 
@@ -154,8 +106,11 @@ pub fn silu_mul(gu: &[f32], rows: usize, i: usize) -> Vec<f32> {
 /// the core's L2, and short key ranges get taller blocks, so that gemm's fixed costs (packing
 /// the keys) are spread over more rows: 64 rows for 1024 keys, 212 for a 308-token prompt.
 fn block_rows(t: usize) -> usize {
-    (65536 / t.max(1)).clamp(64, 512) / 4 * 4
+    (65536 / t.max(1)).clamp(64, MAX_BLOCK_ROWS) / 4 * 4
 }
+
+/// The tallest query block ([`block_rows`]).
+const MAX_BLOCK_ROWS: usize = 512;
 
 /// `c = beta * a b` for `a` `m x k`, `b` `k x n`, `c` `m x n` row-major with row stride
 /// `c_rs`, in f32 on this thread (`gemm`, no parallelism: the callers are the parallel tasks).
@@ -193,6 +148,58 @@ unsafe fn product(
             false,
             gemm::Parallelism::None,
         );
+    }
+}
+
+/// One block of `qb` query rows: `softmax(beta q k^T + mask) v` written to `o` (`qb` rows of
+/// `d`, row stride `o_rs`), the scores formed in `s` (`qb x t`). `q` is `qb x d` contiguous;
+/// key / value row `j` starts at `k + j k_rs` / `v + j v_rs` (unit stride along `d`); `mask`
+/// is `qb x t` or none. The rows are normalised in place after `p v` (one multiply each).
+///
+/// # Safety
+/// Every element addressed lies in a live buffer; `o` aliases none of the inputs.
+#[allow(clippy::too_many_arguments)]
+unsafe fn attend_block(
+    (qb, t, d): (usize, usize, usize),
+    q: *const f32,
+    (k, k_rs): (*const f32, usize),
+    (v, v_rs): (*const f32, usize),
+    beta: f32,
+    mask: Option<&[f32]>,
+    s: &mut [f32],
+    (o, o_rs): (*mut f32, usize),
+) {
+    // SAFETY (whole function): by the contract above.
+    unsafe {
+        product(
+            (qb, t, d),
+            (s.as_mut_ptr(), t as isize),
+            (q, d as isize, 1),
+            (k, 1, k_rs as isize),
+            beta,
+        );
+        debug_assert!(qb <= MAX_BLOCK_ROWS && s.len() == qb * t);
+        let mut inv = [0f32; MAX_BLOCK_ROWS];
+        for (i, row) in s.chunks_mut(t).enumerate() {
+            if let Some(m) = mask {
+                for (x, &y) in row.iter_mut().zip(&m[i * t..(i + 1) * t]) {
+                    *x += y;
+                }
+            }
+            inv[i] = 1.0 / softmax_terms(row);
+        }
+        product(
+            (qb, d, t),
+            (o, o_rs as isize),
+            (s.as_ptr(), t as isize, 1),
+            (v, v_rs as isize, 1),
+            1.0,
+        );
+        for (i, &f) in inv[..qb].iter().enumerate() {
+            for x in std::slice::from_raw_parts_mut(o.add(i * o_rs), d) {
+                *x *= f;
+            }
+        }
     }
 }
 
@@ -273,44 +280,22 @@ pub fn segment_attention(
                 );
                 v[t * d..(t + 1) * d].copy_from_slice(&row[2 * hd + h * d..2 * hd + (h + 1) * d]);
             }
-            let mut o = vec![0f32; qbm.min(len) * d];
-            let mut inv = vec![0f32; qbm.min(len)];
             for q0 in (0..len).step_by(qbm) {
                 let qb = qbm.min(len - q0);
-                let sb = &mut s[..qb * len];
-                // SAFETY: `q` holds `len x d`, `k` `len x d`, `sb` `qb x len` and `o` `qb x d`
-                // f32, row-major, with the strides passed; no aliasing.
+                // SAFETY: `q`, `k`, `v` hold `len x d` and `s` `qb x len` f32; the output
+                // block is rows `start + q0 ..` of `out`, the columns of head `h`: written by
+                // this task only (tasks are distinct (segment, head) pairs).
                 unsafe {
-                    product(
+                    attend_block(
                         (qb, len, d),
-                        (sb.as_mut_ptr(), len as isize),
-                        (q.as_ptr().add(q0 * d), d as isize, 1),
-                        (k.as_ptr(), 1, d as isize),
+                        q.as_ptr().add(q0 * d),
+                        (k.as_ptr(), d),
+                        (v.as_ptr(), d),
                         1.0,
+                        None,
+                        &mut s[..qb * len],
+                        (op.0.add((start + q0) * hd + h * d), hd),
                     );
-                }
-                for (r, row) in sb.chunks_mut(len).enumerate() {
-                    inv[r] = 1.0 / softmax_terms(row);
-                }
-                // SAFETY: as above.
-                unsafe {
-                    product(
-                        (qb, d, len),
-                        (o.as_mut_ptr(), d as isize),
-                        (sb.as_ptr(), len as isize, 1),
-                        (v.as_ptr(), d as isize, 1),
-                        1.0,
-                    );
-                }
-                for r in 0..qb {
-                    // SAFETY: row `start + q0 + r` of `out`, columns of head `h`: written by
-                    // this task only (tasks are distinct (segment, head) pairs).
-                    let dst = unsafe {
-                        std::slice::from_raw_parts_mut(op.0.add((start + q0 + r) * hd + h * d), d)
-                    };
-                    for (x, &y) in dst.iter_mut().zip(&o[r * d..(r + 1) * d]) {
-                        *x = y * inv[r];
-                    }
                 }
             }
         },
@@ -357,54 +342,29 @@ pub fn attend_rows(
     let qbm = block_rows(t);
     let blocks = r.div_ceil(qbm);
     (0..b * heads * blocks).into_par_iter().for_each_init(
-        || (vec![0f32; qbm.min(r) * t], vec![0f32; qbm.min(r)]),
-        |scratch, task| {
+        || vec![0f32; qbm.min(r) * t],
+        |s, task| {
             let op = &optr;
-            let (s, inv) = (&mut scratch.0, &mut scratch.1);
             let (bh, q0) = (task / blocks, (task % blocks) * qbm);
             let (bi, hi) = (bh / heads, bh % heads);
             let qb = qbm.min(r - q0);
-            let sb = &mut s[..qb * t];
-            let qp = &q[(bh * r + q0) * d..(bh * r + q0 + qb) * d];
             let kb = k.off + bi * k.sb + hi * k.sh;
             let vb = v.off + bi * v.sb + hi * v.sh;
-            // SAFETY: `qp` holds `qb x d`, `sb` `qb x t`; keys `kb + j * sr + c` and values
-            // likewise lie in their buffers for j < t, c < d (checked above); the output rows
-            // of this (batch, head, block) are written by this task only.
+            let m = mask.map(|m| &m[(bi * r + q0) * t..(bi * r + q0 + qb) * t]);
+            // SAFETY: `q` holds this block's `qb x d`, `s` `qb x t`; keys `kb + j * sr + c` and
+            // values likewise lie in their buffers for j < t, c < d (checked above); the
+            // output rows of this (batch, head, block) are written by this task only.
             unsafe {
-                product(
+                attend_block(
                     (qb, t, d),
-                    (sb.as_mut_ptr(), t as isize),
-                    (qp.as_ptr(), d as isize, 1),
-                    (k.data.as_ptr().add(kb), 1, k.sr as isize),
+                    q.as_ptr().add((bh * r + q0) * d),
+                    (k.data.as_ptr().add(kb), k.sr),
+                    (v.data.as_ptr().add(vb), v.sr),
                     scale,
+                    m,
+                    &mut s[..qb * t],
+                    (op.0.add((bh * r + q0) * d), d),
                 );
-            }
-            for (i, row) in sb.chunks_mut(t).enumerate() {
-                if let Some(m) = mask {
-                    let mr = &m[(bi * r + q0 + i) * t..(bi * r + q0 + i + 1) * t];
-                    for (x, &y) in row.iter_mut().zip(mr) {
-                        *x += y;
-                    }
-                }
-                inv[i] = 1.0 / softmax_terms(row);
-            }
-            let dst = unsafe { op.0.add((bh * r + q0) * d) };
-            // SAFETY: as above; `dst` is `qb x d` of `out`.
-            unsafe {
-                product(
-                    (qb, d, t),
-                    (dst, d as isize),
-                    (sb.as_ptr(), t as isize, 1),
-                    (v.data.as_ptr().add(vb), v.sr as isize, 1),
-                    1.0,
-                );
-                for (i, &f) in inv[..qb].iter().enumerate() {
-                    let row = std::slice::from_raw_parts_mut(dst.add(i * d), d);
-                    for x in row.iter_mut() {
-                        *x *= f;
-                    }
-                }
             }
         },
     );

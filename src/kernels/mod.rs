@@ -17,6 +17,41 @@
 //!
 //! Callers outside this module contain no `unsafe` for these kernels.
 
+/// `$body(args)`, an `#[inline(always)]` fn of plain loops, compiled for AVX-512 (F + BW) or
+/// AVX2 + FMA where the CPU has them (detected at run time), else for the baseline, so that
+/// the compiler vectorizes it as wide as the CPU allows. The result is the same on every path:
+/// Rust contracts no multiply-add into an FMA on its own.
+macro_rules! multiversion {
+    ($body:ident($($a:ident: $t:ty),* $(,)?) -> $r:ty) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512bw")]
+            fn v4($($a: $t),*) -> $r {
+                $body($($a),*)
+            }
+            #[target_feature(enable = "avx2,fma")]
+            fn v3($($a: $t),*) -> $r {
+                $body($($a),*)
+            }
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw")
+            {
+                // SAFETY: the features were just detected.
+                unsafe { v4($($a),*) }
+            } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: as above.
+                unsafe { v3($($a),*) }
+            } else {
+                $body($($a),*)
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body($($a),*)
+        }
+    }};
+}
+
 pub mod amx;
 pub mod attn;
 pub mod bf16;

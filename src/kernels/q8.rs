@@ -276,16 +276,13 @@ impl Q8Matrix {
             for c in 0..cv {
                 let j = c0 + c;
                 let q = &self.int8()[j * self.kp..(j + 1) * self.kp];
-                let d: Vec<f32> = self.scales()[j * nb..(j + 1) * nb]
-                    .iter()
-                    .map(|&b| f16::from_bits(b).to_f32())
-                    .collect();
+                let d = &self.scales()[j * nb..(j + 1) * nb];
                 // Panel `c / 16`: `kp / 2` pair rows of 16 columns (u32 each).
                 let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
                 // SAFETY: AVX-512 F / BW detected above; `q` holds `self.kp / 64` whole
                 // chunks (64-byte aligned), `d` two scales per chunk, and every scattered pair
                 // index is below `kp / 2 * 16` (masked), inside `panel`.
-                unsafe { avx512_pack::row(q, &d, kp, c % 16, panel) };
+                unsafe { avx512_pack::row(q, d, kp, c % 16, panel) };
             }
             true
         }
@@ -840,9 +837,7 @@ mod avx2 {
     }
 }
 
-/// The AVX-512 VNNI kernels, written out per `(R, W)` by a macro so that every accumulator
-/// index is a literal (all `W x R` accumulators stay in registers).
-#[cfg(target_arch = "x86_64")]
+/// The int8 -> bf16 strip packer of [`Q8Matrix::pack_bf16_strip`].
 #[cfg(target_arch = "x86_64")]
 mod avx512_pack {
     use super::{CHUNK, QK};
@@ -865,9 +860,9 @@ mod avx512_pack {
     ///
     /// # Safety
     /// AVX-512 F and BW; `q.len()` a multiple of 64 with 64-byte alignment, `d` two scales
-    /// per chunk, `panel` `kp * 16` u16, `kp <= q.len()`.
+    /// (f16 bits) per chunk, `panel` `kp * 16` u16, `kp <= q.len()`.
     #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn row(q: &[i8], d: &[f32], kp: usize, col: usize, panel: &mut [u16]) {
+    pub(super) unsafe fn row(q: &[i8], d: &[u16], kp: usize, col: usize, panel: &mut [u16]) {
         debug_assert!(q.len().is_multiple_of(CHUNK) && d.len() * QK >= q.len());
         debug_assert!(panel.len() == kp * 16 && kp <= q.len());
         let pairs = (kp / 2) as i32;
@@ -888,7 +883,10 @@ mod avx512_pack {
                 }
                 let v = _mm512_load_si512(q.as_ptr().add(ch * CHUNK).cast());
                 // Lanes of 4 values alternate between the chunk's two blocks.
-                let (d0, d1) = (d[2 * ch], d[2 * ch + 1]);
+                let (d0, d1) = (
+                    half::f16::from_bits(d[2 * ch]).to_f32(),
+                    half::f16::from_bits(d[2 * ch + 1]).to_f32(),
+                );
                 let sv = _mm512_setr_ps(
                     d0, d0, d0, d0, d1, d1, d1, d1, d0, d0, d0, d0, d1, d1, d1, d1,
                 );
@@ -924,6 +922,9 @@ mod avx512_pack {
     }
 }
 
+/// The AVX-512 VNNI kernels, written out per `(R, W)` by a macro so that every accumulator
+/// index is a literal (all `W x R` accumulators stay in registers).
+#[cfg(target_arch = "x86_64")]
 mod vnni {
     use super::{Q64, XMeta};
     use std::arch::x86_64::*;
