@@ -3,13 +3,14 @@
 //! one in the same run.
 //!
 //!     cargo bench --bench vlm_batch [-- --model DIR] [--reps N] [--sizes 1,2,4,8] [--amx]
+//!         [--no-jump-compare]
 //!
 //! Prints, per batch size, the median wall time of a call (over `--reps`, default 3), its
 //! vision / prefill / decode split (from the planner's own timings), ms per item, and
 //! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
 //! `--amx` runs the many-row linears in bf16 on AMX tiles or AVX512-BF16 (`bevvlm::kernels::amx`).
 //!
-//! Then jump-forward decoding against plain decoding, batch 1, on each of the 8 frames:
+//! Then (unless `--no-jump-compare`) jump-forward decoding against plain decoding, batch 1, on each of the 8 frames:
 //! `--reps` alternating rounds (jump, plain); the median time per plan of each, decoder
 //! forwards per plan, the ratio, and whether every plan came out the same.
 
@@ -31,12 +32,14 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() -> anyhow::Result<()> {
     let mut model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/models/default"));
     let mut reps = 3usize;
+    let mut jump_compare = true;
     let mut sizes = vec![1usize, 2, 4, 8];
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
         match a.as_str() {
             "--model" => model = it.next().expect("--model DIR").into(),
             "--amx" => bevvlm::kernels::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
+            "--no-jump-compare" => jump_compare = false,
             "--reps" => reps = it.next().expect("--reps N").parse()?,
             "--sizes" => {
                 sizes = it
@@ -114,6 +117,76 @@ fn main() -> anyhow::Result<()> {
         );
     }
 
+    // A lone request as the continuous batcher runs it: join, then one pool call per step.
+    let (mut t_plan, mut t_sess, mut t_sess_in) = (Vec::new(), Vec::new(), Vec::new());
+    let mut same = true;
+    let session_plan = |input: &PlanInput<'_>, inside: bool| -> anyhow::Result<_> {
+        let run = |sess: &mut Box<dyn bevvlm::planner::PlanSession + '_>| {
+            let mut out = sess.join(vec![(
+                0,
+                PlanInput {
+                    scene: input.scene,
+                    image: input.image,
+                },
+            )]);
+            while out.is_empty() && sess.live() > 0 {
+                out = if inside {
+                    sess.step()
+                } else {
+                    pool.install(|| sess.step())
+                };
+            }
+            out
+        };
+        let mut sess = vlm.session().expect("the VLM planner has a session");
+        let mut out = if inside {
+            pool.install(|| run(&mut sess))
+        } else {
+            let mut o = pool.install(|| {
+                sess.join(vec![(
+                    0,
+                    PlanInput {
+                        scene: input.scene,
+                        image: input.image,
+                    },
+                )])
+            });
+            while o.is_empty() && sess.live() > 0 {
+                o = pool.install(|| sess.step());
+            }
+            o
+        };
+        Ok(out.pop().map(|(_, r)| r).transpose()?)
+    };
+    for _ in 0..reps {
+        for input in &inputs {
+            let t = Instant::now();
+            let a = pool.install(|| vlm.plan(input))?;
+            t_plan.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            let b = session_plan(input, false)?;
+            t_sess.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            let c = session_plan(input, true)?;
+            t_sess_in.push(t.elapsed().as_secs_f64() * 1e3);
+            for o in [b, c] {
+                same &= o.is_some_and(|o| o.text == a.text && o.trajectory == a.trajectory);
+            }
+        }
+    }
+    let (mp, ms, mi) = (median(t_plan), median(t_sess), median(t_sess_in));
+    println!(
+        "lone request ({} frames x {reps} rounds, alternating): plan {mp:.1} ms, session with a \
+         pool call per step {ms:.1} ms ({:.2}x), session inside one pool call {mi:.1} ms \
+         ({:.2}x); same plans: {}",
+        inputs.len(),
+        ms / mp,
+        mi / mp,
+        if same { "yes" } else { "NO" }
+    );
+    if !jump_compare {
+        return Ok(());
+    }
     let mut plain = VlmPlanner::load(&model, candle_core::DType::F32, &candle_core::Device::Cpu)?;
     plain.set_jump_forward(false);
     let (mut t_jump, mut t_plain) = (Vec::new(), Vec::new());

@@ -40,6 +40,9 @@ pub trait Stepper<J, R> {
     }
 }
 
+/// Where a [`Driver`] runs a busy stretch (see [`Driver::run_in`]).
+pub type Enter<'a> = &'a dyn Fn(&mut (dyn FnMut() + Send));
+
 /// A job in the running batch.
 struct Live<R> {
     reply: oneshot::Sender<Result<Done<R>>>,
@@ -57,46 +60,24 @@ pub struct Driver<J, R> {
     pub(super) idle: watch::Sender<bool>,
 }
 
-impl<J, R> Driver<J, R> {
+impl<J: Send, R: Send> Driver<J, R> {
     /// Schedules `st` until every [`super::Batcher`] handle is gone and nothing is live.
-    pub fn run(self, st: &mut dyn Stepper<J, R>) {
+    pub fn run(self, st: &mut (dyn Stepper<J, R> + Send)) {
+        self.run_in(st, &|busy| busy())
+    }
+
+    /// [`run`](Self::run), with each busy stretch (from the first join until nothing is
+    /// live) run by `enter`; the idle waits stay on the scheduler's thread. The engine
+    /// enters its compute pool there, so the steps of a stretch run on the pool's threads
+    /// without a hand-off between threads per step (about 5 % of a lone plan on the
+    /// embedded model, `cargo bench --bench vlm_batch`).
+    pub fn run_in(self, st: &mut (dyn Stepper<J, R> + Send), enter: Enter<'_>) {
         let sh = &self.shared;
-        let cfg = sh.cfg.clone();
         let mut live: HashMap<u64, Live<R>> = HashMap::new();
         let mut next_id = 0u64;
         loop {
             let notified = sh.notify.notified();
-            let (joining, wake_at) = {
-                let mut q = sh.queue.lock().expect("queue lock");
-                let now = Instant::now();
-                let need = sh.budget_needed(0);
-                prune(&mut q, &sh.metrics, now, need);
-                let running = st.live();
-                let mut free = cfg.max_batch_size.saturating_sub(running);
-                // The token budget: nobody joins a batch whose caches already hold it (a
-                // sequence that joins may still grow past it, by at most one plan).
-                if cfg.max_batch_tokens > 0
-                    && running > 0
-                    && st.cached_tokens() >= cfg.max_batch_tokens
-                {
-                    free = 0;
-                }
-                let mut wake_at = None;
-                let mut joining = Vec::new();
-                if let (true, Some(t0)) = (free > 0, oldest(&q)) {
-                    let due = t0 + cfg.max_queue_delay;
-                    let nothing_coming = cfg.eager && sh.incoming.load(Ordering::Acquire) == 0;
-                    if running > 0 || q.len >= free || due <= now || q.closed || nothing_coming {
-                        let high = sh.service_time_high() + cfg.deadline_margin;
-                        shed_doubtful(&mut q, &sh.metrics, now, high, free);
-                        joining = take(&mut q, free);
-                    } else {
-                        wake_at = Some(wake_time(&q, due, need));
-                    }
-                }
-                sh.metrics.queue_depth.set(q.len as i64);
-                (joining, wake_at)
-            };
+            let (joining, wake_at) = self.joiners(st);
             if joining.is_empty() && st.live() == 0 {
                 // Nothing running (the queue may hold requests waiting for a fuller batch).
                 self.idle.send_if_modified(|v| !std::mem::replace(v, true));
@@ -109,47 +90,105 @@ impl<J, R> Driver<J, R> {
             }
             self.idle.send_if_modified(|v| std::mem::replace(v, false));
             drop(notified);
-
-            if !joining.is_empty() {
-                let now = Instant::now();
-                let mut jobs = Vec::with_capacity(joining.len());
-                for e in joining {
-                    let id = next_id;
-                    next_id += 1;
-                    let wait = now - e.enqueued;
-                    sh.metrics.queue_wait.observe(wait.as_secs_f64());
-                    live.insert(
-                        id,
-                        Live {
-                            reply: e.reply,
-                            deadline: e.deadline,
-                            queue_wait: wait,
-                            joined: now,
-                            batch_size: 0,
-                        },
-                    );
-                    jobs.push((id, e.job));
-                }
-                let ids: Vec<u64> = jobs.iter().map(|j| j.0).collect();
-                let answered = guarded(st, &mut live, |st| st.join(jobs));
-                let size = st.live();
-                sh.metrics.live_sequences.set(size as i64);
-                for id in ids {
-                    if let Some(l) = live.get_mut(&id) {
-                        l.batch_size = size;
+            let mut first = Some(joining);
+            let (live, next_id, st) = (&mut live, &mut next_id, &mut *st);
+            enter(&mut || {
+                loop {
+                    let joining = match first.take() {
+                        Some(j) => j,
+                        None => self.joiners(st).0,
+                    };
+                    if joining.is_empty() && st.live() == 0 {
+                        return;
                     }
+                    self.turn(st, live, next_id, joining);
                 }
-                self.answer(&mut live, answered);
-            }
-            if st.live() > 0 {
-                sh.metrics.batch_size.observe(st.live() as f64);
-                let answered = guarded(st, &mut live, |st| st.step());
-                // The gauge is right before anyone hears of the step's results.
-                sh.metrics.live_sequences.set(st.live() as i64);
-                self.answer(&mut live, answered);
-            }
-            self.withdraw(st, &mut live);
+            });
         }
+    }
+
+    /// Under the queue's lock: expires and sheds, and takes the requests that may join now;
+    /// or, when nothing is live and a fuller first batch can still form, when to look again.
+    fn joiners(&self, st: &dyn Stepper<J, R>) -> (Vec<super::Entry<J, R>>, Option<Instant>) {
+        let sh = &self.shared;
+        let cfg = &sh.cfg;
+        let mut q = sh.queue.lock().expect("queue lock");
+        let now = Instant::now();
+        let need = sh.budget_needed(0);
+        prune(&mut q, &sh.metrics, now, need);
+        let running = st.live();
+        let mut free = cfg.max_batch_size.saturating_sub(running);
+        // The token budget: nobody joins a batch whose caches already hold it (a sequence
+        // that joins may still grow past it, by at most one plan).
+        if cfg.max_batch_tokens > 0 && running > 0 && st.cached_tokens() >= cfg.max_batch_tokens {
+            free = 0;
+        }
+        let mut wake_at = None;
+        let mut joining = Vec::new();
+        if let (true, Some(t0)) = (free > 0, oldest(&q)) {
+            let due = t0 + cfg.max_queue_delay;
+            let nothing_coming = cfg.eager && sh.incoming.load(Ordering::Acquire) == 0;
+            if running > 0 || q.len >= free || due <= now || q.closed || nothing_coming {
+                let high = sh.service_time_high() + cfg.deadline_margin;
+                shed_doubtful(&mut q, &sh.metrics, now, high, free);
+                joining = take(&mut q, free);
+            } else {
+                wake_at = Some(wake_time(&q, due, need));
+            }
+        }
+        sh.metrics.queue_depth.set(q.len as i64);
+        (joining, wake_at)
+    }
+
+    /// One scheduling turn while busy: `joining` joins, one step runs, the finished are
+    /// answered and the cancelled or expired withdrawn.
+    fn turn(
+        &self,
+        st: &mut dyn Stepper<J, R>,
+        live: &mut HashMap<u64, Live<R>>,
+        next_id: &mut u64,
+        joining: Vec<super::Entry<J, R>>,
+    ) {
+        let sh = &self.shared;
+        if !joining.is_empty() {
+            let now = Instant::now();
+            let mut jobs = Vec::with_capacity(joining.len());
+            for e in joining {
+                let id = *next_id;
+                *next_id += 1;
+                let wait = now - e.enqueued;
+                sh.metrics.queue_wait.observe(wait.as_secs_f64());
+                live.insert(
+                    id,
+                    Live {
+                        reply: e.reply,
+                        deadline: e.deadline,
+                        queue_wait: wait,
+                        joined: now,
+                        batch_size: 0,
+                    },
+                );
+                jobs.push((id, e.job));
+            }
+            let ids: Vec<u64> = jobs.iter().map(|j| j.0).collect();
+            let answered = guarded(st, live, |st| st.join(jobs));
+            let size = st.live();
+            sh.metrics.live_sequences.set(size as i64);
+            for id in ids {
+                if let Some(l) = live.get_mut(&id) {
+                    l.batch_size = size;
+                }
+            }
+            self.answer(live, answered);
+        }
+        if st.live() > 0 {
+            sh.metrics.batch_size.observe(st.live() as f64);
+            let answered = guarded(st, live, |st| st.step());
+            // The gauge is right before anyone hears of the step's results.
+            sh.metrics.live_sequences.set(st.live() as i64);
+            self.answer(live, answered);
+        }
+        self.withdraw(st, live);
     }
 
     fn answer(&self, live: &mut HashMap<u64, Live<R>>, answered: Vec<(u64, R)>) {

@@ -173,7 +173,7 @@ impl Engine {
                         compute: &compute,
                         metrics: &metrics,
                     };
-                    driver.run(&mut st);
+                    driver.run_in(&mut st, &|busy| compute.install(busy));
                 })
             } else {
                 Batcher::spawn(batching, metrics.clone(), move |batch| {

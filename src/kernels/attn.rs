@@ -371,9 +371,104 @@ pub fn attend_rows(
     out
 }
 
+/// Causal attention of `n` new query rows over a cache that already holds `past` rows
+/// before them, on this thread (the callers are parallel tasks): `q` `[n, d]` contiguous
+/// (rotated, not scaled); key / value row `j` at `k[j * d..]` / `v[j * d..]` for `j < past +
+/// n`; new row `i` sees keys `0..=past + i`. Writes `softmax(q k^T * scale) v` row `i` to
+/// `out[i * o_rs..][..d]`. Each block of query rows stops at the keys its last row sees.
+/// For chunked prefill, where the scalar per-row loop of the decode kernel would be
+/// quadratic in dot calls.
+#[allow(clippy::too_many_arguments)]
+pub fn causal_rows(
+    q: &[f32],
+    (n, d): (usize, usize),
+    k: &[f32],
+    v: &[f32],
+    past: usize,
+    scale: f32,
+    out: &mut [f32],
+    o_rs: usize,
+) {
+    if n == 0 {
+        return;
+    }
+    let total = past + n;
+    assert!(q.len() >= n * d && k.len() >= total * d && v.len() >= total * d);
+    assert!(o_rs >= d && out.len() >= (n - 1) * o_rs + d);
+    let qbm = block_rows(total);
+    let mut s = vec![0f32; qbm.min(n) * total];
+    let mut mask = vec![0f32; qbm.min(n) * total];
+    let mut q0 = 0;
+    while q0 < n {
+        let qb = qbm.min(n - q0);
+        // Keys the block's last row sees; earlier rows mask the tail of that range.
+        let t = past + q0 + qb;
+        for i in 0..qb {
+            let row = &mut mask[i * t..(i + 1) * t];
+            let seen = past + q0 + i + 1;
+            row[..seen].fill(0.0);
+            row[seen..].fill(f32::NEG_INFINITY);
+        }
+        // SAFETY: `q` holds rows `q0..q0 + qb` of `d`; keys and values rows `< t <= total`;
+        // `s` and `mask` hold `qb x t`; output rows `q0..q0 + qb` lie in `out` (asserted).
+        unsafe {
+            attend_block(
+                (qb, t, d),
+                q.as_ptr().add(q0 * d),
+                (k.as_ptr(), d),
+                (v.as_ptr(), d),
+                scale,
+                Some(&mask[..qb * t]),
+                &mut s[..qb * t],
+                (out.as_mut_ptr().add(q0 * o_rs), o_rs),
+            );
+        }
+        q0 += qb;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn causal_rows_match_a_reference_with_a_cached_past() {
+        let d = 8;
+        for (past, n) in [(0, 1), (0, 17), (5, 70), (300, 230)] {
+            let total = past + n;
+            let val = |i: usize| (((i * 7919) % 1013) as f32 / 1013.0 - 0.5) * 2.0;
+            let q: Vec<f32> = (0..n * d).map(|i| val(i + 3)).collect();
+            let k: Vec<f32> = (0..total * d).map(|i| val(i * 3 + 1)).collect();
+            let v: Vec<f32> = (0..total * d).map(|i| val(i * 5 + 2)).collect();
+            let o_rs = 3 * d;
+            let mut out = vec![7f32; n * o_rs];
+            causal_rows(&q, (n, d), &k, &v, past, 0.35, &mut out, o_rs);
+            for i in 0..n {
+                let seen = past + i + 1;
+                let sc: Vec<f64> = (0..seen)
+                    .map(|j| {
+                        (0..d)
+                            .map(|c| q[i * d + c] as f64 * k[j * d + c] as f64)
+                            .sum::<f64>()
+                            * 0.35
+                    })
+                    .collect();
+                let m = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = sc.iter().map(|x| (x - m).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for c in 0..d {
+                    let want: f64 = (0..seen).map(|j| e[j] * v[j * d + c] as f64).sum::<f64>() / z;
+                    let got = out[i * o_rs + c] as f64;
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "past {past} n {n} row {i}: {got} vs {want}"
+                    );
+                }
+                // Only the row's own d values are written.
+                assert!(out[i * o_rs + d..(i + 1) * o_rs].iter().all(|&x| x == 7.0));
+            }
+        }
+    }
 
     #[test]
     fn exp_is_within_a_few_ulp_of_libm() {

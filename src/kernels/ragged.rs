@@ -10,6 +10,9 @@
 //! joins or leaves. Here joining and leaving copy nothing, and the work of a step is one pass.
 //! Scores and sums are formed in the same order as the decode attention kernel
 //! ([`super::cpu::attend_host`]'s few-row path), so a sequence's numbers do not depend on its batch.
+//! A sequence feeding more than [`super::cpu::MAX_QUERY_ROWS`] rows (a prompt chunk) goes
+//! through the prefill kernel instead ([`super::attn::causal_rows`], as `attend_host` does for
+//! that many rows): the per-row loop would make a chunk's attention quadratic in dot calls.
 
 use rayon::prelude::*;
 
@@ -95,6 +98,18 @@ impl HostKv {
     fn value(&self, h: usize, t: usize) -> &[f32] {
         let o = (h * self.cap + t) * self.head_dim;
         &self.v[o..o + self.head_dim]
+    }
+
+    /// Head `h`'s first `n` keys, `[n, head_dim]` contiguous.
+    fn head_keys(&self, h: usize, n: usize) -> &[f32] {
+        let o = h * self.cap * self.head_dim;
+        &self.k[o..o + n * self.head_dim]
+    }
+
+    /// Head `h`'s first `n` values.
+    fn head_values(&self, h: usize, n: usize) -> &[f32] {
+        let o = h * self.cap * self.head_dim;
+        &self.v[o..o + n * self.head_dim]
     }
 }
 
@@ -184,6 +199,38 @@ pub fn attend(
             let c = caches[s];
             let (n, off, p) = (segs[s], offsets[s], past[s]);
             let mut out = vec![0f32; n * groups * d];
+            if n > super::cpu::MAX_QUERY_ROWS {
+                // A prompt chunk: blocks of query rows through the prefill kernel.
+                let (keys, values) = (c.head_keys(j, p + n), c.head_values(j, p + n));
+                let mut q = vec![0f32; n * d];
+                for qg in 0..groups {
+                    let qh = j * groups + qg;
+                    for i in 0..n {
+                        let row = &qkv[(off + i) * w..(off + i + 1) * w];
+                        let (cs, sn) = (
+                            &cos[(off + i) * half..(off + i + 1) * half],
+                            &sin[(off + i) * half..(off + i + 1) * half],
+                        );
+                        rotate(
+                            &row[qh * d..(qh + 1) * d],
+                            cs,
+                            sn,
+                            &mut q[i * d..(i + 1) * d],
+                        );
+                    }
+                    super::attn::causal_rows(
+                        &q,
+                        (n, d),
+                        keys,
+                        values,
+                        p,
+                        g.scale,
+                        &mut out[qg * d..],
+                        groups * d,
+                    );
+                }
+                return out;
+            }
             let mut q = vec![0f32; d];
             let mut scores = vec![0f32; p + n];
             for i in 0..n {
@@ -250,9 +297,12 @@ mod tests {
                 .map(|_| rng.next_f64() as f32 - 0.5)
                 .collect::<Vec<_>>()
         };
-        // Two sequences: 3 cached positions / 5 cached positions, then 1 and 3 new tokens.
-        let past = [3usize, 5];
-        let segs = [1usize, 3];
+        // Decoding sequences (3 / 5 cached positions, then 1 and 3 new tokens) beside prompt
+        // chunks longer than `MAX_QUERY_ROWS` (the prefill kernel's path): 40 rows after 5
+        // cached ones, a first chunk of 20.
+        let past = [3usize, 5, 5, 0];
+        let segs = [1usize, 3, 40, 20];
+        assert!(segs[2] > crate::kernels::cpu::MAX_QUERY_ROWS);
         let mut caches: Vec<HostKv> = past
             .iter()
             .map(|&p| {
