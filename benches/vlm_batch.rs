@@ -3,16 +3,19 @@
 //! one in the same run.
 //!
 //!     cargo bench --bench vlm_batch [-- --model DIR] [--reps N] [--sizes 1,2,4,8] [--amx]
-//!         [--no-jump-compare]
+//!         [--no-jump-compare] [--batches-only]
 //!
 //! Prints, per batch size, the median wall time of a call (over `--reps`, default 3), its
 //! vision / prefill / decode split (from the planner's own timings), ms per item, and
 //! `speed-up` = (batch size x median time of a batch of 1) / median time of the batch.
 //! `--amx` runs the many-row linears in bf16 on AMX tiles or AVX512-BF16 (`bevvlm::kernels::amx`).
 //!
-//! Then (unless `--no-jump-compare`) jump-forward decoding against plain decoding, batch 1, on each of the 8 frames:
-//! `--reps` alternating rounds (jump, plain); the median time per plan of each, decoder
-//! forwards per plan, the ratio, and whether every plan came out the same.
+//! Then (unless `--batches-only`) a lone request as continuous batching runs it (the
+//! planner's session: join, then steps, one pool call per step or one for all) against
+//! `plan`, alternating; and (unless `--no-jump-compare` or `--batches-only`) jump-forward
+//! decoding against plain decoding, batch 1, on each of the 8 frames: `--reps` alternating
+//! rounds (jump, plain); the median time per plan of each, decoder forwards per plan, the
+//! ratio, and whether every plan came out the same.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -33,6 +36,7 @@ fn main() -> anyhow::Result<()> {
     let mut model = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/models/default"));
     let mut reps = 3usize;
     let mut jump_compare = true;
+    let mut batches_only = false;
     let mut sizes = vec![1usize, 2, 4, 8];
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -40,6 +44,7 @@ fn main() -> anyhow::Result<()> {
             "--model" => model = it.next().expect("--model DIR").into(),
             "--amx" => bevvlm::kernels::amx::set_enabled(true).map_err(anyhow::Error::msg)?,
             "--no-jump-compare" => jump_compare = false,
+            "--batches-only" => batches_only = true,
             "--reps" => reps = it.next().expect("--reps N").parse()?,
             "--sizes" => {
                 sizes = it
@@ -117,6 +122,9 @@ fn main() -> anyhow::Result<()> {
         );
     }
 
+    if batches_only {
+        return Ok(());
+    }
     // A lone request as the continuous batcher runs it: join, then one pool call per step.
     let (mut t_plan, mut t_sess, mut t_sess_in) = (Vec::new(), Vec::new(), Vec::new());
     let mut same = true;

@@ -522,6 +522,66 @@ pub fn matvec_rows(
     untranspose(out_t, rows, n)
 }
 
+/// [`matvec_rows`] for more than [`MAX_ROWS`] rows on AVX-512: the rows go in passes of at
+/// most [`MAX_ROWS`] (split as [`in_row_passes`] splits them, the same kernel per pass, so
+/// the same bits), but every pass runs over one task's band of weight rows while it is in
+/// the core's cache: the weights are read from memory once per call, not once per pass (a
+/// decode step of 8 sequences with jump-forward feeds 8-24 rows, and on a model whose
+/// weights do not fit the cache the passes were each a full read).
+fn matvec_row_passes(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    rows: usize,
+    k: usize,
+    n: usize,
+) -> Vec<f32> {
+    let passes = rows.div_ceil(MAX_ROWS);
+    let mut spans = Vec::with_capacity(passes);
+    let mut r0 = 0;
+    for p in 0..passes {
+        let rr = (rows - r0).div_ceil(passes - p);
+        spans.push((r0, rr, pack_rows16(&x[r0 * k..(r0 + rr) * k], rr, k)));
+        r0 += rr;
+    }
+    let mut out_t = vec![0f32; n * rows]; // [n, rows]
+    // ~64 KiB of weights per task, a multiple of every pass's group.
+    let chunk = (16384 / k.max(1)).clamp(1, 256).div_ceil(12) * 12;
+    out_t
+        .par_chunks_mut(chunk * rows)
+        .enumerate()
+        .for_each(|(ci, o)| {
+            let i0 = ci * chunk;
+            let m = o.len() / rows;
+            let mut sums = [0f32; 32];
+            for (r0, rr, xp) in &spans {
+                let (r0, rr) = (*r0, *rr);
+                let xs = &x[r0 * k..(r0 + rr) * k];
+                let g = packed_group(rr);
+                let mut j = 0;
+                while j < m {
+                    let gg = if m - j >= g { g } else { 1 };
+                    let i = i0 + j;
+                    let done = dots_packed(xp, xs, &w[i * k..(i + gg) * k], k, rr, gg, &mut sums);
+                    assert!(done, "packed kernel for {rr} rows x {gg}");
+                    for jj in 0..gg {
+                        let dst = &mut o[(j + jj) * rows + r0..(j + jj) * rows + r0 + rr];
+                        dst.copy_from_slice(&sums[jj * rr..(jj + 1) * rr]);
+                    }
+                    j += gg;
+                }
+            }
+            if let Some(b) = bias {
+                for (jj, oo) in o.chunks_mut(rows).enumerate() {
+                    for v in oo.iter_mut() {
+                        *v += b[i0 + jj];
+                    }
+                }
+            }
+        });
+    untranspose(out_t, rows, n)
+}
+
 /// `[n, rows]` -> `[rows, n]`.
 fn untranspose(out_t: Vec<f32>, rows: usize, n: usize) -> Vec<f32> {
     if rows == 1 {
@@ -615,6 +675,9 @@ pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<O
         return Ok(None);
     }
     let run = |xs: &[f32], ws: &[f32], bs: Option<&[f32]>| {
+        if rows > MAX_ROWS && has_avx512() {
+            return matvec_row_passes(xs, ws, bs, rows, k, n);
+        }
         in_row_passes(xs, rows, k, |part, r| matvec_rows(part, ws, bs, r, k, n))
     };
     let out = cpu_f32_slice(x, |xs| {
@@ -873,6 +936,9 @@ mod tests {
             (11, 520, 31),
             (17, 48, 7),
             (MAX_CHUNKED_ROWS, 256, 64),
+            // Several tasks of weight rows, with tails, for every pass.
+            (13, 64, 1000),
+            (24, 40, 777),
         ]);
         for (rows, k, n) in shapes {
             let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
@@ -886,6 +952,23 @@ mod tests {
             let got = small_matmul_t(&x, &w, Some(&b)).unwrap().unwrap();
             let d = max_abs_diff(&want, &got);
             assert!(d < 1e-3, "{rows}x{k}x{n}: {d}");
+        }
+    }
+
+    /// The one-read multi-pass path gives the bits of one full pass per group of rows.
+    #[test]
+    fn row_passes_over_one_read_match_separate_passes() {
+        if !has_avx512() {
+            return;
+        }
+        let mut rng = crate::rng::SplitMix64::new(11);
+        for (rows, k, n) in [(9, 64, 37), (13, 520, 1000), (24, 40, 777), (32, 264, 300)] {
+            let x: Vec<f32> = (0..rows * k).map(|_| rng.next_f64() as f32 - 0.5).collect();
+            let w: Vec<f32> = (0..n * k).map(|_| rng.next_f64() as f32 - 0.5).collect();
+            let b: Vec<f32> = (0..n).map(|_| rng.next_f64() as f32).collect();
+            let want = in_row_passes(&x, rows, k, |p, r| matvec_rows(p, &w, Some(&b), r, k, n));
+            let got = matvec_row_passes(&x, &w, Some(&b), rows, k, n);
+            assert!(want == got, "{rows}x{k}x{n}");
         }
     }
 
