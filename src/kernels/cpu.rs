@@ -467,13 +467,7 @@ pub fn matvec_rows(
                     assert!(done, "packed kernel for {rows} rows x {gg}");
                     j += gg;
                 }
-                if let Some(b) = bias {
-                    for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[i0 + jj];
-                        }
-                    }
-                }
+                add_bias(o, rows, bias, i0);
             });
         return untranspose(out_t, rows, n);
     }
@@ -509,13 +503,7 @@ pub fn matvec_rows(
                     );
                     1
                 };
-                if let Some(b) = bias {
-                    for (jj, oo) in o[j * rows..(j + step) * rows].chunks_mut(rows).enumerate() {
-                        for v in oo.iter_mut() {
-                            *v += b[i + jj];
-                        }
-                    }
-                }
+                add_bias(&mut o[j * rows..(j + step) * rows], rows, bias, i);
                 j += step;
             }
         });
@@ -536,14 +524,10 @@ fn matvec_row_passes(
     k: usize,
     n: usize,
 ) -> Vec<f32> {
-    let passes = rows.div_ceil(MAX_ROWS);
-    let mut spans = Vec::with_capacity(passes);
-    let mut r0 = 0;
-    for p in 0..passes {
-        let rr = (rows - r0).div_ceil(passes - p);
-        spans.push((r0, rr, pack_rows16(&x[r0 * k..(r0 + rr) * k], rr, k)));
-        r0 += rr;
-    }
+    let spans: Vec<(usize, usize, Vec<f32>)> = row_passes(rows)
+        .into_iter()
+        .map(|(r0, rr)| (r0, rr, pack_rows16(&x[r0 * k..(r0 + rr) * k], rr, k)))
+        .collect();
     let mut out_t = vec![0f32; n * rows]; // [n, rows]
     // ~64 KiB of weights per task, a multiple of every pass's group.
     let chunk = (16384 / k.max(1)).clamp(1, 256).div_ceil(12) * 12;
@@ -571,15 +555,18 @@ fn matvec_row_passes(
                     j += gg;
                 }
             }
-            if let Some(b) = bias {
-                for (jj, oo) in o.chunks_mut(rows).enumerate() {
-                    for v in oo.iter_mut() {
-                        *v += b[i0 + jj];
-                    }
-                }
-            }
+            add_bias(o, rows, bias, i0);
         });
     untranspose(out_t, rows, n)
+}
+
+/// Adds `bias[i0 + j]` to every entry of row `j` of `o` (`[.., rows]`, transposed outputs).
+fn add_bias(o: &mut [f32], rows: usize, bias: Option<&[f32]>, i0: usize) {
+    if let Some(b) = bias {
+        for (oo, &bj) in o.chunks_mut(rows).zip(&b[i0..]) {
+            oo.iter_mut().for_each(|v| *v += bj);
+        }
+    }
 }
 
 /// `[n, rows]` -> `[rows, n]`.
@@ -651,12 +638,22 @@ pub(crate) fn in_row_passes(
     if rows <= MAX_ROWS {
         return f(x, rows);
     }
-    let passes = rows.div_ceil(MAX_ROWS);
     let mut out = Vec::new();
+    for (r0, rr) in row_passes(rows) {
+        out.extend(f(&x[r0 * k..(r0 + rr) * k], rr));
+    }
+    out
+}
+
+/// The passes of [`in_row_passes`]: `(first row, rows)` each, at most [`MAX_ROWS`] rows, as
+/// even as possible.
+fn row_passes(rows: usize) -> Vec<(usize, usize)> {
+    let passes = rows.div_ceil(MAX_ROWS);
+    let mut out = Vec::with_capacity(passes);
     let mut r0 = 0;
     for p in 0..passes {
         let rr = (rows - r0).div_ceil(passes - p);
-        out.extend(f(&x[r0 * k..(r0 + rr) * k], rr));
+        out.push((r0, rr));
         r0 += rr;
     }
     out
