@@ -100,17 +100,6 @@ fn has_avx2() -> bool {
     }
 }
 
-#[inline]
-/// `a . b` with the decode kernels' summation order (`avx2`: [`has_avx2_fma`]).
-pub(crate) fn dot_f32(a: &[f32], b: &[f32], avx2: bool) -> f32 {
-    dot(a, b, avx2)
-}
-
-/// Whether the AVX2 + FMA paths apply.
-pub(crate) fn has_avx2_fma() -> bool {
-    has_avx2()
-}
-
 fn dot(a: &[f32], b: &[f32], avx2: bool) -> f32 {
     #[cfg(target_arch = "x86_64")]
     if avx2 {

@@ -8,11 +8,9 @@
 //! sequence and layer (split, rotate, append, attend, join), whose fixed costs exceed the
 //! arithmetic on small models; and a padded common cache must be copied whenever a sequence
 //! joins or leaves. Here joining and leaving copy nothing, and the work of a step is one pass.
-//! Scores and sums are formed in the same order as the decode attention kernel
-//! ([`super::cpu::attend_host`]'s few-row path), so a sequence's numbers do not depend on its batch.
-//! A sequence feeding more than [`super::cpu::MAX_QUERY_ROWS`] rows (a prompt chunk) goes
-//! through the prefill kernel instead ([`super::attn::causal_rows`], as `attend_host` does for
-//! that many rows): the per-row loop would make a chunk's attention quadratic in dot calls.
+//! Attention runs through the prefill kernel ([`super::attn::causal_rows`]: blocks of query
+//! rows, `gemm` products, the vectorised softmax) for decoding rows and prompt chunks alike; a
+//! sequence's numbers depend only on its own cache and feed, not on who else is in the batch.
 
 use rayon::prelude::*;
 
@@ -90,11 +88,13 @@ impl HostKv {
         self.cap = cap;
     }
 
+    #[cfg(test)]
     fn key(&self, h: usize, t: usize) -> &[f32] {
         let o = (h * self.cap + t) * self.head_dim;
         &self.k[o..o + self.head_dim]
     }
 
+    #[cfg(test)]
     fn value(&self, h: usize, t: usize) -> &[f32] {
         let o = (h * self.cap + t) * self.head_dim;
         &self.v[o..o + self.head_dim]
@@ -192,76 +192,43 @@ pub fn attend(
     let tasks: Vec<(usize, usize)> = (0..segs.len())
         .flat_map(|s| (0..kvh).map(move |j| (s, j)))
         .collect();
-    let avx2 = super::cpu::has_avx2_fma();
     let parts: Vec<Vec<f32>> = tasks
         .par_iter()
         .map(|&(s, j)| {
             let c = caches[s];
             let (n, off, p) = (segs[s], offsets[s], past[s]);
             let mut out = vec![0f32; n * groups * d];
-            if n > super::cpu::MAX_QUERY_ROWS {
-                // A prompt chunk: blocks of query rows through the prefill kernel.
-                let (keys, values) = (c.head_keys(j, p + n), c.head_values(j, p + n));
-                let mut q = vec![0f32; n * d];
-                for qg in 0..groups {
-                    let qh = j * groups + qg;
-                    for i in 0..n {
-                        let row = &qkv[(off + i) * w..(off + i + 1) * w];
-                        let (cs, sn) = (
-                            &cos[(off + i) * half..(off + i + 1) * half],
-                            &sin[(off + i) * half..(off + i + 1) * half],
-                        );
-                        rotate(
-                            &row[qh * d..(qh + 1) * d],
-                            cs,
-                            sn,
-                            &mut q[i * d..(i + 1) * d],
-                        );
-                    }
-                    super::attn::causal_rows(
-                        &q,
-                        (n, d),
-                        keys,
-                        values,
-                        p,
-                        g.scale,
-                        &mut out[qg * d..],
-                        groups * d,
+            // Every new row of this kv head's query heads through the prefill kernel: gemm
+            // products and the vectorised softmax (a dot call per key and libm `exp` per score
+            // made a lone plan's decode ~1.2x slower, and were quadratic in calls for a
+            // prompt chunk).
+            let (keys, values) = (c.head_keys(j, p + n), c.head_values(j, p + n));
+            let mut q = vec![0f32; n * d];
+            for qg in 0..groups {
+                let qh = j * groups + qg;
+                for i in 0..n {
+                    let row = &qkv[(off + i) * w..(off + i + 1) * w];
+                    let (cs, sn) = (
+                        &cos[(off + i) * half..(off + i + 1) * half],
+                        &sin[(off + i) * half..(off + i + 1) * half],
+                    );
+                    rotate(
+                        &row[qh * d..(qh + 1) * d],
+                        cs,
+                        sn,
+                        &mut q[i * d..(i + 1) * d],
                     );
                 }
-                return out;
-            }
-            let mut q = vec![0f32; d];
-            let mut scores = vec![0f32; p + n];
-            for i in 0..n {
-                let row = &qkv[(off + i) * w..(off + i + 1) * w];
-                let (cs, sn) = (
-                    &cos[(off + i) * half..(off + i + 1) * half],
-                    &sin[(off + i) * half..(off + i + 1) * half],
+                super::attn::causal_rows(
+                    &q,
+                    (n, d),
+                    keys,
+                    values,
+                    p,
+                    g.scale,
+                    &mut out[qg * d..],
+                    groups * d,
                 );
-                let visible = p + i + 1;
-                for qg in 0..groups {
-                    let qh = j * groups + qg;
-                    rotate(&row[qh * d..(qh + 1) * d], cs, sn, &mut q);
-                    let sc = &mut scores[..visible];
-                    for (t, x) in sc.iter_mut().enumerate() {
-                        *x = super::cpu::dot_f32(&q, c.key(j, t), avx2) * g.scale;
-                    }
-                    let max = sc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for x in sc.iter_mut() {
-                        *x = (*x - max).exp();
-                        sum += *x;
-                    }
-                    let o = &mut out[(i * groups + qg) * d..(i * groups + qg + 1) * d];
-                    for (t, &pr) in sc.iter().enumerate() {
-                        for (acc, &x) in o.iter_mut().zip(c.value(j, t)) {
-                            *acc += pr * x;
-                        }
-                    }
-                    let inv = 1.0 / sum;
-                    o.iter_mut().for_each(|a| *a *= inv);
-                }
             }
             out
         })
