@@ -125,45 +125,25 @@ fn main() -> anyhow::Result<()> {
     if batches_only {
         return Ok(());
     }
-    // A lone request as the continuous batcher runs it: join, then one pool call per step.
+    // A lone request as the continuous batcher runs it: join, then steps, each a pool call of
+    // its own (`per_step`), or all inside one pool call, as the engine runs a busy stretch
+    // (the inner calls are then direct).
     let (mut t_plan, mut t_sess, mut t_sess_in) = (Vec::new(), Vec::new(), Vec::new());
     let mut same = true;
-    let session_plan = |input: &PlanInput<'_>, inside: bool| -> anyhow::Result<_> {
-        let run = |sess: &mut Box<dyn bevvlm::planner::PlanSession + '_>| {
-            let mut out = sess.join(vec![(
-                0,
-                PlanInput {
-                    scene: input.scene,
-                    image: input.image,
-                },
-            )]);
+    let session_plan = |input: &PlanInput<'_>, per_step: bool| -> anyhow::Result<_> {
+        let mut sess = vlm.session().expect("the VLM planner has a session");
+        let mut run = || {
+            let frame = PlanInput {
+                scene: input.scene,
+                image: input.image,
+            };
+            let mut out = pool.install(|| sess.join(vec![(0, frame)]));
             while out.is_empty() && sess.live() > 0 {
-                out = if inside {
-                    sess.step()
-                } else {
-                    pool.install(|| sess.step())
-                };
+                out = pool.install(|| sess.step());
             }
             out
         };
-        let mut sess = vlm.session().expect("the VLM planner has a session");
-        let mut out = if inside {
-            pool.install(|| run(&mut sess))
-        } else {
-            let mut o = pool.install(|| {
-                sess.join(vec![(
-                    0,
-                    PlanInput {
-                        scene: input.scene,
-                        image: input.image,
-                    },
-                )])
-            });
-            while o.is_empty() && sess.live() > 0 {
-                o = pool.install(|| sess.step());
-            }
-            o
-        };
+        let mut out = if per_step { run() } else { pool.install(run) };
         Ok(out.pop().map(|(_, r)| r).transpose()?)
     };
     for _ in 0..reps {
@@ -172,10 +152,10 @@ fn main() -> anyhow::Result<()> {
             let a = pool.install(|| vlm.plan(input))?;
             t_plan.push(t.elapsed().as_secs_f64() * 1e3);
             let t = Instant::now();
-            let b = session_plan(input, false)?;
+            let b = session_plan(input, true)?;
             t_sess.push(t.elapsed().as_secs_f64() * 1e3);
             let t = Instant::now();
-            let c = session_plan(input, true)?;
+            let c = session_plan(input, false)?;
             t_sess_in.push(t.elapsed().as_secs_f64() * 1e3);
             for o in [b, c] {
                 same &= o.is_some_and(|o| o.text == a.text && o.trajectory == a.trajectory);

@@ -170,7 +170,6 @@ impl Engine {
                     let mut st = SessionStepper {
                         session,
                         prepared: HashMap::new(),
-                        compute: &compute,
                         metrics: &metrics,
                     };
                     driver.run_in(&mut st, &|busy| compute.install(busy));
@@ -397,11 +396,11 @@ fn run_batch(
 }
 
 /// The planner's running batch as the continuous batcher drives it: keeps each request's
-/// prepared frame until it is answered, computes in the compute pool.
+/// prepared frame until it is answered. Its calls come from inside the compute pool (the
+/// driver runs every busy stretch there, [`Driver::run_in`](crate::batcher::continuous::Driver::run_in)).
 struct SessionStepper<'p> {
     session: Box<dyn PlanSession + 'p>,
     prepared: HashMap<u64, Prepared>,
-    compute: &'p ComputePool,
     metrics: &'p Metrics,
 }
 
@@ -434,17 +433,16 @@ impl Stepper<Prepared, Planned> for SessionStepper<'_> {
     fn join(&mut self, jobs: Vec<(u64, Prepared)>) -> Vec<(u64, Planned)> {
         let ids: Vec<u64> = jobs.iter().map(|j| j.0).collect();
         self.prepared.extend(jobs);
-        let (session, prepared) = (&mut self.session, &self.prepared);
-        let answered = self.compute.install(|| {
-            let frames = ids.iter().map(|id| (*id, input(&prepared[id]))).collect();
-            session.join(frames)
-        });
+        let frames = ids
+            .iter()
+            .map(|id| (*id, input(&self.prepared[id])))
+            .collect();
+        let answered = self.session.join(frames);
         self.planned(answered)
     }
 
     fn step(&mut self) -> Vec<(u64, Planned)> {
-        let session = &mut self.session;
-        let answered = self.compute.install(|| session.step());
+        let answered = self.session.step();
         let tokens = self.session.last_step_tokens();
         if tokens > 0 {
             self.metrics.step_tokens.observe(tokens as f64);
@@ -453,8 +451,7 @@ impl Stepper<Prepared, Planned> for SessionStepper<'_> {
     }
 
     fn remove(&mut self, ids: &[u64]) -> Vec<(u64, Planned)> {
-        let session = &mut self.session;
-        let answered = self.compute.install(|| session.remove(ids));
+        let answered = self.session.remove(ids);
         for id in ids {
             self.prepared.remove(id);
         }

@@ -426,40 +426,13 @@ pub fn matvec_rows(
     k: usize,
     n: usize,
 ) -> Vec<f32> {
+    if has_avx512() && (2..=MAX_ROWS).contains(&rows) {
+        return matvec_packed(x, w, bias, rows, k, n);
+    }
     let avx2 = has_avx2();
     let mut out_t = vec![0f32; n * rows]; // [n, rows], transposed back below
     // ~64 KiB of weights per task.
     let chunk = (16384 / k.max(1)).clamp(1, 256);
-    if has_avx512() && (2..=MAX_ROWS).contains(&rows) {
-        let xp = pack_rows16(x, rows, k);
-        let g = packed_group(rows);
-        let chunk = chunk.div_ceil(g) * g;
-        out_t
-            .par_chunks_mut(chunk * rows)
-            .enumerate()
-            .for_each(|(ci, o)| {
-                let i0 = ci * chunk;
-                let m = o.len() / rows;
-                let mut j = 0;
-                while j < m {
-                    let gg = if m - j >= g { g } else { 1 };
-                    let i = i0 + j;
-                    let done = dots_packed(
-                        &xp,
-                        x,
-                        &w[i * k..(i + gg) * k],
-                        k,
-                        rows,
-                        gg,
-                        &mut o[j * rows..(j + gg) * rows],
-                    );
-                    assert!(done, "packed kernel for {rows} rows x {gg}");
-                    j += gg;
-                }
-                add_bias(o, rows, bias, i0);
-            });
-        return untranspose(out_t, rows, n);
-    }
     out_t
         .par_chunks_mut(chunk * rows)
         .enumerate()
@@ -499,13 +472,14 @@ pub fn matvec_rows(
     untranspose(out_t, rows, n)
 }
 
-/// [`matvec_rows`] for more than [`MAX_ROWS`] rows on AVX-512: the rows go in passes of at
-/// most [`MAX_ROWS`] (split as [`in_row_passes`] splits them, the same kernel per pass, so
-/// the same bits), but every pass runs over one task's band of weight rows while it is in
-/// the core's cache: the weights are read from memory once per call, not once per pass (a
-/// decode step of 8 sequences with jump-forward feeds 8-24 rows, and on a model whose
+/// The AVX-512 packed kernels behind [`matvec_rows`] (2..=[`MAX_ROWS`] rows) and
+/// [`small_matmul_t`] (up to [`MAX_CHUNKED_ROWS`]): the rows go in passes of at most
+/// [`MAX_ROWS`] (split as [`in_row_passes`] splits them, the same kernel per pass, so the
+/// same bits as separate calls), and every pass runs over one task's band of weight rows while
+/// it is in the core's cache: the weights are read from memory once per call, not once per
+/// pass (a decode step of 8 sequences with jump-forward feeds 8-24 rows, and on a model whose
 /// weights do not fit the cache the passes were each a full read).
-fn matvec_row_passes(
+fn matvec_packed(
     x: &[f32],
     w: &[f32],
     bias: Option<&[f32]>,
@@ -662,7 +636,7 @@ pub fn small_matmul_t(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<O
     }
     let run = |xs: &[f32], ws: &[f32], bs: Option<&[f32]>| {
         if rows > MAX_ROWS && has_avx512() {
-            return matvec_row_passes(xs, ws, bs, rows, k, n);
+            return matvec_packed(xs, ws, bs, rows, k, n);
         }
         in_row_passes(xs, rows, k, |part, r| matvec_rows(part, ws, bs, r, k, n))
     };
@@ -953,7 +927,7 @@ mod tests {
             let w: Vec<f32> = (0..n * k).map(|_| rng.next_f64() as f32 - 0.5).collect();
             let b: Vec<f32> = (0..n).map(|_| rng.next_f64() as f32).collect();
             let want = in_row_passes(&x, rows, k, |p, r| matvec_rows(p, &w, Some(&b), r, k, n));
-            let got = matvec_row_passes(&x, &w, Some(&b), rows, k, n);
+            let got = matvec_packed(&x, &w, Some(&b), rows, k, n);
             assert!(want == got, "{rows}x{k}x{n}");
         }
     }

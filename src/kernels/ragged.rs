@@ -265,7 +265,7 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         // Decoding sequences (3 / 5 cached positions, then 1 and 3 new tokens) beside prompt
-        // chunks longer than `MAX_QUERY_ROWS` (the prefill kernel's path): 40 rows after 5
+        // chunks (more rows than the decode kernel of `attend_host` takes): 40 rows after 5
         // cached ones, a first chunk of 20.
         let past = [3usize, 5, 5, 0];
         let segs = [1usize, 3, 40, 20];
