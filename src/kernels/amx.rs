@@ -424,12 +424,20 @@ fn pack_bits_avx512(rows: &[u16], k: usize, kp: usize, strip: &mut [u16]) -> boo
         if cv < 32 || !k.is_multiple_of(32) {
             strip.fill(0);
         }
-        for (c, row) in rows.chunks_exact(k).enumerate() {
-            let panel = &mut strip[(c / 16) * kp * 16..(c / 16 + 1) * kp * 16];
-            // SAFETY: AVX-512 F detected; reads stay in `row` (16 whole pairs per step, the
-            // rest scalar) and every pair index written is below `k / 2 + 1 <= kp / 2`, in
-            // `panel` (`kp / 2` rows of 16 u32).
-            unsafe { bits_row_avx512(row, c % 16, panel) };
+        for (p, panel) in strip.chunks_exact_mut(kp * 16).enumerate() {
+            let panel_rows = &rows[(16 * p).min(cv) * k..(16 * p + 16).min(cv) * k];
+            if panel_rows.len() == 16 * k {
+                // SAFETY: AVX-512 F detected; 16 rows of `k`, and `panel` holds `kp / 2 >=
+                // k.div_ceil(2)` rows of 16 u32.
+                unsafe { bits_panel16_avx512(panel_rows, k, panel) };
+                continue;
+            }
+            for (c, row) in panel_rows.chunks_exact(k).enumerate() {
+                // SAFETY: AVX-512 F detected; reads stay in `row` (16 whole pairs per step,
+                // the rest scalar) and every pair index written is below `k / 2 + 1 <= kp /
+                // 2`, in `panel` (`kp / 2` rows of 16 u32).
+                unsafe { bits_row_avx512(row, c, panel) };
+            }
         }
         true
     }
@@ -437,6 +445,77 @@ fn pack_bits_avx512(rows: &[u16], k: usize, kp: usize, strip: &mut [u16]) -> boo
     {
         let _ = (rows, k, kp, strip);
         false
+    }
+}
+
+/// A whole panel of [`pack_bits_avx512`]: 16 rows (its columns) of `k` at once. Sixteen
+/// pairs of each row are loaded and the 16 x 16 block of u32 pairs is transposed in registers,
+/// so every store writes a whole 64-byte panel row (a scatter per row, as in
+/// [`bits_row_avx512`], took about 8 % of a 3B bf16 prefill on Zen 4).
+///
+/// # Safety
+/// AVX-512 F; `rows` holds 16 rows of `k`, `panel` at least `k.div_ceil(2)` rows of 16 u32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn bits_panel16_avx512(rows: &[u16], k: usize, panel: &mut [u16]) {
+    use std::arch::x86_64::*;
+    debug_assert!(rows.len() == 16 * k && panel.len() >= k.div_ceil(2) * 32);
+    let pairs = k / 2;
+    let base = panel.as_mut_ptr().cast::<i32>();
+    let mut q = 0;
+    // SAFETY (whole function): see the contract; `q + 16 <= pairs` for every vector load, so
+    // row `r`'s load covers values `2q .. 2q + 32 <= k` of it, and the 16 panel rows stored
+    // are `q .. q + 16 <= k / 2`.
+    unsafe {
+        while q + 16 <= pairs {
+            let v: [__m512i; 16] = std::array::from_fn(|r| {
+                _mm512_loadu_si512(rows.as_ptr().add(r * k + 2 * q).cast())
+            });
+            // Within 128-bit lanes: pairs of rows interleaved, then quads.
+            let t: [__m512i; 16] = std::array::from_fn(|i| {
+                let (a, b) = (v[i & !1], v[i | 1]);
+                if i % 2 == 0 {
+                    _mm512_unpacklo_epi32(a, b)
+                } else {
+                    _mm512_unpackhi_epi32(a, b)
+                }
+            });
+            // u[4 g + m], lane L: element 4 L + m of rows 4 g .. 4 g + 4.
+            let u: [__m512i; 16] = std::array::from_fn(|i| {
+                let (g, m) = (i / 4, i % 4);
+                let (a, b) = (t[4 * g + (m / 2)], t[4 * g + 2 + (m / 2)]);
+                if m % 2 == 0 {
+                    _mm512_unpacklo_epi64(a, b)
+                } else {
+                    _mm512_unpackhi_epi64(a, b)
+                }
+            });
+            // Across lanes: output 4 L + m gathers lane L of u[m], u[4 + m], u[8 + m], u[12 + m].
+            for m in 0..4 {
+                let x0 = _mm512_shuffle_i32x4::<0x44>(u[m], u[4 + m]);
+                let x1 = _mm512_shuffle_i32x4::<0xEE>(u[m], u[4 + m]);
+                let y0 = _mm512_shuffle_i32x4::<0x44>(u[8 + m], u[12 + m]);
+                let y1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + m], u[12 + m]);
+                let out = [
+                    _mm512_shuffle_i32x4::<0x88>(x0, y0),
+                    _mm512_shuffle_i32x4::<0xDD>(x0, y0),
+                    _mm512_shuffle_i32x4::<0x88>(x1, y1),
+                    _mm512_shuffle_i32x4::<0xDD>(x1, y1),
+                ];
+                for (l, o) in out.into_iter().enumerate() {
+                    _mm512_storeu_si512(base.add((q + 4 * l + m) * 16).cast(), o);
+                }
+            }
+            q += 16;
+        }
+        for r in 0..16 {
+            let row = &rows[r * k..(r + 1) * k];
+            for qq in q..k.div_ceil(2) {
+                let lo = row[2 * qq] as u32;
+                let hi = row.get(2 * qq + 1).map_or(0, |&h| h as u32);
+                *base.add(qq * 16 + r) = (lo | (hi << 16)) as i32;
+            }
+        }
     }
 }
 
@@ -641,6 +720,8 @@ mod tests {
             (64, 64, 64),
             (150, 1536, 1024),
             (9, 70, 531),
+            (40, 64, 100),
+            (20, 80, 33),
         ] {
             let x: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
             let w: Vec<f32> = (0..n * k).map(|_| rnd()).collect();
