@@ -551,6 +551,24 @@ unsafe fn bits_row_avx512(row: &[u16], col: usize, panel: &mut [u16]) {
     }
 }
 
+/// Prefetches `data` into L2, one request per 64-byte line.
+#[inline]
+fn prefetch_l2(data: Option<&[u16]>) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(d) = data {
+        for line in d.chunks(32) {
+            // SAFETY: a prefetch is a hint; the address lies inside `d`.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
+                    line.as_ptr().cast(),
+                )
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = data;
+}
+
 /// The shared driver: activations to bf16 (rows padded to 32, `k` to 32), then tasks of
 /// rows x columns computed as 32 x 32 blocks on `be`.
 fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -> Option<Vec<f32>> {
@@ -589,7 +607,7 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
             // per strip) and fewer columns (enough tasks for the threads).
             let (mc, nc_cols) = match w {
                 Weights::Packed(_) => (256, 256),
-                Weights::Bits { .. } | Weights::Rows { .. } => (mp, 64),
+                Weights::Bits { .. } | Weights::Rows { .. } => (mp, 128),
             };
             let (mgs, ncs) = (mp.div_ceil(mc), np.div_ceil(nc_cols));
             let optr = SendPtr(out.as_mut_ptr());
@@ -627,7 +645,24 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                                 (strip.as_ptr(), strip.as_ptr().add(kcs * 512))
                             }
                         };
-                        for mb in (mg * mc / 32)..((mg + 1) * mc / 32).min(mp / 32) {
+                        // The next strip's stored rows (contiguous) are prefetched into L2
+                        // a slice per row block while this one computes: packed from a
+                        // memory-mapped checkpoint, its rows (one 4 KB page each at k = 2048)
+                        // otherwise come from DRAM as 16 page-sized streams at once, which the
+                        // hardware prefetchers do not cover.
+                        let mbs = (mg * mc / 32)..((mg + 1) * mc / 32).min(mp / 32);
+                        let next: &[u16] = match w {
+                            Weights::Bits { bits, .. }
+                                if nb2 + 1 < ((nc + 1) * nc_cols / 32).min(np / 32) =>
+                            {
+                                let c1 = c0 + 32;
+                                &bits[c1 * k..(c1 + 32).min(n) * k]
+                            }
+                            _ => &[],
+                        };
+                        let per_block = next.len().div_ceil(mbs.len().max(1) * 32) * 32;
+                        for mb in mbs.clone() {
+                            prefetch_l2(next.chunks(per_block.max(32)).nth(mb - mbs.start));
                             let arow = a.as_ptr().add(mb * 32 * kp);
                             let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
                             if rv == 32 && cv == 32 {
