@@ -200,8 +200,10 @@ const CONFIG: TileConfig = TileConfig {
 /// # Safety
 /// AMX is available and permitted (`available()`), the tile config is loaded on this thread;
 /// `a` points at 32 rows of `a_stride` bytes with `kp` bf16 each, `b0` / `b1` at `kp / 32`
-/// consecutive 1 KiB tiles, `c` at 32 rows of `c_stride` bytes with 32 f32 each.
+/// consecutive 1 KiB tiles, `c` at 32 rows of `c_stride` bytes with 32 f32 each. All 32 rows
+/// are computed (`_rows`, the rows the caller keeps, is for the AVX512-BF16 block).
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn block32(
     a: *const u16,
     a_stride: usize,
@@ -210,6 +212,7 @@ unsafe fn block32(
     kp: usize,
     c: *mut f32,
     c_stride: usize,
+    _rows: usize,
 ) {
     use std::arch::asm;
     let a1 = a.wrapping_byte_add(16 * a_stride);
@@ -577,11 +580,20 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
         if !be.available() {
             return None;
         }
-        let block: unsafe fn(*const u16, usize, *const u16, *const u16, usize, *mut f32, usize) =
-            match be {
-                Backend::Amx => block32,
-                Backend::Avx512Bf16 => super::dpbf16::block32,
-            };
+        #[allow(clippy::type_complexity)]
+        let block: unsafe fn(
+            *const u16,
+            usize,
+            *const u16,
+            *const u16,
+            usize,
+            *mut f32,
+            usize,
+            usize,
+        ) = match be {
+            Backend::Amx => block32,
+            Backend::Avx512Bf16 => super::dpbf16::block32,
+        };
         let (n, k) = w.dims();
         let (np, kp) = (n.div_ceil(32) * 32, k.div_ceil(32) * 32);
         assert_eq!(x.len(), m * k);
@@ -667,7 +679,7 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                             let (r0, rv) = (mb * 32, 32.min(m - mb * 32));
                             if rv == 32 && cv == 32 {
                                 let dst = op.0.add(r0 * n + c0);
-                                block(arow, kp * 2, b0, b1, kp, dst, n * 4);
+                                block(arow, kp * 2, b0, b1, kp, dst, n * 4, 32);
                                 if let Some(b) = bias {
                                     for r in 0..32 {
                                         let row =
@@ -678,7 +690,7 @@ fn run(be: Backend, x: &[f32], m: usize, w: Weights<'_>, bias: Option<&[f32]>) -
                                     }
                                 }
                             } else {
-                                block(arow, kp * 2, b0, b1, kp, scratch.as_mut_ptr(), 128);
+                                block(arow, kp * 2, b0, b1, kp, scratch.as_mut_ptr(), 128, rv);
                                 for r in 0..rv {
                                     let row = std::slice::from_raw_parts_mut(
                                         op.0.add((r0 + r) * n + c0),

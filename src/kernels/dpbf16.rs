@@ -22,11 +22,15 @@ pub fn available() -> bool {
 
 /// One 32 x 32 output block, the same contract as AMX's `block32`: `a` points at 32 rows of
 /// `a_stride` bytes with `kp` bf16 each, `b0` / `b1` at the two 16-column panels (`kp / 2`
-/// rows of 32 bf16), `c` at 32 rows of `c_stride` bytes with 32 f32 each (overwritten).
+/// rows of 32 bf16), `c` at 32 rows of `c_stride` bytes with 32 f32 each (overwritten). Only
+/// the groups of 8 rows that hold one of the first `rows` are computed (the last row block of
+/// a prompt is partly padding: 308 rows are 9 blocks and 20 rows); the rest of `c` is left as
+/// it was.
 ///
 /// # Safety
 /// [`available`] is true and the pointers cover the regions above.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn block32(
     a: *const u16,
     a_stride: usize,
@@ -35,8 +39,9 @@ pub(super) unsafe fn block32(
     kp: usize,
     c: *mut f32,
     c_stride: usize,
+    rows: usize,
 ) {
-    for g in 0..4 {
+    for g in 0..rows.min(32).div_ceil(8) {
         // SAFETY: by the contract above; rows 8 g .. 8 g + 8 of the block.
         unsafe {
             rows8(
