@@ -16,8 +16,9 @@
 //! - render / PNG / total vs. the same naive projection (the work PCA would cost without care);
 //! - last, the request path before the model with a frozen basis (issue 16): before (decode
 //!   into a fresh grid + the pre-fusion projection + render) against after (validate, project
-//!   straight from the bytes, render) per element type and layout, timed in alternating rounds,
-//!   medians, minima and ratios.
+//!   straight from the bytes, render) per element type and layout, and the render with its map
+//!   lines drawn by bands in parallel against the lines drawn in turn on one thread, timed in
+//!   alternating rounds, medians, minima and ratios.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -432,12 +433,18 @@ fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderC
         let mut render_only = || {
             black_box(render::render_projected(black_box(&img), 0.0, &g.frame, map, cfg).unwrap());
         };
+        let mut render_ref = || {
+            black_box(
+                render::render_projected_reference(black_box(&img), &g.frame, map, cfg).unwrap(),
+            );
+        };
         let st = alternate(&mut [
             ("before", &mut before),
             ("after, 1 thread", &mut after_1),
             ("after", &mut after_n),
             ("after, PCA only", &mut proj_only),
             ("after, render only", &mut render_only),
+            ("render, lines on one thread", &mut render_ref),
         ]);
         let name = format!("{dtype:?} {layout:?}").to_lowercase();
         let labels = [
@@ -446,7 +453,14 @@ fn request_path(g: &BevGrid, basis: &PcaBasis, map: &[MapElement], cfg: &RenderC
             format!("after, {threads} threads"),
             format!("  (fused PCA alone, {threads} threads)"),
             format!("  (render alone, {threads} threads)"),
+            "  (render, lines in turn on one thread)".to_string(),
         ];
+        let (r, r_ref) = (&st[4], &st[5]);
+        println!(
+            "  {name:<9} render: lines by bands / lines in turn: median {:>5.2} x  min {:>5.2} x",
+            r.median / r_ref.median,
+            r.min / r_ref.min
+        );
         for (label, s) in labels.iter().zip(&st) {
             println!(
                 "  {name:<9} {label:<34} median {:>8.3} ms  min {:>8.3} ms  before/this: median {:>5.2} x  min {:>5.2} x",

@@ -51,6 +51,8 @@ macro_rules! multiversion {
         }
     }};
 }
+/// Also for plain loops outside the kernels (e.g. the map strokes of `scene::stroke`).
+pub(crate) use multiversion;
 
 pub mod amx;
 pub mod attn;

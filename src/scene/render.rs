@@ -169,6 +169,30 @@ pub fn render_projected(
     map: &[MapElement],
     cfg: &RenderConfig,
 ) -> Result<Rendered> {
+    render_with(pca, pca_ms, grid, map, cfg, true)
+}
+
+/// [`render_projected`] with every map element drawn on the whole image, one after the other
+/// on the calling thread, as before the lines were drawn by bands (issue 16). The same bytes
+/// (tested); kept as the baseline of `benches/scene_pipeline.rs`, not used by the service.
+#[doc(hidden)]
+pub fn render_projected_reference(
+    pca: &PcaImage,
+    grid: &GridFrame,
+    map: &[MapElement],
+    cfg: &RenderConfig,
+) -> Result<Rendered> {
+    render_with(pca, 0.0, grid, map, cfg, false)
+}
+
+fn render_with(
+    pca: &PcaImage,
+    pca_ms: f64,
+    grid: &GridFrame,
+    map: &[MapElement],
+    cfg: &RenderConfig,
+    bands: bool,
+) -> Result<Rendered> {
     cfg.validate()?;
     let t1 = Instant::now();
     let frame = cfg.frame();
@@ -177,9 +201,39 @@ pub fn render_projected(
     resample(pca, grid, &frame, pixmap.data_mut());
     let canvas = Canvas::new(&frame);
     let mut scratch = Scratch::default();
-    for class in DRAW_ORDER {
-        for el in map.iter().filter(|e| e.class == class) {
-            canvas.draw_element(&mut pixmap, class, &el.points, &mut scratch);
+    if bands {
+        // Crossings first (DRAW_ORDER), on the whole image: their fill is tiny-skia's.
+        for el in map.iter().filter(|e| e.class == DRAW_ORDER[0]) {
+            canvas.draw_element(&mut pixmap, el.class, &el.points, &mut scratch);
+        }
+        // Then the lines in DRAW_ORDER, by bands of image rows in parallel: a stroke gives
+        // the same bytes band by band as on the whole image, and each band keeps the order.
+        let lines: Vec<&MapElement> = DRAW_ORDER[1..]
+            .iter()
+            .flat_map(|&c| map.iter().filter(move |e| e.class == c))
+            .collect();
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        use rayon::prelude::*;
+        pixmap
+            .data_mut()
+            .par_chunks_mut(w * 4 * RESAMPLE_BAND)
+            .enumerate()
+            .for_each_init(Scratch::default, |scratch, (band, rgba)| {
+                let mut img = Surface {
+                    rgba,
+                    width: w,
+                    height: h,
+                    row0: band * RESAMPLE_BAND,
+                };
+                for el in &lines {
+                    canvas.stroke_polyline(&mut img, &el.points, el.class, scratch);
+                }
+            });
+    } else {
+        for class in DRAW_ORDER {
+            for el in map.iter().filter(|e| e.class == class) {
+                canvas.draw_element(&mut pixmap, class, &el.points, &mut scratch);
+            }
         }
     }
     canvas.draw_ego(&mut pixmap);
@@ -218,7 +272,14 @@ pub fn draw_trajectory(
         .collect();
     let paint = solid(color, 255);
     let width = canvas.px(0.45).max(1.5);
-    canvas.stroke_polyline(&mut pixmap, &pts, width, color, &mut Scratch::default());
+    let (w, h) = (pixmap.width() as usize, pixmap.height() as usize);
+    canvas.stroke_run(
+        &mut Surface::whole(pixmap.data_mut(), w, h),
+        &pts,
+        width,
+        color,
+        &mut Scratch::default(),
+    );
     let r = canvas.px(0.6).max(2.0) as f32;
     for p in &pts[1..] {
         if let Some([u, v]) = canvas.to_px(*p).filter(|&uv| canvas.visible(uv, r as f64))
@@ -434,26 +495,41 @@ impl Canvas {
         points: &[[f64; 2]],
         scratch: &mut Scratch,
     ) {
-        let s = style(class);
-        let width = self.px(s.width_m).max(1.0);
+        let (w, h) = (pixmap.width() as usize, pixmap.height() as usize);
         if class == MapClass::PedCrossing && points.len() >= 3 {
+            let s = style(class);
             let poly: Vec<[f64; 2]> = points.iter().filter_map(|&p| self.to_px(p)).collect();
             let mut clipped = clip_polygon(&poly, self.clip());
             if let Some(path) = path_of(&clipped, true) {
                 let fill = solid(s.color, CROSSING_FILL_ALPHA);
                 pixmap.fill_path(&path, &fill, FillRule::Winding, Transform::identity(), None);
                 clipped.push(clipped[0]);
-                draw_stroke(pixmap, &clipped, width, s.color, scratch);
+                let width = self.px(s.width_m).max(1.0);
+                let mut img = Surface::whole(pixmap.data_mut(), w, h);
+                stroke::stroke(&mut img, &clipped, width, s.color, scratch);
             }
         } else {
-            self.stroke_polyline(pixmap, points, width, s.color, scratch);
+            let mut img = Surface::whole(pixmap.data_mut(), w, h);
+            self.stroke_polyline(&mut img, points, class, scratch);
         }
     }
 
-    /// Strokes the visible runs of an EGO-frame polyline.
+    /// A map line in its class's style into `img` (the whole image or a band).
     fn stroke_polyline(
         &self,
-        pixmap: &mut Pixmap,
+        img: &mut Surface<'_>,
+        points: &[[f64; 2]],
+        class: MapClass,
+        scratch: &mut Scratch,
+    ) {
+        let s = style(class);
+        self.stroke_run(img, points, self.px(s.width_m).max(1.0), s.color, scratch);
+    }
+
+    /// Strokes the visible runs of an EGO-frame polyline.
+    fn stroke_run(
+        &self,
+        img: &mut Surface<'_>,
         points: &[[f64; 2]],
         width: f64,
         color: [u8; 3],
@@ -461,14 +537,14 @@ impl Canvas {
     ) {
         let rect = self.clip();
         let mut run: Vec<[f64; 2]> = Vec::new();
-        let mut flush = |run: &mut Vec<[f64; 2]>, pixmap: &mut Pixmap| {
-            draw_stroke(pixmap, run, width, color, scratch);
+        let mut flush = |run: &mut Vec<[f64; 2]>, img: &mut Surface<'_>| {
+            stroke::stroke(img, run, width, color, scratch);
             run.clear();
         };
         let mut open_end = false;
         for seg in points.windows(2) {
             let (Some(a), Some(b)) = (self.to_px(seg[0]), self.to_px(seg[1])) else {
-                flush(&mut run, pixmap);
+                flush(&mut run, img);
                 open_end = false;
                 continue;
             };
@@ -476,19 +552,19 @@ impl Canvas {
                 Some((t0, t1)) => {
                     let lerp = |t: f64| [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
                     if !(open_end && t0 == 0.0) {
-                        flush(&mut run, pixmap);
+                        flush(&mut run, img);
                         run.push(lerp(t0));
                     }
                     run.push(lerp(t1));
                     open_end = t1 == 1.0;
                 }
                 None => {
-                    flush(&mut run, pixmap);
+                    flush(&mut run, img);
                     open_end = false;
                 }
             }
         }
-        flush(&mut run, pixmap);
+        flush(&mut run, img);
     }
 
     /// The ego footprint, heading right: a light box with a dark outline and a dark wedge in
@@ -524,6 +600,7 @@ impl Canvas {
 }
 
 /// [`stroke::stroke`] into a pixmap (opaque everywhere, so its premultiplied RGBA is RGBA).
+#[cfg(test)]
 fn draw_stroke(
     pixmap: &mut Pixmap,
     pts: &[[f64; 2]],
@@ -532,12 +609,13 @@ fn draw_stroke(
     scratch: &mut Scratch,
 ) {
     let (w, h) = (pixmap.width() as usize, pixmap.height() as usize);
-    let mut img = Surface {
-        rgba: pixmap.data_mut(),
-        width: w,
-        height: h,
-    };
-    stroke::stroke(&mut img, pts, width, color, scratch);
+    stroke::stroke(
+        &mut Surface::whole(pixmap.data_mut(), w, h),
+        pts,
+        width,
+        color,
+        scratch,
+    );
 }
 
 fn pen(width: f32) -> Stroke {
@@ -621,11 +699,17 @@ pub(crate) fn rgb_to_pixmap(img: &image::RgbImage) -> Option<Pixmap> {
 /// The pixmap is opaque everywhere (opaque background, source-over drawing), so premultiplied
 /// RGBA is plain RGBA and the alpha byte can be dropped.
 pub(crate) fn pixmap_to_rgb(pm: &Pixmap) -> image::RgbImage {
+    use rayon::prelude::*;
     let src = pm.data();
     let mut data = vec![0u8; src.len() / 4 * 3];
-    for (o, p) in data.chunks_exact_mut(3).zip(src.chunks_exact(4)) {
-        o.copy_from_slice(&p[..3]);
-    }
+    let band = (pm.width() as usize * RESAMPLE_BAND).max(1);
+    data.par_chunks_mut(band * 3)
+        .zip(src.par_chunks(band * 4))
+        .for_each(|(out, rgba)| {
+            for (o, p) in out.chunks_exact_mut(3).zip(rgba.chunks_exact(4)) {
+                o.copy_from_slice(&p[..3]);
+            }
+        });
     image::RgbImage::from_raw(pm.width(), pm.height(), data)
         .unwrap_or_else(|| image::RgbImage::new(pm.width(), pm.height()))
 }
@@ -697,6 +781,43 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn lines_drawn_by_bands_match_the_whole_image_drawn_in_order() {
+        // The renderer draws the lines band by band in parallel; the same image drawn the way
+        // it was before, every element in DRAW_ORDER on the whole pixmap, has the same bytes.
+        let frame = GridFrame::forward_up(Extent::default());
+        let map: Vec<MapElement> = (0..30)
+            .map(|i| {
+                let class = MapClass::ALL[i % MapClass::ALL.len()];
+                let y0 = -45.0 + 3.1 * i as f64;
+                let points = if class == MapClass::PedCrossing {
+                    let x = -30.0 + 2.5 * i as f64;
+                    vec![[x, y0], [x + 4.0, y0], [x + 4.0, y0 + 12.0], [x, y0 + 12.0]]
+                } else {
+                    (0..15)
+                        .map(|k| {
+                            let x = -55.0 + 8.0 * k as f64;
+                            [x, y0 + 6.0 * (x / 13.0 + i as f64).sin()]
+                        })
+                        .collect()
+                };
+                MapElement { class, points }
+            })
+            .collect();
+        let sc = scene(grid_in(frame, 40, 40, 8), map.clone());
+        let cfg = RenderConfig::default();
+        let got = render_bev_hd(&sc, None, &cfg).unwrap().image;
+        let Bev::Grid(g) = &sc.bev else {
+            unreachable!("a grid scene")
+        };
+        let pca = pca::project(g, None).unwrap();
+        let want = render_projected_reference(&pca, &g.frame, &map, &cfg)
+            .unwrap()
+            .image;
+        assert_eq!(max_diff(&got, &want), 0);
+        assert_eq!(got.as_raw(), want.as_raw());
     }
 
     #[test]

@@ -22,11 +22,27 @@ pub struct Scratch {
     span: Vec<(usize, usize)>,
 }
 
-/// An opaque RGBA image (`width * height * 4` bytes; alpha is left as it is).
+/// Rows of an opaque RGBA image `width x height` (alpha is left as it is): `rgba` holds rows
+/// `row0 .. row0 + rgba.len() / (4 width)`, the whole image or a band of it. A stroke drawn
+/// band by band gives the same bytes as drawn on the whole image (each pixel's coverage
+/// depends only on its own position), so bands can be drawn in parallel.
 pub struct Surface<'a> {
     pub rgba: &'a mut [u8],
     pub width: usize,
     pub height: usize,
+    pub row0: usize,
+}
+
+impl<'a> Surface<'a> {
+    /// The whole image.
+    pub fn whole(rgba: &'a mut [u8], width: usize, height: usize) -> Self {
+        Surface {
+            rgba,
+            width,
+            height,
+            row0: 0,
+        }
+    }
 }
 
 /// Strokes the polyline `pts` (pixel coordinates, `x` right, `y` down, pixel `(u, v)` covering
@@ -40,7 +56,8 @@ pub fn stroke(
     color: [u8; 3],
     s: &mut Scratch,
 ) {
-    assert_eq!(img.rgba.len(), img.width * img.height * 4);
+    let rows = img.rgba.len() / (img.width * 4).max(1);
+    assert!(img.rgba.len() == img.width * rows * 4 && img.row0 + rows <= img.height);
     let Some(&first) = pts.first() else { return };
     if pts.iter().all(|p| *p == first)
         || pts.iter().flatten().any(|c| !c.is_finite())
@@ -61,7 +78,9 @@ pub fn stroke(
     let first_px = |c: f64| (c - reach - 0.5).ceil().max(0.0);
     let last_px = |c: f64, n: usize| (c + reach - 0.5).floor().min(n as f64 - 1.0);
     let (u0, u1) = (first_px(lo[0]), last_px(hi[0], img.width));
-    let (v0, v1) = (first_px(lo[1]), last_px(hi[1], img.height));
+    // Rows outside the band are left to the other bands.
+    let v0 = first_px(lo[1]).max(img.row0 as f64);
+    let v1 = last_px(hi[1], img.height).min((img.row0 + rows) as f64 - 1.0);
     if u0 > u1 || v0 > v1 {
         return; // off the image
     }
@@ -72,7 +91,6 @@ pub fn stroke(
     s.span.clear();
     s.span.resize(bh, (usize::MAX, 0));
 
-    let (reach2, inner2) = (reach * reach, (reach - 1.0).max(0.0).powi(2));
     for seg in pts.windows(2) {
         let (a, b) = (seg[0], seg[1]);
         let d = [b[0] - a[0], b[1] - a[1]];
@@ -109,24 +127,8 @@ pub fn stroke(
             let row = (v - v0) * bw;
             let span = &mut s.span[v - v0];
             *span = (span.0.min(ru0), span.1.max(ru1 + 1));
-            let py = yc - a[1];
-            for u in ru0..=ru1 {
-                let px = u as f64 + 0.5 - a[0];
-                let t = ((px * d[0] + py * d[1]) * inv_len2).clamp(0.0, 1.0);
-                let (ex, ey) = (px - t * d[0], py - t * d[1]);
-                let e2 = ex * ex + ey * ey;
-                if e2 >= reach2 {
-                    continue;
-                }
-                // Fully inside (no square root) or on the anti-aliased rim.
-                let q = if e2 <= inner2 {
-                    255
-                } else {
-                    ((reach - e2.sqrt()).min(1.0) * 255.0 + 0.5) as u8
-                };
-                let cell = &mut s.cov[row + u - u0];
-                *cell = (*cell).max(q);
-            }
+            let cells = &mut s.cov[row + ru0 - u0..=row + ru1 - u0];
+            capsule_row(cells, ru0, a, d, yc - a[1], inv_len2, reach);
         }
     }
 
@@ -136,7 +138,8 @@ pub fn stroke(
         }
         let v = v0 + i;
         let cov = &s.cov[i * bw + lo - u0..i * bw + hi - u0];
-        let px = &mut img.rgba[(v * img.width + lo) * 4..(v * img.width + hi) * 4];
+        let r = v - img.row0;
+        let px = &mut img.rgba[(r * img.width + lo) * 4..(r * img.width + hi) * 4];
         for (p, &a) in px.chunks_exact_mut(4).zip(cov) {
             if a == 0 {
                 continue;
@@ -147,6 +150,49 @@ pub fn stroke(
             }
         }
     }
+}
+
+/// Coverage of the pixels `u0 ..` of one row (`cells`, kept as the maximum) by the capsule of
+/// radius `reach` around the segment from `a` along `d` (`py`: the row centre's offset from
+/// `a`). Branch-free, so the compiler vectorizes it: `clamp(reach - dist, 0, 1)` is the rim's
+/// coverage, 1 inside and 0 outside, the same bytes as testing inside / outside first.
+fn capsule_row(
+    cells: &mut [u8],
+    u0: usize,
+    a: [f64; 2],
+    d: [f64; 2],
+    py: f64,
+    inv_len2: f64,
+    reach: f64,
+) {
+    #[inline(always)]
+    fn body(
+        cells: &mut [u8],
+        u0: usize,
+        a: [f64; 2],
+        d: [f64; 2],
+        py: f64,
+        inv_len2: f64,
+        reach: f64,
+    ) {
+        for (i, cell) in cells.iter_mut().enumerate() {
+            let px = (u0 + i) as f64 + 0.5 - a[0];
+            let t = ((px * d[0] + py * d[1]) * inv_len2).clamp(0.0, 1.0);
+            let (ex, ey) = (px - t * d[0], py - t * d[1]);
+            let e = (ex * ex + ey * ey).sqrt();
+            let q = ((reach - e).clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+            *cell = (*cell).max(q);
+        }
+    }
+    crate::kernels::multiversion!(body(
+        cells: &mut [u8],
+        u0: usize,
+        a: [f64; 2],
+        d: [f64; 2],
+        py: f64,
+        inv_len2: f64,
+        reach: f64,
+    ) -> ())
 }
 
 #[cfg(test)]
@@ -166,12 +212,7 @@ mod tests {
         c: [u8; 3],
         s: &mut Scratch,
     ) {
-        let mut img = Surface {
-            rgba: px,
-            width: w,
-            height: h,
-        };
-        stroke(&mut img, pts, width, c, s);
+        stroke(&mut Surface::whole(px, w, h), pts, width, c, s);
     }
 
     fn red(img: &[u8], w: usize, u: usize, v: usize) -> u8 {
@@ -284,5 +325,41 @@ mod tests {
         let ink: f64 = (0..w).map(|u| red(&px, w, u, 32) as f64 / 255.0).sum();
         let want = 2.0 * 2f64.sqrt();
         assert!((ink - want).abs() < 0.05 * want, "ink {ink} vs {want}");
+    }
+
+    #[test]
+    fn bands_give_the_bytes_of_the_whole_image() {
+        // Random polylines drawn in turn on the whole image and on bands of 7 rows (as the
+        // renderer draws them in parallel): the same bytes, overlaps and band edges included.
+        let (w, h) = (50, 45);
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let lines: Vec<(Vec<[f64; 2]>, f64, [u8; 3])> = (0..12)
+            .map(|i| {
+                let pts = (0..2 + i % 5)
+                    .map(|_| [rng.next_f64() * 70.0 - 10.0, rng.next_f64() * 65.0 - 10.0])
+                    .collect();
+                let c = [(40 * i) as u8, 255 - (20 * i) as u8, 90];
+                (pts, 0.5 + rng.next_f64() * 6.0, c)
+            })
+            .collect();
+        let mut s = Scratch::default();
+        let mut whole = canvas(w, h);
+        for (pts, width, c) in &lines {
+            draw(&mut whole, w, h, pts, *width, *c, &mut s);
+        }
+        let mut banded = canvas(w, h);
+        for (b, rgba) in banded.chunks_mut(w * 4 * 7).enumerate() {
+            let mut img = Surface {
+                rgba,
+                width: w,
+                height: h,
+                row0: 7 * b,
+            };
+            for (pts, width, c) in &lines {
+                stroke(&mut img, pts, *width, *c, &mut s);
+            }
+        }
+        assert!(whole != canvas(w, h));
+        assert_eq!(whole, banded);
     }
 }
