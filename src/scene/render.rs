@@ -208,10 +208,16 @@ fn render_with(
         }
         // Then the lines in DRAW_ORDER, by bands of image rows in parallel: a stroke gives
         // the same bytes band by band as on the whole image, and each band keeps the order.
-        let lines: Vec<&MapElement> = DRAW_ORDER[1..]
+        // Each line's visible runs in pixels, clipped once rather than once per band.
+        let mut runs: Vec<(Vec<[f64; 2]>, f64, [u8; 3])> = Vec::new();
+        for el in DRAW_ORDER[1..]
             .iter()
             .flat_map(|&c| map.iter().filter(move |e| e.class == c))
-            .collect();
+        {
+            let s = style(el.class);
+            let width = canvas.px(s.width_m).max(1.0);
+            canvas.visible_runs(&el.points, |run| runs.push((run.to_vec(), width, s.color)));
+        }
         let (w, h) = (frame.width as usize, frame.height as usize);
         use rayon::prelude::*;
         pixmap
@@ -225,8 +231,8 @@ fn render_with(
                     height: h,
                     row0: band * RESAMPLE_BAND,
                 };
-                for el in &lines {
-                    canvas.stroke_polyline(&mut img, &el.points, el.class, scratch);
+                for (run, width, color) in &runs {
+                    stroke::stroke(&mut img, run, *width, *color, scratch);
                 }
             });
     } else {
@@ -371,59 +377,89 @@ fn taps(
 /// Resamples the PCA image into `out` (RGBA, opaque). The maps from pixels to grid indices are
 /// separable (grid axes are EGO axes), so one tap table per image axis suffices.
 fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]) {
-    let (rows, cols) = (pca.rows, pca.cols);
+    let cols = pca.cols;
     let row_from_x = grid.row_dir.is_x();
     let (col_taps, row_taps) = taps(pca, grid, frame);
     let rgb = &pca.rgb;
     let w = frame.width as usize;
     // The blend is separable and exact in integers: with weights a (the grid axis that is fixed
-    // along an image row) and b (the one that varies),
+    // along an image row) and b (the one that varies along it),
     // s = (256 - a) * ((256 - b) p00 + b p01) + a * ((256 - b) p10 + b p11)
-    //   = (256 - b) * L[i0] + b * L[i1],  L[j] = (256 - a) * P0[j] + a * P1[j],
-    // so each image row first blends the two grid lines it lies between (once per grid cell),
-    // then every pixel blends two entries of that line: the same sums as the four-tap form,
-    // with no rounding in between, so the same bytes.
-    let (vary, stride_vary, stride_fixed) = if row_from_x {
-        (rows, cols * 3, 3) // image columns move along grid rows; image rows fix a column
+    //   = (256 - a) * H[i0][u] + a * H[i1][u],  H[j][u] = (256 - b_u) P[j][c0_u] + b_u P[j][c1_u],
+    // so each grid line an image row falls between is first resampled along the row once
+    // (the gathers, once per grid line instead of once per image row), then every image row
+    // blends two such lines element by element (contiguous, vectorized): the same sums as the
+    // four-tap form, with no rounding in between, so the same bytes. `H` fits `u16`
+    // (<= 256 * 255) and holds RGBA, alpha 255 * 256, so the row blend writes the opaque
+    // alpha too.
+    let (stride_vary, stride_fixed) = if row_from_x {
+        (cols * 3, 3) // image columns move along grid rows; image rows fix a column
     } else {
-        (cols, 3, cols * 3)
+        (3, cols * 3)
     };
+    // Per image column: the two source offsets along the varying axis and their weights
+    // (both 0 outside the grid: black).
+    let cols_w: Vec<(usize, usize, u32, u32)> = col_taps
+        .iter()
+        .map(|t| match t {
+            Some(t) => (t.i0 * stride_vary, t.i1 * stride_vary, 256 - t.w, t.w),
+            None => (0, 0, 0, 0),
+        })
+        .collect();
+    const OPAQUE: u16 = 255 * 256;
     // Bands of image rows in parallel on the current rayon pool (each row depends only on
     // the taps and the PCA image, so the bytes do not depend on the thread count).
     use rayon::prelude::*;
     out.par_chunks_mut(w * 4 * RESAMPLE_BAND)
         .enumerate()
         .for_each(|(band, out_rows)| {
-            let mut line = vec![0u32; vary * 3];
-            for (i, out_row) in out_rows.chunks_exact_mut(w * 4).enumerate() {
-                let Some(fixed) = row_taps[band * RESAMPLE_BAND + i] else {
-                    for px in out_row.chunks_exact_mut(4) {
-                        px.copy_from_slice(&[0, 0, 0, 255]);
-                    }
-                    continue;
-                };
-                let (a0, a1) = (256 - fixed.w, fixed.w);
-                let (o0, o1) = (fixed.i0 * stride_fixed, fixed.i1 * stride_fixed);
-                for (j, l) in line.chunks_exact_mut(3).enumerate() {
-                    let (q0, q1) = (o0 + j * stride_vary, o1 + j * stride_vary);
-                    for (k, l) in l.iter_mut().enumerate() {
-                        *l = a0 * rgb[q0 + k] as u32 + a1 * rgb[q1 + k] as u32;
-                    }
+            let taps = &row_taps[band * RESAMPLE_BAND..][..out_rows.len() / (w * 4)];
+            // The grid lines this band's rows fall between.
+            let Some((j0, j1)) = taps.iter().flatten().fold(None, |r, t| {
+                let (lo, hi) = r.unwrap_or((t.i0, t.i1));
+                Some((lo.min(t.i0), hi.max(t.i1)))
+            }) else {
+                for px in out_rows.chunks_exact_mut(4) {
+                    px.copy_from_slice(&[0, 0, 0, 255]);
                 }
-                for (px, tap) in out_row.chunks_exact_mut(4).zip(&col_taps) {
-                    let Some(t) = tap else {
-                        px.copy_from_slice(&[0, 0, 0, 255]);
-                        continue;
-                    };
-                    let (b0, b1) = (256 - t.w, t.w);
-                    let (l0, l1) = (&line[t.i0 * 3..t.i0 * 3 + 3], &line[t.i1 * 3..t.i1 * 3 + 3]);
-                    for (k, p) in px[..3].iter_mut().enumerate() {
-                        *p = ((b0 * l0[k] + b1 * l1[k] + 32768) >> 16) as u8;
+                return;
+            };
+            let mut lines = vec![0u16; (j1 - j0 + 1) * w * 4];
+            for (j, line) in (j0..=j1).zip(lines.chunks_exact_mut(w * 4)) {
+                let src = &rgb[j * stride_fixed..];
+                for (px, &(c0, c1, b0, b1)) in line.chunks_exact_mut(4).zip(&cols_w) {
+                    let (p0, p1) = (&src[c0..c0 + 3], &src[c1..c1 + 3]);
+                    for k in 0..3 {
+                        px[k] = (b0 * p0[k] as u32 + b1 * p1[k] as u32) as u16;
                     }
-                    px[3] = 255;
+                    px[3] = OPAQUE;
+                }
+            }
+            for (out_row, tap) in out_rows.chunks_exact_mut(w * 4).zip(taps) {
+                match tap {
+                    Some(t) => {
+                        let line = |j: usize| &lines[(j - j0) * w * 4..][..w * 4];
+                        blend_lines(out_row, line(t.i0), line(t.i1), 256 - t.w, t.w);
+                    }
+                    None => {
+                        for px in out_row.chunks_exact_mut(4) {
+                            px.copy_from_slice(&[0, 0, 0, 255]);
+                        }
+                    }
                 }
             }
         });
+}
+
+/// `out = (a0 h0 + a1 h1 + 2^15) >> 16` element by element (`a0 + a1 = 256`).
+fn blend_lines(out: &mut [u8], h0: &[u16], h1: &[u16], a0: u32, a1: u32) {
+    #[inline(always)]
+    fn body(out: &mut [u8], h0: &[u16], h1: &[u16], a0: u32, a1: u32) {
+        for ((o, &x), &y) in out.iter_mut().zip(h0).zip(h1) {
+            *o = ((a0 * x as u32 + a1 * y as u32 + 32768) >> 16) as u8;
+        }
+    }
+    crate::kernels::multiversion!(body(out: &mut [u8], h0: &[u16], h1: &[u16], a0: u32, a1: u32) -> ())
 }
 
 /// Image rows per parallel task of [`resample`].
@@ -535,16 +571,26 @@ impl Canvas {
         color: [u8; 3],
         scratch: &mut Scratch,
     ) {
+        self.visible_runs(points, |run| {
+            stroke::stroke(img, run, width, color, scratch)
+        });
+    }
+
+    /// Calls `f` with each run of an EGO-frame polyline that is visible (clipped to the
+    /// image and its margin), in pixel coordinates.
+    fn visible_runs(&self, points: &[[f64; 2]], mut f: impl FnMut(&[[f64; 2]])) {
         let rect = self.clip();
         let mut run: Vec<[f64; 2]> = Vec::new();
-        let mut flush = |run: &mut Vec<[f64; 2]>, img: &mut Surface<'_>| {
-            stroke::stroke(img, run, width, color, scratch);
+        let mut flush = |run: &mut Vec<[f64; 2]>| {
+            if !run.is_empty() {
+                f(run);
+            }
             run.clear();
         };
         let mut open_end = false;
         for seg in points.windows(2) {
             let (Some(a), Some(b)) = (self.to_px(seg[0]), self.to_px(seg[1])) else {
-                flush(&mut run, img);
+                flush(&mut run);
                 open_end = false;
                 continue;
             };
@@ -552,19 +598,19 @@ impl Canvas {
                 Some((t0, t1)) => {
                     let lerp = |t: f64| [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
                     if !(open_end && t0 == 0.0) {
-                        flush(&mut run, img);
+                        flush(&mut run);
                         run.push(lerp(t0));
                     }
                     run.push(lerp(t1));
                     open_end = t1 == 1.0;
                 }
                 None => {
-                    flush(&mut run, img);
+                    flush(&mut run);
                     open_end = false;
                 }
             }
         }
-        flush(&mut run, img);
+        flush(&mut run);
     }
 
     /// The ego footprint, heading right: a light box with a dark outline and a dark wedge in
