@@ -246,15 +246,23 @@ fn convert_checked(t: &Checked) -> (BevGrid, bool) {
 /// Pixels `p0..p0 + pn` (storage order, `row * cols + col`) of a CHW tensor as HWC `f32` in
 /// `dst` (`pn * channels` values): the tiled transpose of [`decode`], one pixel block at a time,
 /// so a CHW tensor can be projected without materialising the whole HWC grid. Values are
-/// moved, not checked: the projection finds non-finite ones (see `pca::project_raw`). `f32`
-/// moves through AVX2 8 x 8 register transposes where the CPU has AVX2.
+/// moved, not checked: the projection finds non-finite ones (see `pca::project_raw`). Every
+/// element type moves through AVX2 8 x 8 register transposes where the CPU has AVX2 (and F16C,
+/// which `f16` is widened with; `bf16` and `f16` widen exactly, so the values are the tile
+/// path's).
 pub fn chw_block_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
     assert!(t.raw.layout == Layout::Chw && p0 + pn <= t.pixels() && dst.len() == pn * t.channels);
     #[cfg(target_arch = "x86_64")]
-    if t.raw.dtype == DType::F32 && is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 is present; the bounds are asserted above (`check` made the data
-        // exactly `channels * pixels` f32 values).
-        unsafe { transpose_f32_avx2(t, p0, pn, dst) };
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("f16c") {
+        // SAFETY: AVX2 and F16C are present; the bounds are asserted above (`check` made the
+        // data exactly `channels * pixels` values of `dtype`).
+        unsafe {
+            match t.raw.dtype {
+                DType::F32 => transpose_avx2::<0>(t, p0, pn, dst),
+                DType::F16 => transpose_avx2::<1>(t, p0, pn, dst),
+                DType::BF16 => transpose_avx2::<2>(t, p0, pn, dst),
+            }
+        };
         return;
     }
     chw_tiles_to_hwc(t, p0, pn, dst);
@@ -288,28 +296,59 @@ fn chw_tiles_to_hwc(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
     }
 }
 
-/// The `f32` case of [`chw_block_to_hwc`]: 8 pixels x 8 channels per register transpose,
-/// 8 pixels at a time over every channel (the 8-wide runs of all channel planes stay in L1
-/// between neighbouring pixel groups); the ragged edges through the tile path's scalar moves.
+/// [`chw_block_to_hwc`] on AVX2: 8 pixels x 8 channels per register transpose (each run of 8
+/// values widened to `f32` as it is loaded), 8 pixels at a time over every channel (the 8-wide
+/// runs of all channel planes stay in L1 between neighbouring pixel groups); the ragged edges
+/// through the tile path's conversion.
 ///
 /// # Safety
-/// AVX2 must be available; `t` holds `channels * pixels` little-endian `f32`s (as [`check`]
-/// ensures), `p0 + pn <= pixels` and `dst.len() == pn * channels`.
+/// AVX2 and F16C must be available; `t` holds `channels * pixels` little-endian values of its
+/// element type (as [`check`] ensures), `p0 + pn <= pixels` and `dst.len() == pn * channels`;
+/// `D` is that type (0 `f32`, 1 `f16`, 2 `bf16`: a constant, so each load is one instruction
+/// sequence).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn transpose_f32_avx2(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
+#[target_feature(enable = "avx2,f16c")]
+unsafe fn transpose_avx2<const D: u8>(t: &Checked, p0: usize, pn: usize, dst: &mut [f32]) {
     use std::arch::x86_64::*;
-    let (channels, pixels) = (t.channels, t.pixels());
-    let src = t.raw.data.as_ptr() as *const f32;
+    let (channels, pixels, dtype) = (t.channels, t.pixels(), t.raw.dtype);
+    let size = dtype.size();
+    let base = t.raw.data.as_ptr();
     let (full_q, full_c) = (pn / 8 * 8, channels / 8 * 8);
-    let value = |c: usize, q: usize| f32_le(&t.raw.data[(c * pixels + p0 + q) * 4..][..4]);
+    let value = |c: usize, q: usize| {
+        let mut v = [0f32];
+        convert_into(
+            dtype,
+            &t.raw.data[(c * pixels + p0 + q) * size..][..size],
+            &mut v,
+        );
+        v[0]
+    };
+    debug_assert_eq!(
+        D,
+        [DType::F32, DType::F16, DType::BF16]
+            .iter()
+            .position(|&d| d == dtype)
+            .unwrap() as u8
+    );
+    // 8 values from element `$i` on, widened to f32 (callers pass `$i + 8 <= channels * pixels`).
+    macro_rules! load8 {
+        ($i:expr) => {{
+            let p = base.add($i * size);
+            match D {
+                0 => _mm256_loadu_ps(p as *const f32),
+                1 => _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+                _ => _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(
+                    _mm_loadu_si128(p as *const __m128i),
+                ))),
+            }
+        }};
+    }
     for q in (0..full_q).step_by(8) {
         for c in (0..full_c).step_by(8) {
             // SAFETY: rows c..c + 8 < channels, pixels p0 + q..p0 + q + 8 <= pixels: inside the
             // data; stores go to pixels q..q + 8 < pn, channels c..c + 8 <= channels of `dst`.
             unsafe {
-                let r: [__m256; 8] =
-                    std::array::from_fn(|i| _mm256_loadu_ps(src.add((c + i) * pixels + p0 + q)));
+                let r: [__m256; 8] = std::array::from_fn(|i| load8!((c + i) * pixels + p0 + q));
                 let t0 = _mm256_unpacklo_ps(r[0], r[1]);
                 let t1 = _mm256_unpackhi_ps(r[0], r[1]);
                 let t2 = _mm256_unpacklo_ps(r[2], r[3]);
@@ -600,7 +639,7 @@ mod tests {
     }
 
     /// The AVX2 transpose moves exactly the tile path's values (bits, NaN payloads included),
-    /// for blocks with ragged pixel and channel edges.
+    /// for every element type, for blocks with ragged pixel and channel edges.
     #[test]
     fn the_avx2_chw_transpose_moves_what_the_tiles_move() {
         let mut rng = crate::rng::SplitMix64::new(11);
@@ -610,47 +649,49 @@ mod tests {
             (2, 16, 64),
             (5, 13, 259),
         ] {
-            let pixels = rows * cols;
-            let data: Vec<u8> = (0..pixels * channels)
-                .flat_map(|_| (rng.next_u64() as u32).to_le_bytes())
-                .collect();
-            let shape = [channels as u32, rows as u32, cols as u32];
-            let raw = RawTensor {
-                data: &data,
-                shape: &shape,
-                dtype: DType::F32,
-                layout: Layout::Chw,
-                frame: frame(),
-            };
-            let t = Checked {
-                raw,
-                rows,
-                cols,
-                channels,
-            };
-            for (p0, pn) in [
-                (0, pixels),
-                (1, pixels - 1),
-                (cols, pixels - cols),
-                (2, 9.min(pixels - 2)),
-            ] {
-                let mut want = vec![0f32; pn * channels];
-                chw_tiles_to_hwc(&t, p0, pn, &mut want);
-                let mut got = vec![0f32; pn * channels];
-                chw_block_to_hwc(&t, p0, pn, &mut got);
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(
-                    bits(&got),
-                    bits(&want),
-                    "{rows}x{cols}x{channels} {p0}+{pn}"
-                );
-                // And the tile path is the transpose itself.
-                let q = pn - 1;
-                let c = channels - 1;
-                assert_eq!(
-                    want[q * channels + c].to_bits(),
-                    f32_le(&data[(c * pixels + p0 + q) * 4..][..4]).to_bits()
-                );
+            for dtype in [DType::F32, DType::F16, DType::BF16] {
+                let pixels = rows * cols;
+                let data: Vec<u8> = (0..pixels * channels)
+                    .flat_map(|_| (rng.next_u64() as u32).to_le_bytes()[..dtype.size()].to_vec())
+                    .collect();
+                let shape = [channels as u32, rows as u32, cols as u32];
+                let raw = RawTensor {
+                    data: &data,
+                    shape: &shape,
+                    dtype,
+                    layout: Layout::Chw,
+                    frame: frame(),
+                };
+                let t = Checked {
+                    raw,
+                    rows,
+                    cols,
+                    channels,
+                };
+                for (p0, pn) in [
+                    (0, pixels),
+                    (1, pixels - 1),
+                    (cols, pixels - cols),
+                    (2, 9.min(pixels - 2)),
+                ] {
+                    let mut want = vec![0f32; pn * channels];
+                    chw_tiles_to_hwc(&t, p0, pn, &mut want);
+                    let mut got = vec![0f32; pn * channels];
+                    chw_block_to_hwc(&t, p0, pn, &mut got);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "{dtype:?} {rows}x{cols}x{channels} {p0}+{pn}"
+                    );
+                    // And the tile path is the transpose itself.
+                    let q = pn - 1;
+                    let c = channels - 1;
+                    let mut v = [0f32];
+                    let n = dtype.size();
+                    convert_into(dtype, &data[(c * pixels + p0 + q) * n..][..n], &mut v);
+                    assert_eq!(want[q * channels + c].to_bits(), v[0].to_bits());
+                }
             }
         }
     }
