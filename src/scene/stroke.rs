@@ -128,7 +128,13 @@ pub fn stroke(
             let span = &mut s.span[v - v0];
             *span = (span.0.min(ru0), span.1.max(ru1 + 1));
             let cells = &mut s.cov[row + ru0 - u0..=row + ru1 - u0];
-            capsule_row(cells, ru0, a, d, yc - a[1], inv_len2, reach);
+            let cap = Capsule {
+                a,
+                d,
+                inv_len2,
+                reach,
+            };
+            capsule_row(cells, ru0, cap, yc - a[1]);
         }
     }
 
@@ -152,29 +158,28 @@ pub fn stroke(
     }
 }
 
-/// Coverage of the pixels `u0 ..` of one row (`cells`, kept as the maximum) by the capsule of
-/// radius `reach` around the segment from `a` along `d` (`py`: the row centre's offset from
-/// `a`). Branch-free, so the compiler vectorizes it: `clamp(reach - dist, 0, 1)` is the rim's
-/// coverage, 1 inside and 0 outside, the same bytes as testing inside / outside first.
-fn capsule_row(
-    cells: &mut [u8],
-    u0: usize,
+/// A segment from `a` along `d` (`inv_len2 = 1 / |d|^2`, 0 for a point) widened by `reach`.
+#[derive(Clone, Copy)]
+struct Capsule {
     a: [f64; 2],
     d: [f64; 2],
-    py: f64,
     inv_len2: f64,
     reach: f64,
-) {
+}
+
+/// Coverage of the pixels `u0 ..` of one row (`cells`, kept as the maximum) by the capsule
+/// `c` (`py`: the row centre's offset from `c.a`). Branch-free, so the compiler vectorizes
+/// it: `clamp(reach - dist, 0, 1)` is the rim's coverage, 1 inside and 0 outside, the same
+/// bytes as testing inside / outside first.
+fn capsule_row(cells: &mut [u8], u0: usize, c: Capsule, py: f64) {
     #[inline(always)]
-    fn body(
-        cells: &mut [u8],
-        u0: usize,
-        a: [f64; 2],
-        d: [f64; 2],
-        py: f64,
-        inv_len2: f64,
-        reach: f64,
-    ) {
+    fn body(cells: &mut [u8], u0: usize, c: Capsule, py: f64) {
+        let Capsule {
+            a,
+            d,
+            inv_len2,
+            reach,
+        } = c;
         for (i, cell) in cells.iter_mut().enumerate() {
             let px = (u0 + i) as f64 + 0.5 - a[0];
             let t = ((px * d[0] + py * d[1]) * inv_len2).clamp(0.0, 1.0);
@@ -184,15 +189,7 @@ fn capsule_row(
             *cell = (*cell).max(q);
         }
     }
-    crate::kernels::multiversion!(body(
-        cells: &mut [u8],
-        u0: usize,
-        a: [f64; 2],
-        d: [f64; 2],
-        py: f64,
-        inv_len2: f64,
-        reach: f64,
-    ) -> ())
+    crate::kernels::multiversion!(body(cells: &mut [u8], u0: usize, c: Capsule, py: f64) -> ())
 }
 
 #[cfg(test)]
