@@ -33,14 +33,22 @@ pub const VEHICLE: usize = 3;
 pub const PEDESTRIAN: usize = 4;
 /// Pedestrian crossings (filled) and stop lines (thin).
 pub const CROSSING: usize = 5;
-/// Agent motion (v2), as a detection head's velocity output would carry it: inside every
-/// agent's box, `0.1 + 0.45 (1 + clamp(vx / 15 m/s, -1, 1))` with `vx` its EGO-frame forward
-/// velocity (0.55 standing, 1.0 at +15 m/s, 0.1 oncoming at 15 m/s); 0 elsewhere.
+/// Agent motion, as a detection head's velocity output would carry it: inside every agent's
+/// box, `clamp(vx / 5 m/s, -3, 3)` with `vx` its EGO-frame forward velocity (0 standing, 2 at
+/// +10 m/s, -2 oncoming at 10 m/s); 0 elsewhere.
+///
+/// Generator v3. In v2 the plane was `0.1 + 0.45 (1 + clamp(vx / 15, -1, 1))`: a standing car
+/// 0.55, one at 10 m/s 0.85. Projected by the shipped PCA basis that difference moved a
+/// vehicle's colour by 8 of 255 in red only (green and blue of every vehicle are clipped at 0
+/// by the 1st-percentile `lo`): RGB (120, 0, 0) standing, (128, 0, 0) at 10 m/s. The picture
+/// could not tell a stopped obstacle from a moving lead, so braking for it could only come
+/// from the prompt or the scenario's layout. With v3 the same basis gives (107, 28, 14)
+/// standing, (157, 0, 0) at +10 m/s and (56, 151, 74) oncoming (test `agent_motion_is_visible_through_the_shipped_pca_basis`).
 pub const MOTION: usize = 6;
 
 /// The [`MOTION`] plane's value for an agent moving `vx` m/s along the ego's +x.
 pub fn motion_value(vx: f64) -> f32 {
-    (0.1 + 0.45 * (1.0 + (vx / 15.0).clamp(-1.0, 1.0))) as f32
+    (vx / 5.0).clamp(-3.0, 3.0) as f32
 }
 
 /// Seed of the fixed mixing matrix (changing it changes every dataset's features).

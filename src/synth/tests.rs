@@ -608,7 +608,7 @@ fn dataset_round_trip() {
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(json["format"], "bevvlm-scenes/v2");
-    assert_eq!(json["generator"]["version"], 2);
+    assert_eq!(json["generator"]["version"], GENERATOR_VERSION);
     assert!(m.generator.is_some());
     assert_eq!(json["config"]["layout"], "bevfusion");
     assert_eq!(json["config"]["dtype"], "f16");
@@ -703,6 +703,56 @@ fn timing_default_scene() {
                 t.elapsed().as_secs_f64() * 1e3,
                 rec.encoded_len()
             );
+        }
+    }
+}
+
+/// What the model sees of an agent's motion: a standing car, one at +10 m/s and one oncoming at
+/// 10 m/s, on the road, projected to RGB by the shipped model's frozen PCA basis (noise left
+/// out), must differ by at least 30 of 255 in some channel, pairwise. The v2 motion plane
+/// failed this: standing (120, 0, 0) against (128, 0, 0) at +10 m/s, so the picture could not
+/// tell a stopped obstacle from a moving lead (see `raster::MOTION`).
+#[test]
+fn agent_motion_is_visible_through_the_shipped_pca_basis() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/models/default/pca_basis.safetensors"
+    );
+    let b = crate::scene::pca::PcaBasis::load(path).unwrap();
+    let c = b.channels();
+    let (m, bias) = raster::mixing(c);
+    let rgb = |p: [f32; raster::K]| -> [f32; 3] {
+        let x: Vec<f32> = (0..c)
+            .map(|ch| {
+                bias[ch]
+                    + (0..raster::K)
+                        .map(|k| m[ch * raster::K + k] * p[k])
+                        .sum::<f32>()
+            })
+            .collect();
+        std::array::from_fn(|k| {
+            let v: f32 = (0..c)
+                .map(|ch| b.components[k][ch] * (x[ch] - b.mean[ch]))
+                .sum();
+            (255.0 * (v - b.lo[k]) / (b.hi[k] - b.lo[k])).clamp(0.0, 255.0)
+        })
+    };
+    let car = |vx: f64| {
+        let mut p = [0f32; raster::K];
+        p[raster::DRIVABLE] = 1.0;
+        p[raster::VEHICLE] = 1.0;
+        p[raster::MOTION] = raster::motion_value(vx);
+        rgb(p)
+    };
+    let cars = [
+        ("standing", car(0.0)),
+        ("+10 m/s", car(10.0)),
+        ("oncoming", car(-10.0)),
+    ];
+    for (i, (na, a)) in cars.iter().enumerate() {
+        for (nb, bb) in &cars[i + 1..] {
+            let d = (0..3).map(|k| (a[k] - bb[k]).abs()).fold(0f32, f32::max);
+            assert!(d >= 30.0, "{na} {a:?} vs {nb} {bb:?}: {d}");
         }
     }
 }
