@@ -214,9 +214,8 @@ fn render_with(
             .iter()
             .flat_map(|&c| map.iter().filter(move |e| e.class == c))
         {
-            let s = style(el.class);
-            let width = canvas.px(s.width_m).max(1.0);
-            canvas.visible_runs(&el.points, |run| runs.push((run.to_vec(), width, s.color)));
+            let (width, color) = canvas.pen_of(el.class);
+            canvas.visible_runs(&el.points, |run| runs.push((run.to_vec(), width, color)));
         }
         let (w, h) = (frame.width as usize, frame.height as usize);
         use rayon::prelude::*;
@@ -419,9 +418,7 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
                 let (lo, hi) = r.unwrap_or((t.i0, t.i1));
                 Some((lo.min(t.i0), hi.max(t.i1)))
             }) else {
-                for px in out_rows.chunks_exact_mut(4) {
-                    px.copy_from_slice(&[0, 0, 0, 255]);
-                }
+                fill_black(out_rows);
                 return;
             };
             let mut lines = vec![0u16; (j1 - j0 + 1) * w * 4];
@@ -441,14 +438,17 @@ fn resample(pca: &PcaImage, grid: &GridFrame, frame: &ImageFrame, out: &mut [u8]
                         let line = |j: usize| &lines[(j - j0) * w * 4..][..w * 4];
                         blend_lines(out_row, line(t.i0), line(t.i1), 256 - t.w, t.w);
                     }
-                    None => {
-                        for px in out_row.chunks_exact_mut(4) {
-                            px.copy_from_slice(&[0, 0, 0, 255]);
-                        }
-                    }
+                    None => fill_black(out_row),
                 }
             }
         });
+}
+
+/// Opaque black RGBA (pixels outside the grid).
+fn fill_black(rgba: &mut [u8]) {
+    for px in rgba.chunks_exact_mut(4) {
+        px.copy_from_slice(&[0, 0, 0, 255]);
+    }
 }
 
 /// `out = (a0 h0 + a1 h1 + 2^15) >> 16` element by element (`a0 + a1 = 256`).
@@ -533,16 +533,15 @@ impl Canvas {
     ) {
         let (w, h) = (pixmap.width() as usize, pixmap.height() as usize);
         if class == MapClass::PedCrossing && points.len() >= 3 {
-            let s = style(class);
+            let (width, color) = self.pen_of(class);
             let poly: Vec<[f64; 2]> = points.iter().filter_map(|&p| self.to_px(p)).collect();
             let mut clipped = clip_polygon(&poly, self.clip());
             if let Some(path) = path_of(&clipped, true) {
-                let fill = solid(s.color, CROSSING_FILL_ALPHA);
+                let fill = solid(color, CROSSING_FILL_ALPHA);
                 pixmap.fill_path(&path, &fill, FillRule::Winding, Transform::identity(), None);
                 clipped.push(clipped[0]);
-                let width = self.px(s.width_m).max(1.0);
                 let mut img = Surface::whole(pixmap.data_mut(), w, h);
-                stroke::stroke(&mut img, &clipped, width, s.color, scratch);
+                stroke::stroke(&mut img, &clipped, width, color, scratch);
             }
         } else {
             let mut img = Surface::whole(pixmap.data_mut(), w, h);
@@ -558,8 +557,14 @@ impl Canvas {
         class: MapClass,
         scratch: &mut Scratch,
     ) {
+        let (width, color) = self.pen_of(class);
+        self.stroke_run(img, points, width, color, scratch);
+    }
+
+    /// A map class's stroke: width in pixels (at least 1) and colour.
+    fn pen_of(&self, class: MapClass) -> (f64, [u8; 3]) {
         let s = style(class);
-        self.stroke_run(img, points, self.px(s.width_m).max(1.0), s.color, scratch);
+        (self.px(s.width_m).max(1.0), s.color)
     }
 
     /// Strokes the visible runs of an EGO-frame polyline.

@@ -43,7 +43,8 @@ pub const CROSSING: usize = 5;
 /// by the 1st-percentile `lo`): RGB (120, 0, 0) standing, (128, 0, 0) at 10 m/s. The picture
 /// could not tell a stopped obstacle from a moving lead, so braking for it could only come
 /// from the prompt or the scenario's layout. With v3 the same basis gives (107, 28, 14)
-/// standing, (157, 0, 0) at +10 m/s and (56, 151, 74) oncoming (test `agent_motion_is_visible_through_the_shipped_pca_basis`).
+/// standing, (157, 0, 0) at +10 m/s and (56, 151, 74) oncoming (test
+/// `agent_motion_is_visible_through_the_shipped_pca_basis`).
 pub const MOTION: usize = 6;
 
 /// The [`MOTION`] plane's value for an agent moving `vx` m/s along the ego's +x.
