@@ -51,7 +51,7 @@ use crate::scene::{DType, Extent, GridFrame, Pose};
 use crate::{Error, Result};
 
 /// Version of the scene generator (written into v2 manifests).
-pub const GENERATOR_VERSION: u32 = 3;
+pub const GENERATOR_VERSION: u32 = 4;
 
 /// The scene distribution of this generator, as written into `manifest.json` (`generator`).
 pub fn generator_description() -> serde_json::Value {
@@ -88,7 +88,10 @@ pub fn generator_description() -> serde_json::Value {
         "bev_planes": ["drivable", "divider", "boundary", "vehicle", "pedestrian",
             "crossing_and_stop_line", "agent_motion"],
         "agent_motion": "inside each agent's box clamp(vx / 5 m/s, -3, 3), vx its EGO-frame \
-            forward velocity at t = 0 (0 standing); v2: 0.1 + 0.45 (1 + clamp(vx / 15, -1, 1))",
+            forward velocity at t = 0, the instantaneous one (0 standing); v3: the same of the \
+            displacement over the next 0.5 s (a forward difference, up to 0.5 s of the agent's \
+            future acceleration), and oncoming agents were drawn 0, i.e. as standing (the plane was \
+            max-combined over its 0 background); v2: 0.1 + 0.45 (1 + clamp(vx / 15, -1, 1))",
         "bev": "each channel a fixed random linear mixture of the planes + N(0, noise_std^2)",
     })
 }

@@ -44,7 +44,10 @@ pub const CROSSING: usize = 5;
 /// could not tell a stopped obstacle from a moving lead, so braking for it could only come
 /// from the prompt or the scenario's layout. With v3 the same basis gives (107, 28, 14)
 /// standing, (157, 0, 0) at +10 m/s and (56, 151, 74) oncoming (test
-/// `agent_motion_is_visible_through_the_shipped_pca_basis`).
+/// `agent_motion_is_visible_through_the_shipped_pca_basis`). Since v4 `vx` is the velocity at
+/// t = 0 ([`BuiltAgent::velocity`](super::scenario::BuiltAgent)); v3 took the displacement over
+/// the next 0.5 s, which carried up to 0.5 s of the agent's future acceleration, and drew
+/// oncoming agents (negative values) as 0, i.e. standing (max-combined over the 0 background).
 pub const MOTION: usize = 6;
 
 /// The [`MOTION`] plane's value for an agent moving `vx` m/s along the ego's +x.
@@ -93,7 +96,10 @@ impl Planes {
         Some(self.data[ix as usize * self.n + iy as usize])
     }
 
-    /// Even-odd scanline fill of a polygon (closed implicitly), max-combined with `value`.
+    /// Even-odd scanline fill of a polygon (closed implicitly), combined with what is there by
+    /// the larger magnitude: the max for the non-negative planes, and in the signed [`MOTION`]
+    /// plane an oncoming agent's negative value over the 0 background (v3 took the max, which
+    /// drew every oncoming agent as a standing one).
     fn fill_polygon(&mut self, plane: usize, poly: &[P2], value: f32) {
         if poly.len() < 3 {
             return;
@@ -123,7 +129,9 @@ impl Planes {
                 let iy1 = (self.idx(pair[1]).floor() as i64).min(n - 1);
                 for iy in iy0..=iy1 {
                     let v = &mut self.data[ix as usize * self.n + iy as usize][plane];
-                    *v = v.max(value);
+                    if value.abs() > v.abs() {
+                        *v = value;
+                    }
                 }
             }
         }
@@ -179,8 +187,7 @@ pub fn rasterize(b: &Built, n: usize, cell: f64) -> Planes {
     }
     for a in &b.agents {
         let bx = a.boxes[0];
-        let vx = (a.boxes[1].c[0] - bx.c[0]) / super::scenario::DT_WAYPOINT;
-        pl.fill_polygon(MOTION, &bx.corners(), motion_value(vx));
+        pl.fill_polygon(MOTION, &bx.corners(), motion_value(a.velocity[0]));
         match a.kind {
             proto::AgentKind::Pedestrian => {
                 // At least two cells across so a 0.6 m pedestrian is never lost between centres.

@@ -132,6 +132,27 @@ impl Agent {
             width: self.width,
         }
     }
+
+    /// The agent's velocity at `t` seconds, scenario frame: what a detection head estimates from
+    /// the frames up to `t`, so the BEV's motion plane carries no later acceleration. The lateral
+    /// offset's speed change on a curved path (`1 - lat * kappa`, under 1 % for lanes) is left out.
+    pub fn velocity_at(&self, t: f64) -> P2 {
+        match &self.motion {
+            Motion::Path {
+                path,
+                s0,
+                dir,
+                v,
+                a,
+                ..
+            } => {
+                let speed = (v + a * t).max(0.0);
+                let h = path.heading_at(s0 + dir * travelled(*v, *a, t));
+                [dir * speed * h.cos(), dir * speed * h.sin()]
+            }
+            Motion::Linear { vel, .. } => *vel,
+        }
+    }
 }
 
 /// A lead obstacle on the ego path, for the IDM: its arc length and motion along the path.
@@ -219,11 +240,13 @@ impl World {
     }
 }
 
-/// An agent's boxes at t = 0, 0.5, ..., 3.0 s in the EGO frame.
+/// An agent's boxes at t = 0, 0.5, ..., 3.0 s and its velocity at t = 0, in the EGO frame.
 #[derive(Debug, Clone)]
 pub struct BuiltAgent {
     pub kind: AgentKind,
     pub boxes: [OBox; STEPS + 1],
+    /// Velocity at t = 0 (m/s), the instantaneous one, not a difference over the future boxes.
+    pub velocity: P2,
 }
 
 /// A finished scene in the EGO frame (map unclipped and not yet resampled).
@@ -259,6 +282,7 @@ impl Built {
                 b.c[1] = -b.c[1];
                 b.yaw = wrap_angle(-b.yaw);
             }
+            a.velocity[1] = -a.velocity[1];
         }
         self.kappa0 = -self.kappa0;
         self.command = match self.command {
@@ -400,9 +424,12 @@ fn finish(w: World, lenient: bool) -> Option<Built> {
             }
             continue;
         }
+        let v = a.velocity_at(0.0);
+        let (sin, cos) = to_ego.yaw.sin_cos();
         kept.push(BuiltAgent {
             kind: a.kind,
             boxes,
+            velocity: [cos * v[0] - sin * v[1], sin * v[0] + cos * v[1]],
         });
     }
 

@@ -756,3 +756,69 @@ fn agent_motion_is_visible_through_the_shipped_pca_basis() {
         }
     }
 }
+
+/// The motion plane shows an agent's velocity at t = 0, not its mean over the next 0.5 s (v3
+/// took `(boxes[1] - boxes[0]) / 0.5`, which carried up to 0.5 s of the agent's own future
+/// acceleration into the picture), and an oncoming agent keeps its negative value (v3 drew it
+/// as standing). Follow scenes have leads braking at up to 1 m/s^2: their t = 0 speed must be
+/// above the forward difference, and every agent's within 0.25 |a|.
+#[test]
+fn agent_velocity_is_the_one_at_t0() {
+    let (mut braking, mut oncoming) = (0, 0);
+    for seed in 0..SEEDS {
+        let kind = ScenarioKind::Follow;
+        let base = derive(seed, kind.tag());
+        let b = scenario::build(kind, |a| {
+            Rng::new(derive(derive(base, TAG_GEOMETRY), a as u64))
+        });
+        for a in &b.agents {
+            let fwd = [0, 1].map(|k| (a.boxes[1].c[k] - a.boxes[0].c[k]) / 0.5);
+            let d = (a.velocity[0] - fwd[0]).hypot(a.velocity[1] - fwd[1]);
+            // |a| <= 1 m/s^2 for leads, 0 for the others; on a curved path the chord over 0.5 s
+            // also turns away from the tangent at t = 0 (about 3 % of the speed on these roads).
+            let speed = a.velocity[0].hypot(a.velocity[1]);
+            assert!(d <= 0.3 + 0.05 * speed, "seed {seed}: {:?} vs {fwd:?}", a.velocity);
+            braking += usize::from(a.velocity[0] > fwd[0] + 0.02);
+        }
+        let pl = raster::rasterize(&b, 400, 0.5);
+        for (i, a) in b.agents.iter().enumerate() {
+            let alone = b.agents.iter().enumerate().all(|(j, o)| {
+                j == i || !o.boxes[0].inflate(1.0).overlaps(&a.boxes[0])
+            });
+            if let Some(v) = pl.at(a.boxes[0].c).filter(|_| alone) {
+                let want = raster::motion_value(a.velocity[0]);
+                assert_eq!(v[raster::MOTION], want, "seed {seed}: {:?}", a.velocity);
+                oncoming += usize::from(a.velocity[0] < -1.0);
+            }
+        }
+    }
+    // v3 drew these as standing (0): the plane was max-combined over its 0 background.
+    assert!(oncoming > 0, "no oncoming agent among {SEEDS} follow scenes");
+    assert!(braking > 0, "no braking lead among {SEEDS} follow scenes");
+}
+
+#[test]
+fn path_velocity_stops_with_the_agent() {
+    let path = std::rc::Rc::new(super::geom::Path::line([0.0, 0.0], [200.0, 0.0]));
+    let a = scenario::Agent {
+        kind: AgentKind::Vehicle,
+        length: 4.5,
+        width: 1.9,
+        motion: scenario::Motion::Path {
+            path,
+            s0: 20.0,
+            dir: 1.0,
+            v: 10.0,
+            a: -2.0,
+            lat: 0.0,
+        },
+        critical: false,
+    };
+    let v0 = a.velocity_at(0.0);
+    assert!((v0[0] - 10.0).abs() < 1e-12 && v0[1].abs() < 1e-12);
+    assert!((a.velocity_at(1.0)[0] - 8.0).abs() < 1e-12);
+    assert_eq!(a.velocity_at(6.0), [0.0, 0.0]);
+    // The forward difference v3 used: 9.5 m/s.
+    let fwd = (a.box_at(0.5).c[0] - a.box_at(0.0).c[0]) / 0.5;
+    assert!((fwd - 9.5).abs() < 1e-9);
+}
