@@ -777,14 +777,20 @@ fn agent_velocity_is_the_one_at_t0() {
             // |a| <= 1 m/s^2 for leads, 0 for the others; on a curved path the chord over 0.5 s
             // also turns away from the tangent at t = 0 (about 3 % of the speed on these roads).
             let speed = a.velocity[0].hypot(a.velocity[1]);
-            assert!(d <= 0.3 + 0.05 * speed, "seed {seed}: {:?} vs {fwd:?}", a.velocity);
+            assert!(
+                d <= 0.3 + 0.05 * speed,
+                "seed {seed}: {:?} vs {fwd:?}",
+                a.velocity
+            );
             braking += usize::from(a.velocity[0] > fwd[0] + 0.02);
         }
         let pl = raster::rasterize(&b, 400, 0.5);
         for (i, a) in b.agents.iter().enumerate() {
-            let alone = b.agents.iter().enumerate().all(|(j, o)| {
-                j == i || !o.boxes[0].inflate(1.0).overlaps(&a.boxes[0])
-            });
+            let alone = b
+                .agents
+                .iter()
+                .enumerate()
+                .all(|(j, o)| j == i || !o.boxes[0].inflate(1.0).overlaps(&a.boxes[0]));
             if let Some(v) = pl.at(a.boxes[0].c).filter(|_| alone) {
                 let want = raster::motion_value(a.velocity[0]);
                 assert_eq!(v[raster::MOTION], want, "seed {seed}: {:?}", a.velocity);
@@ -793,7 +799,10 @@ fn agent_velocity_is_the_one_at_t0() {
         }
     }
     // v3 drew these as standing (0): the plane was max-combined over its 0 background.
-    assert!(oncoming > 0, "no oncoming agent among {SEEDS} follow scenes");
+    assert!(
+        oncoming > 0,
+        "no oncoming agent among {SEEDS} follow scenes"
+    );
     assert!(braking > 0, "no braking lead among {SEEDS} follow scenes");
 }
 
