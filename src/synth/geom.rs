@@ -37,11 +37,14 @@ impl Rigid {
     }
 
     pub fn apply(&self, p: P2) -> P2 {
+        let r = self.rotate(p);
+        [r[0] + self.t[0], r[1] + self.t[1]]
+    }
+
+    /// The rotation alone, for vectors (velocities) rather than points.
+    pub fn rotate(&self, v: P2) -> P2 {
         let (s, c) = self.yaw.sin_cos();
-        [
-            c * p[0] - s * p[1] + self.t[0],
-            s * p[0] + c * p[1] + self.t[1],
-        ]
+        [c * v[0] - s * v[1], s * v[0] + c * v[1]]
     }
 
     pub fn apply_all(&self, pts: &[P2]) -> Vec<P2> {

@@ -424,12 +424,10 @@ fn finish(w: World, lenient: bool) -> Option<Built> {
             }
             continue;
         }
-        let v = a.velocity_at(0.0);
-        let (sin, cos) = to_ego.yaw.sin_cos();
         kept.push(BuiltAgent {
             kind: a.kind,
             boxes,
-            velocity: [cos * v[0] - sin * v[1], sin * v[0] + cos * v[1]],
+            velocity: to_ego.rotate(a.velocity_at(0.0)),
         });
     }
 
