@@ -4,12 +4,16 @@
 //!
 //!     cargo bench --bench amx_matmul [-- --reps N]
 //!
+//! With int8 weights: strips dequantized into the bf16 path against int8 x int8 on AVX-512 VNNI
+//! (`kernels::q8mm`).
+//!
 //! Prints per shape `m x k x n` the median time of each (over `--reps`, default 15), their
 //! GFLOP/s and the speed-up (candle f32 / bf16). Exits with a message on CPUs with neither.
 
 use std::time::Instant;
 
 use bevvlm::kernels::amx;
+use bevvlm::kernels::q8::Int8Prefill;
 use candle_core::{Device, Tensor};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -75,6 +79,7 @@ fn main() {
             k,
         );
         let mut t_q8 = Vec::new();
+        let mut t_q8i = Vec::new();
         let mut tb = vec![Vec::new(); backends.len()];
         let mut tc = Vec::new();
         let (mut t_band, mut t_row) = (Vec::new(), Vec::new());
@@ -89,9 +94,14 @@ fn main() {
                 std::hint::black_box(wb.forward(&x, m, None));
                 t_row.push(t.elapsed().as_secs_f64());
                 let t = Instant::now();
-                std::hint::black_box(wq.forward(&x, m, None));
+                std::hint::black_box(wq.many_rows_with(&x, m, None, Int8Prefill::Dequant));
                 t_q8.push(t.elapsed().as_secs_f64());
                 amx::set_enabled(false).unwrap();
+            }
+            if bevvlm::kernels::q8mm::available() {
+                let t = Instant::now();
+                std::hint::black_box(wq.many_rows_with(&x, m, None, Int8Prefill::Int8));
+                t_q8i.push(t.elapsed().as_secs_f64());
             }
             for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
                 let t = Instant::now();
@@ -159,7 +169,28 @@ fn main() {
             );
         }
         if !t_q8.is_empty() {
-            line += &entry("int8 weights: strips dequantized per task", median(t_q8));
+            line += &entry(
+                "int8 weights: strips dequantized per task",
+                median(t_q8.clone()),
+            );
+        }
+        if !t_q8i.is_empty() {
+            let got = wq.many_rows_with(&x, m, None, Int8Prefill::Int8);
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            let t = median(t_q8i);
+            line += &entry("int8 weights: int8 x int8 (VNNI)", t);
+            line += &format!(
+                " {:.2}x the dequantized strips, err {:.1e}",
+                if t_q8.is_empty() {
+                    f64::NAN
+                } else {
+                    median(t_q8.clone()) / t
+                },
+                err / scale
+            );
         }
         println!("{line}");
     }

@@ -9,7 +9,8 @@
 //!
 //! `--cpu-matmul` is the server's: `auto` (the default, as `serve`) runs vision and prefill
 //! linears in bf16 where the CPU has AMX or AVX512-BF16 (the name gets `+amx-bf16` /
-//! `+avx512-bf16`), `f32` never.
+//! `+avx512-bf16`), `f32` never. The format `int8-dequant` is `int8` with the prefill's weights
+//! dequantized into that path (`--int8-prefill dequant`) instead of int8 x int8 on AVX-512 VNNI.
 //!
 //! Each format runs in a child process of its own, so that load time (process start to ready)
 //! and peak RSS are that format's alone. A child plans `--plans` times the same frame (the
@@ -23,6 +24,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use bevvlm::api::{Limits, scene_from_request};
+use bevvlm::kernels::q8::Int8Prefill;
 use bevvlm::planner::vlm::{VlmPlanner, format};
 use bevvlm::planner::{PlanInput, Planner};
 use bevvlm::runtime::WeightFormat;
@@ -47,11 +49,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn format_of(name: &str) -> WeightFormat {
     match name {
-        "int8" => WeightFormat::Int8,
+        "int8" | "int8-dequant" => WeightFormat::Int8,
         "int4" => WeightFormat::Int4,
         "bf16" => WeightFormat::Bf16,
         "dense" | "f32" => WeightFormat::Dense,
-        other => panic!("unknown weight format {other:?} (int8, int4, bf16, dense)"),
+        other => panic!("unknown weight format {other:?} (int8, int8-dequant, int4, bf16, dense)"),
     }
 }
 
@@ -73,6 +75,13 @@ fn child(
         Some(b) => format!("+{}", b.name()),
         None => String::new(),
     };
+    // `int8-dequant`: int8 weights with the prefill's weights dequantized into the bf16 / f32
+    // path instead of int8 x int8 (`--int8-prefill dequant`).
+    bevvlm::kernels::q8::set_int8_prefill(if weights == "int8-dequant" {
+        Int8Prefill::Dequant
+    } else {
+        Int8Prefill::Int8
+    });
     let t0 = Instant::now();
     let vlm = VlmPlanner::load_with(
         dir,

@@ -3,7 +3,8 @@
 //!
 //! What is checked, per fixture case:
 //! - the vision output is the f32 path's exactly (the vision tower is not quantized);
-//! - the prefill logits (the fixture's positions, many-row dequantize + gemm path) and the first
+//! - the prefill logits (the fixture's positions, the many-row path: int8 x int8 on AVX-512
+//!   VNNI, else dequantized weights) and the first
 //!   generated step's logits are within [`INT8_REL`] of the largest reference |logit| from the
 //!   transformers reference, and differ from it by more than the f32 tolerance (the int8 path
 //!   really ran);
@@ -29,7 +30,7 @@ use candle_core::{DType, Device};
 const INT8_REL: f32 = 0.04;
 /// Int4 logit error bound, relative to the largest |reference logit| of the compared rows:
 /// int8's scaled by the ratio of the rounding steps (a block's range in 16 levels instead of
-/// 255: ~16x). Measured on these tiny random models: int8 1.9-2.5 %, int4 26-40 % of the
+/// 255: ~16x). Measured on these tiny random models: int8 1.9-3.3 %, int4 26-40 % of the
 /// largest logit (their 64-wide layers average little of the error out).
 const INT4_REL: f32 = 16.0 * INT8_REL;
 
@@ -104,7 +105,7 @@ fn check(case: &str, f: Format) {
     };
     assert_eq!(vis(&q8), vis(&f32m), "vision output");
 
-    // Prefill logits (many rows: dequantized bands + gemm) against transformers.
+    // Prefill logits (many rows: int8 x int8 on VNNI, else dequantized) against transformers.
     let pos: Vec<usize> = refs["prefill_positions"]
         .to_vec1::<i64>()
         .unwrap()

@@ -474,40 +474,9 @@ unsafe fn bits_panel16_avx512(rows: &[u16], k: usize, panel: &mut [u16]) {
             let v: [__m512i; 16] = std::array::from_fn(|r| {
                 _mm512_loadu_si512(rows.as_ptr().add(r * k + 2 * q).cast())
             });
-            // Within 128-bit lanes: pairs of rows interleaved, then quads.
-            let t: [__m512i; 16] = std::array::from_fn(|i| {
-                let (a, b) = (v[i & !1], v[i | 1]);
-                if i % 2 == 0 {
-                    _mm512_unpacklo_epi32(a, b)
-                } else {
-                    _mm512_unpackhi_epi32(a, b)
-                }
-            });
-            // u[4 g + m], lane L: element 4 L + m of rows 4 g .. 4 g + 4.
-            let u: [__m512i; 16] = std::array::from_fn(|i| {
-                let (g, m) = (i / 4, i % 4);
-                let (a, b) = (t[4 * g + (m / 2)], t[4 * g + 2 + (m / 2)]);
-                if m % 2 == 0 {
-                    _mm512_unpacklo_epi64(a, b)
-                } else {
-                    _mm512_unpackhi_epi64(a, b)
-                }
-            });
-            // Across lanes: output 4 L + m gathers lane L of u[m], u[4 + m], u[8 + m], u[12 + m].
-            for m in 0..4 {
-                let x0 = _mm512_shuffle_i32x4::<0x44>(u[m], u[4 + m]);
-                let x1 = _mm512_shuffle_i32x4::<0xEE>(u[m], u[4 + m]);
-                let y0 = _mm512_shuffle_i32x4::<0x44>(u[8 + m], u[12 + m]);
-                let y1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + m], u[12 + m]);
-                let out = [
-                    _mm512_shuffle_i32x4::<0x88>(x0, y0),
-                    _mm512_shuffle_i32x4::<0xDD>(x0, y0),
-                    _mm512_shuffle_i32x4::<0x88>(x1, y1),
-                    _mm512_shuffle_i32x4::<0xDD>(x1, y1),
-                ];
-                for (l, o) in out.into_iter().enumerate() {
-                    _mm512_storeu_si512(base.add((q + 4 * l + m) * 16).cast(), o);
-                }
+            let out = transpose16_epi32(v);
+            for (i, o) in out.into_iter().enumerate() {
+                _mm512_storeu_si512(base.add((q + i) * 16).cast(), o);
             }
             q += 16;
         }
@@ -520,6 +489,49 @@ unsafe fn bits_panel16_avx512(rows: &[u16], k: usize, panel: &mut [u16]) {
             }
         }
     }
+}
+
+/// A 16 x 16 transpose of 32-bit elements in registers: lane `r` of output `i` is lane `i` of
+/// input `r` (the bf16 strips' pairs here, the int8 panels' groups of four in [`super::q8mm`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(super) fn transpose16_epi32(
+    v: [std::arch::x86_64::__m512i; 16],
+) -> [std::arch::x86_64::__m512i; 16] {
+    use std::arch::x86_64::*;
+    // Within 128-bit lanes: pairs of rows interleaved, then quads.
+    let t: [__m512i; 16] = std::array::from_fn(|i| {
+        let (a, b) = (v[i & !1], v[i | 1]);
+        if i % 2 == 0 {
+            _mm512_unpacklo_epi32(a, b)
+        } else {
+            _mm512_unpackhi_epi32(a, b)
+        }
+    });
+    // u[4 g + m], lane L: element 4 L + m of rows 4 g .. 4 g + 4.
+    let u: [__m512i; 16] = std::array::from_fn(|i| {
+        let (g, m) = (i / 4, i % 4);
+        let (a, b) = (t[4 * g + (m / 2)], t[4 * g + 2 + (m / 2)]);
+        if m % 2 == 0 {
+            _mm512_unpacklo_epi64(a, b)
+        } else {
+            _mm512_unpackhi_epi64(a, b)
+        }
+    });
+    // Across lanes: output 4 L + m gathers lane L of u[m], u[4 + m], u[8 + m], u[12 + m].
+    let mut out = [_mm512_setzero_si512(); 16];
+    for m in 0..4 {
+        let x0 = _mm512_shuffle_i32x4::<0x44>(u[m], u[4 + m]);
+        let x1 = _mm512_shuffle_i32x4::<0xEE>(u[m], u[4 + m]);
+        let y0 = _mm512_shuffle_i32x4::<0x44>(u[8 + m], u[12 + m]);
+        let y1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + m], u[12 + m]);
+        out[m] = _mm512_shuffle_i32x4::<0x88>(x0, y0);
+        out[4 + m] = _mm512_shuffle_i32x4::<0xDD>(x0, y0);
+        out[8 + m] = _mm512_shuffle_i32x4::<0x88>(x1, y1);
+        out[12 + m] = _mm512_shuffle_i32x4::<0xDD>(x1, y1);
+    }
+    out
 }
 
 /// One row of [`pack_bits_avx512`] into column `col` of `panel`.

@@ -12,6 +12,7 @@
 //! - [`pca`]: the PCA projection's per-pixel and Gram-block loops (SSE2);
 //! - [`q4`]: the 4-bit (Q4_0-like) weights of `--weights int4` and their AVX2 mat-vec;
 //! - [`q8`]: the int8 (Q8_0-like) weights of `--weights int8` and their AVX-512 VNNI mat-vec;
+//! - [`q8mm`]: their many-row (prefill) product as int8 x int8 on AVX-512 VNNI;
 //! - [`ragged`]: the decode attention of a running batch whose sequences keep their own
 //!   caches (continuous batching).
 //!
@@ -62,6 +63,7 @@ pub mod dpbf16;
 pub mod pca;
 pub mod q4;
 pub mod q8;
+pub mod q8mm;
 pub mod ragged;
 
 /// Bytes that stay put while shared (a read-only map of a checkpoint file), which weight

@@ -13,15 +13,20 @@
 //! `128 * sum(x_q)`, is folded into the accumulator's initial value); on AVX2 (e.g. AMD Zen
 //! 2/3, no AVX-512) `vpmaddubsw` + `vpmaddwd` on `|w|` and `x` carrying the sign of `w` (as
 //! llama.cpp's AVX2 Q8_0 dot: products of magnitudes <= 127, so the 16-bit pair sums cannot
-//! saturate); elsewhere a portable scalar loop over the same integers. Each block dot is scaled by `d_w * d_x` in f32. Many-row
-//! products ([`Q8Matrix::matmul`], prefill) dequantize a band of weight rows at a time into an
-//! f32 buffer and multiply it with `gemm`; the full f32 weight is never resident.
+//! saturate); elsewhere a portable scalar loop over the same integers. Each block dot is scaled
+//! by `d_w * d_x` in f32. Many-row products (prefill, [`HostMatrix::many_rows`]) take the same
+//! int8 x int8 block dots on AVX-512 VNNI ([`super::q8mm`], [`Int8Prefill::Int8`]); otherwise
+//! (or with [`Int8Prefill::Dequant`]) they dequantize the weight a strip at a time into the bf16
+//! path, or a band at a time into an f32 buffer for `gemm`; no full copy of the weight in
+//! another format is ever resident.
 //!
 //! Inside every 64-value chunk (two blocks) values are stored in the order the VNNI kernel
 //! wants: its 32-bit lane `L` (four consecutive bytes) holds values `4 (L / 2) .. + 4` of block
 //! `L % 2`, so even lanes sum block 0, odd lanes block 1, and the two scales of a chunk
 //! broadcast as one 32-bit pair. Activations are packed in the same order; dequantization
 //! undoes it.
+
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use half::f16;
 use rayon::prelude::*;
@@ -215,6 +220,28 @@ impl Q8Matrix {
         (self.n, self.k)
     }
 
+    /// `k` rounded up to 64: the width of a stored row ([`Self::raw_parts`]).
+    pub fn padded_k(&self) -> usize {
+        self.kp
+    }
+
+    /// [`HostMatrix::many_rows`] on a given path (tests and benchmarks compare them; the
+    /// server's is set once by [`set_int8_prefill`]).
+    pub fn many_rows_with(
+        &self,
+        x: &[f32],
+        rows: usize,
+        bias: Option<&[f32]>,
+        mode: Int8Prefill,
+    ) -> Vec<f32> {
+        if mode == Int8Prefill::Int8
+            && let Some(y) = super::q8mm::matmul(self, x, rows, bias)
+        {
+            return y;
+        }
+        dequantized_many_rows(self, x, rows, bias)
+    }
+
     /// Bytes held (and read once per decode step): int8 values and f16 scales.
     pub fn bytes(&self) -> usize {
         self.n * self.kp + 2 * (self.n * self.kp / QK)
@@ -371,6 +398,55 @@ impl HostMatrix for Q8Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.many_rows_with(x, rows, bias, int8_prefill())
+    }
+}
+
+/// How `--weights int8`'s many-row products (prefill) run (`serve --int8-prefill`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Int8Prefill {
+    /// int8 x int8 on AVX-512 VNNI ([`super::q8mm`]: activations quantized as in decode, no
+    /// copy of the weight in another format) where the CPU has it; elsewhere as `Dequant`.
+    #[default]
+    Int8,
+    /// The weight dequantized per strip into the `--cpu-matmul` path: bf16 strips (AMX /
+    /// AVX512-BF16) or f32 bands and gemm, f32 activations.
+    Dequant,
+}
+
+static DEQUANT_PREFILL: AtomicBool = AtomicBool::new(false);
+
+/// Sets the process-wide [`Int8Prefill`] (before the model serves).
+pub fn set_int8_prefill(mode: Int8Prefill) {
+    DEQUANT_PREFILL.store(mode == Int8Prefill::Dequant, Ordering::Relaxed);
+}
+
+/// The process-wide [`Int8Prefill`].
+pub fn int8_prefill() -> Int8Prefill {
+    if DEQUANT_PREFILL.load(Ordering::Relaxed) {
+        Int8Prefill::Dequant
+    } else {
+        Int8Prefill::Int8
+    }
+}
+
+/// [`HostMatrix::many_rows`]'s dequantizing path (see there).
+fn dequantized_many_rows<M: HostMatrix + ?Sized>(
+    w: &M,
+    x: &[f32],
+    rows: usize,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let rows_f32 = |j: usize, out: &mut [f32]| w.dequantize_rows(j, out);
+    let pack = |c0: usize, kp: usize, strip: &mut [u16]| w.pack_bf16_strip(c0, kp, strip);
+    if super::amx::enabled()
+        && let Some(y) =
+            super::amx::matmul_rows_f32(x, rows, w.dims(), &rows_f32, Some(&pack), bias)
+    {
+        return y;
+    }
+    banded_matmul(w.dims(), x, rows, bias, rows_f32)
 }
 
 /// A weight matrix held in a host format (int8, bf16) with a few-row kernel and a many-row
@@ -397,15 +473,7 @@ pub trait HostMatrix: Sync {
     /// written as f32 and multiplied with gemm ([`banded_matmul`]). The whole f32 weight is
     /// never resident.
     fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        let rows_f32 = |j: usize, out: &mut [f32]| self.dequantize_rows(j, out);
-        let pack = |c0: usize, kp: usize, strip: &mut [u16]| self.pack_bf16_strip(c0, kp, strip);
-        if super::amx::enabled()
-            && let Some(y) =
-                super::amx::matmul_rows_f32(x, rows, self.dims(), &rows_f32, Some(&pack), bias)
-        {
-            return y;
-        }
-        banded_matmul(self.dims(), x, rows, bias, rows_f32)
+        dequantized_many_rows(self, x, rows, bias)
     }
 
     /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the few-row kernel for up to
@@ -1216,7 +1284,22 @@ pub(super) mod tests {
             let b = rand_vec(n, 4, 1.0);
             let want = f32_ref(&x, &w, Some(&b), rows, k, n);
             let q = Q8Matrix::quantize(&w, n, k);
-            let got = q.forward(&x, rows, Some(&b));
+            let got = if rows > super::super::cpu::MAX_CHUNKED_ROWS {
+                // Both many-row paths: int8 activations (as the few-row kernels) and
+                // dequantized weights with f32 activations (checked against it below).
+                let int8 = q.many_rows_with(&x, rows, Some(&b), Int8Prefill::Int8);
+                let e = want
+                    .iter()
+                    .zip(&int8)
+                    .fold(0f32, |a, (p, q)| a.max((p - q).abs()));
+                assert!(
+                    e <= 0.02 * (k as f32).sqrt() * 0.05 / 3.0,
+                    "int8 prefill: {e}"
+                );
+                q.many_rows_with(&x, rows, Some(&b), Int8Prefill::Dequant)
+            } else {
+                q.forward(&x, rows, Some(&b))
+            };
             // Relative to the typical |x . w| = sqrt(k) * |x| |w| / 3: the int8 rounding of
             // both sides adds ~0.4 % each of that (random signs); allow 2 %.
             let scale = (k as f32).sqrt() * 1.0 * 0.05 / 3.0;
