@@ -2,12 +2,13 @@
 //! `tools/qwen/bench_torch.py make DIR` (run both sides with `tools/qwen/bench.sh`).
 //!
 //!     cargo bench --bench qwen_speed -- DIR [--dtype f32|bf16] [--repeats N]
-//!         [--weights dense|bf16|int8|int4] [--cpu-matmul f32|bf16]
+//!         [--weights dense|bf16|int8|int4] [--cpu-matmul f32|bf16] [--int8-prefill int8|dequant]
 //!
 //! Prints one JSON line: median vision (preprocessing + tower), prefill, decode (per token),
 //! end-to-end seconds, and the peak RSS. `--cpu-matmul bf16` runs the many-row linears (vision,
 //! prefill) on the bf16 path (AMX or AVX512-BF16, as `serve --cpu-matmul auto` where the CPU
-//! has one); the default here is f32, the path proven against `transformers`.
+//! has one); the default here is f32, the path proven against `transformers`. `--int8-prefill`
+//! is the server's (int8 x int8 on AVX-512 VNNI by default, `dequant` the dequantizing path).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -48,6 +49,7 @@ fn main() {
     let mut repeats = 3usize;
     let mut weights = WeightFormat::Dense;
     let mut bf16_matmul = false;
+    let mut dequant = false;
     while let Some(a) = args.next() {
         match a.as_str() {
             "--weights" => {
@@ -59,6 +61,13 @@ fn main() {
                     "bf16" => true,
                     "f32" => false,
                     v => panic!("--cpu-matmul {v}: f32 or bf16"),
+                }
+            }
+            "--int8-prefill" => {
+                dequant = match args.next().expect("--int8-prefill VALUE").as_str() {
+                    "int8" => false,
+                    "dequant" => true,
+                    v => panic!("--int8-prefill {v}: int8 or dequant"),
                 }
             }
             "--dtype" => dtype = args.next().expect("--dtype VALUE"),
@@ -73,6 +82,11 @@ fn main() {
         return;
     };
     bevvlm::kernels::amx::configure(Some(bf16_matmul)).expect("--cpu-matmul bf16 on this CPU");
+    bevvlm::kernels::q8::set_int8_prefill(if dequant {
+        bevvlm::kernels::q8::Int8Prefill::Dequant
+    } else {
+        bevvlm::kernels::q8::Int8Prefill::Int8
+    });
     let t = Instant::now();
     let model = Qwen25VL::load_with(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu, weights)
         .expect("load");
@@ -111,6 +125,7 @@ fn main() {
             match weights {
                 WeightFormat::Dense => "",
                 WeightFormat::Bf16 => "-w-bf16",
+                WeightFormat::Int8 if dequant => "-w-int8-dequant",
                 WeightFormat::Int8 => "-w-int8",
                 WeightFormat::Int4 => "-w-int4",
             },

@@ -10,7 +10,9 @@
 # its 3 repeats) and the minimum, and the end-to-end ratio to PyTorch bf16 and f32 (< 1:
 # candle faster). Candle also runs `--weights int8` (int8 decode). On CPUs with AMX or
 # AVX512-BF16 candle also runs with its bf16 many-row path (+bf16mm), on f32 weights and on
-# the checkpoint's bf16 values (-w-bf16), and int8 uses it; BENCH_BF16MM=0 skips those.
+# the checkpoint's bf16 values (-w-bf16), and int8 uses it (with AVX-512 VNNI also int8's
+# prefill dequantized into it, -w-int8-dequant, beside the default int8 x int8); BENCH_BF16MM=0
+# skips those.
 # RUNS_OUT=FILE keeps the raw JSON lines.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -33,6 +35,10 @@ for r in $(seq "$ROUNDS"); do
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights bf16 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights int8 --cpu-matmul bf16 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+    # int8's prefill with its weights dequantized into the bf16 path instead of int8 x int8.
+    if grep -q avx512_vnni /proc/cpuinfo; then
+      cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights int8 --cpu-matmul bf16 --int8-prefill dequant --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
+    fi
   else
     cargo bench --bench qwen_speed -- "$DIR" --dtype f32 --weights int8 --repeats 3 2>/dev/null | grep '^{' >>"$OUT/runs.jsonl"
   fi
@@ -55,7 +61,8 @@ for r in runs:
 med = {i: {k: statistics.median(r[k] for r in rs) for k in keys} for i, rs in by.items()}
 mins = {i: {k: min(r.get("min", {}).get(k, r[k]) for r in rs) for k in keys} for i, rs in by.items()}
 order = [i for i in ["candle-f32", "candle-f32+bf16mm", "candle-f32-w-bf16+bf16mm", "candle-f32-w-int8",
-                    "candle-f32-w-int8+bf16mm", "candle-bf16", "pytorch-f32", "pytorch-bf16"] if i in med]
+                    "candle-f32-w-int8+bf16mm", "candle-f32-w-int8-dequant+bf16mm", "candle-bf16",
+                    "pytorch-f32", "pytorch-bf16"] if i in med]
 cols = [("vision_s", "vision (s)"), ("prefill_s", "prefill (s)"),
         ("decode_per_token_s", "decode/token (ms)"), ("e2e_s", "end-to-end (s)"), ("peak_rss_mb", "peak RSS (MB)")]
 print(f"prompt tokens: {runs[0]['prompt_tokens']}, new tokens: {runs[0]['new_tokens']}, "
