@@ -619,6 +619,21 @@ pub(super) struct XAct {
     pub(super) m: Vec<XMeta>,
 }
 
+/// Quantizes one block of activations (up to [`QK`] values, zeros past them) into `q`:
+/// returns the scale `max |x| / 127` and the sum of the values (`round` halves away from zero).
+/// The decode kernels and [`super::q8mm`]'s prefill share it, so both round alike.
+pub(super) fn quantize_activation_block(v: &[f32], q: &mut [i8]) -> (f32, i32) {
+    let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
+    let id = if amax > 0.0 { 127.0 / amax } else { 0.0 };
+    let mut sum = 0i32;
+    for (i, qi) in q.iter_mut().enumerate() {
+        let xv = v.get(i).copied().unwrap_or(0.0);
+        *qi = (xv * id).round().clamp(-127.0, 127.0) as i8;
+        sum += *qi as i32;
+    }
+    (amax / 127.0, sum)
+}
+
 /// Quantizes activations `[rows, k]` (see [`XAct`]).
 pub(super) fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) -> XAct {
     let nc = kp / CHUNK;
@@ -640,16 +655,8 @@ pub(super) fn quantize_activations(x: &[f32], rows: usize, k: usize, kp: usize) 
             for (h, blk) in blocks.iter_mut().enumerate() {
                 let b0 = (c * CHUNK + h * QK).min(k);
                 let b1 = (b0 + QK).min(k);
-                let v = &row[b0..b1];
-                let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
-                let id = if amax > 0.0 { 127.0 / amax } else { 0.0 };
-                let mut sum = 0i32;
-                for (i, q) in blk.iter_mut().enumerate() {
-                    let xv = v.get(i).copied().unwrap_or(0.0);
-                    *q = (xv * id).round().clamp(-127.0, 127.0) as i8;
-                    sum += *q as i32;
-                }
-                meta.s[h] = amax / 127.0;
+                let (scale, sum) = quantize_activation_block(&row[b0..b1], blk);
+                meta.s[h] = scale;
                 meta.c[h] = -16 * sum;
             }
             for (p, q) in out.q[c * rows + r].0.iter_mut().enumerate() {

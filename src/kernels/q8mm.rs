@@ -19,7 +19,7 @@
 
 use rayon::prelude::*;
 
-use super::q8::{Q8Matrix, QK};
+use super::q8::{Q8Matrix, QK, quantize_activation_block};
 
 /// Activation rows per kernel call: 12 integer and 12 f32 accumulators of 16 lanes, two
 /// panel rows and a broadcast fit the 32 vector registers.
@@ -38,21 +38,7 @@ struct Acts {
     c: Vec<i32>,
 }
 
-/// Quantizes one block as the decode kernels do (`q8::quantize_activations`): returns the
-/// scale and the sum of the values.
-fn quantize_block_plain(v: &[f32], q: &mut [i8]) -> (f32, i32) {
-    let amax = v.iter().fold(0f32, |a, &x| a.max(x.abs()));
-    let id = if amax > 0.0 { 127.0 / amax } else { 0.0 };
-    let mut sum = 0i32;
-    for (i, qi) in q.iter_mut().enumerate() {
-        let xv = v.get(i).copied().unwrap_or(0.0);
-        *qi = (xv * id).round().clamp(-127.0, 127.0) as i8;
-        sum += *qi as i32;
-    }
-    (amax / 127.0, sum)
-}
-
-/// [`quantize_block_plain`] of a whole 32-value block with AVX-512: the same bits (tested).
+/// [`quantize_activation_block`] of a whole 32-value block with AVX-512: the same bits (tested).
 ///
 /// # Safety
 /// AVX-512 F and BW; `v` holds 32 values, `q` 32 bytes.
@@ -117,10 +103,10 @@ fn quantize(x: &[f32], m: usize, k: usize, kp: usize, simd: bool) -> Acts {
                     // SAFETY: AVX-512 F / BW detected above; a whole block of 32 each way.
                     unsafe { quantize_block_avx512(v, qb) }
                 } else {
-                    quantize_block_plain(v, qb)
+                    quantize_activation_block(v, qb)
                 };
                 #[cfg(not(target_arch = "x86_64"))]
-                let (sc, sum) = quantize_block_plain(v, qb);
+                let (sc, sum) = quantize_activation_block(v, qb);
                 s[b] = sc;
                 c[b] = -128 * sum;
             }
@@ -423,7 +409,7 @@ mod tests {
             for b in 0..40 {
                 let blk = &v[b * 32..(b + 1) * 32];
                 let (mut qa, mut qb) = ([0i8; 32], [0i8; 32]);
-                let ra = quantize_block_plain(blk, &mut qa);
+                let ra = quantize_activation_block(blk, &mut qa);
                 // SAFETY: features detected; 32 values and bytes.
                 let rb = unsafe { quantize_block_avx512(blk, &mut qb) };
                 assert_eq!(
