@@ -4,8 +4,8 @@
 //!
 //!     cargo bench --bench amx_matmul [-- --reps N]
 //!
-//! With int8 weights: strips dequantized into the bf16 path against int8 x int8 on AVX-512 VNNI
-//! (`kernels::q8mm`).
+//! With int8 and int4 weights: strips dequantized into the bf16 path against int8 x int8 on
+//! AVX-512 VNNI (`kernels::q8mm`).
 //!
 //! Prints per shape `m x k x n` the median time of each (over `--reps`, default 15), their
 //! GFLOP/s and the speed-up (candle f32 / bf16). Exits with a message on CPUs with neither.
@@ -78,8 +78,14 @@ fn main() {
             n,
             k,
         );
+        let wq4 = bevvlm::kernels::q4::Q4Matrix::quantize(
+            &wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            n,
+            k,
+        );
         let mut t_q8 = Vec::new();
         let mut t_q8i = Vec::new();
+        let (mut t_q4d, mut t_q4i) = (Vec::new(), Vec::new());
         let mut tb = vec![Vec::new(); backends.len()];
         let mut tc = Vec::new();
         let (mut t_band, mut t_row) = (Vec::new(), Vec::new());
@@ -102,6 +108,14 @@ fn main() {
                 let t = Instant::now();
                 std::hint::black_box(wq.many_rows_with(&x, m, None, Int8Prefill::Int8));
                 t_q8i.push(t.elapsed().as_secs_f64());
+                amx::set_enabled(true).unwrap();
+                let t = Instant::now();
+                std::hint::black_box(wq4.many_rows_with(&x, m, None, Int8Prefill::Dequant));
+                t_q4d.push(t.elapsed().as_secs_f64());
+                amx::set_enabled(false).unwrap();
+                let t = Instant::now();
+                std::hint::black_box(wq4.many_rows_with(&x, m, None, Int8Prefill::Int8));
+                t_q4i.push(t.elapsed().as_secs_f64());
             }
             for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
                 let t = Instant::now();
@@ -191,6 +205,12 @@ fn main() {
                 },
                 err / scale
             );
+        }
+        if !t_q4i.is_empty() {
+            let (d, i) = (median(t_q4d), median(t_q4i));
+            line += &entry("int4 weights: strips dequantized per task", d);
+            line += &entry("int4 weights: int8 x int8 (VNNI)", i);
+            line += &format!(" {:.2}x the dequantized strips", d / i);
         }
         println!("{line}");
     }

@@ -16,8 +16,9 @@
 //! registers the int8 AVX2 kernel reads (`and`, `shift`, `subtract 8`), then multiplies the
 //! same way (`vpmaddubsw` on `|w|` and `x` with the sign of `w`: products <= 8 * 127, no
 //! saturation). There is no AVX-512 variant: AVX-512 CPUs run the AVX2 kernel; elsewhere a
-//! portable scalar loop over the same integers. Many-row products (prefill) dequantize bands
-//! of weight rows and multiply them with `gemm`, as int8 does.
+//! portable scalar loop over the same integers. Many-row products (prefill) run as int8's: int8
+//! x int8 on AVX-512 VNNI ([`super::q8mm`], the values widened to int8 as the strips are
+//! packed), else dequantized into the bf16 path or bands for `gemm`.
 
 use half::f16;
 use rayon::prelude::*;
@@ -303,6 +304,43 @@ impl HostMatrix for Q4Matrix {
     }
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec_with(x, rows, bias, true)
+    }
+    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        self.many_rows_with(x, rows, bias, super::q8::int8_prefill())
+    }
+}
+
+impl Q4Matrix {
+    /// [`HostMatrix::many_rows`] on a given path: int8 x int8 on AVX-512 VNNI (the values
+    /// widened to int8 per chunk as the strips are packed, [`super::q8mm`]), or dequantized.
+    pub fn many_rows_with(
+        &self,
+        x: &[f32],
+        rows: usize,
+        bias: Option<&[f32]>,
+        mode: super::q8::Int8Prefill,
+    ) -> Vec<f32> {
+        if mode == super::q8::Int8Prefill::Int8
+            && let Some(y) = super::q8mm::matmul(self, x, rows, bias)
+        {
+            return y;
+        }
+        super::q8::dequantized_many_rows(self, x, rows, bias)
+    }
+}
+
+impl super::q8mm::IntBlocks for Q4Matrix {
+    fn dims(&self) -> (usize, usize) {
+        Q4Matrix::dims(self)
+    }
+    fn padded_k(&self) -> usize {
+        self.kp
+    }
+    fn scale_bits(&self) -> &[u16] {
+        self.scales()
+    }
+    fn chunk_i8(&self, j: usize, ch: usize, out: &mut [i8; 64]) {
+        *out = Self::unpack(&self.chunks()[j * (self.kp / CHUNK) + ch]);
     }
 }
 

@@ -403,7 +403,8 @@ impl HostMatrix for Q8Matrix {
     }
 }
 
-/// How `--weights int8`'s many-row products (prefill) run (`serve --int8-prefill`).
+/// How `--weights int8`'s and `int4`'s many-row products (prefill) run (`serve
+/// --int8-prefill`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Int8Prefill {
     /// int8 x int8 on AVX-512 VNNI ([`super::q8mm`]: activations quantized as in decode, no
@@ -432,7 +433,7 @@ pub fn int8_prefill() -> Int8Prefill {
 }
 
 /// [`HostMatrix::many_rows`]'s dequantizing path (see there).
-fn dequantized_many_rows<M: HostMatrix + ?Sized>(
+pub(super) fn dequantized_many_rows<M: HostMatrix + ?Sized>(
     w: &M,
     x: &[f32],
     rows: usize,

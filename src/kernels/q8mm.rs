@@ -115,9 +115,14 @@ fn quantize(x: &[f32], m: usize, k: usize, kp: usize, simd: bool) -> Acts {
     a
 }
 
-/// `x [m, k] W^T (+ bias)` -> `[m, n]` for an int8 weight, on AVX-512 VNNI; `None` where the
-/// CPU lacks it.
-pub fn matmul(w: &Q8Matrix, x: &[f32], m: usize, bias: Option<&[f32]>) -> Option<Vec<f32>> {
+/// `x [m, k] W^T (+ bias)` -> `[m, n]` for an int8 or int4 weight, on AVX-512 VNNI; `None`
+/// where the CPU lacks it.
+pub fn matmul<W: IntBlocks + ?Sized>(
+    w: &W,
+    x: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+) -> Option<Vec<f32>> {
     #[cfg(target_arch = "x86_64")]
     {
         if !available() {
@@ -210,14 +215,47 @@ struct OutPtr(*mut f32);
 unsafe impl Sync for OutPtr {}
 unsafe impl Send for OutPtr {}
 
+/// A weight of integer blocks that the kernel multiplies: per row, 64-value chunks of int8
+/// values in [`super::q8`]'s chunk order and one f16 scale per 32 values. Int8 (Q8_0-like)
+/// weights and int4 (Q4_0-like, values `-8..=7`, unpacked to int8) both are.
+pub trait IntBlocks: Sync {
+    /// `(n, k)`: output rows, input width.
+    fn dims(&self) -> (usize, usize);
+    /// `k` rounded up to 64.
+    fn padded_k(&self) -> usize;
+    /// The scales, `[n][padded_k / 32]` bits of f16.
+    fn scale_bits(&self) -> &[u16];
+    /// Writes row `j`'s chunk `ch` (values `64 ch ..`, chunk order) as int8.
+    fn chunk_i8(&self, j: usize, ch: usize, out: &mut [i8; 64]);
+}
+
+impl IntBlocks for Q8Matrix {
+    fn dims(&self) -> (usize, usize) {
+        Q8Matrix::dims(self)
+    }
+    fn padded_k(&self) -> usize {
+        Q8Matrix::padded_k(self)
+    }
+    fn scale_bits(&self) -> &[u16] {
+        self.raw_parts().1
+    }
+    fn chunk_i8(&self, j: usize, ch: usize, out: &mut [i8; 64]) {
+        let kp = self.padded_k();
+        out.copy_from_slice(&self.raw_parts().0[j * kp + ch * 64..j * kp + ch * 64 + 64]);
+    }
+}
+
 /// Writes the strip of weight rows (output columns) `c0 .. c0 + 32` as two panels (see the
 /// module docs; `panels`: `2 x kp x 16` bytes, panel 1 after panel 0) and their scales
 /// (`[2][nb][16]` f32); columns past `n` get weight 0 (`128` offset) and scale 0.
-fn pack_strip(w: &Q8Matrix, c0: usize, panels: &mut [u8], scales: &mut [f32]) {
+fn pack_strip<W: IntBlocks + ?Sized>(w: &W, c0: usize, panels: &mut [u8], scales: &mut [f32]) {
     let (n, _) = w.dims();
     let kp = w.padded_k();
     let nb = kp / QK;
-    let (q, s) = w.raw_parts();
+    let s = w.scale_bits();
+    #[cfg(target_arch = "x86_64")]
+    let simd = is_x86_feature_detected!("avx512f");
+    let mut rows = [[0i8; 64]; 16];
     for p in 0..2 {
         let j0 = c0 + 16 * p;
         let cols = 16.min(n.saturating_sub(j0));
@@ -232,16 +270,23 @@ fn pack_strip(w: &Q8Matrix, c0: usize, panels: &mut [u8], scales: &mut [f32]) {
                 };
             }
         }
-        let j0 = j0.min(n);
-        let rows = &q[j0 * kp..(j0 + cols) * kp];
-        #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512 F detected; `rows` holds `cols` rows of `kp` (a multiple of 64)
-            // bytes, `panel` kp x 16.
-            unsafe { panel_avx512(rows, cols, kp, panel) };
-            continue;
+        for ch in 0..kp / 64 {
+            for (r, row) in rows.iter_mut().enumerate() {
+                if r < cols {
+                    w.chunk_i8(j0 + r, ch, row);
+                } else {
+                    *row = [0; 64];
+                }
+            }
+            let out = &mut panel[ch * 1024..(ch + 1) * 1024];
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                // SAFETY: AVX-512 F detected above.
+                unsafe { chunk_avx512(&rows, out) };
+                continue;
+            }
+            chunk_plain(&rows, out);
         }
-        panel_plain(rows, cols, kp, panel);
     }
 }
 
@@ -252,53 +297,39 @@ const fn group_of_lane(l: usize) -> usize {
     (l % 2) * 8 + l / 2
 }
 
-/// One panel, portable: byte `4 c + i` of panel row `g` is value `4 g + i` of column `c`
-/// plus 128.
-fn panel_plain(rows: &[i8], cols: usize, kp: usize, panel: &mut [u8]) {
-    panel.fill(128);
-    for c in 0..cols {
-        let row = &rows[c * kp..(c + 1) * kp];
-        for (ch, chunk) in row.chunks_exact(64).enumerate() {
-            for l in 0..16 {
-                let g = ch * 16 + group_of_lane(l);
-                for i in 0..4 {
-                    panel[g * 64 + 4 * c + i] = (chunk[4 * l + i] as u8) ^ 0x80;
-                }
+/// One chunk of 16 columns into its 16 panel rows (`out`: 1024 bytes), portable: byte
+/// `4 c + i` of panel row `g` is value `4 g + i` of column `c`'s chunk plus 128.
+fn chunk_plain(rows: &[[i8; 64]; 16], out: &mut [u8]) {
+    for (c, chunk) in rows.iter().enumerate() {
+        for l in 0..16 {
+            let g = group_of_lane(l);
+            for i in 0..4 {
+                out[g * 64 + 4 * c + i] = (chunk[4 * l + i] as u8) ^ 0x80;
             }
         }
     }
 }
 
-/// [`panel_plain`] with AVX-512: per chunk, the 16 columns' 64 bytes are transposed as 16 x 16
-/// groups of four in registers and each panel row stored whole.
+/// [`chunk_plain`] with AVX-512: the 16 columns' 64 bytes are transposed as 16 x 16 groups of
+/// four in registers and each panel row stored whole.
 ///
 /// # Safety
-/// AVX-512 F; `rows` holds `cols <= 16` rows of `kp` bytes, `panel` `kp x 16`.
+/// AVX-512 F; `out` holds 1024 bytes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn panel_avx512(rows: &[i8], cols: usize, kp: usize, panel: &mut [u8]) {
+unsafe fn chunk_avx512(rows: &[[i8; 64]; 16], out: &mut [u8]) {
     use std::arch::x86_64::*;
-    debug_assert!(rows.len() >= cols * kp && panel.len() >= kp * 16 && cols <= 16);
+    debug_assert!(out.len() >= 1024);
     let flip = _mm512_set1_epi32(0x8080_8080u32 as i32);
-    // SAFETY: chunk `ch < kp / 64` of row `r < cols` lies in `rows`; panel rows
-    // `16 ch .. 16 ch + 16 <= kp / 4` lie in `panel`.
+    // SAFETY: each row is 64 bytes; the 16 panel rows stored are `out`'s 1024 bytes.
     unsafe {
-        for ch in 0..kp / 64 {
-            let v: [__m512i; 16] = std::array::from_fn(|r| {
-                if r < cols {
-                    _mm512_loadu_si512(rows.as_ptr().add(r * kp + ch * 64).cast())
-                } else {
-                    _mm512_setzero_si512()
-                }
-            });
-            let t = super::amx::transpose16_epi32(v);
-            for (l, o) in t.into_iter().enumerate() {
-                let g = ch * 16 + group_of_lane(l);
-                _mm512_storeu_si512(
-                    panel.as_mut_ptr().add(g * 64).cast(),
-                    _mm512_xor_si512(o, flip),
-                );
-            }
+        let v: [__m512i; 16] = std::array::from_fn(|r| _mm512_loadu_si512(rows[r].as_ptr().cast()));
+        let t = super::amx::transpose16_epi32(v);
+        for (l, o) in t.into_iter().enumerate() {
+            _mm512_storeu_si512(
+                out.as_mut_ptr().add(group_of_lane(l) * 64).cast(),
+                _mm512_xor_si512(o, flip),
+            );
         }
     }
 }
@@ -370,13 +401,15 @@ mod tests {
     use crate::kernels::q8::tests::rand_vec;
 
     /// The products the kernel takes, in f64: the quantized activations (portable rule) times
-    /// the dequantized weight.
-    fn reference(w: &Q8Matrix, x: &[f32], m: usize, bias: Option<&[f32]>) -> Vec<f64> {
-        let (n, k) = w.dims();
-        let kp = w.padded_k();
+    /// the dequantized weight `wd` (`[n, k]`, padded width `kp`).
+    fn reference(
+        wd: &[f32],
+        (n, k, kp): (usize, usize, usize),
+        x: &[f32],
+        m: usize,
+        bias: Option<&[f32]>,
+    ) -> Vec<f64> {
         let a = quantize(x, m, k, kp, false);
-        let mut wd = vec![0f32; n * k];
-        w.dequantize_rows(0, &mut wd);
         let nb = kp / QK;
         let mut out = vec![0f64; m * n];
         for r in 0..m {
@@ -423,29 +456,40 @@ mod tests {
 
     #[test]
     fn plain_and_simd_panels_agree() {
-        #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx512f") {
-            for (n, k) in [(16, 128), (7, 200), (16, 64)] {
-                let w = Q8Matrix::quantize(&rand_vec(n * k, 8, 0.1), n, k);
-                let kp = w.padded_k();
-                let (q, _) = w.raw_parts();
-                let (mut a, mut b) = (vec![0u8; kp * 16], vec![1u8; kp * 16]);
-                panel_plain(&q[..n * kp], n, kp, &mut a);
-                // SAFETY: AVX-512 F detected; n <= 16 rows of kp, panel kp x 16.
-                unsafe { panel_avx512(&q[..n * kp], n, kp, &mut b) };
-                assert_eq!(a, b, "{n} x {k}");
-                // Column c's value kk + 128 is at row kk / 4, byte 4 c + kk % 4.
-                let mut d = vec![0f32; n * k];
-                w.dequantize_rows(0, &mut d);
-                let nb = kp / QK;
-                let s = w.raw_parts().1;
-                for c in 0..n {
-                    for kk in 0..k {
-                        let v = (a[(kk / 4) * 64 + 4 * c + kk % 4] as i32 - 128) as f32;
-                        let sc = half::f16::from_bits(s[c * nb + kk / QK]).to_f32();
-                        assert_eq!(v * sc, d[c * k + kk], "col {c}, k {kk}");
+        for (n, k) in [(16, 128), (7, 200), (16, 64), (40, 64)] {
+            let w = Q8Matrix::quantize(&rand_vec(n * k, 8, 0.1), n, k);
+            let kp = w.padded_k();
+            let nb = kp / QK;
+            let mut panels = vec![1u8; 32 * kp];
+            let mut scales = vec![1f32; 32 * nb];
+            pack_strip(&w, 0, &mut panels, &mut scales);
+            // Column c's value kk + 128 is at panel c / 16, row kk / 4, byte 4 (c % 16) + kk % 4;
+            // columns past n hold 128 and scale 0.
+            let mut d = vec![0f32; n * k];
+            w.dequantize_rows(0, &mut d);
+            for c in 0..32 {
+                let panel = &panels[(c / 16) * kp * 16..];
+                for kk in 0..kp {
+                    let v = panel[(kk / 4) * 64 + 4 * (c % 16) + kk % 4] as i32 - 128;
+                    let sc = scales[(c / 16) * nb * 16 + (kk / QK) * 16 + c % 16];
+                    if c >= n || kk >= k {
+                        assert!(v == 0 && (c < n || sc == 0.0), "col {c}, k {kk}: padding");
+                    } else {
+                        assert_eq!(v as f32 * sc, d[c * k + kk], "col {c}, k {kk}");
                     }
                 }
+            }
+            #[cfg(target_arch = "x86_64")]
+            if is_x86_feature_detected!("avx512f") {
+                let mut rows = [[0i8; 64]; 16];
+                for (r, row) in rows.iter_mut().enumerate().take(n.min(16)) {
+                    w.chunk_i8(r, 0, row);
+                }
+                let (mut a, mut b) = (vec![0u8; 1024], vec![1u8; 1024]);
+                chunk_plain(&rows, &mut a);
+                // SAFETY: AVX-512 F detected; 1024 bytes.
+                unsafe { chunk_avx512(&rows, &mut b) };
+                assert_eq!(a, b, "{n} x {k}");
             }
         }
     }
@@ -467,7 +511,9 @@ mod tests {
             let w = Q8Matrix::quantize(&rand_vec(n * k, 5, 0.05), n, k);
             let x = rand_vec(m * k, 9, 1.0);
             let b = rand_vec(n, 4, 1.0);
-            let want = reference(&w, &x, m, Some(&b));
+            let mut wd = vec![0f32; n * k];
+            w.dequantize_rows(0, &mut wd);
+            let want = reference(&wd, (n, k, w.padded_k()), &x, m, Some(&b));
             let got = matmul(&w, &x, m, Some(&b)).unwrap();
             let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
             let err = want
@@ -484,6 +530,29 @@ mod tests {
                 .zip(&got[..n])
                 .fold(0f32, |a, (p, q)| a.max((p - q).abs()));
             assert!(e1 as f64 <= 1e-5 * scale, "row 0 vs matvec: {e1}");
+        }
+    }
+
+    #[test]
+    fn int4_products_match_the_quantized_reference() {
+        if !available() {
+            eprintln!("no AVX-512 VNNI: nothing to test");
+            return;
+        }
+        use crate::kernels::q4::Q4Matrix;
+        for (m, k, n) in [(1, 64, 32), (13, 300, 50), (40, 256, 70)] {
+            let w = Q4Matrix::quantize(&rand_vec(n * k, 5, 0.05), n, k);
+            let x = rand_vec(m * k, 9, 1.0);
+            let mut wd = vec![0f32; n * k];
+            w.dequantize_rows(0, &mut wd);
+            let want = reference(&wd, (n, k, IntBlocks::padded_k(&w)), &x, m, None);
+            let got = matmul(&w, &x, m, None).unwrap();
+            let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
+            let err = want
+                .iter()
+                .zip(&got)
+                .fold(0f64, |a, (p, &q)| a.max((p - q as f64).abs()));
+            assert!(err <= 1e-5 * scale, "{m}x{k}x{n}: {err} of {scale}");
         }
     }
 }
