@@ -149,8 +149,8 @@ pub struct PlannerArgs {
     /// bytes). int8, int4 and bf16: CPU and --dtype f32 only.
     #[arg(long, env = "BEVVLM_WEIGHTS", value_enum, default_value = "dense")]
     pub weights: crate::runtime::WeightFormat,
-    /// Prefill with --weights int8: int8 (the activations quantized per 32 values as in
-    /// decode, int8 x int8 on AVX-512 VNNI, where the CPU has it; elsewhere as dequant) or
+    /// Prefill with --weights int8 / int4: int8 (the activations quantized per 32 values as
+    /// in decode, int8 x int8 on AVX-512 VNNI, where the CPU has it; elsewhere as dequant) or
     /// dequant (the weights dequantized for the --cpu-matmul path, f32 activations).
     #[arg(long, env = "BEVVLM_INT8_PREFILL", value_enum, default_value = "int8")]
     pub int8_prefill: Int8PrefillArg,
@@ -217,7 +217,10 @@ impl PlannerArgs {
                     Int8PrefillArg::Int8 => crate::kernels::q8::Int8Prefill::Int8,
                     Int8PrefillArg::Dequant => crate::kernels::q8::Int8Prefill::Dequant,
                 });
-                if self.weights == crate::runtime::WeightFormat::Int8 {
+                if matches!(
+                    self.weights,
+                    crate::runtime::WeightFormat::Int8 | crate::runtime::WeightFormat::Int4
+                ) {
                     let vnni = self.int8_prefill == Int8PrefillArg::Int8
                         && crate::kernels::q8mm::available();
                     tracing::info!(
