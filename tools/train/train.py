@@ -31,6 +31,7 @@ What it does:
 
 import argparse
 import json
+import re
 import math
 import os
 import random
@@ -112,7 +113,8 @@ def parse_args():
     ap.add_argument("--oversample", default="",
                     help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
                          "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
-                         "worse than the baselines")
+                         "worse than the baselines; scenario@LO-HI=K only those with a prompt speed "
+                         "in [LO, HI) m/s")
     ap.add_argument("--mirror", action="store_true",
                     help="mirror augmentation: every batch holds half its scenes and the same scenes "
                          "mirrored left-right (image rows flipped, y of the waypoints and the yaw "
@@ -459,20 +461,43 @@ def check_against_processor(ex: Examples, tokenizer, image_processor):
     assert joint == ex.prompt[0] + ex.target[0][:-1], "target tokens depend on the prompt boundary"
 
 
+SPEED_RE = re.compile(r"Speed (-?[0-9.]+) m/s")
+
+
 def epoch_pool(ex: "Examples", spec: str) -> np.ndarray:
     """The example indices one epoch draws from: every example once, the scenarios named in
-    `spec` ("curve=2,lane_change=3") K times."""
-    mult = {}
+    `spec` ("curve=2,lane_change=3") K times; `name@LO-HI=K` only the examples whose prompt
+    speed is in [LO, HI) m/s (e.g. `straight@9-18=2`: the free-road speeds at which stop scenes
+    also occur). An example matching several parts takes the largest K."""
+    parts = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         name, k = part.split("=")
-        mult[name] = int(k)
-        if mult[name] < 1:
+        band = None
+        if "@" in name:
+            name, rng = name.split("@")
+            lo, hi = (float(v) for v in rng.split("-"))
+            band = (lo, hi)
+        if int(k) < 1:
             raise SystemExit(f"--oversample {part}: K must be >= 1")
+        parts.append((name, band, int(k)))
     known = {it.get("scenario") for it in ex.items}
-    for name in mult:
+    for name, _, _ in parts:
         if name not in known:
             raise SystemExit(f"--oversample: no training example has scenario {name!r} (have {sorted(known)})")
-    idx = [i for i, it in enumerate(ex.items) for _ in range(mult.get(it.get("scenario"), 1))]
+
+    def mult(it):
+        m = 1
+        for name, band, k in parts:
+            if it.get("scenario") != name:
+                continue
+            if band is not None:
+                sp = SPEED_RE.search(it["prompt"])
+                if sp is None or not band[0] <= float(sp.group(1)) < band[1]:
+                    continue
+            m = max(m, k)
+        return m
+
+    idx = [i for i, it in enumerate(ex.items) for _ in range(mult(it))]
     return np.asarray(idx, dtype=np.int64)
 
 
