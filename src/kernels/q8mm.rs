@@ -425,6 +425,16 @@ mod tests {
         out
     }
 
+    /// (largest |want - got|, largest |want|).
+    fn max_err(want: &[f64], got: &[f32]) -> (f64, f64) {
+        let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
+        let err = want
+            .iter()
+            .zip(got)
+            .fold(0f64, |a, (p, &q)| a.max((p - q as f64).abs()));
+        (err, scale)
+    }
+
     #[test]
     fn simd_quantization_gives_the_plain_bits() {
         #[cfg(target_arch = "x86_64")]
@@ -515,11 +525,7 @@ mod tests {
             w.dequantize_rows(0, &mut wd);
             let want = reference(&wd, (n, k, w.padded_k()), &x, m, Some(&b));
             let got = matmul(&w, &x, m, Some(&b)).unwrap();
-            let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
-            let err = want
-                .iter()
-                .zip(&got)
-                .fold(0f64, |a, (p, &q)| a.max((p - q as f64).abs()));
+            let (err, scale) = max_err(&want, &got);
             // Integer block dots are exact; what is left is f32 rounding of the scaled sums.
             assert!(err <= 1e-5 * scale, "{m}x{k}x{n}: {err} of {scale}");
             // Each row is the decode kernels' result for that row (same quantization, same
@@ -547,11 +553,7 @@ mod tests {
             w.dequantize_rows(0, &mut wd);
             let want = reference(&wd, (n, k, IntBlocks::padded_k(&w)), &x, m, None);
             let got = matmul(&w, &x, m, None).unwrap();
-            let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
-            let err = want
-                .iter()
-                .zip(&got)
-                .fold(0f64, |a, (p, &q)| a.max((p - q as f64).abs()));
+            let (err, scale) = max_err(&want, &got);
             assert!(err <= 1e-5 * scale, "{m}x{k}x{n}: {err} of {scale}");
         }
     }
