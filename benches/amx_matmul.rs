@@ -13,7 +13,7 @@
 use std::time::Instant;
 
 use bevvlm::kernels::amx;
-use bevvlm::kernels::q8::Int8Prefill;
+use bevvlm::kernels::q8::{Int8Prefill, many_rows_on};
 use candle_core::{Device, Tensor};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -100,21 +100,21 @@ fn main() {
                 std::hint::black_box(wb.forward(&x, m, None));
                 t_row.push(t.elapsed().as_secs_f64());
                 let t = Instant::now();
-                std::hint::black_box(wq.many_rows_with(&x, m, None, Int8Prefill::Dequant));
+                std::hint::black_box(many_rows_on(&wq, &x, m, None, Int8Prefill::Dequant));
                 t_q8.push(t.elapsed().as_secs_f64());
                 amx::set_enabled(false).unwrap();
             }
             if bevvlm::kernels::q8mm::available() {
                 let t = Instant::now();
-                std::hint::black_box(wq.many_rows_with(&x, m, None, Int8Prefill::Int8));
+                std::hint::black_box(many_rows_on(&wq, &x, m, None, Int8Prefill::Int8));
                 t_q8i.push(t.elapsed().as_secs_f64());
                 amx::set_enabled(true).unwrap();
                 let t = Instant::now();
-                std::hint::black_box(wq4.many_rows_with(&x, m, None, Int8Prefill::Dequant));
+                std::hint::black_box(many_rows_on(&wq4, &x, m, None, Int8Prefill::Dequant));
                 t_q4d.push(t.elapsed().as_secs_f64());
                 amx::set_enabled(false).unwrap();
                 let t = Instant::now();
-                std::hint::black_box(wq4.many_rows_with(&x, m, None, Int8Prefill::Int8));
+                std::hint::black_box(many_rows_on(&wq4, &x, m, None, Int8Prefill::Int8));
                 t_q4i.push(t.elapsed().as_secs_f64());
             }
             for (be, t_be) in backends.iter().zip(tb.iter_mut()) {
@@ -132,6 +132,11 @@ fn main() {
         let want = xt.matmul(&wt.t().unwrap()).unwrap().flatten_all().unwrap();
         let want = want.to_vec1::<f32>().unwrap();
         let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let max_err = |got: &[f32]| {
+            got.iter()
+                .zip(&want)
+                .fold(0f32, |e, (g, w)| e.max((g - w).abs()))
+        };
         let flop = 2.0 * (m * n * k) as f64;
         let mut line = format!(
             "{m:>5} x {k:>4} x {n:>4}: candle f32 {:>7.2} ms ({:>4.0} GFLOP/s)",
@@ -141,10 +146,7 @@ fn main() {
         for (be, t_be) in backends.iter().zip(tb) {
             let a = median(t_be);
             let got = amx::matmul_on(*be, &x, m, &packed, None).unwrap();
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            let err = max_err(&got);
             line += &format!(
                 "  {} {:>7.2} ms ({:>4.0} GFLOP/s, {:.2}x, err {:.1e})",
                 be.name(),
@@ -169,10 +171,7 @@ fn main() {
             amx::set_enabled(true).unwrap();
             let got = wb.forward(&x, m, None);
             amx::set_enabled(false).unwrap();
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            let err = max_err(&got);
             let row = median(t_row);
             line += &format!(
                 "  bf16 strips packed per task {:>7.2} ms ({:>4.0} GFLOP/s, {:.2}x, err {:.1e})",
@@ -182,28 +181,18 @@ fn main() {
                 err / scale
             );
         }
-        if !t_q8.is_empty() {
-            line += &entry(
-                "int8 weights: strips dequantized per task",
-                median(t_q8.clone()),
-            );
+        let q8_dequant = (!t_q8.is_empty()).then(|| median(t_q8));
+        if let Some(t) = q8_dequant {
+            line += &entry("int8 weights: strips dequantized per task", t);
         }
         if !t_q8i.is_empty() {
-            let got = wq.many_rows_with(&x, m, None, Int8Prefill::Int8);
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0f32, |e, (g, w)| e.max((g - w).abs()));
+            let got = many_rows_on(&wq, &x, m, None, Int8Prefill::Int8);
             let t = median(t_q8i);
             line += &entry("int8 weights: int8 x int8 (VNNI)", t);
             line += &format!(
                 " {:.2}x the dequantized strips, err {:.1e}",
-                if t_q8.is_empty() {
-                    f64::NAN
-                } else {
-                    median(t_q8.clone()) / t
-                },
-                err / scale
+                q8_dequant.map_or(f64::NAN, |d| d / t),
+                max_err(&got) / scale
             );
         }
         if !t_q4i.is_empty() {

@@ -13,6 +13,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use bevvlm::kernels::q8::Int8Prefill;
 use bevvlm::model::WeightFormat;
 use bevvlm::runtime::{GenerateOptions, Qwen25VL, parse_dtype};
 use candle_core::Device;
@@ -49,7 +50,7 @@ fn main() {
     let mut repeats = 3usize;
     let mut weights = WeightFormat::Dense;
     let mut bf16_matmul = false;
-    let mut dequant = false;
+    let mut int8_prefill = Int8Prefill::Int8;
     while let Some(a) = args.next() {
         match a.as_str() {
             "--weights" => {
@@ -64,11 +65,8 @@ fn main() {
                 }
             }
             "--int8-prefill" => {
-                dequant = match args.next().expect("--int8-prefill VALUE").as_str() {
-                    "int8" => false,
-                    "dequant" => true,
-                    v => panic!("--int8-prefill {v}: int8 or dequant"),
-                }
+                let v = args.next().expect("--int8-prefill VALUE");
+                int8_prefill = clap::ValueEnum::from_str(&v, true).expect("int8 or dequant");
             }
             "--dtype" => dtype = args.next().expect("--dtype VALUE"),
             "--repeats" => repeats = args.next().expect("--repeats N").parse().expect("a number"),
@@ -82,11 +80,7 @@ fn main() {
         return;
     };
     bevvlm::kernels::amx::configure(Some(bf16_matmul)).expect("--cpu-matmul bf16 on this CPU");
-    bevvlm::kernels::q8::set_int8_prefill(if dequant {
-        bevvlm::kernels::q8::Int8Prefill::Dequant
-    } else {
-        bevvlm::kernels::q8::Int8Prefill::Int8
-    });
+    bevvlm::kernels::q8::set_int8_prefill(int8_prefill);
     let t = Instant::now();
     let model = Qwen25VL::load_with(&dir, parse_dtype(&dtype).unwrap(), &Device::Cpu, weights)
         .expect("load");
@@ -125,7 +119,7 @@ fn main() {
             match weights {
                 WeightFormat::Dense => "",
                 WeightFormat::Bf16 => "-w-bf16",
-                WeightFormat::Int8 if dequant => "-w-int8-dequant",
+                WeightFormat::Int8 if int8_prefill == Int8Prefill::Dequant => "-w-int8-dequant",
                 WeightFormat::Int8 => "-w-int8",
                 WeightFormat::Int4 => "-w-int4",
             },

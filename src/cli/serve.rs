@@ -149,20 +149,9 @@ pub struct PlannerArgs {
     /// bytes). int8, int4 and bf16: CPU and --dtype f32 only.
     #[arg(long, env = "BEVVLM_WEIGHTS", value_enum, default_value = "dense")]
     pub weights: crate::runtime::WeightFormat,
-    /// Prefill with --weights int8 / int4: int8 (the activations quantized per 32 values as
-    /// in decode, int8 x int8 on AVX-512 VNNI, where the CPU has it; elsewhere as dequant) or
-    /// dequant (the weights dequantized for the --cpu-matmul path, f32 activations).
+    /// Prefill with --weights int8 / int4.
     #[arg(long, env = "BEVVLM_INT8_PREFILL", value_enum, default_value = "int8")]
-    pub int8_prefill: Int8PrefillArg,
-}
-
-/// `--int8-prefill` (see [`crate::kernels::q8::Int8Prefill`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Int8PrefillArg {
-    /// int8 x int8 on AVX-512 VNNI where the CPU has it.
-    Int8,
-    /// Weights dequantized for the --cpu-matmul path.
-    Dequant,
+    pub int8_prefill: crate::kernels::q8::Int8Prefill,
 }
 
 impl PlannerArgs {
@@ -213,15 +202,12 @@ impl PlannerArgs {
                     cpu_matmul = backend.map_or("f32", |b| b.name()),
                     "vision and prefill matmuls"
                 );
-                crate::kernels::q8::set_int8_prefill(match self.int8_prefill {
-                    Int8PrefillArg::Int8 => crate::kernels::q8::Int8Prefill::Int8,
-                    Int8PrefillArg::Dequant => crate::kernels::q8::Int8Prefill::Dequant,
-                });
+                crate::kernels::q8::set_int8_prefill(self.int8_prefill);
                 if matches!(
                     self.weights,
                     crate::runtime::WeightFormat::Int8 | crate::runtime::WeightFormat::Int4
                 ) {
-                    let vnni = self.int8_prefill == Int8PrefillArg::Int8
+                    let vnni = self.int8_prefill == crate::kernels::q8::Int8Prefill::Int8
                         && crate::kernels::q8mm::available();
                     tracing::info!(
                         int8_prefill = if vnni {

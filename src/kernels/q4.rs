@@ -305,27 +305,8 @@ impl HostMatrix for Q4Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec_with(x, rows, bias, true)
     }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        self.many_rows_with(x, rows, bias, super::q8::int8_prefill())
-    }
-}
-
-impl Q4Matrix {
-    /// [`HostMatrix::many_rows`] on a given path: int8 x int8 on AVX-512 VNNI (the values
-    /// widened to int8 per chunk as the strips are packed, [`super::q8mm`]), or dequantized.
-    pub fn many_rows_with(
-        &self,
-        x: &[f32],
-        rows: usize,
-        bias: Option<&[f32]>,
-        mode: super::q8::Int8Prefill,
-    ) -> Vec<f32> {
-        if mode == super::q8::Int8Prefill::Int8
-            && let Some(y) = super::q8mm::matmul(self, x, rows, bias)
-        {
-            return y;
-        }
-        super::q8::dequantized_many_rows(self, x, rows, bias)
+    fn int_blocks(&self) -> Option<&dyn super::q8mm::IntBlocks> {
+        Some(self)
     }
 }
 

@@ -15,7 +15,7 @@
 //! llama.cpp's AVX2 Q8_0 dot: products of magnitudes <= 127, so the 16-bit pair sums cannot
 //! saturate); elsewhere a portable scalar loop over the same integers. Each block dot is scaled
 //! by `d_w * d_x` in f32. Many-row products (prefill, [`HostMatrix::many_rows`]) take the same
-//! int8 x int8 block dots on AVX-512 VNNI ([`super::q8mm`], [`Int8Prefill::Int8`]); otherwise
+//! int8 x int8 block dots on AVX-512 VNNI ([`super::q8mm`], [`Int8Prefill::Int8`], [`many_rows_on`]); otherwise
 //! (or with [`Int8Prefill::Dequant`]) they dequantize the weight a strip at a time into the bf16
 //! path, or a band at a time into an f32 buffer for `gemm`; no full copy of the weight in
 //! another format is ever resident.
@@ -225,23 +225,6 @@ impl Q8Matrix {
         self.kp
     }
 
-    /// [`HostMatrix::many_rows`] on a given path (tests and benchmarks compare them; the
-    /// server's is set once by [`set_int8_prefill`]).
-    pub fn many_rows_with(
-        &self,
-        x: &[f32],
-        rows: usize,
-        bias: Option<&[f32]>,
-        mode: Int8Prefill,
-    ) -> Vec<f32> {
-        if mode == Int8Prefill::Int8
-            && let Some(y) = super::q8mm::matmul(self, x, rows, bias)
-        {
-            return y;
-        }
-        dequantized_many_rows(self, x, rows, bias)
-    }
-
     /// Bytes held (and read once per decode step): int8 values and f16 scales.
     pub fn bytes(&self) -> usize {
         self.n * self.kp + 2 * (self.n * self.kp / QK)
@@ -398,21 +381,21 @@ impl HostMatrix for Q8Matrix {
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
         self.matvec(x, rows, bias)
     }
-    fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        self.many_rows_with(x, rows, bias, int8_prefill())
+    fn int_blocks(&self) -> Option<&dyn super::q8mm::IntBlocks> {
+        Some(self)
     }
 }
 
 /// How `--weights int8`'s and `int4`'s many-row products (prefill) run (`serve
-/// --int8-prefill`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+/// --int8-prefill`; kernel: `super::q8mm`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Int8Prefill {
-    /// int8 x int8 on AVX-512 VNNI ([`super::q8mm`]: activations quantized as in decode, no
-    /// copy of the weight in another format) where the CPU has it; elsewhere as `Dequant`.
+    /// int8 x int8 on AVX-512 VNNI (the activations quantized per 32 values as in decode, no
+    /// copy of the weights in another format) where the CPU has it; elsewhere as dequant.
     #[default]
     Int8,
-    /// The weight dequantized per strip into the `--cpu-matmul` path: bf16 strips (AMX /
-    /// AVX512-BF16) or f32 bands and gemm, f32 activations.
+    /// The weights dequantized for the --cpu-matmul path (bf16 strips on AMX / AVX512-BF16,
+    /// else f32 bands and gemm), f32 activations.
     Dequant,
 }
 
@@ -432,13 +415,26 @@ pub fn int8_prefill() -> Int8Prefill {
     }
 }
 
-/// [`HostMatrix::many_rows`]'s dequantizing path (see there).
-pub(super) fn dequantized_many_rows<M: HostMatrix + ?Sized>(
+/// [`HostMatrix::many_rows`] on a given path (tests and benchmarks compare them): integer
+/// blocks ([`HostMatrix::int_blocks`]) with [`Int8Prefill::Int8`] on a CPU with AVX-512 VNNI
+/// take [`super::q8mm`]; otherwise, with the bf16 path on (`--cpu-matmul auto` / `bf16` where
+/// the CPU has AMX or AVX512-BF16), 32-row strips written as f32, rounded to bf16 and multiplied
+/// there ([`super::amx::matmul_rows_f32`]), else bands of weight rows written as f32 and
+/// multiplied with gemm ([`banded_matmul`]). No full copy of the weight in another format is
+/// ever resident.
+pub fn many_rows_on<M: HostMatrix + ?Sized>(
     w: &M,
     x: &[f32],
     rows: usize,
     bias: Option<&[f32]>,
+    mode: Int8Prefill,
 ) -> Vec<f32> {
+    if mode == Int8Prefill::Int8
+        && let Some(b) = w.int_blocks()
+        && let Some(y) = super::q8mm::matmul(b, x, rows, bias)
+    {
+        return y;
+    }
     let rows_f32 = |j: usize, out: &mut [f32]| w.dequantize_rows(j, out);
     let pack = |c0: usize, kp: usize, strip: &mut [u16]| w.pack_bf16_strip(c0, kp, strip);
     if super::amx::enabled()
@@ -468,13 +464,14 @@ pub trait HostMatrix: Sync {
     }
     /// At most [`super::cpu::MAX_ROWS`] rows.
     fn few_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32>;
-    /// Any number of rows (prefill): with the bf16 path on (`--cpu-matmul auto` / `bf16`
-    /// where the CPU has AMX or AVX512-BF16) 32-row strips written as f32, rounded to bf16 and
-    /// multiplied there ([`super::amx::matmul_rows_f32`]); otherwise bands of weight rows
-    /// written as f32 and multiplied with gemm ([`banded_matmul`]). The whole f32 weight is
-    /// never resident.
+    /// The weight as integer blocks the int8 x int8 prefill kernel reads ([`super::q8mm`]):
+    /// int8 and int4; `None` for other formats.
+    fn int_blocks(&self) -> Option<&dyn super::q8mm::IntBlocks> {
+        None
+    }
+    /// Any number of rows (prefill): [`many_rows_on`] the process-wide [`Int8Prefill`].
     fn many_rows(&self, x: &[f32], rows: usize, bias: Option<&[f32]>) -> Vec<f32> {
-        dequantized_many_rows(self, x, rows, bias)
+        many_rows_on(self, x, rows, bias, int8_prefill())
     }
 
     /// `x [rows, k] W^T (+ bias)` -> `[rows, n]`: the few-row kernel for up to
@@ -1295,7 +1292,7 @@ pub(super) mod tests {
             let got = if rows > super::super::cpu::MAX_CHUNKED_ROWS {
                 // Both many-row paths: int8 activations (as the few-row kernels) and
                 // dequantized weights with f32 activations (checked against it below).
-                let int8 = q.many_rows_with(&x, rows, Some(&b), Int8Prefill::Int8);
+                let int8 = many_rows_on(&q, &x, rows, Some(&b), Int8Prefill::Int8);
                 let e = want
                     .iter()
                     .zip(&int8)
@@ -1304,7 +1301,7 @@ pub(super) mod tests {
                     e <= 0.02 * (k as f32).sqrt() * 0.05 / 3.0,
                     "int8 prefill: {e}"
                 );
-                q.many_rows_with(&x, rows, Some(&b), Int8Prefill::Dequant)
+                many_rows_on(&q, &x, rows, Some(&b), Int8Prefill::Dequant)
             } else {
                 q.forward(&x, rows, Some(&b))
             };
