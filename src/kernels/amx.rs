@@ -22,6 +22,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
+use super::SendPtr;
+
 static ENABLED: AtomicBool = AtomicBool::new(false);
 
 /// The instructions a bf16 many-row matmul runs on.
@@ -264,12 +266,6 @@ thread_local! {
     /// The bf16 copy of the activations, reused across calls on this thread.
     static A_SCRATCH: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
 }
-
-/// The output buffer, shared by tasks that write disjoint blocks of it.
-struct SendPtr(*mut f32);
-// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
-unsafe impl Sync for SendPtr {}
-unsafe impl Send for SendPtr {}
 
 /// `x [m, k] @ w^T (+ bias)` -> `[m, n]` on the best [`backend`]; `None` when there is none.
 pub fn matmul(x: &[f32], m: usize, w: &PackedBf16, bias: Option<&[f32]>) -> Option<Vec<f32>> {

@@ -18,6 +18,8 @@
 
 use rayon::prelude::*;
 
+use super::SendPtr;
+
 /// `e^x` for f32, branch-free so that loops over it vectorize: `2^n p(r)` with `n` the nearest
 /// integer to `x log2 e`, `r = x - n ln 2` (two-part ln 2) and `p` the degree-6 Taylor
 /// polynomial (truncation below 1.3e-7 relative on |r| <= ln 2 / 2). 0 below -87 (where libm's
@@ -202,12 +204,6 @@ unsafe fn attend_block(
         }
     }
 }
-
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
-unsafe impl Sync for SendPtr {}
-unsafe impl Send for SendPtr {}
 
 /// Bidirectional attention within segments, straight from the fused qkv linear's output.
 ///

@@ -66,6 +66,14 @@ pub mod q8;
 pub mod q8mm;
 pub mod ragged;
 
+/// An output buffer shared by the tasks of a parallel kernel, each writing a disjoint part of
+/// it (the buffer outlives the tasks: they are joined before it is read).
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
 /// Bytes that stay put while shared (a read-only map of a checkpoint file), which weight
 /// matrices can compute from in place; `Send + Sync` for the kernels' threads.
 pub type SharedBytes = std::sync::Arc<dyn AsRef<[u8]> + Send + Sync>;

@@ -19,6 +19,7 @@
 
 use rayon::prelude::*;
 
+use super::SendPtr;
 use super::q8::{Q8Matrix, QK, quantize_activation_block};
 
 /// Activation rows per kernel call: 12 integer and 12 f32 accumulators of 16 lanes, two
@@ -144,7 +145,7 @@ pub fn matmul<W: IntBlocks + ?Sized>(
         // Up to four strips per task (fewer while there would be under four tasks per thread).
         let threads = rayon::current_num_threads().max(1);
         let per = (strips / (4 * threads)).clamp(1, 4);
-        let optr = OutPtr(out.as_mut_ptr());
+        let optr = SendPtr(out.as_mut_ptr());
         (0..strips.div_ceil(per)).into_par_iter().for_each_init(
             || (vec![0u8; 32 * kp], vec![0f32; 32 * nb]),
             |(panels, scales), t| {
@@ -208,12 +209,6 @@ pub fn matmul<W: IntBlocks + ?Sized>(
         None
     }
 }
-
-/// The output, written by tasks at disjoint columns.
-struct OutPtr(*mut f32);
-// SAFETY: only used for writes to disjoint regions, joined before the buffer is read.
-unsafe impl Sync for OutPtr {}
-unsafe impl Send for OutPtr {}
 
 /// A weight of integer blocks that the kernel multiplies: per row, 64-value chunks of int8
 /// values in [`super::q8`]'s chunk order and one f16 scale per 32 values. Int8 (Q8_0-like)
