@@ -192,7 +192,35 @@ async fn exported_images_match_the_server_and_targets_parse_to_the_ground_truth(
             assert!((m[0].as_f64().unwrap() - g.x).abs() < 1e-12);
             assert!((m[1].as_f64().unwrap() - g.y).abs() < 1e-12);
         }
+        // ... and the other agents' future boxes, as the record has them.
+        let agents = meta["agents"].as_array().unwrap();
+        assert_eq!(agents.len(), rec.agents.len(), "{id}");
+        for (a, r) in agents.iter().zip(&rec.agents) {
+            let kind = match r.kind {
+                1 => "vehicle",
+                2 => "pedestrian",
+                _ => "unspecified",
+            };
+            assert_eq!(a["kind"], kind);
+            let boxes = a["boxes"].as_array().unwrap();
+            assert_eq!(boxes.len(), r.boxes.len());
+            for (b, rb) in boxes.iter().zip(&r.boxes) {
+                let want = [rb.x, rb.y, rb.yaw, rb.length, rb.width];
+                for (v, w) in b.as_array().unwrap().iter().zip(want) {
+                    assert!(
+                        (v.as_f64().unwrap() - w).abs() < 1e-12,
+                        "{id}: {b} vs {rb:?}"
+                    );
+                }
+            }
+        }
     }
+    assert!(
+        metas
+            .iter()
+            .any(|m| !m["agents"].as_array().unwrap().is_empty()),
+        "no exported scene has agents"
+    );
     h.shutdown().await.unwrap();
 
     // LLaMA-Factory's registration.

@@ -14,7 +14,8 @@
 //!   "<image>PROMPT"}, {"role": "assistant", "content": "TARGET"}], "images":
 //!   ["images/<scene_id>.png"], "scene_id": ..., "scenario": ...}`;
 //! - `meta.jsonl`: per scene (same order) the full-precision ground truth and ego status, for
-//!   evaluation scripts (L2 against the ground truth and the constant-velocity baseline);
+//!   evaluation scripts (L2 against the ground truth and the constant-velocity baseline), and
+//!   the other agents' future boxes, for training-only perception targets;
 //! - `dataset_info.json`: the LLaMA-Factory dataset registration (`--dataset <name>`);
 //! - `export.json`: what was exported with which settings.
 //!
@@ -33,7 +34,7 @@ use crate::api::{self, Limits};
 use crate::engine::{Prepared, Preparer};
 use crate::planner::vlm::config::{self as vlm_config, VlmConfig};
 use crate::planner::vlm::format::{format_waypoints, render_prompt};
-use crate::proto::SceneRecord;
+use crate::proto::{self, SceneRecord};
 use crate::scene::pca::PcaBasis;
 use crate::scene::render::{self, RenderConfig};
 use crate::scene::{Command, Extent};
@@ -119,6 +120,18 @@ pub struct MetaLine {
     pub command: &'static str,
     pub prompt: String,
     pub target: String,
+    /// The other road users' future boxes (EGO frame of now, t = 0.5 .. 3.0 s), the record's
+    /// `agents`: what training-only perception targets are computed from (never a model input).
+    pub agents: Vec<MetaAgent>,
+}
+
+/// One agent of [`MetaLine::agents`].
+#[derive(Debug, Clone, Serialize)]
+pub struct MetaAgent {
+    /// `"vehicle"`, `"pedestrian"` or `"unspecified"`.
+    pub kind: &'static str,
+    /// `[x, y, yaw, length, width]` per future step.
+    pub boxes: Vec<[f64; 5]>,
 }
 
 /// One exported scene.
@@ -251,6 +264,22 @@ pub fn export_record(
         command: command_name(scene.command),
         prompt,
         target,
+        agents: rec
+            .agents
+            .iter()
+            .map(|a| MetaAgent {
+                kind: match proto::AgentKind::try_from(a.kind) {
+                    Ok(proto::AgentKind::Vehicle) => "vehicle",
+                    Ok(proto::AgentKind::Pedestrian) => "pedestrian",
+                    _ => "unspecified",
+                },
+                boxes: a
+                    .boxes
+                    .iter()
+                    .map(|b| [b.x, b.y, b.yaw, b.length, b.width])
+                    .collect(),
+            })
+            .collect(),
     };
     Ok(Some(SftExample { line, meta, png }))
 }

@@ -110,6 +110,9 @@ def parse_args():
                     help="weight of the auxiliary waypoint regression (0 = off), see AuxHead")
     ap.add_argument("--vision-aux-weight", type=float, default=0.0,
                     help="weight of the picture-only waypoint regression (0 = off), see VisionAux")
+    ap.add_argument("--perception-aux-weight", type=float, default=0.0,
+                    help="weight of the dense perception targets at the image positions (0 = off), "
+                         "see PerceptionAux; needs meta.jsonl with agents")
     ap.add_argument("--oversample", default="",
                     help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
                          "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
@@ -289,7 +292,8 @@ def lateral_mask(tokenizer, target: str):
 class Examples:
     """Tokenised examples and their images (uint8, in memory)."""
 
-    def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0, mirror=False, lateral=False):
+    def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0, mirror=False, lateral=False,
+                 perception=False):
         t0 = time.time()
         # Several exports may be given, comma-separated (e.g. a split extended with a new seed).
         self.items = [it for d in str(dir_).split(",") for it in common.load_export(d)]
@@ -309,6 +313,12 @@ class Examples:
                          for it in self.items_m]
         self.lateral = ([lateral_mask(tokenizer, it["target"]) for it in self.items + self.items_m]
                         if lateral else None)
+        # Dense perception targets (--perception-aux-weight); a mirror's are its rows flipped.
+        self.perception = None
+        if perception:
+            assert all(it["meta"] is not None and "agents" in it["meta"] for it in self.items), \
+                f"{dir_}: meta.jsonl has no agents (export again with this version of export-sft)"
+            self.perception = np.stack([perception_targets(it["meta"], image_size) for it in self.items])
         lens = [len(p) + len(t) for p, t in zip(self.prompt + self.prompt_m, self.target + self.target_m)]
         # Batches are padded to one length (static shapes for torch.compile).
         self.max_len = max(lens)
@@ -330,6 +340,11 @@ class Examples:
 
     def meta(self, i):
         return self.get(i)[2]["meta"]
+
+    def perception_batch(self, idx):
+        n = len(self.items)
+        return torch.from_numpy(np.ascontiguousarray(
+            np.stack([self.perception[i] if i < n else self.perception[i - n][::-1] for i in idx])))
 
     def batch(self, idx, pad_id, lateral_weight=1.0):
         got = [self.get(i) for i in idx]
@@ -439,6 +454,143 @@ class VisionAux(torch.nn.Module):
         h = hidden[input_ids == image_token_id].reshape(b, -1, hidden.shape[-1])  # [B, n_img, H]
         f = self.per_token(h.float()).flatten(1)
         return torch.nn.functional.mse_loss(self.mlp(torch.cat([f, status], dim=1)), gt)
+
+
+def perception_targets(meta, image_size: int, extent_m: float = 50.0, cells_per_patch: int = 2):
+    """Dense training-only targets of one scene on a grid of cells (`cells_per_patch` per 14-px
+    patch side, so 3.1 m at 224 px over +-50 m), from the record's agent boxes (`meta["agents"]`,
+    EGO frame, t = 0.5 .. 3 s; t = 0 extrapolated linearly from the first two):
+      0 vehicle  share of the cell covered by a vehicle box at t = 0
+      1 walker   the same for pedestrians
+      2 motion   the covering agent's forward speed / 5 m/s at t = 0 (clamped -3..3; the BEV's
+                 agent-motion plane), 0 where nothing covers the cell
+      3 in way   the share covered by an agent that is *in the ego's way*: one of its boxes
+                 (t = 0 .. 3 s) comes within its half width + 1.3 m of the ego's path (the
+                 ground-truth waypoints, extended straight along their last heading to 60 m),
+                 or a walker walking across within 12 m of it (> 0.5 m/s sideways), its t = 0
+                 centre ahead of the ego's front: the stopped car, the lead, the pedestrian at
+                 the crossing; not the car in the next lane, the one behind, or the lane-change
+                 blocker the plan steers around
+    Boxes cover at least 1.5 m x 1.5 m (a walker would fall between the sample points).
+    Returns float32 [G, G, 4], rows top to bottom as the image's (row 0 = +y, the ego's left)."""
+    n = image_size // 14 * cells_per_patch
+    px = image_size / n
+    # Three by three sample points per cell, at pixel centres in metres.
+    off = (np.arange(3) + 0.5) / 3.0
+    idx = (np.arange(n)[:, None] + off[None, :]).reshape(-1) * px  # pixel coordinate
+    coord = idx / image_size * 2 * extent_m - extent_m  # metres from the image's left / top edge
+    xs = coord  # columns: x forward
+    ys = -coord  # rows: y left is up
+    X, Y = np.meshgrid(xs, ys)  # [3n, 3n]
+    out = np.zeros((n, n, 4), dtype=np.float32)
+    agents = meta.get("agents") or []
+    if not agents:
+        return out
+    # The ego's path ahead: (0, 0), the waypoints, then straight on along the last heading.
+    pts = [np.zeros(2)] + [np.array(p, dtype=np.float64) for p in meta["ground_truth"]]
+    path = np.array(pts)
+    head = np.array([1.0, 0.0])
+    for k in range(len(path) - 1, 0, -1):
+        d = path[k] - path[k - 1]
+        if np.hypot(*d) > 0.3:
+            head = d / np.hypot(*d)
+            break
+    seg = np.cumsum(np.hypot(*np.diff(path, axis=0).T)) if len(path) > 1 else np.array([0.0])
+    ext = max(0.0, 60.0 - float(seg[-1]))
+    path = np.concatenate([path, path[-1] + head * np.linspace(1.0, ext, max(2, int(ext)))[:, None]])
+    dense = [path[0]]
+    for a, b in zip(path[:-1], path[1:]):
+        k = max(1, int(np.hypot(*(b - a)) / 0.5))
+        dense += [a + (b - a) * t for t in np.linspace(1.0 / k, 1.0, k)]
+    dense = np.array(dense)
+    cov = np.zeros((4,) + X.shape, dtype=np.float32)
+    for a in agents:
+        bx = np.array(a["boxes"], dtype=np.float64)  # [6, 5]
+        if len(bx) == 0:
+            continue
+        b0 = bx[0].copy()
+        if len(bx) > 1:
+            b0[:2] = 2 * bx[0, :2] - bx[1, :2]
+            v = (bx[1, :2] - bx[0, :2]) / 0.5
+        else:
+            v = np.zeros(2)
+        x0, y0, yaw, ln, wd = b0
+        # Small walkers would fall between the sample points: cover at least 1.5 m x 1.5 m.
+        ln, wd = max(ln, 1.5), max(wd, 1.5)
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = X - x0, Y - y0
+        inside = (np.abs(dx * c + dy * s) <= ln / 2) & (np.abs(-dx * s + dy * c) <= wd / 2)
+        if not inside.any():
+            continue
+        walker = a["kind"] == "pedestrian"
+        cov[1 if walker else 0][inside] = 1.0
+        cov[2][inside] = np.clip(v[0] / 5.0, -3.0, 3.0)
+        centres = np.concatenate([b0[None, :2], bx[:, :2]])
+        d = np.hypot(centres[:, None, 0] - dense[None, :, 0], centres[:, None, 1] - dense[None, :, 1])
+        j = d.argmin(1)
+        near = d[np.arange(len(centres)), j] <= b0[4] / 2 + 1.3
+        # A walker crossing the road ahead (walking across it, within 12 m of the path) counts
+        # before it reaches the path: the ego yields to it at the crossing.
+        crossing = walker and abs(v[1]) > 0.5 and d.min() <= 12.0
+        # Ahead of the ego's front at t = 0 (a car following the ego is not in its way).
+        if x0 > 2.0 and (crossing or np.any(near & (j > 0))):
+            cov[3][inside] = 1.0
+    # Mean over each cell's 3 x 3 points.
+    out[:] = cov.reshape(4, n, 3, n, 3).mean((2, 4)).transpose(1, 2, 0)
+    return out
+
+
+class PerceptionAux(torch.nn.Module):
+    """Training-only dense perception targets (not part of the saved model; `perception_targets`):
+    per image token, the vehicle / pedestrian coverage, agent speed and 'in the ego's way' of
+    each of its cells, predicted linearly from (a) the vision tower's output (the merged tokens
+    the language model reads) and (b) the language model's last hidden states at the image
+    positions (which see the picture and nothing of the prompt). A linear head per token cannot
+    memorise a scene the way `VisionAux`'s flattening MLP can: the features themselves must say
+    where the agents are, how fast they go and which of them is on the ego's path. Measured before
+    this head (`tools/train/probe.py`): the shipped weights' braking decision agreed with the
+    ground truth no more often than a linear function of the ego status (76 %)."""
+
+    def __init__(self, hidden: int, cells_per_token: int = 4):
+        super().__init__()
+        self.k = cells_per_token  # cells per token side
+        # Each on the features normalised (their scale differs between the two places), from
+        # zero: the model starts where its weights are.
+        self.vis = torch.nn.Sequential(torch.nn.LayerNorm(hidden, elementwise_affine=False),
+                                       torch.nn.Linear(hidden, self.k * self.k * 3))
+        self.lm = torch.nn.Sequential(torch.nn.LayerNorm(hidden, elementwise_affine=False),
+                                      torch.nn.Linear(hidden, self.k * self.k * 4))
+        for head in (self.vis, self.lm):
+            torch.nn.init.zeros_(head[1].weight)
+            torch.nn.init.zeros_(head[1].bias)
+
+    def _tokens(self, t):
+        """[B, G, G, C] cell targets -> [B, n_tokens, k * k * C] in token order (row-major)."""
+        b, g, _, c = t.shape
+        m = g // self.k
+        return t.reshape(b, m, self.k, m, self.k, c).permute(0, 1, 3, 2, 4, 5).reshape(b, m * m, -1)
+
+    def _one(self, pred, tgt, ch):
+        """pred, tgt [B, T, k*k, ch]: BCE on the coverages (positives weighted 5x: they are
+        sparse), MSE on the speed where something covers the cell."""
+        cov = [i for i in range(ch) if i != 2]
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(
+            pred[..., cov], tgt[..., cov], pos_weight=torch.full((len(cov),), 5.0, device=pred.device))
+        occ = (tgt[..., 0] + tgt[..., 1]).clamp(max=1.0)
+        mse = ((pred[..., 2] - tgt[..., 2]) ** 2 * occ).sum() / occ.sum().clamp(min=1.0)
+        return bce + mse
+
+    def loss(self, hidden0, hidden_last, input_ids, image_token_id, targets):
+        b = input_ids.shape[0]
+        sel = input_ids == image_token_id
+        t = self._tokens(targets)  # [B, T, k*k*4]
+        T = t.shape[1]
+        t = t.reshape(b, T, self.k * self.k, 4)
+        h0 = hidden0[sel].reshape(b, T, -1).float()
+        hl = hidden_last[sel].reshape(b, T, -1).float()
+        pv = self.vis(h0).reshape(b, T, self.k * self.k, 3)
+        pl = self.lm(hl).reshape(b, T, self.k * self.k, 4)
+        return self._one(pv, t[..., :3], 3) + self._one(pl, t, 4)
 
 
 def check_against_processor(ex: Examples, tokenizer, image_processor):
@@ -699,7 +851,8 @@ def main():
           f"{sum(p.numel() for p in model.parameters() if p.requires_grad) / 1e6:.2f} M trainable", flush=True)
 
     train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit,
-                     mirror=args.mirror, lateral=args.lateral_weight != 1.0)
+                     mirror=args.mirror, lateral=args.lateral_weight != 1.0,
+                     perception=args.perception_aux_weight > 0)
     check_against_processor(train, tokenizer, image_processor)
     # Speed-ups that compute the same function: batched window attention, compiled blocks.
     probe = {k: v.to(device) for k, v in train.batch(list(range(min(args.batch_size, len(train)))), ids["pad_token_id"]).items()}
@@ -717,7 +870,11 @@ def main():
     aux = AuxHead(model.config.get_text_config().hidden_size).to(device) if args.aux_weight > 0 else None
     vaux = (VisionAux(model.config.get_text_config().hidden_size, common.image_tokens(image_size)).to(device)
             if args.vision_aux_weight > 0 else None)
+    paux = (PerceptionAux(model.config.get_text_config().hidden_size).to(device)
+            if args.perception_aux_weight > 0 else None)
     groups = param_groups(model, args.weight_decay)
+    if paux is not None:
+        groups.append({"params": list(paux.parameters()), "weight_decay": 0.0})
     if aux is not None:
         groups.append({"params": list(aux.parameters()), "weight_decay": 0.0})
     if vaux is not None:
@@ -725,7 +882,7 @@ def main():
     opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
     if args.aux_state:
         st = torch.load(args.aux_state, map_location="cpu", weights_only=False)
-        for head, key in ((aux, "aux"), (vaux, "vaux")):
+        for head, key in ((aux, "aux"), (vaux, "vaux"), (paux, "paux")):
             if head is not None and st.get(key) is not None:
                 head.load_state_dict(st[key])
                 print(f"{key} head initialised from {args.aux_state}", flush=True)
@@ -739,6 +896,8 @@ def main():
             aux.load_state_dict(st["aux"])
         if vaux is not None and st.get("vaux") is not None:
             vaux.load_state_dict(st["vaux"])
+        if paux is not None and st.get("paux") is not None:
+            paux.load_state_dict(st["paux"])
         try:
             opt.load_state_dict(st["opt"])
         except ValueError:
@@ -781,6 +940,7 @@ def main():
     model.train()
     t_start = time.time()
     acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
+    acc_paux = 0.0
     last_eval = None
     step = start
     autocast = args.bf16
@@ -794,13 +954,13 @@ def main():
             idx = list(idx) + [i + len(train) for i in idx]
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight).items()}
         tw = b.pop("token_weights", None)
-        aux_loss = vaux_loss = None
+        aux_loss = vaux_loss = paux_loss = None
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            if aux is None and vaux is None and tw is None:
+            if aux is None and vaux is None and paux is None and tw is None:
                 loss = lm_loss = model(**b).loss
             else:
                 o = model(**b, output_hidden_states=True)
@@ -815,6 +975,10 @@ def main():
                     vaux_loss = vaux.loss(o.hidden_states[-1], b["input_ids"], model.config.image_token_id,
                                           VisionAux.status(metas).to(device), gt)
                     loss = loss + args.vision_aux_weight * vaux_loss
+                if paux is not None:
+                    paux_loss = paux.loss(o.hidden_states[0], o.hidden_states[-1], b["input_ids"],
+                                          model.config.image_token_id, train.perception_batch(idx).to(device))
+                    loss = loss + args.perception_aux_weight * paux_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -823,16 +987,19 @@ def main():
         acc_loss += lm_loss.item()
         acc_aux += 0.0 if aux_loss is None else aux_loss.item()
         acc_vaux += 0.0 if vaux_loss is None else vaux_loss.item()
+        acc_paux += 0.0 if paux_loss is None else paux_loss.item()
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
             rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
                    "aux_loss": acc_aux / acc_n if aux is not None else None,
-                   "vision_aux_loss": acc_vaux / acc_n if vaux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+                   "vision_aux_loss": acc_vaux / acc_n if vaux is not None else None,
+                   "perception_aux_loss": acc_paux / acc_n if paux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
             acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
+            acc_paux = 0.0
         timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
         if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
             te = time.time()
@@ -852,6 +1019,7 @@ def main():
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
                         "aux": aux.state_dict() if aux is not None else None,
                         "vaux": vaux.state_dict() if vaux is not None else None,
+                        "paux": paux.state_dict() if paux is not None else None,
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
         if args.snapshot_every and step % args.snapshot_every == 0 and step != args.steps:
