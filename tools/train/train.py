@@ -113,6 +113,8 @@ def parse_args():
     ap.add_argument("--perception-aux-weight", type=float, default=0.0,
                     help="weight of the dense perception targets at the image positions (0 = off), "
                          "see PerceptionAux; needs meta.jsonl with agents")
+    ap.add_argument("--brake-aux-weight", type=float, default=0.0,
+                    help="weight of the picture-only braking decision (0 = off), see BrakeAux")
     ap.add_argument("--oversample", default="",
                     help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
                          "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
@@ -593,6 +595,42 @@ class PerceptionAux(torch.nn.Module):
         return self._one(pv, t[..., :3], 3) + self._one(pl, t, 4)
 
 
+class BrakeAux(torch.nn.Module):
+    """Training-only braking decision from the picture (not part of the saved model): from the
+    language model's last hidden states at the image positions (the picture, nothing of the
+    prompt), each token through one small linear map, pooled by mean and max over the tokens,
+    then with the ego status through a linear layer to one logit: does the ground truth brake
+    (cover < 80 % of constant velocity's 3-s distance, from >= 2 m/s at t = 0). The pooling keeps
+    the head too small to memorise scenes (`VisionAux`'s flattening MLP fits its training scenes
+    to 0.05 and its features do not carry the decision held out; tools/train/probe.py), so the
+    tokens themselves must say whether something ahead makes the ego brake."""
+
+    def __init__(self, hidden: int, per_token: int = 32):
+        super().__init__()
+        self.per_token = torch.nn.Sequential(torch.nn.LayerNorm(hidden, elementwise_affine=False),
+                                             torch.nn.Linear(hidden, per_token), torch.nn.GELU())
+        self.out = torch.nn.Linear(2 * per_token + 3 + len(VisionAux.COMMANDS), 1)
+
+    @staticmethod
+    def labels(metas):
+        """(label, mask) per example: 1 where the ground truth brakes; mask 0 below 2 m/s."""
+        y, m = [], []
+        for meta in metas:
+            v = max(meta["velocity"][0], 0.0)
+            d = float(np.hypot(*meta["ground_truth"][-1]))
+            y.append(1.0 if v >= 2.0 and d < 0.8 * 3.0 * v else 0.0)
+            m.append(1.0 if v >= 2.0 else 0.0)
+        return torch.tensor(y), torch.tensor(m)
+
+    def loss(self, hidden, input_ids, image_token_id, status, metas):
+        b = hidden.shape[0]
+        h = self.per_token(hidden[input_ids == image_token_id].reshape(b, -1, hidden.shape[-1]).float())
+        f = torch.cat([h.mean(1), h.amax(1), status], dim=1)
+        y, m = (t.to(hidden.device) for t in self.labels(metas))
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(self.out(f).squeeze(1), y, reduction="none")
+        return (bce * m).sum() / m.sum().clamp(min=1.0)
+
+
 def check_against_processor(ex: Examples, tokenizer, image_processor):
     """The fast path (uint8 cache + patchify, manual template expansion) must give what the
     transformers processor gives."""
@@ -872,7 +910,11 @@ def main():
             if args.vision_aux_weight > 0 else None)
     paux = (PerceptionAux(model.config.get_text_config().hidden_size).to(device)
             if args.perception_aux_weight > 0 else None)
+    baux = (BrakeAux(model.config.get_text_config().hidden_size).to(device)
+            if args.brake_aux_weight > 0 else None)
     groups = param_groups(model, args.weight_decay)
+    if baux is not None:
+        groups.append({"params": list(baux.parameters()), "weight_decay": 0.0})
     if paux is not None:
         groups.append({"params": list(paux.parameters()), "weight_decay": 0.0})
     if aux is not None:
@@ -882,7 +924,7 @@ def main():
     opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
     if args.aux_state:
         st = torch.load(args.aux_state, map_location="cpu", weights_only=False)
-        for head, key in ((aux, "aux"), (vaux, "vaux"), (paux, "paux")):
+        for head, key in ((aux, "aux"), (vaux, "vaux"), (paux, "paux"), (baux, "baux")):
             if head is not None and st.get(key) is not None:
                 head.load_state_dict(st[key])
                 print(f"{key} head initialised from {args.aux_state}", flush=True)
@@ -898,6 +940,8 @@ def main():
             vaux.load_state_dict(st["vaux"])
         if paux is not None and st.get("paux") is not None:
             paux.load_state_dict(st["paux"])
+        if baux is not None and st.get("baux") is not None:
+            baux.load_state_dict(st["baux"])
         try:
             opt.load_state_dict(st["opt"])
         except ValueError:
@@ -940,7 +984,7 @@ def main():
     model.train()
     t_start = time.time()
     acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
-    acc_paux = 0.0
+    acc_paux = acc_baux = 0.0
     last_eval = None
     step = start
     autocast = args.bf16
@@ -954,13 +998,13 @@ def main():
             idx = list(idx) + [i + len(train) for i in idx]
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight).items()}
         tw = b.pop("token_weights", None)
-        aux_loss = vaux_loss = paux_loss = None
+        aux_loss = vaux_loss = paux_loss = baux_loss = None
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            if aux is None and vaux is None and paux is None and tw is None:
+            if aux is None and vaux is None and paux is None and baux is None and tw is None:
                 loss = lm_loss = model(**b).loss
             else:
                 o = model(**b, output_hidden_states=True)
@@ -979,6 +1023,10 @@ def main():
                     paux_loss = paux.loss(o.hidden_states[0], o.hidden_states[-1], b["input_ids"],
                                           model.config.image_token_id, train.perception_batch(idx).to(device))
                     loss = loss + args.perception_aux_weight * paux_loss
+                if baux is not None:
+                    baux_loss = baux.loss(o.hidden_states[-1], b["input_ids"], model.config.image_token_id,
+                                          VisionAux.status(metas).to(device), metas)
+                    loss = loss + args.brake_aux_weight * baux_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -988,18 +1036,20 @@ def main():
         acc_aux += 0.0 if aux_loss is None else aux_loss.item()
         acc_vaux += 0.0 if vaux_loss is None else vaux_loss.item()
         acc_paux += 0.0 if paux_loss is None else paux_loss.item()
+        acc_baux += 0.0 if baux_loss is None else baux_loss.item()
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
             rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
                    "aux_loss": acc_aux / acc_n if aux is not None else None,
                    "vision_aux_loss": acc_vaux / acc_n if vaux is not None else None,
-                   "perception_aux_loss": acc_paux / acc_n if paux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+                   "perception_aux_loss": acc_paux / acc_n if paux is not None else None,
+                   "brake_aux_loss": acc_baux / acc_n if baux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
             acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
-            acc_paux = 0.0
+            acc_paux = acc_baux = 0.0
         timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
         if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
             te = time.time()
@@ -1020,6 +1070,7 @@ def main():
                         "aux": aux.state_dict() if aux is not None else None,
                         "vaux": vaux.state_dict() if vaux is not None else None,
                         "paux": paux.state_dict() if paux is not None else None,
+                        "baux": baux.state_dict() if baux is not None else None,
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
         if args.snapshot_every and step % args.snapshot_every == 0 and step != args.steps:
