@@ -13,8 +13,8 @@ use bevvlm::api::{self, Limits};
 use bevvlm::planner::baseline::LaneFollow;
 use bevvlm::planner::vlm::config::VlmConfig;
 use bevvlm::planner::vlm::format::{parse_waypoints, render_prompt};
-use bevvlm::proto::SceneRecord;
 use bevvlm::proto::planner_client::PlannerClient;
+use bevvlm::proto::{AgentKind, SceneRecord};
 use bevvlm::scene::Extent;
 use bevvlm::scene::pca::PcaBasis;
 use bevvlm::scene::render::RenderConfig;
@@ -196,9 +196,9 @@ async fn exported_images_match_the_server_and_targets_parse_to_the_ground_truth(
         let agents = meta["agents"].as_array().unwrap();
         assert_eq!(agents.len(), rec.agents.len(), "{id}");
         for (a, r) in agents.iter().zip(&rec.agents) {
-            let kind = match r.kind {
-                1 => "vehicle",
-                2 => "pedestrian",
+            let kind = match AgentKind::try_from(r.kind) {
+                Ok(AgentKind::Vehicle) => "vehicle",
+                Ok(AgentKind::Pedestrian) => "pedestrian",
                 _ => "unspecified",
             };
             assert_eq!(a["kind"], kind);

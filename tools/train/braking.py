@@ -8,16 +8,11 @@ not brake: a planner that never brakes agrees that often.
   python tools/train/braking.py --meta D/sft_sel88/meta.jsonl scenes_a.jsonl scenes_b.jsonl
 """
 import argparse
-import gzip
-import json
+import sys
+from pathlib import Path
 
-import numpy as np
-
-
-def read(path):
-    op = gzip.open if str(path).endswith(".gz") else open
-    with op(path, "rt") as f:
-        return [json.loads(l) for l in f if l.strip()]
+sys.path.insert(0, str(Path(__file__).parent))
+import common  # noqa: E402
 
 
 def main():
@@ -25,15 +20,15 @@ def main():
     ap.add_argument("--meta", required=True)
     ap.add_argument("scenes", nargs="+")
     args = ap.parse_args()
-    meta = {m["scene_id"]: m for m in read(args.meta)}
+    meta = {m["scene_id"]: m for m in common.read_jsonl(args.meta)}
     for f in args.scenes:
         tp = fn = fp = tn = 0
-        for r in read(f):
-            v = max(meta[r["scene_id"]]["velocity"][0], 0.0)
-            if v < 2.0:
+        for r in common.read_jsonl(f):
+            m = meta[r["scene_id"]]
+            g = common.brakes(m, r["ground_truth"])
+            if g is None:
                 continue
-            g = np.hypot(*r["ground_truth"][-1]) < 0.8 * 3 * v
-            p = np.hypot(*r["plan"][-1]) < 0.8 * 3 * v
+            p = common.brakes(m, r["plan"])
             tp += g and p
             fn += g and not p
             fp += p and not g

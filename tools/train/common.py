@@ -3,6 +3,7 @@ bit-compatible with transformers' `Qwen2VLImageProcessor` for sizes that need no
 chat-template tokenisation the Rust planner uses, the waypoint parser (a port of
 `src/planner/vlm/format.rs::parse_waypoints`) and the L2 metrics in both conventions."""
 
+import gzip
 import json
 import math
 from pathlib import Path
@@ -19,7 +20,9 @@ NUM_WAYPOINTS = 6
 
 
 def read_jsonl(path: Path):
-    with open(path) as f:
+    """One JSON value per non-empty line; `.gz` files are read through gzip."""
+    op = gzip.open if str(path).endswith(".gz") else open
+    with op(path, "rt") as f:
         return [json.loads(l) for l in f if l.strip()]
 
 
@@ -130,6 +133,16 @@ def parse_waypoints(text: str):
 def cv_baseline(meta):
     vx, vy = meta["velocity"]
     return [[vx * 0.5 * (k + 1), vy * 0.5 * (k + 1)] for k in range(NUM_WAYPOINTS)]
+
+
+def brakes(meta, plan):
+    """The braking decision of a plan (or of the ground truth) in a scene: True when it covers
+    < 80 % of constant velocity's distance in the 3 s; None where the ego starts below 2 m/s
+    (no decision to read). `tools/train/braking.py`, `probe.py`, `probe_cnn.py` and `BrakeAux`."""
+    v = max(meta["velocity"][0], 0.0)
+    if v < 2.0:
+        return None
+    return bool(np.hypot(*plan[-1]) < 0.8 * 3.0 * v)
 
 
 def l2_metrics(preds, gts):

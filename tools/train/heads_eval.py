@@ -69,14 +69,11 @@ def main():
                           pixel_values=b["pixel_values"], image_grid_thw=b["image_grid_thw"],
                           output_hidden_states=True)
                 hl = o.hidden_states[-1]
-                sel = b["input_ids"] == itok
                 if baux is not None:
-                    h = baux.per_token(hl[sel].reshape(len(idx), -1, hidden))
-                    f = torch.cat([h.mean(1), h.amax(1), VisionAux.status(metas)], 1)
-                    logit.append(baux.out(f).squeeze(1).numpy())
+                    logit.append(baux.logits(hl, b["input_ids"], itok, VisionAux.status(metas)).numpy())
                 if paux is not None:
-                    p = torch.sigmoid(paux.lm(hl[sel].reshape(len(idx), -1, hidden))).reshape(len(idx), 64, -1, 4)
-                    t = paux._tokens(ex.perception_batch(idx)).reshape(len(idx), 64, -1, 4)
+                    p = torch.sigmoid(paux.predict(paux.lm, hl, b["input_ids"], itok))
+                    t = paux.token_targets(ex.perception_batch(idx))
                     way_p.append(p[..., 3].flatten(1).amax(1).numpy())
                     way_t.append((t[..., 3].flatten(1).amax(1) > 0.3).float().numpy())
             yy, mm = BrakeAux.labels(metas)

@@ -50,15 +50,8 @@ def extract(model, ex: Examples, image_token_id, pad_id, batch=32):
     metas = []
     for s in range(0, len(ex), batch):
         idx = list(range(s, min(len(ex), s + batch)))
-        L = max(len(ex.prompt[i]) for i in idx)
-        ids = torch.full((len(idx), L), pad_id, dtype=torch.long)
-        mask = torch.zeros((len(idx), L), dtype=torch.long)
-        for r, i in enumerate(idx):  # left padding: the last position is the prompt's last
-            p = ex.prompt[i]
-            ids[r, L - len(p):] = torch.tensor(p)
-            mask[r, L - len(p):] = 1
-        pix = common.patchify(torch.from_numpy(ex.images[idx]))
-        grid = torch.tensor([common.grid_thw(ex.image_size)] * len(idx), dtype=torch.long)
+        # Left padding: the last position is the prompt's last.
+        ids, mask, pix, grid = ex.prompt_batch(idx, pad_id)
         o = model(input_ids=ids, attention_mask=mask, pixel_values=pix, image_grid_thw=grid,
                   output_hidden_states=True)
         sel = ids == image_token_id
@@ -94,12 +87,11 @@ def brake_accuracy(pred, metas):
     constant velocity's distance in 3 s' (the braking decision)."""
     agree = n = 0
     for p, m in zip(pred, metas):
-        v = max(m["velocity"][0], 0.0)
-        if v < 2.0:
+        g = common.brakes(m, m["ground_truth"])
+        if g is None:
             continue
-        cv = 3.0 * v
         n += 1
-        agree += (np.hypot(*p[-1]) < 0.8 * cv) == (np.hypot(*m["ground_truth"][-1]) < 0.8 * cv)
+        agree += common.brakes(m, p) == g
     return agree / max(1, n), n
 
 

@@ -348,6 +348,20 @@ class Examples:
         return torch.from_numpy(np.ascontiguousarray(
             np.stack([self.perception[i] if i < n else self.perception[i - n][::-1] for i in idx])))
 
+    def prompt_batch(self, idx, pad_id):
+        """The prompts of examples `idx` (no targets), left-padded so that each ends at the last
+        position: input_ids, attention_mask, pixel_values, image_grid_thw."""
+        L = max(len(self.prompt[i]) for i in idx)
+        input_ids = torch.full((len(idx), L), pad_id, dtype=torch.long)
+        mask = torch.zeros((len(idx), L), dtype=torch.long)
+        for r, i in enumerate(idx):
+            p = self.prompt[i]
+            input_ids[r, L - len(p):] = torch.tensor(p)
+            mask[r, L - len(p):] = 1
+        pix = common.patchify(torch.from_numpy(self.images[idx]))
+        grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
+        return input_ids, mask, pix, grid
+
     def batch(self, idx, pad_id, lateral_weight=1.0):
         got = [self.get(i) for i in idx]
         seqs = [p + t for p, t, _, _ in got]
@@ -484,21 +498,18 @@ def perception_targets(meta, image_size: int, extent_m: float = 50.0, cells_per_
     xs = coord  # columns: x forward
     ys = -coord  # rows: y left is up
     X, Y = np.meshgrid(xs, ys)  # [3n, 3n]
-    out = np.zeros((n, n, 4), dtype=np.float32)
     agents = meta.get("agents") or []
     if not agents:
-        return out
+        return np.zeros((n, n, 4), dtype=np.float32)
     # The ego's path ahead: (0, 0), the waypoints, then straight on along the last heading.
-    pts = [np.zeros(2)] + [np.array(p, dtype=np.float64) for p in meta["ground_truth"]]
-    path = np.array(pts)
+    path = np.array([[0.0, 0.0]] + [list(p) for p in meta["ground_truth"]], dtype=np.float64)
     head = np.array([1.0, 0.0])
     for k in range(len(path) - 1, 0, -1):
         d = path[k] - path[k - 1]
         if np.hypot(*d) > 0.3:
             head = d / np.hypot(*d)
             break
-    seg = np.cumsum(np.hypot(*np.diff(path, axis=0).T)) if len(path) > 1 else np.array([0.0])
-    ext = max(0.0, 60.0 - float(seg[-1]))
+    ext = max(0.0, 60.0 - float(np.hypot(*np.diff(path, axis=0).T).sum()))
     path = np.concatenate([path, path[-1] + head * np.linspace(1.0, ext, max(2, int(ext)))[:, None]])
     dense = [path[0]]
     for a, b in zip(path[:-1], path[1:]):
@@ -538,8 +549,7 @@ def perception_targets(meta, image_size: int, extent_m: float = 50.0, cells_per_
         if x0 > 2.0 and (crossing or np.any(near & (j > 0))):
             cov[3][inside] = 1.0
     # Mean over each cell's 3 x 3 points.
-    out[:] = cov.reshape(4, n, 3, n, 3).mean((2, 4)).transpose(1, 2, 0)
-    return out
+    return np.ascontiguousarray(cov.reshape(4, n, 3, n, 3).mean((2, 4)).transpose(1, 2, 0))
 
 
 class PerceptionAux(torch.nn.Module):
@@ -582,16 +592,21 @@ class PerceptionAux(torch.nn.Module):
         mse = ((pred[..., 2] - tgt[..., 2]) ** 2 * occ).sum() / occ.sum().clamp(min=1.0)
         return bce + mse
 
-    def loss(self, hidden0, hidden_last, input_ids, image_token_id, targets):
+    def token_targets(self, targets):
+        """[B, G, G, 4] cell targets -> [B, n_tokens, k * k, 4]."""
+        t = self._tokens(targets)
+        return t.reshape(t.shape[0], t.shape[1], self.k * self.k, 4)
+
+    def predict(self, head, hidden, input_ids, image_token_id):
+        """[B, n_tokens, k * k, C] logits (speed: the value) of `head` (self.vis or self.lm)."""
         b = input_ids.shape[0]
-        sel = input_ids == image_token_id
-        t = self._tokens(targets)  # [B, T, k*k*4]
-        T = t.shape[1]
-        t = t.reshape(b, T, self.k * self.k, 4)
-        h0 = hidden0[sel].reshape(b, T, -1).float()
-        hl = hidden_last[sel].reshape(b, T, -1).float()
-        pv = self.vis(h0).reshape(b, T, self.k * self.k, 3)
-        pl = self.lm(hl).reshape(b, T, self.k * self.k, 4)
+        h = hidden[input_ids == image_token_id].reshape(b, -1, hidden.shape[-1]).float()
+        return head(h).reshape(b, h.shape[1], self.k * self.k, -1)
+
+    def loss(self, hidden0, hidden_last, input_ids, image_token_id, targets):
+        t = self.token_targets(targets)
+        pv = self.predict(self.vis, hidden0, input_ids, image_token_id)
+        pl = self.predict(self.lm, hidden_last, input_ids, image_token_id)
         return self._one(pv, t[..., :3], 3) + self._one(pl, t, 4)
 
 
@@ -614,20 +629,20 @@ class BrakeAux(torch.nn.Module):
     @staticmethod
     def labels(metas):
         """(label, mask) per example: 1 where the ground truth brakes; mask 0 below 2 m/s."""
-        y, m = [], []
-        for meta in metas:
-            v = max(meta["velocity"][0], 0.0)
-            d = float(np.hypot(*meta["ground_truth"][-1]))
-            y.append(1.0 if v >= 2.0 and d < 0.8 * 3.0 * v else 0.0)
-            m.append(1.0 if v >= 2.0 else 0.0)
-        return torch.tensor(y), torch.tensor(m)
+        g = [common.brakes(meta, meta["ground_truth"]) for meta in metas]
+        return (torch.tensor([1.0 if x else 0.0 for x in g]),
+                torch.tensor([0.0 if x is None else 1.0 for x in g]))
 
-    def loss(self, hidden, input_ids, image_token_id, status, metas):
+    def logits(self, hidden, input_ids, image_token_id, status):
+        """[B] braking logits from the hidden states at the image positions and the status."""
         b = hidden.shape[0]
         h = self.per_token(hidden[input_ids == image_token_id].reshape(b, -1, hidden.shape[-1]).float())
-        f = torch.cat([h.mean(1), h.amax(1), status], dim=1)
+        return self.out(torch.cat([h.mean(1), h.amax(1), status], dim=1)).squeeze(1)
+
+    def loss(self, hidden, input_ids, image_token_id, status, metas):
         y, m = (t.to(hidden.device) for t in self.labels(metas))
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(self.out(f).squeeze(1), y, reduction="none")
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(
+            self.logits(hidden, input_ids, image_token_id, status), y, reduction="none")
         return (bce * m).sum() / m.sum().clamp(min=1.0)
 
 
@@ -728,15 +743,8 @@ def greedy_eval(model, ex: Examples, tokenizer, device, count, max_new_tokens, e
     per_scenario = {}
     for s in range(0, n, batch):
         idx = list(range(s, min(n, s + batch)))
-        L = max(len(ex.prompt[i]) for i in idx)
-        input_ids = torch.full((len(idx), L), pad, dtype=torch.long)
-        mask = torch.zeros((len(idx), L), dtype=torch.long)
-        for r, i in enumerate(idx):
-            p = ex.prompt[i]
-            input_ids[r, L - len(p):] = torch.tensor(p)
-            mask[r, L - len(p):] = 1
-        pix = common.patchify(torch.from_numpy(ex.images[idx]))
-        grid = torch.tensor([common.grid_thw(ex.image_size)] * len(idx), dtype=torch.long)
+        input_ids, mask, pix, grid = ex.prompt_batch(idx, pad)
+        L = input_ids.shape[1]
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         # Generation has changing shapes: run the compiled blocks eagerly.
         with ctx, torch.compiler.set_stance("force_eager"):
@@ -905,43 +913,38 @@ def main():
     print(f"fast path check: loss {ref_loss:.6f} (reference) vs {fast_loss:.6f}", flush=True)
     val = Examples(args.val, tokenizer, image_size, ids["eos_token_id"], args.eval_count) if args.val else None
 
-    aux = AuxHead(model.config.get_text_config().hidden_size).to(device) if args.aux_weight > 0 else None
-    vaux = (VisionAux(model.config.get_text_config().hidden_size, common.image_tokens(image_size)).to(device)
-            if args.vision_aux_weight > 0 else None)
-    paux = (PerceptionAux(model.config.get_text_config().hidden_size).to(device)
-            if args.perception_aux_weight > 0 else None)
-    baux = (BrakeAux(model.config.get_text_config().hidden_size).to(device)
-            if args.brake_aux_weight > 0 else None)
+    hidden = model.config.get_text_config().hidden_size
+    # The training-only heads: checkpoint key, loss weight, log key, constructor. Those switched
+    # on get parameter groups after the model's in this order (the order they were added to the
+    # project), so a checkpoint written before a later head was switched on still resumes: the
+    # optimizer fallback below keeps the old groups' state by position.
+    head_specs = [
+        ("aux", args.aux_weight, "aux_loss", lambda: AuxHead(hidden)),
+        ("vaux", args.vision_aux_weight, "vision_aux_loss", lambda: VisionAux(hidden, common.image_tokens(image_size))),
+        ("paux", args.perception_aux_weight, "perception_aux_loss", lambda: PerceptionAux(hidden)),
+        ("baux", args.brake_aux_weight, "brake_aux_loss", lambda: BrakeAux(hidden)),
+    ]
+    heads = {key: make().to(device) for key, w, _, make in head_specs if w > 0}
+    weights = {key: w for key, w, _, _ in head_specs}
     groups = param_groups(model, args.weight_decay)
-    if baux is not None:
-        groups.append({"params": list(baux.parameters()), "weight_decay": 0.0})
-    if paux is not None:
-        groups.append({"params": list(paux.parameters()), "weight_decay": 0.0})
-    if aux is not None:
-        groups.append({"params": list(aux.parameters()), "weight_decay": 0.0})
-    if vaux is not None:
-        groups.append({"params": list(vaux.parameters()), "weight_decay": 0.0})
+    groups += [{"params": list(h.parameters()), "weight_decay": 0.0} for h in heads.values()]
     opt = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
-    if args.aux_state:
-        st = torch.load(args.aux_state, map_location="cpu", weights_only=False)
-        for head, key in ((aux, "aux"), (vaux, "vaux"), (paux, "paux"), (baux, "baux")):
-            if head is not None and st.get(key) is not None:
+
+    def load_heads(st, source=None):
+        for key, head in heads.items():
+            if st.get(key) is not None:
                 head.load_state_dict(st[key])
-                print(f"{key} head initialised from {args.aux_state}", flush=True)
-        del st
+                if source:
+                    print(f"{key} head initialised from {source}", flush=True)
+
+    if args.aux_state:
+        load_heads(torch.load(args.aux_state, map_location="cpu", weights_only=False), args.aux_state)
     start = 0
     ck = out / "checkpoint"
     if args.resume and (ck / "state.pt").exists():
         st = torch.load(ck / "state.pt", map_location="cpu", weights_only=False)
         model.load_state_dict(st["model"])
-        if aux is not None and st.get("aux") is not None:
-            aux.load_state_dict(st["aux"])
-        if vaux is not None and st.get("vaux") is not None:
-            vaux.load_state_dict(st["vaux"])
-        if paux is not None and st.get("paux") is not None:
-            paux.load_state_dict(st["paux"])
-        if baux is not None and st.get("baux") is not None:
-            baux.load_state_dict(st["baux"])
+        load_heads(st)
         try:
             opt.load_state_dict(st["opt"])
         except ValueError:
@@ -983,8 +986,8 @@ def main():
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     model.train()
     t_start = time.time()
-    acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
-    acc_paux = acc_baux = 0.0
+    acc_loss, acc_n, t_log = 0.0, 0, time.time()
+    acc_heads = dict.fromkeys(heads, 0.0)
     last_eval = None
     step = start
     autocast = args.bf16
@@ -998,58 +1001,52 @@ def main():
             idx = list(idx) + [i + len(train) for i in idx]
         b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight).items()}
         tw = b.pop("token_weights", None)
-        aux_loss = vaux_loss = paux_loss = baux_loss = None
+        head_loss = {}
         lr = lr_at(step, args, (time.time() - t_start) / 60)
         for g in opt.param_groups:
             g["lr"] = lr
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else _null()
         with ctx:
-            if aux is None and vaux is None and paux is None and baux is None and tw is None:
+            if not heads and tw is None:
                 loss = lm_loss = model(**b).loss
             else:
                 o = model(**b, output_hidden_states=True)
                 metas = [train.meta(i) for i in idx]
                 gt = AuxHead.targets(metas).to(device)
+                status = VisionAux.status(metas).to(device)
+                first, last, img = o.hidden_states[0], o.hidden_states[-1], model.config.image_token_id
                 lm_loss = o.loss if tw is None else weighted_token_loss(o.logits, b["labels"], tw)
+                if "aux" in heads:
+                    head_loss["aux"] = heads["aux"].loss(last, b["labels"], gt)
+                if "vaux" in heads:
+                    head_loss["vaux"] = heads["vaux"].loss(last, b["input_ids"], img, status, gt)
+                if "paux" in heads:
+                    head_loss["paux"] = heads["paux"].loss(first, last, b["input_ids"], img,
+                                                           train.perception_batch(idx).to(device))
+                if "baux" in heads:
+                    head_loss["baux"] = heads["baux"].loss(last, b["input_ids"], img, status, metas)
                 loss = lm_loss
-                if aux is not None:
-                    aux_loss = aux.loss(o.hidden_states[-1], b["labels"], gt)
-                    loss = loss + args.aux_weight * aux_loss
-                if vaux is not None:
-                    vaux_loss = vaux.loss(o.hidden_states[-1], b["input_ids"], model.config.image_token_id,
-                                          VisionAux.status(metas).to(device), gt)
-                    loss = loss + args.vision_aux_weight * vaux_loss
-                if paux is not None:
-                    paux_loss = paux.loss(o.hidden_states[0], o.hidden_states[-1], b["input_ids"],
-                                          model.config.image_token_id, train.perception_batch(idx).to(device))
-                    loss = loss + args.perception_aux_weight * paux_loss
-                if baux is not None:
-                    baux_loss = baux.loss(o.hidden_states[-1], b["input_ids"], model.config.image_token_id,
-                                          VisionAux.status(metas).to(device), metas)
-                    loss = loss + args.brake_aux_weight * baux_loss
+                for key, hl in head_loss.items():
+                    loss = loss + weights[key] * hl
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
         opt.step()
         step += 1
         acc_loss += lm_loss.item()
-        acc_aux += 0.0 if aux_loss is None else aux_loss.item()
-        acc_vaux += 0.0 if vaux_loss is None else vaux_loss.item()
-        acc_paux += 0.0 if paux_loss is None else paux_loss.item()
-        acc_baux += 0.0 if baux_loss is None else baux_loss.item()
+        for key, hl in head_loss.items():
+            acc_heads[key] += hl.item()
         acc_n += 1
         if step % args.log_every == 0 or step == args.steps:
             dt = time.time() - t_log
-            rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr,
-                   "aux_loss": acc_aux / acc_n if aux is not None else None,
-                   "vision_aux_loss": acc_vaux / acc_n if vaux is not None else None,
-                   "perception_aux_loss": acc_paux / acc_n if paux is not None else None,
-                   "brake_aux_loss": acc_baux / acc_n if baux is not None else None, "grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
+            rec = {"step": step, "epoch": epoch, "loss": acc_loss / acc_n, "lr": lr}
+            rec |= {log_key: acc_heads[key] / acc_n if key in heads else None for key, _, log_key, _ in head_specs}
+            rec |= {"grad_norm": float(gn), "s_per_step": dt / acc_n, "elapsed_min": (time.time() - t_start) / 60}
             print(json.dumps(rec), flush=True)
             log.write(json.dumps(rec) + "\n")
             log.flush()
-            acc_loss, acc_aux, acc_vaux, acc_n, t_log = 0.0, 0.0, 0.0, 0, time.time()
-            acc_paux = acc_baux = 0.0
+            acc_loss, acc_n, t_log = 0.0, 0, time.time()
+            acc_heads = dict.fromkeys(heads, 0.0)
         timeout = args.max_time_min and (time.time() - t_start) / 60 >= args.max_time_min
         if val is not None and args.eval_every and step % args.eval_every == 0 and step != args.steps:
             te = time.time()
@@ -1067,10 +1064,7 @@ def main():
             ck.mkdir(exist_ok=True)
             tmp = ck / "state.pt.tmp"
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step,
-                        "aux": aux.state_dict() if aux is not None else None,
-                        "vaux": vaux.state_dict() if vaux is not None else None,
-                        "paux": paux.state_dict() if paux is not None else None,
-                        "baux": baux.state_dict() if baux is not None else None,
+                        **{key: heads[key].state_dict() if key in heads else None for key, *_ in head_specs},
                         "py_rng": random.getstate(), "torch_rng": torch.get_rng_state()}, tmp)
             os.replace(tmp, ck / "state.pt")
         if args.snapshot_every and step % args.snapshot_every == 0 and step != args.steps:
