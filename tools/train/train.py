@@ -115,6 +115,12 @@ def parse_args():
                          "see PerceptionAux; needs meta.jsonl with agents")
     ap.add_argument("--brake-aux-weight", type=float, default=0.0,
                     help="weight of the picture-only braking decision (0 = off), see BrakeAux")
+    ap.add_argument("--decision-aux-weight", type=float, default=0.0,
+                    help="weight of a training-only plan + braking regression from the position that writes "
+                         "the first target token (DecisionAux)")
+    ap.add_argument("--decision-token-weight", type=float, default=1.0,
+                    help="token-loss weight of the tokens spelling x of the 1.0 s and 1.5 s waypoints "
+                         "(decision_mask)")
     ap.add_argument("--oversample", default="",
                     help="scenario=K,... : each epoch holds the listed scenarios' examples K times "
                          "(integer K >= 1), e.g. curve=2,lane_change=2 for the ones the model plans "
@@ -276,6 +282,24 @@ def mirror_item(it):
     return dict(it, prompt=prompt, target=target, meta=m, scene_id=it["scene_id"] + "-mirrored")
 
 
+def decision_mask(tokenizer, target: str, waypoints=(1, 2)):
+    """Per target token (as `Examples` tokenises it, eos last): whether it spells part of the x
+    value of waypoints `waypoints` (0-based; default the 1.0 s and 1.5 s ones). Under teacher
+    forcing the braking decision is visible in the target only from there on: at 0.5 s the
+    braking and the non-braking ground truths differ from constant velocity by 0.07 and -0.05 m
+    (medians), at 1.0 s by 0.66 and -0.18 m, and every later waypoint is predictable from the
+    ones already written. So these few tokens are where the token loss asks the model to read
+    the cause from the picture."""
+    import re
+    enc = tokenizer(target, add_special_tokens=False, return_offsets_mapping=True)
+    out = [False] * (len(enc["input_ids"]) + 1)
+    spans = [m.span(1) for k, m in enumerate(re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target))
+             if k in waypoints]
+    for k, (a, b) in enumerate(enc["offset_mapping"]):
+        out[k] = any(a < e and b > s0 for s0, e in spans)
+    return out
+
+
 def lateral_mask(tokenizer, target: str):
     """Per target token (as `Examples` tokenises it, eos last): whether it spells part of a y
     value of a target with a lateral manoeuvre (|y6| >= 0.5 m); all False otherwise."""
@@ -295,7 +319,7 @@ class Examples:
     """Tokenised examples and their images (uint8, in memory)."""
 
     def __init__(self, dir_, tokenizer, image_size, eos_id, limit=0, mirror=False, lateral=False,
-                 perception=False):
+                 perception=False, decision=False):
         t0 = time.time()
         # Several exports may be given, comma-separated (e.g. a split extended with a new seed).
         self.items = [it for d in str(dir_).split(",") for it in common.load_export(d)]
@@ -315,6 +339,8 @@ class Examples:
                          for it in self.items_m]
         self.lateral = ([lateral_mask(tokenizer, it["target"]) for it in self.items + self.items_m]
                         if lateral else None)
+        self.decision = ([decision_mask(tokenizer, it["target"]) for it in self.items + self.items_m]
+                         if decision else None)
         # Dense perception targets (--perception-aux-weight); a mirror's are its rows flipped.
         self.perception = None
         if perception:
@@ -362,7 +388,7 @@ class Examples:
         grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
         return input_ids, mask, pix, grid
 
-    def batch(self, idx, pad_id, lateral_weight=1.0):
+    def batch(self, idx, pad_id, lateral_weight=1.0, decision_weight=1.0):
         got = [self.get(i) for i in idx]
         seqs = [p + t for p, t, _, _ in got]
         n = max(self.max_len, max(map(len, seqs)))
@@ -380,12 +406,14 @@ class Examples:
         grid = torch.tensor([common.grid_thw(self.image_size)] * len(idx), dtype=torch.long)
         out = dict(input_ids=input_ids, attention_mask=mask, labels=labels,
                    pixel_values=pix, image_grid_thw=grid)
-        if lateral_weight != 1.0:
+        if lateral_weight != 1.0 or decision_weight != 1.0:
             w = torch.ones((len(idx), n), dtype=torch.float32)
             for r, i in enumerate(idx):
                 p = len(got[r][0])
-                lat = torch.tensor(self.lateral[i], dtype=torch.bool)
-                w[r, p: p + len(lat)][lat] = lateral_weight
+                for masks, weight in ((self.lateral, lateral_weight), (self.decision, decision_weight)):
+                    if weight != 1.0:
+                        sel = torch.tensor(masks[i], dtype=torch.bool)
+                        w[r, p: p + len(sel)][sel] = weight
             out["token_weights"] = w
         return out
 
@@ -646,6 +674,30 @@ class BrakeAux(torch.nn.Module):
         return (bce * m).sum() / m.sum().clamp(min=1.0)
 
 
+class DecisionAux(torch.nn.Module):
+    """Training-only (not saved): the plan and the braking decision read linearly from the last
+    hidden state at the position that writes the first target token, i.e. before any waypoint
+    is written. `AuxHead` reads every target position, where the waypoints already written give
+    the later ones away (`decision_mask`); this one asks the decision to be formed where the
+    generation starts: MSE to the twelve ground-truth numbers (AuxHead scaling) plus BCE of a
+    braking logit (`common.brakes`, masked below 2 m/s)."""
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.norm = torch.nn.LayerNorm(hidden, elementwise_affine=False)
+        self.proj = torch.nn.Linear(hidden, 1 + 2 * common.NUM_WAYPOINTS)
+        torch.nn.init.zeros_(self.proj.weight)
+        torch.nn.init.zeros_(self.proj.bias)
+
+    def loss(self, hidden, labels, gt, metas):
+        first = (labels != -100).float().argmax(dim=1) - 1  # the position predicting the first target token
+        h = hidden[torch.arange(hidden.shape[0], device=hidden.device), first]
+        o = self.proj(self.norm(h.float()))
+        y, m = (t.to(hidden.device) for t in BrakeAux.labels(metas))
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(o[:, 0], y, reduction="none")
+        return torch.nn.functional.mse_loss(o[:, 1:], gt) + (bce * m).sum() / m.sum().clamp(min=1.0)
+
+
 def check_against_processor(ex: Examples, tokenizer, image_processor):
     """The fast path (uint8 cache + patchify, manual template expansion) must give what the
     transformers processor gives."""
@@ -898,7 +950,7 @@ def main():
 
     train = Examples(args.data, tokenizer, image_size, ids["eos_token_id"], args.limit,
                      mirror=args.mirror, lateral=args.lateral_weight != 1.0,
-                     perception=args.perception_aux_weight > 0)
+                     perception=args.perception_aux_weight > 0, decision=args.decision_token_weight != 1.0)
     check_against_processor(train, tokenizer, image_processor)
     # Speed-ups that compute the same function: batched window attention, compiled blocks.
     probe = {k: v.to(device) for k, v in train.batch(list(range(min(args.batch_size, len(train)))), ids["pad_token_id"]).items()}
@@ -923,6 +975,7 @@ def main():
         ("vaux", args.vision_aux_weight, "vision_aux_loss", lambda: VisionAux(hidden, common.image_tokens(image_size))),
         ("paux", args.perception_aux_weight, "perception_aux_loss", lambda: PerceptionAux(hidden)),
         ("baux", args.brake_aux_weight, "brake_aux_loss", lambda: BrakeAux(hidden)),
+        ("daux", args.decision_aux_weight, "decision_aux_loss", lambda: DecisionAux(hidden)),
     ]
     heads = {key: make().to(device) for key, w, _, make in head_specs if w > 0}
     weights = {key: w for key, w, _, _ in head_specs}
@@ -999,7 +1052,8 @@ def main():
         if args.mirror:
             # Half the batch's scenes, each beside its mirror image.
             idx = list(idx) + [i + len(train) for i in idx]
-        b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight).items()}
+        b = {k: v.to(device) for k, v in train.batch(idx, ids["pad_token_id"], args.lateral_weight,
+                                                                args.decision_token_weight).items()}
         tw = b.pop("token_weights", None)
         head_loss = {}
         lr = lr_at(step, args, (time.time() - t_start) / 60)
@@ -1025,6 +1079,8 @@ def main():
                                                            train.perception_batch(idx).to(device))
                 if "baux" in heads:
                     head_loss["baux"] = heads["baux"].loss(last, b["input_ids"], img, status, metas)
+                if "daux" in heads:
+                    head_loss["daux"] = heads["daux"].loss(last, b["labels"], gt, metas)
                 loss = lm_loss
                 for key, hl in head_loss.items():
                     loss = loss + weights[key] * hl
