@@ -5,6 +5,8 @@ state.pt`: the model and the heads at the same step):
                   the ground truth, beside the share that does not brake (never braking's)
   PerceptionAux   ROC AUC of its highest "in the ego's way" cell for "an agent is in the way"
                   and for "the ground truth brakes" (needs meta.jsonl with agents)
+  DecisionAux     accuracy and AUC of its braking logit (read where the first waypoint token is
+                  written)
 
   python tools/train/heads_eval.py --model MODEL_DIR --state OUT/checkpoint/state.pt \\
       --data D/sft_sel88 [--data D/sft_train --limit 400]
@@ -17,7 +19,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train import BrakeAux, Examples, PerceptionAux, VisionAux  # noqa: E402
+from train import BrakeAux, DecisionAux, Examples, PerceptionAux, VisionAux  # noqa: E402
 from transformers import Qwen2_5_VLForConditionalGeneration, Qwen2_5_VLProcessor  # noqa: E402
 
 
@@ -44,7 +46,11 @@ def main():
     st = torch.load(args.state, map_location="cpu", weights_only=False)
     model.load_state_dict(st["model"])
     hidden = model.config.get_text_config().hidden_size
-    baux = paux = None
+    baux = paux = daux = None
+    if st.get("daux") is not None:
+        daux = DecisionAux(hidden)
+        daux.load_state_dict(st["daux"])
+        daux.eval()
     if st.get("baux") is not None:
         baux = BrakeAux(hidden)
         baux.load_state_dict(st["baux"])
@@ -59,7 +65,7 @@ def main():
     print(f"step {st['step']}", flush=True)
     for d in args.data:
         ex = Examples(d, tok, args.image_size, eos, limit=args.limit, perception=paux is not None)
-        logit, y, mask, way_t, way_p = [], [], [], [], []
+        logit, dlogit, y, mask, way_t, way_p = [], [], [], [], [], []
         for s in range(0, len(ex), 25):
             idx = list(range(s, min(len(ex), s + 25)))
             b = ex.batch(idx, pad)
@@ -71,6 +77,8 @@ def main():
                 hl = o.hidden_states[-1]
                 if baux is not None:
                     logit.append(baux.logits(hl, b["input_ids"], itok, VisionAux.status(metas)).numpy())
+                if daux is not None:
+                    dlogit.append(daux.predict(hl, b["labels"])[:, 0].numpy())
                 if paux is not None:
                     p = torch.sigmoid(paux.predict(paux.lm, hl, b["input_ids"], itok))
                     t = paux.token_targets(ex.perception_batch(idx))
@@ -86,6 +94,10 @@ def main():
             acc = ((lg[mask] > 0) == (y[mask] > 0.5)).mean()
             line += (f"; BrakeAux accuracy {100 * acc:.1f} % (never braking {100 * (1 - y[mask].mean()):.1f} %), "
                      f"AUC {auc(y[mask], lg[mask]):.3f}")
+        if daux is not None:
+            lg = np.concatenate(dlogit)
+            acc = ((lg[mask] > 0) == (y[mask] > 0.5)).mean()
+            line += f"; DecisionAux accuracy {100 * acc:.1f} %, AUC {auc(y[mask], lg[mask]):.3f}"
         if paux is not None:
             wp, wt = np.concatenate(way_p), np.concatenate(way_t)
             line += (f"; PerceptionAux 'in the way' AUC {auc(wt, wp):.3f} (an agent in the way in "

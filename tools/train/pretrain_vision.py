@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import common  # noqa: E402
-from train import AuxHead, VisionAux, mirror_item  # noqa: E402
+from train import AuxHead, BrakeAux, VisionAux, mirror_item  # noqa: E402
 from transformers import Qwen2_5_VLForConditionalGeneration  # noqa: E402
 
 
@@ -57,12 +57,8 @@ class PooledHead(torch.nn.Module):
 
 
 def targets(metas):
-    y, m = [], []
-    for meta in metas:
-        b = common.brakes(meta, meta["ground_truth"])
-        y.append(1.0 if b else 0.0)
-        m.append(0.0 if b is None else 1.0)
-    return torch.tensor(y), torch.tensor(m), AuxHead.targets(metas), VisionAux.status(metas)
+    """(braking label, its mask, the twelve scaled numbers, the status) of a batch."""
+    return (*BrakeAux.labels(metas), AuxHead.targets(metas), VisionAux.status(metas))
 
 
 class Data:

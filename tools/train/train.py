@@ -689,10 +689,14 @@ class DecisionAux(torch.nn.Module):
         torch.nn.init.zeros_(self.proj.weight)
         torch.nn.init.zeros_(self.proj.bias)
 
-    def loss(self, hidden, labels, gt, metas):
+    def predict(self, hidden, labels):
+        """[B, 13]: the braking logit, then the twelve scaled numbers."""
         first = (labels != -100).float().argmax(dim=1) - 1  # the position predicting the first target token
         h = hidden[torch.arange(hidden.shape[0], device=hidden.device), first]
-        o = self.proj(self.norm(h.float()))
+        return self.proj(self.norm(h.float()))
+
+    def loss(self, hidden, labels, gt, metas):
+        o = self.predict(hidden, labels)
         y, m = (t.to(hidden.device) for t in BrakeAux.labels(metas))
         bce = torch.nn.functional.binary_cross_entropy_with_logits(o[:, 0], y, reduction="none")
         return torch.nn.functional.mse_loss(o[:, 1:], gt) + (bce * m).sum() / m.sum().clamp(min=1.0)
