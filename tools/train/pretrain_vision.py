@@ -35,6 +35,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import common  # noqa: E402
+from heads_eval import auc  # noqa: E402
+from probe import brake_accuracy, plans  # noqa: E402
 from train import AuxHead, BrakeAux, VisionAux, mirror_item  # noqa: E402
 from transformers import Qwen2_5_VLForConditionalGeneration  # noqa: E402
 
@@ -57,8 +59,8 @@ class PooledHead(torch.nn.Module):
 
 
 def targets(metas):
-    """(braking label, its mask, the twelve scaled numbers, the status) of a batch."""
-    return (*BrakeAux.labels(metas), AuxHead.targets(metas), VisionAux.status(metas))
+    """(the twelve scaled numbers, the status) of a batch."""
+    return AuxHead.targets(metas), VisionAux.status(metas)
 
 
 class Data:
@@ -74,7 +76,7 @@ class Data:
         metas = [self.metas_m[i] if f else self.metas[i] for i, f in zip(idx, mirror)]
         pix = common.patchify(torch.from_numpy(np.ascontiguousarray(imgs)))
         grid = torch.tensor([common.grid_thw(self.size)] * len(idx), dtype=torch.long)
-        return pix, grid, targets(metas)
+        return pix, grid, metas
 
 
 def tokens(visual, pix, grid, b):
@@ -87,29 +89,25 @@ def tokens(visual, pix, grid, b):
 def evaluate(visual, head, data, batch=50):
     visual.eval()
     head.eval()
-    logits, plans = [], []
+    logits, outs = [], []
     for s in range(0, len(data.items), batch):
         idx = list(range(s, min(len(data.items), s + batch)))
-        pix, grid, (_, _, _, st) = data.batch(idx, [False] * len(idx))
-        lg, pl = head(tokens(visual, pix, grid, len(idx)), st)
+        pix, grid, metas = data.batch(idx, [False] * len(idx))
+        lg, pl = head(tokens(visual, pix, grid, len(idx)), VisionAux.status(metas))
         logits.append(lg)
-        plans.append(pl)
+        outs.append(pl)
     visual.train()
     head.train()
     lg = torch.cat(logits)
-    pl = torch.cat(plans).numpy()
-    y, m, gt, _ = targets(data.metas)
+    pl = torch.cat(outs).numpy()
+    y, m = BrakeAux.labels(data.metas)
     keep = m > 0
     acc = ((lg > 0) == (y > 0.5))[keep].float().mean().item()
-    # AUC of the logit among the scenes with a decision.
-    pos, neg = lg[keep & (y > 0.5)], lg[keep & (y < 0.5)]
-    auc = (pos[:, None] > neg[None, :]).float().mean().item()
-    pred = [[(r[2 * j] * AuxHead.SCALE[0], r[2 * j + 1] * AuxHead.SCALE[1]) for j in range(6)] for r in pl]
+    pred = plans(pl)
     l2 = common.l2_metrics(pred, [mm["ground_truth"] for mm in data.metas])["stp3_avg"]
-    plan_acc = np.mean([common.brakes(mm, p) == common.brakes(mm, mm["ground_truth"])
-                        for mm, p in zip(data.metas, pred) if common.brakes(mm, p) is not None])
-    return dict(brake_acc=acc, brake_auc=auc, never_brake=1 - y[keep].mean().item(),
-                plan_l2=l2, plan_brake_acc=float(plan_acc), n=int(keep.sum()))
+    return dict(brake_acc=acc, brake_auc=auc(y[keep].numpy(), lg[keep].numpy()),
+                never_brake=1 - y[keep].mean().item(), plan_l2=l2,
+                plan_brake_acc=float(brake_accuracy(pred, data.metas)[0]), n=int(keep.sum()))
 
 
 def main():
@@ -169,13 +167,14 @@ def main():
         idx = order[pos:pos + args.batch_size].tolist()
         pos += args.batch_size
         mirror = (rng.random(len(idx)) < 0.5).tolist()
-        pix, grid, (y, m, gt, st) = train.batch(idx, mirror)
+        pix, grid, metas = train.batch(idx, mirror)
+        gt, st = targets(metas)
         # Warmup, then cosine over the time budget.
         f = min(1.0, (step + 1) / args.warmup) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, el / args.minutes))))
         for g, lr in zip(opt.param_groups, base_lrs):
             g["lr"] = lr * f
         lg, pl = head(tokens(visual, pix, grid, len(idx)), st)
-        bce = (torch.nn.functional.binary_cross_entropy_with_logits(lg, y, reduction="none") * m).sum() / m.sum().clamp(min=1)
+        bce = BrakeAux.masked_bce(lg, metas)
         mse = torch.nn.functional.mse_loss(pl, gt)
         loss = bce + args.plan_weight * mse
         opt.zero_grad()

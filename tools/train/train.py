@@ -282,6 +282,16 @@ def mirror_item(it):
     return dict(it, prompt=prompt, target=target, meta=m, scene_id=it["scene_id"] + "-mirrored")
 
 
+def _value_mask(tokenizer, target: str, group: int, waypoints):
+    """Per target token (as `Examples` tokenises it, eos last): whether it spells part of the x
+    (group 1) or y (group 2) value of the waypoints `waypoints` (0-based)."""
+    import re
+    enc = tokenizer(target, add_special_tokens=False, return_offsets_mapping=True)
+    spans = [m.span(group) for k, m in enumerate(re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target))
+             if k in waypoints]
+    return [any(a < e and b > s0 for s0, e in spans) for a, b in enc["offset_mapping"]] + [False]
+
+
 def decision_mask(tokenizer, target: str, waypoints=(1, 2)):
     """Per target token (as `Examples` tokenises it, eos last): whether it spells part of the x
     value of waypoints `waypoints` (0-based; default the 1.0 s and 1.5 s ones). Under teacher
@@ -290,29 +300,15 @@ def decision_mask(tokenizer, target: str, waypoints=(1, 2)):
     (medians), at 1.0 s by 0.66 and -0.18 m, and every later waypoint is predictable from the
     ones already written. So these few tokens are where the token loss asks the model to read
     the cause from the picture."""
-    import re
-    enc = tokenizer(target, add_special_tokens=False, return_offsets_mapping=True)
-    out = [False] * (len(enc["input_ids"]) + 1)
-    spans = [m.span(1) for k, m in enumerate(re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target))
-             if k in waypoints]
-    for k, (a, b) in enumerate(enc["offset_mapping"]):
-        out[k] = any(a < e and b > s0 for s0, e in spans)
-    return out
+    return _value_mask(tokenizer, target, 1, waypoints)
 
 
 def lateral_mask(tokenizer, target: str):
     """Per target token (as `Examples` tokenises it, eos last): whether it spells part of a y
     value of a target with a lateral manoeuvre (|y6| >= 0.5 m); all False otherwise."""
-    import re
-    enc = tokenizer(target, add_special_tokens=False, return_offsets_mapping=True)
-    out = [False] * (len(enc["input_ids"]) + 1)
     pts = common.parse_waypoints(target)
-    if pts is None or abs(pts[-1][1]) < 0.5:
-        return out
-    spans = [m.span(2) for m in re.finditer(r"\((-?\d+\.\d+),(-?\d+\.\d+)\)", target)]
-    for k, (a, b) in enumerate(enc["offset_mapping"]):
-        out[k] = any(a < e and b > s0 for s0, e in spans)
-    return out
+    lateral = pts is not None and abs(pts[-1][1]) >= 0.5
+    return _value_mask(tokenizer, target, 2, range(common.NUM_WAYPOINTS) if lateral else ())
 
 
 class Examples:
@@ -661,6 +657,13 @@ class BrakeAux(torch.nn.Module):
         return (torch.tensor([1.0 if x else 0.0 for x in g]),
                 torch.tensor([0.0 if x is None else 1.0 for x in g]))
 
+    @staticmethod
+    def masked_bce(logits, metas):
+        """Mean BCE of braking logits against `labels`, over the examples from >= 2 m/s."""
+        y, m = (t.to(logits.device) for t in BrakeAux.labels(metas))
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="none")
+        return (bce * m).sum() / m.sum().clamp(min=1.0)
+
     def logits(self, hidden, input_ids, image_token_id, status):
         """[B] braking logits from the hidden states at the image positions and the status."""
         b = hidden.shape[0]
@@ -668,10 +671,7 @@ class BrakeAux(torch.nn.Module):
         return self.out(torch.cat([h.mean(1), h.amax(1), status], dim=1)).squeeze(1)
 
     def loss(self, hidden, input_ids, image_token_id, status, metas):
-        y, m = (t.to(hidden.device) for t in self.labels(metas))
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(
-            self.logits(hidden, input_ids, image_token_id, status), y, reduction="none")
-        return (bce * m).sum() / m.sum().clamp(min=1.0)
+        return self.masked_bce(self.logits(hidden, input_ids, image_token_id, status), metas)
 
 
 class DecisionAux(torch.nn.Module):
@@ -697,9 +697,7 @@ class DecisionAux(torch.nn.Module):
 
     def loss(self, hidden, labels, gt, metas):
         o = self.predict(hidden, labels)
-        y, m = (t.to(hidden.device) for t in BrakeAux.labels(metas))
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(o[:, 0], y, reduction="none")
-        return torch.nn.functional.mse_loss(o[:, 1:], gt) + (bce * m).sum() / m.sum().clamp(min=1.0)
+        return torch.nn.functional.mse_loss(o[:, 1:], gt) + BrakeAux.masked_bce(o[:, 0], metas)
 
 
 def check_against_processor(ex: Examples, tokenizer, image_processor):
